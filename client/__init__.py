@@ -1,0 +1,1 @@
+"""The thin viewer: atlas replica, OpenGL renderer, front ends.  Never imports ``flatcloud.server``."""

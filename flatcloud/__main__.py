@@ -1,0 +1,3 @@
+from flatcloud.cli import main
+
+raise SystemExit(main())

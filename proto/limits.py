@@ -1,0 +1,20 @@
+"""Limits, named once and enforced at the boundaries that read outside input.
+
+Tests feed inputs just over each of these.  Raising one is a deliberate change:
+memory on the server and on every viewer scales with them.
+"""
+
+#: Largest grid a scene may ask for, in cells (512³ ≈ 134 M cells: the bit-planes
+#: take 50 MB, the smoothing sums 0.5 GB).
+MAX_GRID_CELLS = 512**3
+#: Longest side of the grid, in cells.
+MAX_GRID_SIDE = 4096
+#: Largest scene file read, in bytes.
+MAX_SCENE_BYTES = 1 << 20
+#: Most ellipsoids a scene may place.
+MAX_ELLIPSOIDS = 256
+#: Smoothing window bounds (spatial radius in cells, temporal window in ticks).
+MAX_SMOOTHING_RADIUS = 8
+MAX_SMOOTHING_FRAMES = 16
+#: Fastest tick rate a scene may ask for.
+MAX_TICK_HZ = 1000.0

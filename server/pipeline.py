@@ -1,0 +1,289 @@
+"""The effect pipeline: a scene's effect list turned into the kernels one tick runs.
+
+Theory of operation
+-------------------
+``Pipeline(scene)`` builds a list of stages from the effects the scene asks
+for; an effect that is off (or can do nothing, e.g. supply with every
+probability 0) builds no program and enqueues nothing.  :meth:`Pipeline.step`
+advances the automaton (growth → extinction → supply → wind, DESIGN.md) and
+pushes the new ``cld`` plane into the smoothing history.  The continuous
+density and the atlas are computed on demand (:meth:`atlas`, :meth:`density`),
+once per tick at most, so a run that only needs the last atlas does not smooth
+every tick.
+
+Per stage, :attr:`Pipeline.stats` counts launches (kernels and copies
+enqueued), ticks skipped, and device time from profiling events; tests read
+the counts, benchmarks the times.
+
+Growth stops paying once the automaton reaches its fixed point: with no act
+bit left and no act supply possible, growth is the identity (hum' = hum,
+cld' = cld, act' = 0), so the kernel flags whether any act' bit was produced
+and the host drops growth from later ticks until :meth:`reset`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyopencl as cl
+
+from flatcloud.server import bitplanes
+from flatcloud.server.opencl import Runtime, default_runtime
+from flatcloud.server.rng import Purpose, tick_keys
+from flatcloud.server.scene import Effect, Scene
+from flatcloud.server.state import CloudState
+
+STAGES = ("growth", "extinction", "supply", "wind", "smoothing", "atlas", "density")
+
+
+@dataclass
+class StageStats:
+    launches: int = 0   # kernels and copies enqueued
+    skipped: int = 0    # ticks on which the stage was built but had nothing to do
+    device_s: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"launches": self.launches, "skipped": self.skipped, "device_ms": self.device_s * 1e3}
+
+
+def _nonzero_box(thr: np.ndarray):
+    """Launch ranges covering every cell with a non-zero threshold, or None.
+
+    Returns ((offset, size) in cells, (offset, size) in words), both as (x, y, z);
+    the x range is widened to whole words so supply_apply reads only bytes that
+    supply_draw wrote this tick.
+    """
+    nz_idx = [np.flatnonzero(thr.any(axis=tuple(a for a in range(3) if a != axis))) for axis in range(3)]
+    if any(len(ix) == 0 for ix in nz_idx):
+        return None
+    (k0, k1), (j0, j1), (i0, i1) = ((ix[0], ix[-1] + 1) for ix in nz_idx)
+    w0, w1 = i0 // 32, -(-i1 // 32)
+    i0, i1 = 32 * w0, min(thr.shape[2], 32 * w1)
+    return ((i0, j0, k0), (i1 - i0, j1 - j0, k1 - k0)), ((w0, j0, k0), (w1 - w0, j1 - j0, k1 - k0))
+
+
+class Pipeline:
+    """The OpenCL simulation of one scene.  Not thread-safe: drive it from one thread."""
+
+    def __init__(self, scene: Scene, state: CloudState | None = None, runtime: Runtime | None = None) -> None:
+        self.scene = scene
+        self.rt = runtime or default_runtime()
+        self.queue = self.rt.queue
+        self.stats: dict[str, StageStats] = {}
+        self._pending: list[tuple[str, cl.Event]] = []
+        self._keep: list[np.ndarray] = []     # host arrays of in-flight non-blocking copies
+        self._build()
+        self.reset(state)
+
+    # -- construction ---------------------------------------------------------
+    def _build(self) -> None:
+        sc, rt = self.scene, self.rt
+        nxw = bitplanes.words_per_row(sc.nx)
+        self.grid = dict(NX=sc.nx, NY=sc.ny, NZ=sc.nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(sc.nx):#x}u")
+        self.word_shape = (sc.nz, sc.ny, nxw)
+        self.plane_bytes = sc.nz * sc.ny * nxw * 4
+        self.planes = [rt.buffer(self.plane_bytes) for _ in range(3)]   # hum, act, cld at the current tick
+        thr_ext, thr_hum, thr_act = sc.thresholds()
+
+        self.growth = self.extinction = self.supply = self.wind = None
+        out_of_place = sc.wants(Effect.GROWTH) or sc.wind_moves()
+        self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)] if out_of_place else None
+        automaton = None
+        if sc.wants(Effect.GROWTH) or sc.wants(Effect.EXTINCTION) or sc.wants(Effect.SUPPLY) or sc.wind_moves():
+            automaton = rt.kernels("automaton.cl", self.grid)
+        if sc.wants(Effect.GROWTH):
+            self.growth = automaton["growth"]
+            self.act_any = rt.upload(np.zeros(1, np.int32))
+            self._act_any_host = np.zeros(1, np.int32)
+        if sc.wants(Effect.EXTINCTION) and thr_ext.any():
+            self.extinction = automaton["extinction"]
+            self.thr_ext = rt.upload(thr_ext)
+        self.supplies = []   # (plane index, thresholds, purpose, draw range, word range) per supplied variable
+        if sc.wants(Effect.SUPPLY):
+            for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
+                box = _nonzero_box(thr)
+                if box is not None:
+                    self.supplies.append((plane, rt.upload(thr), purpose, *box))
+            if self.supplies:
+                self.supply = automaton
+                self.hits = rt.upload(np.zeros(sc.cells, np.uint8))
+        if sc.wind_moves():
+            self.wind = automaton["wind"]
+            self.shifts = rt.buffer(4 * sc.nz)
+        for name, built in (("growth", self.growth), ("extinction", self.extinction), ("supply", self.supply), ("wind", self.wind)):
+            if built is not None:
+                self.stats[name] = StageStats()
+
+        layout = sc.layout
+        atlas_defines = dict(self.grid, COLS=layout.cols, ATLAS_T="uchar" if layout.bits == 8 else "ushort", ATLAS_MAX=f"{layout.max_value}u")
+        self.atlas_buf = rt.upload(np.zeros(layout.shape, layout.dtype))   # tiles past nz stay 0
+        self.density_buf = None
+        self.smoothing = sc.wants(Effect.SMOOTHING)
+        if self.smoothing:
+            sm = sc.smoothing
+            total = sm.total_weight()
+            self.total_weight = total
+            sum_t, sum_size = ("ushort", 2) if total < 1 << 16 else ("uint", 4)
+            self.smooth_k = rt.kernels("smoothing.cl", dict(
+                atlas_defines, RADIUS=sm.radius, FRAMES=sm.frames, SUM_T=sum_t, TOTAL_WEIGHT=f"{total}UL",
+                WS_INIT="{" + ",".join(map(str, sm.spatial_weights())) + "}",
+                WT_INIT="{" + ",".join(map(str, sm.temporal_weights())) + "}",
+            ))
+            self.frames = sm.frames
+            self.ring = rt.buffer(self.plane_bytes * sm.frames)
+            self.sums = (rt.buffer(sc.cells * sum_size), rt.buffer(sc.cells * sum_size))
+            self.stats["smoothing"] = StageStats()
+        else:
+            self.smooth_k = rt.kernels("smoothing.cl", atlas_defines)
+        self.stats["atlas"] = StageStats()
+        self.stats["density"] = StageStats()
+
+    # -- bookkeeping ----------------------------------------------------------
+    def _launch(self, stage: str, kernel, global_size, *args, offset=None) -> None:
+        ev = kernel(self.queue, global_size, None, *args, global_offset=offset)
+        self._pending.append((stage, ev))
+        self.stats[stage].launches += 1
+
+    def _copy(self, stage: str, dst, src, **kw) -> None:
+        ev = cl.enqueue_copy(self.queue, dst, src, **kw)
+        self._pending.append((stage, ev))
+        self.stats[stage].launches += 1
+
+    def sync(self) -> None:
+        """Wait for everything enqueued and book its device time."""
+        self.queue.finish()
+        for stage, ev in self._pending:
+            self.stats[stage].device_s += (ev.profile.end - ev.profile.start) * 1e-9
+        self._pending.clear()
+        self._keep.clear()
+
+    def launch_counts(self) -> dict[str, int]:
+        return {name: s.launches for name, s in self.stats.items()}
+
+    # -- state ----------------------------------------------------------------
+    def reset(self, state: CloudState | None = None) -> None:
+        """Start over from ``state`` (default: empty at tick 0).  Smoothing history = that state's cld."""
+        state = state or CloudState.empty(self.scene.shape)
+        if state.cld.shape != self.scene.shape:
+            raise ValueError(f"state shape {state.cld.shape} does not match the scene grid {self.scene.shape}")
+        self.sync()
+        for buf, field in zip(self.planes, (state.hum, state.act, state.cld)):
+            cl.enqueue_copy(self.queue, buf, bitplanes.pack(field))
+        if self.smoothing:
+            for slot in range(self.frames):
+                cl.enqueue_copy(self.queue, self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+        self.queue.finish()
+        self.tick = state.tick
+        self.growth_active = self.growth is not None
+        self._act_any_read = None
+        self._atlas_tick = self._smoothed_tick = None
+
+    def state(self) -> CloudState:
+        self.sync()
+        fields = []
+        for buf in self.planes:
+            words = np.empty(self.word_shape, np.uint32)
+            cl.enqueue_copy(self.queue, words, buf)
+            fields.append(bitplanes.unpack(words, self.scene.nx))
+        return CloudState(*fields, tick=self.tick)
+
+    # -- the tick -------------------------------------------------------------
+    def _swap(self) -> None:
+        self.planes, self.spare = self.spare, self.planes
+
+    def _check_fixed_point(self) -> None:
+        if self._act_any_read is None:
+            return
+        event, tag = self._act_any_read
+        event.wait()
+        self._act_any_read = None
+        if self._act_any_host[0] != tag:
+            self.growth_active = False   # no act anywhere and none can be supplied: growth is the identity
+
+    def step(self, ticks: int = 1) -> None:
+        """Advance the automaton ``ticks`` ticks (enqueued; call :meth:`sync` or read a result to wait)."""
+        sc = self.scene
+        words = self.word_shape[::-1]   # global size (nxw, ny, nz)
+        for _ in range(ticks):
+            t = self.tick
+            self._check_fixed_point()
+            if self.growth is not None:
+                if self.growth_active:
+                    tag = t % ((1 << 31) - 1) + 1   # never 0, the flag's initial value
+                    self._launch("growth", self.growth, words, *self.planes, *self.spare, self.act_any, np.int32(tag))
+                    self._swap()
+                    if not sc.act_supply_possible():
+                        ev = cl.enqueue_copy(self.queue, self._act_any_host, self.act_any, is_blocking=False)
+                        self._act_any_read = (ev, tag)
+                else:
+                    self.stats["growth"].skipped += 1
+            if self.extinction is not None:
+                self._launch("extinction", self.extinction, words, self.planes[2], self.thr_ext,
+                             *map(np.uint32, tick_keys(sc.seed, t, Purpose.EXTINCTION)))
+            for plane, thr, purpose, (cell_offset, cell_size), (word_offset, word_size) in self.supplies:
+                self._launch("supply", self.supply["supply_draw"], cell_size, thr, self.hits,
+                             *map(np.uint32, tick_keys(sc.seed, t, purpose)), offset=cell_offset)
+                self._launch("supply", self.supply["supply_apply"], word_size, self.planes[plane], self.hits, offset=word_offset)
+            if self.wind is not None:
+                shifts = sc.wind_shifts(t)
+                if shifts.any():
+                    self._keep.append(shifts)
+                    self._copy("wind", self.shifts, shifts, is_blocking=False)
+                    self._launch("wind", self.wind, words, *self.planes, *self.spare, self.shifts)
+                    self._swap()
+                else:
+                    self.stats["wind"].skipped += 1
+            self.tick = t + 1
+            if self.smoothing:
+                slot = self.tick % self.frames
+                self._copy("smoothing", self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+
+    # -- density and atlas, on demand ------------------------------------------
+    def _smooth(self) -> None:
+        """Temporal, x and y passes into ``sums[0]``, once per tick; the z pass makes atlas or density."""
+        if self._smoothed_tick == self.tick:
+            return
+        self._smoothed_tick = self.tick
+        cells = self.scene.shape[::-1]
+        a, b = self.sums
+        self._launch("smoothing", self.smooth_k["smooth_t"], cells, self.ring, a, np.uint32(self.tick % self.frames))
+        self._launch("smoothing", self.smooth_k["smooth_x"], cells, a, b)
+        self._launch("smoothing", self.smooth_k["smooth_y"], cells, b, a)
+
+    def enqueue_atlas(self) -> cl.Buffer:
+        """Make the device atlas current for this tick (enqueued) and return its buffer."""
+        if self._atlas_tick != self.tick:
+            cells = self.scene.shape[::-1]
+            if self.smoothing:
+                self._smooth()
+                self._launch("atlas", self.smooth_k["smooth_z_atlas"], cells, self.sums[0], self.atlas_buf)
+            else:
+                self._launch("atlas", self.smooth_k["atlas_from_bits"], cells, self.planes[2], self.atlas_buf)
+            self._atlas_tick = self.tick
+        return self.atlas_buf
+
+    def atlas(self) -> np.ndarray:
+        """The flat 3D texture of the current tick, (rows·ny, cols·nx) uint8/uint16."""
+        layout = self.scene.layout
+        out = np.empty(layout.shape, layout.dtype)
+        cl.enqueue_copy(self.queue, out, self.enqueue_atlas())
+        self.sync()
+        return out
+
+    def density(self) -> np.ndarray:
+        """Continuous density of the current tick in [0, 1], float32 (nz, ny, nx)."""
+        sc = self.scene
+        if self.density_buf is None:
+            self.density_buf = self.rt.buffer(4 * sc.cells)
+        cells = sc.shape[::-1]
+        if self.smoothing:
+            self._smooth()
+            self._launch("density", self.smooth_k["smooth_z_density"], cells, self.sums[0], self.density_buf,
+                         np.float32(1.0 / self.total_weight))
+        else:
+            self._launch("density", self.smooth_k["density_from_bits"], cells, self.planes[2], self.density_buf)
+        out = np.empty(sc.shape, np.float32)
+        cl.enqueue_copy(self.queue, out, self.density_buf)
+        self.sync()
+        return out
