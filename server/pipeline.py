@@ -34,6 +34,9 @@ from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
 from flatcloud.server.state import CloudState
 
+#: Events kept before step() waits for the device: bounds host memory on long runs.
+MAX_PENDING_EVENTS = 512
+
 STAGES = ("growth", "extinction", "supply", "wind", "smoothing", "atlas", "density")
 
 
@@ -158,6 +161,29 @@ class Pipeline:
         self._pending.clear()
         self._keep.clear()
 
+    def tick_traffic(self, cloud_cells: int) -> dict[str, int]:
+        """Bytes a full tick (step + atlas) must move, per stage: each buffer its kernels
+        read or write, counted once.  Dividing by copy bandwidth gives the floor."""
+        sc, P = self.scene, self.plane_bytes
+        traffic = {}
+        if self.growth is not None and self.growth_active:
+            traffic["growth"] = 6 * P                       # read hum, act, cld; write all three
+        if self.extinction is not None:
+            traffic["extinction"] = 2 * P + 4 * cloud_cells  # cld in place; thresholds where clouds are
+        if self.supplies:
+            traffic["supply"] = sum(6 * int(np.prod(cells)) + 8 * int(np.prod(words))
+                                    for _, _, _, (_, cells), (_, words) in self.supplies)
+        if self.wind is not None:
+            traffic["wind"] = 6 * P
+        atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
+        if self.smoothing:
+            s = sc.cells * (2 if self.total_weight < 1 << 16 else 4)
+            traffic["smoothing"] = 2 * P + self.frames * P + 5 * s   # ring copy; t, x, y passes
+            traffic["atlas"] = s + atlas_bytes
+        else:
+            traffic["atlas"] = P + atlas_bytes
+        return traffic
+
     def launch_counts(self) -> dict[str, int]:
         return {name: s.launches for name, s in self.stats.items()}
 
@@ -235,6 +261,8 @@ class Pipeline:
                 else:
                     self.stats["wind"].skipped += 1
             self.tick = t + 1
+            if len(self._pending) > MAX_PENDING_EVENTS:
+                self.sync()
             if self.smoothing:
                 slot = self.tick % self.frames
                 self._copy("smoothing", self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)

@@ -125,12 +125,22 @@ class ReferenceSimulation:
         self.reset(state)
 
     def reset(self, state: CloudState | None = None) -> None:
-        self.state = (state or CloudState.empty(self.scene.shape)).copy()
+        self._state = (state or CloudState.empty(self.scene.shape)).copy()
         frames = self.scene.smoothing.frames if self.scene.wants(Effect.SMOOTHING) else 1
-        self.history = deque([self.state.cld.copy()] * frames, maxlen=frames)
+        self.history = deque([self._state.cld.copy()] * frames, maxlen=frames)
+
+    @property
+    def tick(self) -> int:
+        return self._state.tick
+
+    def state(self) -> CloudState:
+        return self._state.copy()
+
+    def sync(self) -> None:
+        """Nothing to wait for: NumPy is synchronous (here for symmetry with the device pipeline)."""
 
     def step(self, ticks: int = 1) -> None:
-        sc, st = self.scene, self.state
+        sc, st = self.scene, self._state
         for _ in range(ticks):
             t = st.tick
             hum, act, cld = st.hum, st.act, st.cld
@@ -143,13 +153,13 @@ class ReferenceSimulation:
             if sc.wants(Effect.WIND):
                 shifts = sc.wind_shifts(t)
                 hum, act, cld = wind(hum, shifts), wind(act, shifts), wind(cld, shifts)
-            self.state = st = CloudState(hum, act, cld, t + 1)
+            self._state = st = CloudState(hum, act, cld, t + 1)
             self.history.appendleft(cld)
 
     def _sums(self) -> tuple[np.ndarray, int]:
         if self.scene.wants(Effect.SMOOTHING):
             return smoothing_sums(list(self.history), self.scene.smoothing), self.scene.smoothing.total_weight()
-        return self.state.cld.astype(np.uint32), 1
+        return self._state.cld.astype(np.uint32), 1
 
     def atlas(self) -> np.ndarray:
         sums, total = self._sums()

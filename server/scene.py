@@ -28,6 +28,8 @@ from flatcloud.proto.atlas import AtlasLayout
 #: ``(hash >> 8) < round(p * 2**24)``.  p = 1 is exactly 2**24 and always fires.
 THRESHOLD_BITS = 24
 THRESHOLD_ONE = 1 << THRESHOLD_BITS
+#: Wind speeds are read as the nearest fraction with at most this denominator.
+WIND_DENOMINATOR = 10**6
 
 
 class SceneError(ValueError):
@@ -162,7 +164,8 @@ class Scene:
 
     @functools.cached_property
     def _wind_fractions(self) -> tuple[Fraction, ...]:
-        return tuple(Fraction(self.wind_speed(k)) for k in range(self.nz))
+        # The nearest fraction with a denominator <= 10**6: 0.3333333333333333 means 1/3.
+        return tuple(Fraction(self.wind_speed(k)).limit_denominator(WIND_DENOMINATOR) for k in range(self.nz))
 
     def wind_shifts(self, tick: int) -> np.ndarray:
         """Integer shift along +x of each layer during the step from ``tick`` to ``tick + 1``.

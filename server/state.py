@@ -8,14 +8,13 @@ atomically: a reader never sees a half-written file.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from flatcloud.files import atomic_write
 from flatcloud.server.scene import Scene
 
 STATE_KEYS = ("hum", "act", "cld", "density", "atlas", "tick", "seed")
@@ -45,27 +44,6 @@ class CloudState:
         return self.tick == other.tick and all(
             np.array_equal(a, b) for a, b in ((self.hum, other.hum), (self.act, other.act), (self.cld, other.cld))
         )
-
-
-def atomic_write(path: str | Path, write) -> None:
-    """Call ``write(tmp_path)`` then move the result over ``path`` (fsync'd; no partial file on failure)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 def save_state(path: str | Path, state: CloudState, density: np.ndarray, atlas: np.ndarray, seed: int) -> None:

@@ -1,0 +1,1 @@
+"""Benchmarks: each prints a table and writes its figures to a file a plot can be drawn from."""

@@ -1,0 +1,150 @@
+"""``flatcloud bench sim``: what one tick costs, per stage, on OpenCL and in NumPy.
+
+For each grid size (the default scene scaled to n³) it warms the simulation up
+until clouds exist, then measures in one run, side by side:
+
+* the wall time of a full tick (automaton + smoothing + atlas, synchronised)
+  on OpenCL, and its per-stage device time from profiling events;
+* the same tick in the NumPy reference, from the same state;
+* the tick with each effect switched off in turn (what that effect costs);
+* the device's buffer-copy bandwidth, and the floor it puts under a tick:
+  the bytes the tick's kernels must read and write once, divided by it.
+
+Medians everywhere (the machine is shared and noisy).  Prints a table and
+writes JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyopencl as cl
+
+from flatcloud.files import atomic_write
+from flatcloud.server.opencl import default_runtime
+from flatcloud.server.pipeline import Pipeline
+from flatcloud.server.reference import ReferenceSimulation
+from flatcloud.server.scene import Scene, load_scene
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scene", nargs="?", help="scene to scale to each size (default: the built-in scene)")
+    p.add_argument("--sizes", default="64,128,256", help="cube sides to measure, comma-separated (default 64,128,256)")
+    p.add_argument("--ticks", type=int, default=30, help="measured OpenCL ticks per setting (default 30)")
+    p.add_argument("--warmup", type=int, default=40, help="ticks run first so clouds exist (default 40)")
+    p.add_argument("--reference-ticks", type=int, default=3, help="measured NumPy ticks per size (default 3)")
+    p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
+    p.set_defaults(run=run)
+
+
+def scaled(scene: Scene, size: tuple[int, int, int]) -> Scene:
+    """The scene on another grid: ellipsoids keep their place and shape relative to the grid."""
+    f = [n / o for n, o in zip(size, scene.size)]
+    ellipsoids = tuple(
+        replace(e, center=tuple(min(c * s, n - 1) for c, s, n in zip(e.center, f, size)), radii=tuple(r * s for r, s in zip(e.radii, f)))
+        for e in scene.ellipsoids
+    )
+    return replace(scene, size=tuple(size), ellipsoids=ellipsoids)
+
+
+def copy_bandwidth(nbytes: int = 128 << 20, repeats: int = 7) -> float:
+    """Device buffer-to-buffer copy bandwidth in bytes/s (read + write counted)."""
+    rt = default_runtime()
+    a, b = rt.buffer(nbytes), rt.buffer(nbytes)
+    cl.enqueue_fill_buffer(rt.queue, a, np.uint8(1), 0, nbytes)
+    times = []
+    for _ in range(repeats):
+        ev = cl.enqueue_copy(rt.queue, b, a)
+        ev.wait()
+        times.append((ev.profile.end - ev.profile.start) * 1e-9)
+    return 2 * nbytes / statistics.median(times)
+
+
+def _timed_ticks(sim, ticks: int) -> tuple[list[float], list[dict[str, float]]]:
+    """Wall seconds of each full tick, and each tick's device seconds per stage."""
+    walls, stages = [], []
+    for _ in range(ticks):
+        before = {k: s.device_s for k, s in getattr(sim, "stats", {}).items()}
+        t0 = time.perf_counter()
+        sim.step()
+        if isinstance(sim, Pipeline):
+            sim.enqueue_atlas()
+            sim.sync()
+        else:
+            sim.atlas()
+        walls.append(time.perf_counter() - t0)
+        stages.append({k: s.device_s - before[k] for k, s in getattr(sim, "stats", {}).items()})
+    return walls, stages
+
+
+def measure_size(scene: Scene, args, bandwidth: float) -> dict:
+    pipe = Pipeline(scene)
+    _timed_ticks(pipe, args.warmup)
+    warm = pipe.state()
+    walls, stages = _timed_ticks(pipe, args.ticks)
+    stage_ms = {k: statistics.median(t[k] for t in stages) * 1e3 for k in stages[0] if any(t[k] for t in stages)}
+    full_ms = statistics.median(walls) * 1e3
+
+    ref = ReferenceSimulation(scene, warm)
+    ref_walls, _ = _timed_ticks(ref, args.reference_ticks)
+    ref_ms = statistics.median(ref_walls) * 1e3
+
+    effects_off = {}
+    for effect in sorted(scene.effects, key=lambda e: e.value):
+        without = Pipeline(scene.with_effects(scene.effects - {effect}), warm)
+        _timed_ticks(without, 3)
+        off_walls, _ = _timed_ticks(without, args.ticks)
+        off_ms = statistics.median(off_walls) * 1e3
+        effects_off[effect.value] = {"tick_ms": off_ms, "saved_ms": full_ms - off_ms}
+
+    traffic = pipe.tick_traffic(cloud_cells=int(warm.cld.sum()))
+    floor_ms = sum(traffic.values()) / bandwidth * 1e3
+    return {
+        "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
+        "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
+        "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
+        "effects_off": effects_off, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
+        "times_floor": full_ms / floor_ms,
+    }
+
+
+def run(args) -> int:
+    base = load_scene(args.scene)
+    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    rt = default_runtime()
+    bandwidth = copy_bandwidth()
+    print(f"device: {rt.device_name}; copy bandwidth {bandwidth / 1e9:.1f} GB/s (read+write)")
+    results = []
+    for n in sizes:
+        scene = scaled(base, (n, n, n))
+        print(f"measuring {n}³ ...", flush=True)
+        results.append(measure_size(scene, args, bandwidth))
+
+    stage_names = sorted({k for r in results for k in r["stage_device_ms"]}, key=lambda k: ["growth", "extinction", "supply", "wind", "smoothing", "atlas"].index(k))
+    header = ["size", "OpenCL ms", "NumPy ms", "speedup", "floor ms", "x floor", *[f"{s} ms" for s in stage_names]]
+    rows = [[f"{r['size'][0]}³", f"{r['opencl_tick_ms']:.2f}", f"{r['numpy_tick_ms']:.1f}", f"{r['speedup']:.0f}x",
+             f"{r['bandwidth_floor_ms']:.2f}", f"{r['times_floor']:.1f}", *[f"{r['stage_device_ms'].get(s, 0):.3f}" for s in stage_names]]
+            for r in results]
+    _print_table(header, rows)
+    print("\nmedian tick (ms) with one effect switched off, and what that saves against the full tick:")
+    effects = sorted(results[0]["effects_off"])
+    _print_table(["size", *[f"no {e}" for e in effects]],
+                 [[f"{r['size'][0]}³", *[f"{r['effects_off'][e]['tick_ms']:.2f} (saves {r['effects_off'][e]['saved_ms']:+.2f})" for e in effects]] for r in results])
+
+    report = {"benchmark": "sim", "device": rt.device_name, "host": platform.node(), "python": platform.python_version(),
+              "copy_bandwidth_gbs": bandwidth / 1e9, "ticks": args.ticks, "warmup": args.warmup, "results": results}
+    atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+def _print_table(header, rows) -> None:
+    widths = [max(len(str(c)) for c in col) for col in zip(header, *rows)]
+    for line in (header, ["-" * w for w in widths], *rows):
+        print("  ".join(str(c).rjust(w) for c, w in zip(line, widths)))

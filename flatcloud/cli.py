@@ -1,0 +1,111 @@
+"""``flatcloud`` command line.
+
+Exit codes: 0 success, 1 unexpected failure, 2 bad input (usage, scene, state
+file or output path), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+#: Runs at least this long show a progress bar (on a terminal).
+PROGRESS_MIN_TICKS = 50
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="flatcloud", description="Cloud-weather simulation and streaming.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser("sim", help="run the simulation offline and write its state and atlas")
+    sim.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
+    sim.add_argument("--ticks", type=_positive_int, required=True, help="ticks to simulate")
+    sim.add_argument("--init", metavar="STATE.npz", help="start from this state file (its tick and bits)")
+    sim.add_argument("--out", metavar="STATE.npz", help="write the final state file")
+    sim.add_argument("--atlas-out", metavar="FILE", help="write the final atlas image (.png/.tif keep the integers, .exr is linear float)")
+    sim.add_argument("--backend", choices=("opencl", "numpy"), default="opencl", help="opencl (default) or the NumPy reference")
+    sim.set_defaults(run=cmd_sim)
+
+    bench = sub.add_parser("bench", help="benchmarks: print a table and write JSON")
+    bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    from flatcloud.bench import sim as bench_sim
+
+    bench_sim.add_arguments(bench_sub.add_parser("sim", help="per-stage tick time, OpenCL against NumPy, effect savings"))
+    return parser
+
+
+def cmd_sim(args) -> int:
+    from flatcloud.files import check_image_path, write_image
+    from flatcloud.server.scene import load_scene
+    from flatcloud.server.state import load_state, save_state
+
+    # Everything the user gave is checked before the simulation starts.
+    scene = load_scene(args.scene)
+    if args.out and Path(args.out).suffix != ".npz":
+        raise _BadInput(f"{args.out}: state files are .npz")
+    if args.atlas_out:
+        check_image_path(args.atlas_out)
+    state = load_state(args.init, scene) if args.init else None
+
+    if args.backend == "opencl":
+        from flatcloud.server.pipeline import Pipeline
+
+        sim = Pipeline(scene, state)
+    else:
+        from flatcloud.server.reference import ReferenceSimulation
+
+        sim = ReferenceSimulation(scene, state)
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    for _ in tqdm(range(args.ticks), unit="tick", disable=None if args.ticks >= PROGRESS_MIN_TICKS else True, file=sys.stderr):
+        sim.step()
+    atlas = sim.atlas()
+    elapsed = time.perf_counter() - start
+    final = sim.state()
+    if args.out:
+        save_state(args.out, final, sim.density(), atlas, scene.seed)
+    if args.atlas_out:
+        write_image(args.atlas_out, atlas, scene.layout.max_value)
+    per_tick = f", {elapsed / args.ticks * 1e3:.2f} ms/tick" if args.ticks else ""
+    print(f"{scene.source}: tick {final.tick} ({args.ticks} simulated in {elapsed:.2f} s{per_tick}, {args.backend}); "
+          f"{int(final.cld.sum())} cloud cells of {scene.cells}")
+    for label, path in (("state", args.out), ("atlas", args.atlas_out)):
+        if path:
+            print(f"  {label}: {path}")
+    return EXIT_OK
+
+
+class _BadInput(ValueError):
+    pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    from flatcloud.files import OutputError
+    from flatcloud.server.scene import SceneError
+    from flatcloud.server.state import StateError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except (SceneError, StateError, OutputError, _BadInput) as exc:
+        print(f"flatcloud: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("flatcloud: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED

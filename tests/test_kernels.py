@@ -1,0 +1,86 @@
+"""Every OpenCL kernel against its NumPy twin: bit-exact for the automaton and the atlas.
+
+Density (float32) is stated to agree within DENSITY_TOLERANCE; both sides
+compute float(sum) * float32(1/total), so on IEEE devices it is exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import make_scene, random_state
+from flatcloud.server.pipeline import Pipeline
+from flatcloud.server.reference import ReferenceSimulation
+from flatcloud.server.scene import Effect, Ellipsoid
+
+DENSITY_TOLERANCE = 1e-6
+
+SIZES = [(37, 19, 5), (1, 1, 1), (33, 2, 2), (64, 8, 3), (5, 40, 1), (65, 3, 4), (32, 32, 32)]
+
+
+def run_both(scene, state=None, ticks=6, runtime=None, check_every_tick=True):
+    dev, cpu = Pipeline(scene, state, runtime=runtime), ReferenceSimulation(scene, state)
+    for t in range(ticks):
+        dev.step()
+        cpu.step()
+        if check_every_tick or t == ticks - 1:
+            compare(dev, cpu)
+    return dev, cpu
+
+
+def compare(dev, cpu):
+    got, want = dev.state(), cpu.state()
+    for name in ("hum", "act", "cld"):
+        a, b = getattr(got, name), getattr(want, name)
+        assert np.array_equal(a, b), f"{name} differs in {np.count_nonzero(a != b)} cells at tick {want.tick}"
+    assert got.tick == want.tick
+    atlas_dev, atlas_cpu = dev.atlas(), cpu.atlas()
+    assert atlas_dev.dtype == atlas_cpu.dtype and np.array_equal(atlas_dev, atlas_cpu), f"atlas differs at tick {want.tick}"
+    np.testing.assert_allclose(dev.density(), cpu.density(), rtol=0, atol=DENSITY_TOLERANCE)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: "x".join(map(str, s)))
+def test_full_tick_matches_reference_on_odd_sizes(runtime, size):
+    scene = make_scene(size)
+    run_both(scene, random_state(scene.shape, seed=sum(size)), ticks=5, runtime=runtime)
+
+
+@pytest.mark.parametrize("effect", list(Effect), ids=lambda e: e.value)
+def test_each_effect_alone_matches_reference(runtime, effect):
+    scene = make_scene((37, 19, 5), effects=[effect])
+    run_both(scene, random_state(scene.shape, seed=3), ticks=4, runtime=runtime)
+
+
+@pytest.mark.parametrize("wind", [(1,), (31,), (32,), (33,), (-1,), (-33,), (70,), (-70,), (0.5, -0.25, 1 / 3, 2.5, -7.75)],
+                         ids=str)
+def test_wind_past_the_edge_and_across_words(runtime, wind):
+    scene = make_scene((70, 3, 5), effects=["wind"], wind=wind)
+    run_both(scene, random_state(scene.shape, seed=5, density=(0.5, 0.5, 0.5)), ticks=4, runtime=runtime)
+
+
+@pytest.mark.parametrize("radius, frames, kernel", [(0, 1, "box"), (1, 1, "box"), (2, 3, "box"), (3, 5, "gaussian"), (1, 2, "gaussian"),
+                                                    (8, 16, "box"), (4, 8, "gaussian")])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_smoothing_and_atlas_match_reference(runtime, radius, frames, kernel, bits):
+    scene = make_scene((37, 19, 5), radius=radius, frames=frames, kernel=kernel, bits=bits)
+    run_both(scene, random_state(scene.shape, seed=radius + frames), ticks=frames + 2, runtime=runtime, check_every_tick=False)
+
+
+def test_supply_only_inside_a_corner_ellipsoid(runtime):
+    # background 0: supply launches only over the ellipsoid's bounding box
+    e = Ellipsoid(center=(60, 17, 4), radii=(9, 3, 2), p_ext=0.0, p_hum=0.6, p_act=0.3)
+    scene = make_scene((65, 19, 6), p_ext=0.0, p_hum=0.0, p_act=0.0, ellipsoids=(e,))
+    dev, cpu = run_both(scene, ticks=6, runtime=runtime)
+    assert dev.state().hum[:, :, :48].sum() == 0 and dev.state().cld.any()
+
+
+def test_saturated_probabilities(runtime):
+    e = Ellipsoid(center=(5, 5, 2), radii=(3, 3, 2), p_ext=0.0, p_hum=1.0, p_act=1.0)
+    scene = make_scene((11, 11, 5), p_ext=1.0, p_hum=1.0, p_act=1.0, ellipsoids=(e,))
+    run_both(scene, random_state(scene.shape), ticks=3, runtime=runtime)
+
+
+def test_long_run_stays_exact(runtime):
+    scene = make_scene((40, 24, 12))
+    run_both(scene, ticks=60, runtime=runtime, check_every_tick=False)

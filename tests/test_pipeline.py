@@ -1,0 +1,134 @@
+"""The pipeline runs only what the scene asks for; counts are asserted, never timings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import make_scene, random_state
+from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
+from flatcloud.server.reference import ReferenceSimulation
+from flatcloud.server.scene import Effect
+from flatcloud.server.state import CloudState
+
+TICKS = 4
+
+
+def launches_after(scene, ticks=TICKS, state=None, atlas_every_tick=True):
+    p = Pipeline(scene, state)
+    for _ in range(ticks):
+        p.step()
+        if atlas_every_tick:
+            p.enqueue_atlas()
+    p.sync()
+    return p, p.launch_counts()
+
+
+def test_all_effects_each_launch_every_tick():
+    _, counts = launches_after(make_scene())
+    assert counts["growth"] == TICKS and counts["extinction"] == TICKS and counts["atlas"] == TICKS
+    assert counts["supply"] == 4 * TICKS          # draw + apply, for hum and for act
+    assert counts["smoothing"] == 4 * TICKS       # ring copy + t, x, y passes
+    assert counts["wind"] > 0
+
+
+@pytest.mark.parametrize("off", list(Effect), ids=lambda e: e.value)
+def test_an_effect_that_is_off_builds_and_enqueues_nothing(off):
+    scene = make_scene(effects=set(Effect) - {off})
+    p, counts = launches_after(scene)
+    stage = {"smoothing": "smoothing"}.get(off.value, off.value)
+    assert counts.get(stage, 0) == 0
+    assert getattr(p, {"smoothing": "smoothing"}.get(off.value, off.value)) in (None, False)
+    for other in set(Effect) - {off}:
+        if other is not Effect.SMOOTHING:
+            assert counts.get(other.value, 0) > 0, other
+    assert counts["atlas"] == TICKS
+
+
+def test_wind_with_zero_speed_and_supply_with_zero_probability_build_nothing():
+    scene = make_scene(wind=(0.0,), p_hum=0.0, p_act=0.0, ellipsoids=())
+    p, counts = launches_after(scene)
+    assert p.wind is None and p.supply is None
+    assert "wind" not in counts and "supply" not in counts
+
+
+def test_fractional_wind_skips_ticks_on_which_nothing_moves():
+    scene = make_scene(effects=["wind"], wind=(0.25,))
+    p, counts = launches_after(scene, ticks=8)
+    assert counts["wind"] == 2 * 2                # shift upload + kernel, on 2 of 8 ticks
+    assert p.stats["wind"].skipped == 6
+
+
+def test_growth_stops_paying_at_the_fixed_point():
+    # vapour everywhere, one act cell, no supply: act sweeps through the vapour, uses it up, and growth then stops
+    scene = make_scene((24, 16, 6), effects=["growth", "extinction", "smoothing"])
+    state = CloudState.empty(scene.shape)
+    state.hum[:] = True
+    state.act[3, 8, 10] = True
+    p, cpu = Pipeline(scene, state), ReferenceSimulation(scene, state)
+    for _ in range(40):
+        p.step()
+        cpu.step()
+    assert p.state().equals(cpu.state())
+    assert not p.state().act.any()
+    growth = p.stats["growth"]
+    assert growth.skipped > 0 and growth.launches + growth.skipped == 40
+    assert growth.launches < 40
+
+
+def test_growth_keeps_running_while_act_can_be_supplied():
+    scene = make_scene(effects=["growth", "supply"], p_act=0.001)
+    p, counts = launches_after(scene, ticks=20, atlas_every_tick=False)
+    assert counts["growth"] == 20 and p.stats["growth"].skipped == 0
+
+
+def test_atlas_is_computed_on_demand_only():
+    scene = make_scene()
+    p, counts = launches_after(scene, ticks=10, atlas_every_tick=False)
+    assert counts["atlas"] == 0 and counts["smoothing"] == 10     # only the history copies
+    p.atlas()
+    p.atlas()                                                      # same tick: no second launch
+    assert p.launch_counts()["atlas"] == 1 and p.launch_counts()["smoothing"] == 13
+    p.density()
+    assert p.launch_counts()["density"] == 1 and p.launch_counts()["smoothing"] == 13   # reuses this tick's passes
+
+
+def test_same_seed_same_state_different_seed_different_state():
+    runs = {}
+    for key, seed in (("a", 5), ("b", 5), ("c", 6)):
+        p = Pipeline(make_scene((40, 20, 8), seed=seed))
+        p.step(15)
+        runs[key] = (p.state(), p.atlas())
+    assert runs["a"][0].equals(runs["b"][0]) and np.array_equal(runs["a"][1], runs["b"][1])
+    assert not runs["a"][0].equals(runs["c"][0]) and not np.array_equal(runs["a"][1], runs["c"][1])
+
+
+def test_starting_tick_selects_the_draws():
+    # counter-based randomness: running 10 ticks from tick 0 equals 5 ticks, then 5 more from that state
+    scene = make_scene((30, 10, 4), effects=["growth", "extinction", "supply", "wind"])
+    whole = Pipeline(scene)
+    whole.step(10)
+    half = Pipeline(scene)
+    half.step(5)
+    resumed = Pipeline(scene, half.state())
+    resumed.step(5)
+    assert resumed.state().equals(whole.state())
+
+
+def test_pending_events_stay_bounded():
+    p = Pipeline(make_scene((8, 8, 4)))
+    p.step(MAX_PENDING_EVENTS)
+    assert len(p._pending) <= MAX_PENDING_EVENTS + 16
+
+
+def test_reset_refuses_a_state_of_another_grid():
+    p = Pipeline(make_scene((8, 8, 4)))
+    with pytest.raises(ValueError, match="does not match"):
+        p.reset(random_state((8, 8, 4)))
+
+
+def test_traffic_model_counts_only_built_stages():
+    p = Pipeline(make_scene(effects=["growth", "smoothing"]))
+    traffic = p.tick_traffic(cloud_cells=0)
+    assert set(traffic) == {"growth", "smoothing", "atlas"}
+    assert traffic["growth"] == 6 * p.plane_bytes
