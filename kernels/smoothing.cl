@@ -5,9 +5,12 @@
  *
  * Host defines, besides the grid (flatcloud.h):
  *   RADIUS, FRAMES        window: 2*RADIUS+1 cells per axis, FRAMES ticks
+ *   RING                  cld planes kept, FRAMES + SPREAD - 1
+ *   SPREAD                ticks one snapshot's smoothing is spread over (1: not spread)
  *   WS_INIT, WT_INIT      integer weights, spatial and temporal (newest first)
  *   TOTAL_WEIGHT          product of the weight sums, < 2^32
  *   SUM_T                 ushort when TOTAL_WEIGHT fits 16 bits, else uint
+ *   SNAP_T                the same for TOTAL_WEIGHT * SPREAD: a finished snapshot
  *   ATLAS_T, ATLAS_MAX    uchar/255 or ushort/65535
  *   COLS                  atlas tile columns: slice k at column k % COLS, row k / COLS
  */
@@ -20,9 +23,10 @@
 __constant uint WS[2 * RADIUS + 1] = WS_INIT;
 __constant uint WT[FRAMES] = WT_INIT;
 
-/* Temporal pass: weighted count of cld over the ring of the last FRAMES
- * bit-planes.  `newest` is the ring slot of the current tick; older ticks sit
- * at decreasing slots (mod FRAMES). */
+/* Temporal pass: weighted count of cld over FRAMES bit-planes of the ring.
+ * `newest` is the ring slot of the snapshot's tick; older ticks sit at
+ * decreasing slots (mod RING).  Every pass is layer-local except z, so a
+ * launch may cover a slab of layers (global offset in z). */
 __kernel void smooth_t(__global const uint *ring, __global SUM_T *st, uint newest)
 {
     const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
@@ -31,7 +35,7 @@ __kernel void smooth_t(__global const uint *ring, __global SUM_T *st, uint newes
     uint sum = 0;
 #pragma unroll
     for (int tau = 0; tau < FRAMES; ++tau) {
-        const uint slot = newest >= (uint)tau ? newest - tau : newest + FRAMES - tau;
+        const uint slot = newest >= (uint)tau ? newest - tau : newest + RING - tau;
         sum += WT[tau] * ((ring[slot * PLANE_WORDS + word] >> bit) & 1u);
     }
     st[CELL(i, j, k)] = (SUM_T)sum;
@@ -81,6 +85,34 @@ __kernel void smooth_z_atlas(__global const SUM_T *sy, __global ATLAS_T *atlas)
     const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     const ulong s = z_sum(sy, i, j, k);
     atlas[ATLAS_INDEX(i, j, k)] = (ATLAS_T)((s * ATLAS_MAX + TOTAL_WEIGHT / 2) / TOTAL_WEIGHT);
+}
+
+/* z pass kept as integer sums: a finished snapshot when the smoothing is spread. */
+__kernel void smooth_z_sums(__global const SUM_T *sy, __global SNAP_T *sums)
+{
+    const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    sums[CELL(i, j, k)] = (SNAP_T)z_sum(sy, i, j, k);
+}
+
+/* Spread smoothing: the last two finished snapshots blended, `m + 1` parts of
+ * SPREAD toward the newer one, as one integer sum out of TOTAL_WEIGHT * SPREAD. */
+inline ulong blend(__global const SNAP_T *older, __global const SNAP_T *newer, size_t c, uint m)
+{
+    return (ulong)older[c] * (SPREAD - 1 - m) + (ulong)newer[c] * (m + 1);
+}
+
+__kernel void blend_atlas(__global const SNAP_T *older, __global const SNAP_T *newer, __global ATLAS_T *atlas, uint m)
+{
+    const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    const ulong total = (ulong)TOTAL_WEIGHT * SPREAD;
+    atlas[ATLAS_INDEX(i, j, k)] = (ATLAS_T)((blend(older, newer, CELL(i, j, k), m) * ATLAS_MAX + total / 2) / total);
+}
+
+__kernel void blend_density(__global const SNAP_T *older, __global const SNAP_T *newer, __global float *density, uint m, float inv_total)
+{
+    const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    const size_t c = CELL(i, j, k);
+    density[c] = (float)(uint)blend(older, newer, c, m) * inv_total;
 }
 
 /* z pass as float density in [0, 1]; only run when someone asks for the density. */

@@ -16,5 +16,7 @@ MAX_ELLIPSOIDS = 256
 #: Smoothing window bounds (spatial radius in cells, temporal window in ticks).
 MAX_SMOOTHING_RADIUS = 8
 MAX_SMOOTHING_FRAMES = 16
+#: Most ticks one snapshot's smoothing may be spread over.
+MAX_SMOOTHING_SPREAD = 16
 #: Fastest tick rate a scene may ask for.
 MAX_TICK_HZ = 1000.0

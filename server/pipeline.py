@@ -44,10 +44,11 @@ STAGES = ("growth", "extinction", "supply", "wind", "smoothing", "atlas", "densi
 class StageStats:
     launches: int = 0   # kernels and copies enqueued
     skipped: int = 0    # ticks on which the stage was built but had nothing to do
+    work_items: int = 0  # kernel work-items launched (cells or words): the work, independent of timing
     device_s: float = 0.0
 
     def as_dict(self) -> dict:
-        return {"launches": self.launches, "skipped": self.skipped, "device_ms": self.device_s * 1e3}
+        return {"launches": self.launches, "skipped": self.skipped, "work_items": self.work_items, "device_ms": self.device_s * 1e3}
 
 
 def _nonzero_box(thr: np.ndarray):
@@ -122,19 +123,24 @@ class Pipeline:
         atlas_defines = dict(self.grid, COLS=layout.cols, ATLAS_T="uchar" if layout.bits == 8 else "ushort", ATLAS_MAX=f"{layout.max_value}u")
         self.atlas_buf = rt.upload(np.zeros(layout.shape, layout.dtype))   # tiles past nz stay 0
         self.density_buf = None
+        self.ring_len = self.spread = 1
         self.smoothing = sc.wants(Effect.SMOOTHING)
         if self.smoothing:
             sm = sc.smoothing
             total = sm.total_weight()
             self.total_weight = total
             sum_t, sum_size = ("ushort", 2) if total < 1 << 16 else ("uint", 4)
+            snap_t, self.snap_size = ("ushort", 2) if total * sm.spread < 1 << 16 else ("uint", 4)
             self.smooth_k = rt.kernels("smoothing.cl", dict(
-                atlas_defines, RADIUS=sm.radius, FRAMES=sm.frames, SUM_T=sum_t, TOTAL_WEIGHT=f"{total}UL",
+                atlas_defines, RADIUS=sm.radius, FRAMES=sm.frames, RING=sm.history, SPREAD=sm.spread,
+                SUM_T=sum_t, SNAP_T=snap_t, TOTAL_WEIGHT=f"{total}UL",
                 WS_INIT="{" + ",".join(map(str, sm.spatial_weights())) + "}",
                 WT_INIT="{" + ",".join(map(str, sm.temporal_weights())) + "}",
             ))
-            self.frames = sm.frames
-            self.ring = rt.buffer(self.plane_bytes * sm.frames)
+            self.ring_len, self.spread = sm.history, sm.spread
+            self.ring = rt.buffer(self.plane_bytes * self.ring_len)
+            if self.spread > 1:
+                self.snapshots = [rt.buffer(self.snap_size * sc.cells) for _ in range(3)]   # older, newer, in progress
             self.sums = (rt.buffer(sc.cells * sum_size), rt.buffer(sc.cells * sum_size))
             self.stats["smoothing"] = StageStats()
         else:
@@ -147,6 +153,7 @@ class Pipeline:
         ev = kernel(self.queue, global_size, None, *args, global_offset=offset)
         self._pending.append((stage, ev))
         self.stats[stage].launches += 1
+        self.stats[stage].work_items += int(np.prod(global_size))
 
     def _copy(self, stage: str, dst, src, **kw) -> None:
         ev = cl.enqueue_copy(self.queue, dst, src, **kw)
@@ -178,8 +185,13 @@ class Pipeline:
         atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
         if self.smoothing:
             s = sc.cells * (2 if self.total_weight < 1 << 16 else 4)
-            traffic["smoothing"] = 2 * P + self.frames * P + 5 * s   # ring copy; t, x, y passes
-            traffic["atlas"] = s + atlas_bytes
+            passes = sc.smoothing.frames * P + 5 * s + s   # t, x, y and z passes
+            if self.spread > 1:   # a 1/spread share of the passes, z into integer sums, then the blend
+                traffic["smoothing"] = 2 * P + (passes + self.snap_size * sc.cells) // self.spread
+                traffic["atlas"] = 2 * self.snap_size * sc.cells + atlas_bytes
+            else:
+                traffic["smoothing"] = 2 * P + passes - s
+                traffic["atlas"] = s + atlas_bytes
         else:
             traffic["atlas"] = P + atlas_bytes
         return traffic
@@ -196,11 +208,16 @@ class Pipeline:
         self.sync()
         for buf, field in zip(self.planes, (state.hum, state.act, state.cld)):
             cl.enqueue_copy(self.queue, buf, bitplanes.pack(field))
-        if self.smoothing:
-            for slot in range(self.frames):
-                cl.enqueue_copy(self.queue, self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
-        self.queue.finish()
         self.tick = state.tick
+        if self.smoothing:
+            for slot in range(self.ring_len):
+                cl.enqueue_copy(self.queue, self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+            if self.spread > 1:
+                # both finished snapshots start as the initial state's density
+                self._smooth_slab(0, self.scene.nz, self.tick, into=self.snapshots[1], z_range=(0, self.scene.nz))
+                cl.enqueue_copy(self.queue, self.snapshots[0], self.snapshots[1])
+                self._published_tick, self._job = self.tick, None
+        self.sync()
         self.growth_active = self.growth is not None
         self._act_any_read = None
         self._atlas_tick = self._smoothed_tick = None
@@ -264,26 +281,67 @@ class Pipeline:
             if len(self._pending) > MAX_PENDING_EVENTS:
                 self.sync()
             if self.smoothing:
-                slot = self.tick % self.frames
+                slot = self.tick % self.ring_len
                 self._copy("smoothing", self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+                if self.spread > 1:
+                    self._advance_spread()
 
-    # -- density and atlas, on demand ------------------------------------------
+    # -- smoothing ------------------------------------------------------------
+    def _smooth_slab(self, k0: int, k1: int, snapshot_tick: int, into=None, z_range=None) -> None:
+        """t, x and y passes over layers [k0, k1) of the snapshot at ``snapshot_tick`` into
+        ``sums[0]``; then, if ``z_range`` is given, the z pass over it into ``into``."""
+        nx, ny = self.scene.nx, self.scene.ny
+        launch, stage = self._launch, "smoothing"
+        a, b = self.sums
+        if k1 > k0:
+            slab, offset = (nx, ny, k1 - k0), (0, 0, k0)
+            launch(stage, self.smooth_k["smooth_t"], slab, self.ring, a, np.uint32(snapshot_tick % self.ring_len), offset=offset)
+            launch(stage, self.smooth_k["smooth_x"], slab, a, b, offset=offset)
+            launch(stage, self.smooth_k["smooth_y"], slab, b, a, offset=offset)
+        if z_range is not None and z_range[1] > z_range[0]:
+            launch(stage, self.smooth_k["smooth_z_sums"], (nx, ny, z_range[1] - z_range[0]), a, into, offset=(0, 0, z_range[0]))
+
+    def _advance_spread(self) -> None:
+        """One tick's share of a spread smoothing job.
+
+        A job starts at every tick t that is a multiple of ``spread`` and smooths
+        the snapshot of tick t in ``spread`` slabs of layers, one per tick; the
+        z pass of a layer runs once the y pass has reached ``radius`` layers
+        above it.  On the job's last tick the result becomes the newer snapshot.
+        """
+        n, nz, r = self.spread, self.scene.nz, self.scene.smoothing.radius
+        if self.tick % n == 0:
+            self._job = {"start": self.tick, "z_done": 0}
+        if self._job is None:
+            return
+        start, m = self._job["start"], self.tick - self._job["start"]
+        k0, k1 = m * nz // n, (m + 1) * nz // n
+        z_end = nz if m == n - 1 else max(self._job["z_done"], min(nz, k1 - r))
+        self._smooth_slab(k0, k1, start, into=self.snapshots[2], z_range=(self._job["z_done"], z_end))
+        self._job["z_done"] = z_end
+        if m == n - 1:
+            older, newer, fresh = self.snapshots
+            self.snapshots = [newer, fresh, older]
+            self._published_tick, self._job = self.tick, None
+
+    def _blend_phase(self) -> np.uint32:
+        return np.uint32(min(self.tick - self._published_tick, self.spread - 1))
+
     def _smooth(self) -> None:
-        """Temporal, x and y passes into ``sums[0]``, once per tick; the z pass makes atlas or density."""
+        """Temporal, x and y passes of the current tick into ``sums[0]``, once per tick."""
         if self._smoothed_tick == self.tick:
             return
         self._smoothed_tick = self.tick
-        cells = self.scene.shape[::-1]
-        a, b = self.sums
-        self._launch("smoothing", self.smooth_k["smooth_t"], cells, self.ring, a, np.uint32(self.tick % self.frames))
-        self._launch("smoothing", self.smooth_k["smooth_x"], cells, a, b)
-        self._launch("smoothing", self.smooth_k["smooth_y"], cells, b, a)
+        self._smooth_slab(0, self.scene.nz, self.tick)
 
+    # -- density and atlas, on demand ------------------------------------------
     def enqueue_atlas(self) -> cl.Buffer:
         """Make the device atlas current for this tick (enqueued) and return its buffer."""
         if self._atlas_tick != self.tick:
             cells = self.scene.shape[::-1]
-            if self.smoothing:
+            if self.smoothing and self.spread > 1:
+                self._launch("atlas", self.smooth_k["blend_atlas"], cells, *self.snapshots[:2], self.atlas_buf, self._blend_phase())
+            elif self.smoothing:
                 self._smooth()
                 self._launch("atlas", self.smooth_k["smooth_z_atlas"], cells, self.sums[0], self.atlas_buf)
             else:
@@ -305,7 +363,10 @@ class Pipeline:
         if self.density_buf is None:
             self.density_buf = self.rt.buffer(4 * sc.cells)
         cells = sc.shape[::-1]
-        if self.smoothing:
+        if self.smoothing and self.spread > 1:
+            self._launch("density", self.smooth_k["blend_density"], cells, *self.snapshots[:2], self.density_buf,
+                         self._blend_phase(), np.float32(1.0 / (self.total_weight * self.spread)))
+        elif self.smoothing:
             self._smooth()
             self._launch("density", self.smooth_k["smooth_z_density"], cells, self.sums[0], self.density_buf,
                          np.float32(1.0 / self.total_weight))

@@ -126,8 +126,14 @@ class ReferenceSimulation:
 
     def reset(self, state: CloudState | None = None) -> None:
         self._state = (state or CloudState.empty(self.scene.shape)).copy()
-        frames = self.scene.smoothing.frames if self.scene.wants(Effect.SMOOTHING) else 1
-        self.history = deque([self._state.cld.copy()] * frames, maxlen=frames)
+        self._reset_tick = self._state.tick
+        sm = self.scene.smoothing
+        keep = sm.history if self.scene.wants(Effect.SMOOTHING) else 1
+        self.history = deque([self._state.cld.copy()] * keep, maxlen=keep)
+        if self.scene.wants(Effect.SMOOTHING) and sm.spread > 1:
+            first = smoothing_sums(list(self.history)[: sm.frames], sm)
+            self.snapshots = [first, first]          # older, newer
+            self.published_tick = self._state.tick
 
     @property
     def tick(self) -> int:
@@ -155,10 +161,30 @@ class ReferenceSimulation:
                 hum, act, cld = wind(hum, shifts), wind(act, shifts), wind(cld, shifts)
             self._state = st = CloudState(hum, act, cld, t + 1)
             self.history.appendleft(cld)
+            self._publish_spread_snapshot()
+
+    def _publish_spread_snapshot(self) -> None:
+        """Spread smoothing: the snapshot of tick s (a multiple of spread, after the start)
+        is finished ``spread - 1`` ticks later; the whole-volume sums equal the slab-wise ones."""
+        sm, t = self.scene.smoothing, self._state.tick
+        if not self.scene.wants(Effect.SMOOTHING) or sm.spread == 1:
+            return
+        start = t - (sm.spread - 1)
+        if start > self._reset_tick and start % sm.spread == 0:
+            history = list(self.history)[sm.spread - 1: sm.spread - 1 + sm.frames]
+            self.snapshots = [self.snapshots[1], smoothing_sums(history, sm)]
+            self.published_tick = t
 
     def _sums(self) -> tuple[np.ndarray, int]:
+        sm = self.scene.smoothing
+        if self.scene.wants(Effect.SMOOTHING) and sm.spread > 1:
+            # m + 1 parts of spread toward the newer snapshot
+            m = min(self._state.tick - self.published_tick, sm.spread - 1)
+            older, newer = self.snapshots
+            blended = older * np.uint32(sm.spread - 1 - m) + newer * np.uint32(m + 1)
+            return blended, sm.total_weight() * sm.spread
         if self.scene.wants(Effect.SMOOTHING):
-            return smoothing_sums(list(self.history), self.scene.smoothing), self.scene.smoothing.total_weight()
+            return smoothing_sums(list(self.history)[: sm.frames], sm), sm.total_weight()
         return self._state.cld.astype(np.uint32), 1
 
     def atlas(self) -> np.ndarray:

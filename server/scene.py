@@ -72,9 +72,24 @@ class Ellipsoid:
 
 @dataclass(frozen=True)
 class Smoothing:
+    """Space-time window of the density.
+
+    ``spread`` > 1 spreads the smoothing of one automaton snapshot over that
+    many ticks (a slab of layers per tick, as the seed paper does) and
+    interpolates the atlas between the last two finished snapshots: each tick
+    pays 1/spread of the smoothing, and the density lags the automaton by
+    spread - 1 to 2·spread - 2 ticks more.
+    """
+
     radius: int = 1
     frames: int = 2
     kernel: SmoothingKernel = SmoothingKernel.BOX
+    spread: int = 1
+
+    @property
+    def history(self) -> int:
+        """Ticks of cld the smoothing must keep: the window, plus the ticks a spread job lasts."""
+        return self.frames + self.spread - 1
 
     def spatial_weights(self) -> np.ndarray:
         return _weights(self.kernel, 2 * self.radius + 1)
@@ -193,7 +208,7 @@ _KNOWN = {
     "probabilities": {"p_ext", "p_hum", "p_act"},
     "ellipsoids": {"center", "radii", "p_ext", "p_hum", "p_act"},
     "wind": {"speed"},
-    "smoothing": {"radius", "frames", "kernel"},
+    "smoothing": {"radius", "frames", "kernel", "spread"},
     "atlas": {"bits"},
 }
 
@@ -312,9 +327,11 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         kernel = SmoothingKernel(kernel_name)
     except ValueError:
         v.fail("[smoothing].kernel", f"unknown kernel {kernel_name!r} (known: box, gaussian)")
-    smoothing = Smoothing(radius, frames, kernel)
-    if smoothing.total_weight() >= 2**32:
-        v.fail("[smoothing]", f"a {kernel.value} window of radius {radius} over {frames} frames sums weights to {smoothing.total_weight()}, over the 32-bit limit; use a smaller radius or fewer frames")
+    spread = v.integer(sm, "smoothing", "spread", default=1, minimum=1, maximum=limits.MAX_SMOOTHING_SPREAD)
+    smoothing = Smoothing(radius, frames, kernel, spread)
+    if smoothing.total_weight() * spread >= 2**32:
+        v.fail("[smoothing]", f"a {kernel.value} window of radius {radius} over {frames} frames (spread {spread}) sums weights to "
+                              f"{smoothing.total_weight() * spread}, over the 32-bit limit; use a smaller radius, fewer frames or less spread")
 
     bits = v.integer(doc.get("atlas", {}), "atlas", "bits", default=8)
     if bits not in (8, 16):

@@ -84,3 +84,17 @@ def test_saturated_probabilities(runtime):
 def test_long_run_stays_exact(runtime):
     scene = make_scene((40, 24, 12))
     run_both(scene, ticks=60, runtime=runtime, check_every_tick=False)
+
+
+@pytest.mark.parametrize("size, radius, frames, spread", [
+    ((37, 19, 5), 1, 2, 2), ((37, 19, 5), 2, 3, 3), ((20, 7, 12), 1, 1, 4), ((9, 9, 1), 1, 2, 3), ((16, 4, 2), 0, 1, 5),
+    ((33, 5, 16), 3, 2, 16),
+])
+def test_spread_smoothing_matches_reference_every_tick(runtime, size, radius, frames, spread):
+    scene = make_scene(size, radius=radius, frames=frames, spread=spread)
+    run_both(scene, random_state(scene.shape, seed=spread), ticks=3 * spread + 2, runtime=runtime)
+
+
+def test_spread_smoothing_from_a_state_not_on_a_multiple(runtime):
+    scene = make_scene((21, 11, 6), spread=4)
+    run_both(scene, random_state(scene.shape, seed=9, tick=5), ticks=12, runtime=runtime)

@@ -132,3 +132,26 @@ def test_traffic_model_counts_only_built_stages():
     traffic = p.tick_traffic(cloud_cells=0)
     assert set(traffic) == {"growth", "smoothing", "atlas"}
     assert traffic["growth"] == 6 * p.plane_bytes
+
+
+def test_spread_smoothing_does_a_slab_per_tick():
+    n = 4
+    scene = make_scene((16, 8, 12), spread=n)
+    p = Pipeline(scene)
+    assert p.stats["smoothing"].work_items == 4 * scene.cells   # reset smooths the initial state whole: t, x, y, z
+    p.step(n - 1)                                   # jobs start on multiples of n: ticks 1..3 only keep history
+    p.sync()
+    assert p.stats["smoothing"].work_items == 4 * scene.cells
+    before = p.stats["smoothing"].work_items
+    for _ in range(2 * n):                          # two whole jobs, ticks 4..11
+        p.step()
+        p.enqueue_atlas()
+    p.sync()
+    per_tick = (p.stats["smoothing"].work_items - before) / (2 * n)
+    assert per_tick == 4 * scene.cells / n          # t, x, y and z passes over one slab of 12/4 layers
+    assert p.stats["atlas"].launches == 2 * n and p.stats["atlas"].work_items == 2 * n * scene.cells   # one blend per tick
+    unspread = Pipeline(make_scene((16, 8, 12)))
+    unspread.step()
+    unspread.enqueue_atlas()
+    unspread.sync()
+    assert unspread.stats["smoothing"].work_items == 3 * scene.cells    # t, x, y; z is the atlas pass

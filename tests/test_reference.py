@@ -153,3 +153,26 @@ def test_atlas_layout_refuses_bad_input():
         AtlasLayout(2, 2, 2).pack(np.zeros((2, 2, 3)))
     with pytest.raises(IndexError):
         AtlasLayout(2, 2, 2).tile_origin(2)
+
+
+def test_spread_smoothing_blends_the_last_two_snapshots():
+    from conftest import make_scene, random_state
+    from flatcloud.server.reference import ReferenceSimulation
+
+    n = 3
+    plain = make_scene((30, 6, 4), effects=["wind", "smoothing"], wind=(1.0,), frames=2)
+    spread = make_scene((30, 6, 4), effects=["wind", "smoothing"], wind=(1.0,), frames=2, spread=n)
+    start = random_state(plain.shape, seed=4)
+    a, b = ReferenceSimulation(plain, start), ReferenceSimulation(spread, start)
+    sums = {0: a._sums()[0]}
+    total = plain.smoothing.total_weight()
+    for t in range(1, 13):
+        a.step()
+        b.step()
+        sums[t] = a._sums()[0]
+        finished = [s for s in range(n, t - n + 2) if s % n == 0]       # snapshots done by tick t
+        newer = finished[-1] if finished else 0
+        older = finished[-2] if len(finished) > 1 else 0
+        m = t - (newer + n - 1) if finished else n - 1
+        want = ref.quantise(sums[older] * (n - 1 - m) + sums[newer] * (m + 1), total * n, plain.layout)
+        assert np.array_equal(b.atlas(), plain.layout.pack(want)), t

@@ -30,7 +30,7 @@ from flatcloud.files import atomic_write
 from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.reference import ReferenceSimulation
-from flatcloud.server.scene import Scene, load_scene
+from flatcloud.server.scene import Effect, Scene, load_scene
 
 
 def add_arguments(p) -> None:
@@ -39,6 +39,7 @@ def add_arguments(p) -> None:
     p.add_argument("--ticks", type=int, default=30, help="measured OpenCL ticks per setting (default 30)")
     p.add_argument("--warmup", type=int, default=40, help="ticks run first so clouds exist (default 40)")
     p.add_argument("--reference-ticks", type=int, default=3, help="measured NumPy ticks per size (default 3)")
+    p.add_argument("--spread", type=int, default=4, help="also measure the tick with smoothing spread over this many ticks (default 4; 1: skip)")
     p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
     p.set_defaults(run=run)
 
@@ -103,13 +104,23 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
         off_ms = statistics.median(off_walls) * 1e3
         effects_off[effect.value] = {"tick_ms": off_ms, "saved_ms": full_ms - off_ms}
 
+    spread = None
+    if args.spread > 1 and scene.wants(Effect.SMOOTHING):
+        sm = replace(scene.smoothing, spread=args.spread)
+        spread_pipe = Pipeline(replace(scene, smoothing=sm), warm)
+        _timed_ticks(spread_pipe, 2 * args.spread)
+        spread_walls, spread_stages = _timed_ticks(spread_pipe, max(args.ticks, 2 * args.spread))
+        spread = {"spread": args.spread, "tick_ms": statistics.median(spread_walls) * 1e3,
+                  "smoothing_plus_atlas_device_ms": statistics.median(t["smoothing"] + t["atlas"] for t in spread_stages) * 1e3,
+                  "lag_ticks": [args.spread - 1, 2 * args.spread - 2]}
+
     traffic = pipe.tick_traffic(cloud_cells=int(warm.cld.sum()))
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
         "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
         "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
-        "effects_off": effects_off, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
+        "effects_off": effects_off, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
         "times_floor": full_ms / floor_ms,
     }
 
@@ -136,6 +147,13 @@ def run(args) -> int:
     effects = sorted(results[0]["effects_off"])
     _print_table(["size", *[f"no {e}" for e in effects]],
                  [[f"{r['size'][0]}³", *[f"{r['effects_off'][e]['tick_ms']:.2f} (saves {r['effects_off'][e]['saved_ms']:+.2f})" for e in effects]] for r in results])
+
+    if any(r["spread"] for r in results):
+        print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
+        _print_table(["size", "tick ms", "spread tick ms", "smoothing+atlas ms", "spread smoothing+atlas ms"],
+                     [[f"{r['size'][0]}³", f"{r['opencl_tick_ms']:.2f}", f"{r['spread']['tick_ms']:.2f}",
+                       f"{r['stage_device_ms'].get('smoothing', 0) + r['stage_device_ms'].get('atlas', 0):.3f}",
+                       f"{r['spread']['smoothing_plus_atlas_device_ms']:.3f}"] for r in results if r["spread"]])
 
     report = {"benchmark": "sim", "device": rt.device_name, "host": platform.node(), "python": platform.python_version(),
               "copy_bandwidth_gbs": bandwidth / 1e9, "ticks": args.ticks, "warmup": args.warmup, "results": results}
