@@ -20,3 +20,13 @@ MAX_SMOOTHING_FRAMES = 16
 MAX_SMOOTHING_SPREAD = 16
 #: Fastest tick rate a scene may ask for.
 MAX_TICK_HZ = 1000.0
+
+#: Largest atlas in bytes (a 16-bit atlas of the largest grid, unused tiles included, with margin).
+MAX_ATLAS_BYTES = 2 * MAX_GRID_CELLS + (64 << 20)
+#: Largest frame a viewer accepts: a keyframe of the largest atlas, zstd's worst case included.
+MAX_FRAME_BYTES = MAX_ATLAS_BYTES + (MAX_ATLAS_BYTES >> 7) + (1 << 16)
+#: Largest frame the server accepts from a viewer (hello, pings, keyframe requests).
+MAX_CLIENT_FRAME_BYTES = 4096
+#: Hello fields.
+MAX_TOKEN_BYTES = 256
+MAX_VIEWER_NAME_BYTES = 64

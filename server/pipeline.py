@@ -88,11 +88,20 @@ class Pipeline:
         self.word_shape = (sc.nz, sc.ny, nxw)
         self.plane_bytes = sc.nz * sc.ny * nxw * 4
         self.planes = [rt.buffer(self.plane_bytes) for _ in range(3)]   # hum, act, cld at the current tick
-        thr_ext, thr_hum, thr_act = sc.thresholds()
+        self.spare = None
+        layout = sc.layout
+        self.atlas_buf = rt.upload(np.zeros(layout.shape, layout.dtype))   # tiles past nz stay 0
+        self.density_buf = None
+        self._build_automaton()
+        self._build_smoothing()
 
+    def _build_automaton(self) -> None:
+        """Kernels and per-cell thresholds of the automaton effects the scene asks for."""
+        sc, rt = self.scene, self.rt
+        thr_ext, thr_hum, thr_act = sc.thresholds()
         self.growth = self.extinction = self.supply = self.wind = None
-        out_of_place = sc.wants(Effect.GROWTH) or sc.wind_moves()
-        self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)] if out_of_place else None
+        if (sc.wants(Effect.GROWTH) or sc.wind_moves()) and self.spare is None:
+            self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
         automaton = None
         if sc.wants(Effect.GROWTH) or sc.wants(Effect.EXTINCTION) or sc.wants(Effect.SUPPLY) or sc.wind_moves():
             automaton = rt.kernels("automaton.cl", self.grid)
@@ -117,12 +126,14 @@ class Pipeline:
             self.shifts = rt.buffer(4 * sc.nz)
         for name, built in (("growth", self.growth), ("extinction", self.extinction), ("supply", self.supply), ("wind", self.wind)):
             if built is not None:
-                self.stats[name] = StageStats()
+                self.stats.setdefault(name, StageStats())
+        self.growth_active = self.growth is not None
+        self._act_any_read = None
 
+    def _build_smoothing(self) -> None:
+        sc, rt = self.scene, self.rt
         layout = sc.layout
         atlas_defines = dict(self.grid, COLS=layout.cols, ATLAS_T="uchar" if layout.bits == 8 else "ushort", ATLAS_MAX=f"{layout.max_value}u")
-        self.atlas_buf = rt.upload(np.zeros(layout.shape, layout.dtype))   # tiles past nz stay 0
-        self.density_buf = None
         self.ring_len = self.spread = 1
         self.smoothing = sc.wants(Effect.SMOOTHING)
         if self.smoothing:
@@ -142,11 +153,44 @@ class Pipeline:
             if self.spread > 1:
                 self.snapshots = [rt.buffer(self.snap_size * sc.cells) for _ in range(3)]   # older, newer, in progress
             self.sums = (rt.buffer(sc.cells * sum_size), rt.buffer(sc.cells * sum_size))
-            self.stats["smoothing"] = StageStats()
+            self.stats.setdefault("smoothing", StageStats())
         else:
             self.smooth_k = rt.kernels("smoothing.cl", atlas_defines)
-        self.stats["atlas"] = StageStats()
-        self.stats["density"] = StageStats()
+        self.stats.setdefault("atlas", StageStats())
+        self.stats.setdefault("density", StageStats())
+
+    def _restart_smoothing_history(self) -> None:
+        """The smoothing history (and spread snapshots) start over as the current cld."""
+        if self.smoothing:
+            for slot in range(self.ring_len):
+                cl.enqueue_copy(self.queue, self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+            if self.spread > 1:
+                # both finished snapshots start as the current density
+                self._smooth_slab(0, self.scene.nz, self.tick, into=self.snapshots[1], z_range=(0, self.scene.nz))
+                cl.enqueue_copy(self.queue, self.snapshots[0], self.snapshots[1])
+                self._published_tick, self._job = self.tick, None
+        self._atlas_tick = self._smoothed_tick = None
+
+    def set_scene(self, scene: Scene) -> None:
+        """Change the weather between ticks, keeping the automaton state and the tick.
+
+        Effects, probabilities, ellipsoids and wind may change; the grid and the
+        atlas depth may not (viewers hold atlases of that shape).  A change to
+        the smoothing (window or on/off) restarts its history from the current
+        cld.
+        """
+        if scene.size != self.scene.size or scene.atlas_bits != self.scene.atlas_bits:
+            raise ValueError(f"a running simulation keeps its grid {list(self.scene.size)} and {self.scene.atlas_bits}-bit atlas; "
+                             f"got {list(scene.size)} and {scene.atlas_bits} bits")
+        self.sync()
+        smoothing_changed = (scene.wants(Effect.SMOOTHING), scene.smoothing) != (self.scene.wants(Effect.SMOOTHING), self.scene.smoothing)
+        self.scene = scene
+        self._build_automaton()
+        if smoothing_changed:
+            self._build_smoothing()
+            self._restart_smoothing_history()
+        self._atlas_tick = self._smoothed_tick = None
+        self.sync()
 
     # -- bookkeeping ----------------------------------------------------------
     def _launch(self, stage: str, kernel, global_size, *args, offset=None) -> None:
@@ -209,18 +253,10 @@ class Pipeline:
         for buf, field in zip(self.planes, (state.hum, state.act, state.cld)):
             cl.enqueue_copy(self.queue, buf, bitplanes.pack(field))
         self.tick = state.tick
-        if self.smoothing:
-            for slot in range(self.ring_len):
-                cl.enqueue_copy(self.queue, self.ring, self.planes[2], dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
-            if self.spread > 1:
-                # both finished snapshots start as the initial state's density
-                self._smooth_slab(0, self.scene.nz, self.tick, into=self.snapshots[1], z_range=(0, self.scene.nz))
-                cl.enqueue_copy(self.queue, self.snapshots[0], self.snapshots[1])
-                self._published_tick, self._job = self.tick, None
+        self._restart_smoothing_history()
         self.sync()
         self.growth_active = self.growth is not None
         self._act_any_read = None
-        self._atlas_tick = self._smoothed_tick = None
 
     def state(self) -> CloudState:
         self.sync()

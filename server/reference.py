@@ -135,6 +135,18 @@ class ReferenceSimulation:
             self.snapshots = [first, first]          # older, newer
             self.published_tick = self._state.tick
 
+    def set_scene(self, scene: Scene) -> None:
+        """Twin of :meth:`Pipeline.set_scene`: same grid and depth, state kept, smoothing restarted if it changed."""
+        if scene.size != self.scene.size or scene.atlas_bits != self.scene.atlas_bits:
+            raise ValueError("a running simulation keeps its grid and atlas depth")
+        smoothing_changed = (scene.wants(Effect.SMOOTHING), scene.smoothing) != (self.scene.wants(Effect.SMOOTHING), self.scene.smoothing)
+        self.scene = scene
+        self.thr_ext, self.thr_hum, self.thr_act = scene.thresholds()
+        if smoothing_changed:
+            state, tick = self._state, self._state.tick
+            self.reset(state)
+            self._reset_tick = tick
+
     @property
     def tick(self) -> int:
         return self._state.tick

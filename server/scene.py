@@ -200,6 +200,26 @@ class Scene:
         return self.wants(Effect.SUPPLY) and (self.p_act > 0 or any(e.p_act > 0 for e in self.ellipsoids))
 
 
+def scene_to_dict(scene: Scene) -> dict[str, Any]:
+    """The scene as the TOML document that describes it (``scene_from_dict`` reads it back)."""
+    return {
+        "grid": {"size": list(scene.size)},
+        "sim": {"seed": scene.seed, "tick_hz": scene.tick_hz, "effects": sorted(e.value for e in scene.effects)},
+        "probabilities": {"p_ext": scene.p_ext, "p_hum": scene.p_hum, "p_act": scene.p_act},
+        "ellipsoids": [{"center": list(e.center), "radii": list(e.radii), "p_ext": e.p_ext, "p_hum": e.p_hum, "p_act": e.p_act}
+                       for e in scene.ellipsoids],
+        "wind": {"speed": list(scene.wind)},
+        "smoothing": {"radius": scene.smoothing.radius, "frames": scene.smoothing.frames,
+                      "kernel": scene.smoothing.kernel.value, "spread": scene.smoothing.spread},
+        "atlas": {"bits": scene.atlas_bits},
+    }
+
+
+def revalidated(scene: Scene, source: str) -> Scene:
+    """Run a scene built in code (e.g. a change at run time) through the file validator."""
+    return scene_from_dict(scene_to_dict(scene), source)
+
+
 # -- loading -------------------------------------------------------------------
 
 _KNOWN = {

@@ -1,0 +1,155 @@
+"""A viewer's connection to a flatcloud server: the asyncio driver of the sans-I/O session.
+
+``StreamViewer(url).updates()`` yields one :class:`Update` per frame applied
+to the atlas replica.  It verifies every frame's hash, asks for a keyframe by
+itself when one fails, and reconnects with backoff when the connection drops
+(a new connection always starts from a keyframe, so a stale baseline is never
+applied).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+import websockets
+from websockets.asyncio.client import connect
+
+from flatcloud.client.replica import AtlasReplica
+from flatcloud.proto import messages as m
+from flatcloud.proto.delta import atlas_bytes
+from flatcloud.proto.session import Closed, ViewerSession, Violation
+
+log = logging.getLogger("flatcloud.client")
+
+#: Frames before the Welcome are small; after it the limit is the atlas's worst-case keyframe.
+HANDSHAKE_MAX_FRAME = 1 << 16
+OPEN_TIMEOUT_S = 10.0
+BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.1, 2.0
+
+
+def max_frame_for(layout) -> int:
+    n = atlas_bytes(layout)
+    return n + n // 128 + 4096
+
+
+@dataclass(frozen=True)
+class Update:
+    """One applied frame, as a headless viewer reports it."""
+
+    tick: int
+    kind: str              # "keyframe" or "delta"
+    wire_bytes: int        # size of the frame received
+    raw_bytes: int         # size of the atlas it brings up to date
+    latency_s: float       # server wall clock at the tick to applied here (same-host clocks)
+    hash_ok: bool
+    tiles: tuple[int, ...]
+
+    @property
+    def ratio(self) -> float:
+        return self.raw_bytes / max(1, self.wire_bytes)
+
+
+class ServerRefused(RuntimeError):
+    """The server answered with an Error the viewer cannot fix by reconnecting (token, version, full)."""
+
+    def __init__(self, code: m.ErrorCode, message: str) -> None:
+        super().__init__(f"server refused: {code.name}: {message}")
+        self.code = code
+
+
+FATAL = {m.ErrorCode.UNAUTHORIZED, m.ErrorCode.UNSUPPORTED_VERSION}
+
+
+class StreamViewer:
+    def __init__(self, url: str, name: str = "viewer", token: str = "", reconnect: bool = True) -> None:
+        self.url, self.name, self.token, self.reconnect = url, name, token, reconnect
+        self.welcome: m.Welcome | None = None
+        self.replica: AtlasReplica | None = None
+        self.scene: m.SceneSummary | None = None
+        self.resyncs = 0
+        self.reconnects = 0
+
+    async def updates(self) -> AsyncIterator[Update]:
+        backoff = BACKOFF_FIRST_S
+        while True:
+            try:
+                async for update in self._one_connection():
+                    backoff = BACKOFF_FIRST_S
+                    yield update
+                if not self.reconnect:
+                    return
+            except ServerRefused:
+                raise
+            except (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed, TimeoutError) as exc:
+                if not self.reconnect:
+                    raise
+                log.info("%s: connection to %s lost (%s); retrying in %.1f s", self.name, self.url, exc, backoff)
+            await asyncio.sleep(backoff)
+            backoff = min(BACKOFF_MAX_S, backoff * 2)
+            self.reconnects += 1
+
+    async def _one_connection(self) -> AsyncIterator[Update]:
+        session = ViewerSession(self.token, self.name)
+        async with connect(self.url, compression=None, max_size=HANDSHAKE_MAX_FRAME, open_timeout=OPEN_TIMEOUT_S,
+                           ping_interval=10, ping_timeout=20) as ws:
+            for data in session.data_to_send():
+                await ws.send(data)
+            async for data in ws:
+                if isinstance(data, str):
+                    session.close_with(m.ErrorCode.BAD_FRAME, "text messages are not part of the protocol")
+                    events = []
+                else:
+                    events = session.receive(data)
+                received_at = time.time()
+                for event in events:
+                    if isinstance(event, m.Welcome):
+                        self._welcomed(event, ws)
+                    elif isinstance(event, m.SceneUpdate):
+                        self.scene = event.scene
+                    elif isinstance(event, (m.Keyframe, m.Delta)):
+                        update = self._apply(event, len(data), received_at, session)
+                        if update is not None:
+                            yield update
+                    elif isinstance(event, Closed):
+                        if event.code in FATAL:
+                            raise ServerRefused(event.code, event.message)
+                        log.info("%s: server closed the stream: %s %s", self.name, event.code.name, event.message)
+                    elif isinstance(event, Violation):
+                        log.warning("%s: protocol violation by the server: %s", self.name, event.message)
+                for out in session.data_to_send():
+                    await ws.send(out)
+                if session.closed:
+                    await ws.close()
+                    return
+
+    def _welcomed(self, welcome: m.Welcome, ws) -> None:
+        layout = welcome.scene.layout
+        if self.replica is None or self.replica.layout != layout:
+            self.replica = AtlasReplica(layout)
+        else:
+            self.replica.valid = False          # a new connection: wait for its keyframe
+        if self.welcome is not None and self.welcome.epoch != welcome.epoch:
+            log.info("%s: server restarted (epoch %d -> %d)", self.name, self.welcome.epoch, welcome.epoch)
+        self.welcome, self.scene = welcome, welcome.scene
+        ws.protocol.max_message_size = max_frame_for(layout)
+
+    def _apply(self, frame, wire_bytes: int, received_at: float, session: ViewerSession) -> Update | None:
+        replica = self.replica
+        try:
+            applied = replica.apply(frame)
+        except (m.ProtocolError, ValueError) as exc:
+            log.warning("%s: cannot apply %s for tick %d (%s); asking for a keyframe", self.name, type(frame).__name__, frame.tick, exc)
+            replica.valid = False
+            self.resyncs += 1
+            session.request_keyframe(str(exc)[:200])
+            return None
+        if not applied.hash_ok:
+            log.warning("%s: hash mismatch at tick %d; asking for a keyframe", self.name, frame.tick)
+            self.resyncs += 1
+            session.request_keyframe("hash mismatch")
+        latency = received_at - frame.sent_at_us * 1e-6 if frame.sent_at_us else float("nan")
+        return Update(applied.tick, applied.kind, wire_bytes, replica.raw_bytes, latency, applied.hash_ok, applied.tiles)

@@ -1,0 +1,269 @@
+"""Messages of the wire protocol as frozen dataclasses, and their byte codec.
+
+``flatcloud.proto`` is the schema; this module is the only code that touches
+the generated ``flatcloud_pb2``.  :func:`encode` turns a message into the
+bytes of one WebSocket binary message, :func:`decode` does the reverse and
+refuses anything malformed with a :class:`ProtocolError` naming the problem
+(never another exception, never a large allocation: the input's size is
+checked first).
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from dataclasses import dataclass, field
+
+from google.protobuf.message import DecodeError
+
+from flatcloud.proto import flatcloud_pb2 as pb
+from flatcloud.proto import limits
+from flatcloud.proto.atlas import AtlasLayout
+
+PROTOCOL_VERSION = pb.PROTOCOL_VERSION_CURRENT
+HASH_BYTES = 16
+
+
+class ErrorCode(enum.IntEnum):
+    UNSPECIFIED = pb.ERROR_UNSPECIFIED
+    BAD_FRAME = pb.BAD_FRAME
+    UNSUPPORTED_VERSION = pb.UNSUPPORTED_VERSION
+    UNAUTHORIZED = pb.UNAUTHORIZED
+    UNEXPECTED_MESSAGE = pb.UNEXPECTED_MESSAGE
+    TOO_LARGE = pb.TOO_LARGE
+    SERVER_FULL = pb.SERVER_FULL
+    SHUTTING_DOWN = pb.SHUTTING_DOWN
+    INTERNAL = pb.INTERNAL
+
+
+class ProtocolError(Exception):
+    """Input that breaks the protocol; ``code`` goes into the Error frame sent before closing."""
+
+    def __init__(self, code: ErrorCode, message: str) -> None:
+        super().__init__(f"{code.name}: {message}")
+        self.code = code
+        self.message = message
+
+
+@dataclass(frozen=True)
+class Light:
+    """Lighting defaults; stored as the float32 values the wire carries, so a round trip is exact."""
+
+    direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    albedo: float = 0.9
+    extinction: float = 80.0
+
+    def __post_init__(self) -> None:
+        f32 = lambda x: float(struct.unpack("<f", struct.pack("<f", x))[0])  # noqa: E731
+        object.__setattr__(self, "direction", tuple(f32(x) for x in self.direction))
+        object.__setattr__(self, "albedo", f32(self.albedo))
+        object.__setattr__(self, "extinction", f32(self.extinction))
+
+
+@dataclass(frozen=True)
+class SceneSummary:
+    layout: AtlasLayout
+    tick_hz: float
+    effects: tuple[str, ...] = ()
+    light: Light = field(default_factory=Light)
+    seed: int = 0
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class Hello:
+    protocol_version: int = PROTOCOL_VERSION
+    token: str = ""
+    viewer_name: str = ""
+
+
+@dataclass(frozen=True)
+class Welcome:
+    scene: SceneSummary
+    epoch: int = 0
+    server: str = ""
+    protocol_version: int = PROTOCOL_VERSION
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    tick: int
+    atlas: bytes          # zstd frame of the raw atlas
+    atlas_hash: bytes
+    sent_at_us: int = 0
+
+
+@dataclass(frozen=True)
+class Delta:
+    base_tick: int
+    tick: int
+    tiles: tuple[int, ...]
+    diffs: bytes          # zstd frame of the concatenated per-tile differences
+    atlas_hash: bytes
+    sent_at_us: int = 0
+
+
+@dataclass(frozen=True)
+class Error:
+    code: ErrorCode
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class Ping:
+    nonce: int = 0
+    sent_at_us: int = 0
+
+
+@dataclass(frozen=True)
+class Pong:
+    nonce: int = 0
+    sent_at_us: int = 0
+
+
+@dataclass(frozen=True)
+class KeyframeRequest:
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class SceneUpdate:
+    tick: int
+    scene: SceneSummary
+
+
+Message = Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate
+
+
+# -- encoding -------------------------------------------------------------------
+
+def _layout_pb(layout: AtlasLayout) -> pb.AtlasLayout:
+    return pb.AtlasLayout(nx=layout.nx, ny=layout.ny, nz=layout.nz, bits=layout.bits, cols=layout.cols, rows=layout.rows)
+
+
+def _scene_pb(s: SceneSummary) -> pb.SceneSummary:
+    d = s.light.direction
+    return pb.SceneSummary(atlas=_layout_pb(s.layout), tick_hz=s.tick_hz, effects=list(s.effects), seed=s.seed, name=s.name,
+                           light=pb.Light(dir_x=d[0], dir_y=d[1], dir_z=d[2], albedo=s.light.albedo, extinction=s.light.extinction))
+
+
+def encode(msg: Message) -> bytes:
+    """Bytes of one binary WebSocket message carrying ``msg``."""
+    f = pb.Frame()
+    match msg:
+        case Hello():
+            f.hello.CopyFrom(pb.Hello(protocol_version=msg.protocol_version, token=msg.token, viewer_name=msg.viewer_name))
+        case Welcome():
+            f.welcome.CopyFrom(pb.Welcome(protocol_version=msg.protocol_version, scene=_scene_pb(msg.scene), epoch=msg.epoch, server=msg.server))
+        case Keyframe():
+            f.keyframe.CopyFrom(pb.Keyframe(tick=msg.tick, atlas=msg.atlas, atlas_hash=msg.atlas_hash, sent_at_us=msg.sent_at_us))
+        case Delta():
+            f.delta.CopyFrom(pb.Delta(base_tick=msg.base_tick, tick=msg.tick, tiles=list(msg.tiles), diffs=msg.diffs,
+                                      atlas_hash=msg.atlas_hash, sent_at_us=msg.sent_at_us))
+        case Error():
+            f.error.CopyFrom(pb.Error(code=int(msg.code), message=msg.message))
+        case Ping():
+            f.ping.CopyFrom(pb.Ping(nonce=msg.nonce, sent_at_us=msg.sent_at_us))
+        case Pong():
+            f.pong.CopyFrom(pb.Pong(nonce=msg.nonce, sent_at_us=msg.sent_at_us))
+        case KeyframeRequest():
+            f.keyframe_request.CopyFrom(pb.KeyframeRequest(reason=msg.reason))
+        case SceneUpdate():
+            f.scene_update.CopyFrom(pb.SceneUpdate(tick=msg.tick, scene=_scene_pb(msg.scene)))
+        case _:
+            raise TypeError(f"not a protocol message: {msg!r}")
+    return f.SerializeToString(deterministic=True)
+
+
+# -- decoding -------------------------------------------------------------------
+
+def _bad(what: str) -> ProtocolError:
+    return ProtocolError(ErrorCode.BAD_FRAME, what)
+
+
+def _text(value: str, name: str, max_bytes: int) -> str:
+    if len(value.encode("utf-8")) > max_bytes:
+        raise _bad(f"{name} is longer than {max_bytes} bytes")
+    return value
+
+
+def _hash(value: bytes, name: str) -> bytes:
+    if len(value) != HASH_BYTES:
+        raise _bad(f"{name} must be {HASH_BYTES} bytes, got {len(value)}")
+    return bytes(value)
+
+
+def _layout(p: pb.AtlasLayout) -> AtlasLayout:
+    if min(p.nx, p.ny, p.nz) < 1 or max(p.nx, p.ny, p.nz) > limits.MAX_GRID_SIDE or p.nx * p.ny * p.nz > limits.MAX_GRID_CELLS:
+        raise _bad(f"atlas volume {p.nx}x{p.ny}x{p.nz} is empty or over the limits")
+    if p.bits not in (8, 16):
+        raise _bad(f"atlas depth must be 8 or 16 bits, got {p.bits}")
+    layout = AtlasLayout(p.nx, p.ny, p.nz, p.bits)
+    if (p.cols, p.rows) != (layout.cols, layout.rows):
+        raise _bad(f"atlas tile grid {p.cols}x{p.rows} does not match {layout.cols}x{layout.rows} for nz={p.nz}")
+    return layout
+
+
+def _scene(p: pb.SceneSummary) -> SceneSummary:
+    if not p.HasField("atlas"):
+        raise _bad("scene summary without an atlas layout")
+    if not p.tick_hz > 0:
+        raise _bad(f"tick rate must be positive, got {p.tick_hz}")
+    if len(p.effects) > 32:
+        raise _bad("more than 32 effects")
+    light = Light((p.light.dir_x, p.light.dir_y, p.light.dir_z), p.light.albedo, p.light.extinction) if p.HasField("light") else Light()
+    return SceneSummary(_layout(p.atlas), p.tick_hz, tuple(_text(e, "effect", 64) for e in p.effects), light, p.seed,
+                        _text(p.name, "scene name", 256))
+
+
+def _tiles(values) -> tuple[int, ...]:
+    tiles = tuple(values)
+    if len(tiles) > limits.MAX_GRID_SIDE:
+        raise _bad(f"{len(tiles)} tiles listed, more than any atlas has")
+    if any(b <= a for a, b in zip(tiles, tiles[1:])):
+        raise _bad("tile indices must be strictly increasing")
+    return tiles
+
+
+def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
+    """Parse one frame; raise :class:`ProtocolError` for anything that is not a valid message."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise _bad("frames are binary messages")
+    if len(data) > max_size:
+        raise ProtocolError(ErrorCode.TOO_LARGE, f"frame of {len(data)} bytes is over the {max_size}-byte limit")
+    f = pb.Frame()
+    try:
+        f.ParseFromString(bytes(data))
+    except (DecodeError, RuntimeWarning, ValueError) as exc:
+        raise _bad(f"not a flatcloud frame ({exc})") from None
+    kind = f.WhichOneof("body")
+    if kind is None:
+        raise _bad("empty frame")
+    m = getattr(f, kind)
+    match kind:
+        case "hello":
+            return Hello(m.protocol_version, _text(m.token, "token", limits.MAX_TOKEN_BYTES), _text(m.viewer_name, "viewer name", limits.MAX_VIEWER_NAME_BYTES))
+        case "welcome":
+            if not m.HasField("scene"):
+                raise _bad("welcome without a scene summary")
+            return Welcome(_scene(m.scene), m.epoch, _text(m.server, "server", 256), m.protocol_version)
+        case "keyframe":
+            return Keyframe(m.tick, bytes(m.atlas), _hash(m.atlas_hash, "atlas hash"), m.sent_at_us)
+        case "delta":
+            if m.base_tick >= m.tick:
+                raise _bad(f"delta from tick {m.base_tick} to tick {m.tick} does not go forward")
+            return Delta(m.base_tick, m.tick, _tiles(m.tiles), bytes(m.diffs), _hash(m.atlas_hash, "atlas hash"), m.sent_at_us)
+        case "error":
+            code = ErrorCode(m.code) if m.code in ErrorCode._value2member_map_ else ErrorCode.UNSPECIFIED
+            return Error(code, _text(m.message, "error message", 4096))
+        case "ping":
+            return Ping(m.nonce, m.sent_at_us)
+        case "pong":
+            return Pong(m.nonce, m.sent_at_us)
+        case "keyframe_request":
+            return KeyframeRequest(_text(m.reason, "reason", 256))
+        case "scene_update":
+            if not m.HasField("scene"):
+                raise _bad("scene update without a scene summary")
+            return SceneUpdate(m.tick, _scene(m.scene))
+    raise _bad(f"unknown frame body {kind}")   # a newer schema than this build knows

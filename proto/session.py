@@ -1,0 +1,194 @@
+"""Sans-I/O session state machines: bytes in, events out, bytes to send.
+
+Theory of operation
+-------------------
+A session is one WebSocket connection; each binary message is one frame
+(:mod:`flatcloud.proto.messages`).  Both ends feed whole received messages to
+``receive(data)`` and get a list of events back; whatever they must send
+(answers, errors) is queued and collected with ``data_to_send()``.  No
+sockets, clocks or threads here: the asyncio layers in ``flatcloud.server``
+and ``flatcloud.client`` only move bytes.
+
+Viewer side (``ViewerSession``), one table::
+
+    state            message in                    -> state            effect
+    AWAIT_WELCOME    Welcome (our version)          -> AWAIT_KEYFRAME   event
+    AWAIT_KEYFRAME   Keyframe                       -> STREAMING        event
+    AWAIT_KEYFRAME   Delta                          -> AWAIT_KEYFRAME   dropped (no baseline yet)
+    STREAMING        Keyframe | Delta               -> STREAMING        event
+    any open         SceneUpdate | Pong             -> same             event
+    any open         Ping                           -> same             Pong queued
+    any open         Error                          -> CLOSED           event
+    any open         anything else / malformed      -> CLOSED           Error queued, Violation event
+    STREAMING        request_keyframe()             -> AWAIT_KEYFRAME   KeyframeRequest queued
+
+Server side (``ServerSession``)::
+
+    AWAIT_HELLO      Hello                          -> AWAIT_HELLO      event; the server calls accept() or reject()
+    AWAIT_HELLO      accept(welcome)                -> STREAMING        Welcome queued
+    AWAIT_HELLO      reject(code, why)              -> CLOSED           Error queued
+    STREAMING        KeyframeRequest | Pong         -> STREAMING        event
+    any open         Ping                           -> same             Pong queued
+    any open         Error                          -> CLOSED           event
+    any open         anything else / malformed      -> CLOSED           Error queued, Violation event
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+from flatcloud.proto import limits
+from flatcloud.proto.messages import (
+    PROTOCOL_VERSION, Delta, Error, ErrorCode, Hello, Keyframe, KeyframeRequest, Message, Ping, Pong,
+    ProtocolError, SceneUpdate, Welcome, decode, encode,
+)
+
+
+class State(enum.Enum):
+    AWAIT_HELLO = "await hello"
+    AWAIT_WELCOME = "await welcome"
+    AWAIT_KEYFRAME = "await keyframe"
+    STREAMING = "streaming"
+    CLOSED = "closed"
+
+
+@dataclass(frozen=True)
+class Violation:
+    """The peer broke the protocol; an Error frame is queued and the session is closed."""
+
+    code: ErrorCode
+    message: str
+
+
+@dataclass(frozen=True)
+class Closed:
+    """The peer sent an Error and is closing."""
+
+    code: ErrorCode
+    message: str
+
+
+Event = Message | Violation | Closed
+
+
+class _Session:
+    def __init__(self, state: State, max_frame: int) -> None:
+        self.state = state
+        self.max_frame = max_frame
+        self._out: list[bytes] = []
+
+    def data_to_send(self) -> list[bytes]:
+        out, self._out = self._out, []
+        return out
+
+    def _queue(self, msg: Message) -> None:
+        self._out.append(encode(msg))
+
+    def close_with(self, code: ErrorCode, message: str) -> Violation:
+        """Queue an Error frame and close (also used by the I/O layer for its own reasons)."""
+        if self.state is not State.CLOSED:
+            self._queue(Error(code, message))
+            self.state = State.CLOSED
+        return Violation(code, message)
+
+    @property
+    def closed(self) -> bool:
+        return self.state is State.CLOSED
+
+    def receive(self, data: bytes) -> list[Event]:
+        if self.state is State.CLOSED:
+            return []
+        try:
+            msg = decode(data, self.max_frame)
+        except ProtocolError as exc:
+            return [self.close_with(exc.code, exc.message)]
+        if isinstance(msg, Error):
+            self.state = State.CLOSED
+            return [Closed(msg.code, msg.message)]
+        if isinstance(msg, Ping):
+            self._queue(Pong(msg.nonce, msg.sent_at_us))
+            return []
+        return self._handle(msg)
+
+    def _unexpected(self, msg: Message) -> list[Event]:
+        return [self.close_with(ErrorCode.UNEXPECTED_MESSAGE, f"{type(msg).__name__} is not expected while {self.state.value}")]
+
+    def _handle(self, msg: Message) -> list[Event]:
+        raise NotImplementedError
+
+
+class ViewerSession(_Session):
+    """The viewer's end.  Call :meth:`hello` once, send its bytes, then feed received frames."""
+
+    def __init__(self, token: str = "", viewer_name: str = "", max_frame: int = limits.MAX_FRAME_BYTES) -> None:
+        super().__init__(State.AWAIT_WELCOME, max_frame)
+        self._queue(Hello(PROTOCOL_VERSION, token, viewer_name))
+        self.welcome: Welcome | None = None
+
+    def request_keyframe(self, reason: str) -> None:
+        if self.state in (State.STREAMING, State.AWAIT_KEYFRAME):
+            self._queue(KeyframeRequest(reason))
+            self.state = State.AWAIT_KEYFRAME
+
+    def ping(self, nonce: int, sent_at_us: int) -> None:
+        if not self.closed:
+            self._queue(Ping(nonce, sent_at_us))
+
+    def _handle(self, msg: Message) -> list[Event]:
+        match self.state, msg:
+            case State.AWAIT_WELCOME, Welcome():
+                if msg.protocol_version != PROTOCOL_VERSION:
+                    return [self.close_with(ErrorCode.UNSUPPORTED_VERSION, f"server speaks version {msg.protocol_version}, this viewer {PROTOCOL_VERSION}")]
+                self.welcome = msg
+                self.state = State.AWAIT_KEYFRAME
+                return [msg]
+            case State.AWAIT_KEYFRAME | State.STREAMING, Keyframe():
+                self.state = State.STREAMING
+                return [msg]
+            case State.AWAIT_KEYFRAME, Delta():
+                return []            # sent before our keyframe request arrived: no baseline to apply it to
+            case State.STREAMING, Delta():
+                return [msg]
+            case State.AWAIT_KEYFRAME | State.STREAMING, SceneUpdate() | Pong():
+                return [msg]
+        return self._unexpected(msg)
+
+
+class ServerSession(_Session):
+    """The server's end of one viewer connection."""
+
+    def __init__(self, max_frame: int = limits.MAX_CLIENT_FRAME_BYTES) -> None:
+        super().__init__(State.AWAIT_HELLO, max_frame)
+        self.hello: Hello | None = None
+
+    def accept(self, welcome: Welcome) -> None:
+        if self.state is not State.AWAIT_HELLO or self.hello is None:
+            raise RuntimeError(f"accept() while {self.state.value}")
+        self._queue(welcome)
+        self.state = State.STREAMING
+
+    def reject(self, code: ErrorCode, message: str) -> None:
+        self.close_with(code, message)
+
+    def send(self, msg: Keyframe | Delta | SceneUpdate | Ping) -> None:
+        if self.state is not State.STREAMING:
+            raise RuntimeError(f"cannot send {type(msg).__name__} while {self.state.value}")
+        self._queue(msg)
+
+    def send_encoded(self, data: bytes) -> None:
+        """Queue a frame encoded once and shared by many viewers."""
+        if self.state is not State.STREAMING:
+            raise RuntimeError(f"cannot send while {self.state.value}")
+        self._out.append(data)
+
+    def _handle(self, msg: Message) -> list[Event]:
+        match self.state, msg:
+            case State.AWAIT_HELLO, Hello() if self.hello is None:
+                if msg.protocol_version != PROTOCOL_VERSION:
+                    return [self.close_with(ErrorCode.UNSUPPORTED_VERSION, f"viewer speaks version {msg.protocol_version}, this server {PROTOCOL_VERSION}")]
+                self.hello = msg
+                return [msg]
+            case State.STREAMING, KeyframeRequest() | Pong():
+                return [msg]
+        return self._unexpected(msg)

@@ -1,0 +1,115 @@
+"""The delta encoder: once per tick, whatever the number of viewers.
+
+Quake 3 / Source model.  The encoder keeps a ring of recent atlases.  Each
+tick it encodes one Delta (previous tick → this tick) into the bytes of a
+whole Frame, which every viewer at that baseline is sent as is.  A viewer at
+an older baseline still in the ring gets a delta from its baseline (encoded
+once per distinct baseline, cached for the tick); a joiner, a viewer that fell
+out of the ring, or one that asked for it gets the tick's keyframe (encoded at
+most once per tick).  Memory is bounded by the ring: at most RING_TICKS
+atlases and at most RING_BYTES bytes of them.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from flatcloud.proto import messages as m
+from flatcloud.proto.atlas import AtlasLayout
+from flatcloud.proto.delta import Compressor, atlas_bytes, atlas_hash
+
+RING_TICKS = 64
+RING_BYTES = 256 << 20
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """One frame ready to send, shared by every viewer that needs it."""
+
+    tick: int
+    base_tick: int | None       # None: a keyframe
+    data: bytes                 # the whole Frame
+    raw_bytes: int              # atlas bytes it stands for (for compression ratios)
+
+
+@dataclass
+class EncoderStats:
+    deltas: int = 0
+    keyframes: int = 0
+    encode_s: float = 0.0
+    bytes_out: int = 0
+
+
+class DeltaEncoder:
+    """Thread-safe: the tick thread pushes, viewer tasks ask for frames."""
+
+    def __init__(self, layout: AtlasLayout, level: int = 1) -> None:
+        self.layout = layout
+        self.capacity = max(2, min(RING_TICKS, RING_BYTES // atlas_bytes(layout)))
+        self._ring: OrderedDict[int, tuple[np.ndarray, bytes, int]] = OrderedDict()   # tick -> (atlas, hash, sent_at_us)
+        self._cache: dict[int | None, Encoded] = {}      # for the newest tick, by base tick
+        self._compressor = Compressor(level)
+        self._lock = threading.Lock()
+        self.stats = EncoderStats()
+
+    @property
+    def newest(self) -> int | None:
+        with self._lock:
+            return next(reversed(self._ring)) if self._ring else None
+
+    def atlas(self, tick: int) -> np.ndarray | None:
+        with self._lock:
+            entry = self._ring.get(tick)
+            return None if entry is None else entry[0]
+
+    def push(self, tick: int, atlas: np.ndarray, sent_at_us: int | None = None) -> Encoded | None:
+        """Add the atlas of a new tick; encodes the delta from the previous tick (if held)."""
+        sent = int(time.time() * 1e6) if sent_at_us is None else sent_at_us
+        atlas = np.array(atlas, dtype=self.layout.dtype, copy=True)
+        digest = atlas_hash(atlas)
+        with self._lock:
+            if self._ring and tick <= next(reversed(self._ring)):
+                raise ValueError(f"tick {tick} is not after the newest tick held")
+            prev = next(reversed(self._ring)) if self._ring else None
+            self._ring[tick] = (atlas, digest, sent)
+            while len(self._ring) > self.capacity:
+                self._ring.popitem(last=False)
+            self._cache = {}
+            return self._encode_locked(prev) if prev is not None else None
+
+    def frame_for(self, baseline: int | None) -> Encoded | None:
+        """The frame that brings a viewer at ``baseline`` to the newest tick (None: already there)."""
+        with self._lock:
+            if not self._ring:
+                return None
+            newest = next(reversed(self._ring))
+            if baseline == newest:
+                return None
+            if baseline is not None and (baseline not in self._ring or baseline > newest):
+                baseline = None
+            return self._encode_locked(baseline)
+
+    def _encode_locked(self, base: int | None) -> Encoded:
+        hit = self._cache.get(base)
+        if hit is not None:
+            return hit
+        newest = next(reversed(self._ring))
+        atlas, digest, sent = self._ring[newest]
+        t0 = time.perf_counter()
+        if base is None:
+            data = m.encode(m.Keyframe(newest, self._compressor.keyframe(atlas), digest, sent))
+            self.stats.keyframes += 1
+        else:
+            tiles, diffs = self._compressor.delta(self._ring[base][0], atlas, self.layout)
+            data = m.encode(m.Delta(base, newest, tiles, diffs, digest, sent))
+            self.stats.deltas += 1
+        self.stats.encode_s += time.perf_counter() - t0
+        self.stats.bytes_out += len(data)
+        enc = Encoded(newest, base, data, atlas_bytes(self.layout))
+        self._cache[base] = enc
+        return enc
