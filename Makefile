@@ -15,8 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/flatcloud sim --ticks 60 --out out/demo/state.npz --atlas-out out/demo/atlas.png
-	@echo "demo: state in out/demo/state.npz, atlas image in out/demo/atlas.png"
+	$(BIN)/flatcloud demo --out out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -19,14 +19,13 @@ import websockets
 from websockets.asyncio.client import connect
 
 from flatcloud.client.replica import AtlasReplica
+from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.delta import atlas_bytes
 from flatcloud.proto.session import Closed, ViewerSession, Violation
 
 log = logging.getLogger("flatcloud.client")
 
-#: Frames before the Welcome are small; after it the limit is the atlas's worst-case keyframe.
-HANDSHAKE_MAX_FRAME = 1 << 16
 OPEN_TIMEOUT_S = 10.0
 BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.1, 2.0
 
@@ -94,7 +93,10 @@ class StreamViewer:
 
     async def _one_connection(self) -> AsyncIterator[Update]:
         session = ViewerSession(self.token, self.name)
-        async with connect(self.url, compression=None, max_size=HANDSHAKE_MAX_FRAME, open_timeout=OPEN_TIMEOUT_S,
+        # The Welcome and the first keyframe can arrive in one read, before the
+        # limit can be tightened, so the connection starts at the protocol-wide
+        # bound and narrows to this atlas's worst-case keyframe once welcomed.
+        async with connect(self.url, compression=None, max_size=limits.MAX_FRAME_BYTES, open_timeout=OPEN_TIMEOUT_S,
                            ping_interval=10, ping_timeout=20) as ws:
             for data in session.data_to_send():
                 await ws.send(data)
@@ -107,7 +109,7 @@ class StreamViewer:
                 received_at = time.time()
                 for event in events:
                     if isinstance(event, m.Welcome):
-                        self._welcomed(event, ws)
+                        self._welcomed(event, ws, session)
                     elif isinstance(event, m.SceneUpdate):
                         self.scene = event.scene
                     elif isinstance(event, (m.Keyframe, m.Delta)):
@@ -126,7 +128,7 @@ class StreamViewer:
                     await ws.close()
                     return
 
-    def _welcomed(self, welcome: m.Welcome, ws) -> None:
+    def _welcomed(self, welcome: m.Welcome, ws, session: ViewerSession) -> None:
         layout = welcome.scene.layout
         if self.replica is None or self.replica.layout != layout:
             self.replica = AtlasReplica(layout)
@@ -135,7 +137,7 @@ class StreamViewer:
         if self.welcome is not None and self.welcome.epoch != welcome.epoch:
             log.info("%s: server restarted (epoch %d -> %d)", self.name, self.welcome.epoch, welcome.epoch)
         self.welcome, self.scene = welcome, welcome.scene
-        ws.protocol.max_message_size = max_frame_for(layout)
+        ws.protocol.max_message_size = session.max_frame = max_frame_for(layout)
 
     def _apply(self, frame, wire_bytes: int, received_at: float, session: ViewerSession) -> Update | None:
         replica = self.replica

@@ -1,7 +1,8 @@
 """``flatcloud`` command line.
 
-Exit codes: 0 success, 1 unexpected failure, 2 bad input (usage, scene, state
-file or output path), 130 interrupted.
+Exit codes: 0 success, 1 failure (including a replica that ended invalid),
+2 bad input (usage, scene, state file or output path), 3 could not connect or
+refused by the server, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -39,6 +40,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--atlas-out", metavar="FILE", help="write the final atlas image (.png/.tif keep the integers, .exr is linear float)")
     sim.add_argument("--backend", choices=("opencl", "numpy"), default="opencl", help="opencl (default) or the NumPy reference")
     sim.set_defaults(run=cmd_sim)
+
+    serve = sub.add_parser("serve", help="run the weather daemon: simulate and stream to viewers over WebSocket")
+    from flatcloud.server import daemon
+
+    daemon.add_arguments(serve)
+    serve.set_defaults(run=daemon.cmd_serve)
+
+    watch = sub.add_parser("watch", help="headless viewer: print what a server streams, optionally save the replica")
+    from flatcloud.client import watch as watch_mod
+
+    watch_mod.add_arguments(watch)
+    watch.set_defaults(run=watch_mod.cmd_watch)
+
+    demo = sub.add_parser("demo", help="a server and two watchers over localhost, checked against an offline run")
+    from flatcloud import demo as demo_mod
+
+    demo_mod.add_arguments(demo)
+    demo.set_defaults(run=demo_mod.run)
 
     bench = sub.add_parser("bench", help="benchmarks: print a table and write JSON")
     bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
@@ -95,12 +114,16 @@ class _BadInput(ValueError):
 
 
 def main(argv: list[str] | None = None) -> int:
+    import logging
+
     from flatcloud.files import OutputError
     from flatcloud.server.scene import SceneError
     from flatcloud.server.state import StateError
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    logging.getLogger("websockets").setLevel(logging.WARNING)
     try:
         return args.run(args)
     except (SceneError, StateError, OutputError, _BadInput) as exc:

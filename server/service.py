@@ -64,6 +64,7 @@ class Viewer:
     name: str
     peer: str
     session: ServerSession
+    ws: ServerConnection | None = None
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     baseline: int | None = None
     frames_sent: int = 0
@@ -135,6 +136,9 @@ class WeatherService:
             self._tick_task.cancel()
             await asyncio.gather(self._tick_task, return_exceptions=True)
             self._tick_task = None
+        deadline = time.monotonic() + SHUTDOWN_GRACE_S
+        while any(v.baseline != self.tick for v in self.viewers) and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)          # let viewers receive the last tick first
         for v in list(self.viewers):
             v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "server is shutting down")
             v.wake.set()
@@ -228,7 +232,7 @@ class WeatherService:
             await self._refuse(ws, session, peer, m.ErrorCode.SERVER_FULL, f"server is full ({self.max_viewers} viewers)")
             return
         session.accept(m.Welcome(self.summary(), self.epoch, f"flatcloud {flatcloud.__version__}"))
-        viewer = Viewer(hello.viewer_name or "anonymous", peer, session)
+        viewer = Viewer(hello.viewer_name or "anonymous", peer, session, ws)
         self.viewers.add(viewer)
         self.stats.connects += 1
         log.info("viewer %r connected from %s (%d viewers)", viewer.name, peer, len(self.viewers))
@@ -347,7 +351,7 @@ class WeatherService:
 
     def move_ellipsoid(self, key: int, center) -> None:
         candidate = dict(self._ellipsoids)
-        candidate[self._ellipsoid(key)] = replace(candidate[key], center=tuple(map(float, center)))
+        candidate[key] = replace(candidate[self._ellipsoid(key)], center=tuple(map(float, center)))
         self._change("ellipsoids", ellipsoids=tuple(candidate.values()))
         self._ellipsoids = candidate
 

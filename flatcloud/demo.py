@@ -1,0 +1,78 @@
+"""``flatcloud demo`` (``make demo``): one server, two watchers over localhost, one offline run.
+
+Starts ``flatcloud serve`` on the built-in scene for N ticks, two ``flatcloud
+watch`` processes that follow it until tick N, and ``flatcloud sim`` for the
+same N ticks; then checks that both replicas and the offline atlas are byte
+for byte the same, and says where the files are.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+START_TIMEOUT_S = 60.0
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--ticks", type=int, default=100, help="ticks to stream (default 100)")
+    p.add_argument("--out", default="out/demo", help="folder for the files (default out/demo)")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "flatcloud", *args]
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    port_file = out / "server.port"
+    port_file.unlink(missing_ok=True)
+    n = args.ticks
+    with open(out / "server.log", "w") as server_log:
+        server = subprocess.Popen(_cli("serve", "--port", "0", "--port-file", str(port_file), "--ticks", str(n)),
+                                  stdout=server_log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while not port_file.exists():
+                if server.poll() is not None or time.monotonic() > deadline:
+                    print(f"demo: the server did not start; see {out / 'server.log'}", file=sys.stderr)
+                    return 1
+                time.sleep(0.05)
+            url = f"ws://127.0.0.1:{port_file.read_text().strip()}"
+            print(f"demo: server on {url}, streaming the built-in scene for {n} ticks")
+            watchers = {name: subprocess.Popen(_cli("watch", url, "--until", str(n), "--name", name, "--quiet",
+                                                    "--out", str(out / f"{name}.npz")), stdout=subprocess.PIPE, text=True)
+                        for name in ("viewer-a", "viewer-b")}
+            sim = subprocess.run(_cli("sim", "--ticks", str(n), "--out", str(out / "sim.npz"), "--atlas-out", str(out / "atlas.png")),
+                                 capture_output=True, text=True)
+            results = {name: (w.communicate(timeout=START_TIMEOUT_S + n)[0], w.returncode) for name, w in watchers.items()}
+            server.wait(timeout=START_TIMEOUT_S)
+        finally:
+            if server.poll() is None:
+                server.terminate()
+                server.wait()
+    if sim.returncode != 0:
+        print(sim.stderr, file=sys.stderr)
+        return 1
+    atlases = {"sim": np.load(out / "sim.npz")["atlas"]}
+    ok = True
+    for name, (text, code) in results.items():
+        print(f"  {name}: {text.strip()}")
+        if code != 0:
+            ok = False
+            continue
+        with np.load(out / f"{name}.npz") as f:
+            atlases[name] = f["atlas"]
+            if int(f["tick"]) != n:
+                ok = False
+                print(f"  {name} ended at tick {int(f['tick'])}, not {n}")
+    same = ok and all(np.array_equal(a, atlases["sim"]) for a in atlases.values())
+    print(f"demo: both viewers verified every frame's hash; at tick {n} viewer-a, viewer-b and the offline run are "
+          f"{'byte-identical' if same else 'NOT identical'}")
+    print(f"demo: files in {out}/: viewer-a.npz viewer-b.npz sim.npz atlas.png server.log")
+    return 0 if same else 1

@@ -1,0 +1,58 @@
+"""``flatcloud serve``: the headless weather daemon."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+
+from flatcloud.server.scene import load_scene
+from flatcloud.server.service import WeatherService
+
+log = logging.getLogger("flatcloud.server")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one and logs it)")
+    p.add_argument("--zstd-level", type=int, default=1, help="zstd level of keyframes and deltas, -7..22 (default 1)")
+    p.add_argument("--ticks", type=int, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--max-viewers", type=int, default=256, help="viewers served at once (default 256)")
+    p.add_argument("--port-file", help="write the listening port to this file once serving (for scripts)")
+
+
+async def serve(args) -> int:
+    scene = load_scene(args.scene)
+    if not -7 <= args.zstd_level <= 22:
+        raise ValueError(f"--zstd-level must be in -7..22, got {args.zstd_level}")
+    service = WeatherService(scene, args.host, args.port, zstd_level=args.zstd_level, max_ticks=args.ticks,
+                             max_viewers=args.max_viewers)
+    await service.start()
+    if args.port_file:
+        from pathlib import Path
+
+        from flatcloud.files import atomic_write
+
+        atomic_write(args.port_file, lambda tmp: Path(tmp).write_text(f"{service.port}\n"))
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    waiters = [asyncio.create_task(stop.wait()), asyncio.create_task(service.finished.wait())]
+    await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+    for w in waiters:
+        w.cancel()
+    if stop.is_set():
+        log.info("signal received: shutting down")
+    await service.stop()
+    s = service.stats
+    ticks = sorted(s.tick_s)
+    if ticks:
+        log.info("ran %d ticks (median %.2f ms, max %.2f ms, %d overruns), %d connections, %d refused", s.ticks,
+                 ticks[len(ticks) // 2] * 1e3, ticks[-1] * 1e3, s.overruns, s.connects, s.rejections)
+    return 0
+
+
+def cmd_serve(args) -> int:
+    return asyncio.run(serve(args))

@@ -1,0 +1,92 @@
+"""``flatcloud serve`` / ``watch`` / ``demo`` as an operator runs them: real processes over localhost."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from flatcloud.cli import main
+
+SCENE = """
+[grid]
+size = [32, 24, 12]
+[sim]
+seed = 5
+tick_hz = 50
+[[ellipsoids]]
+center = [15, 11, 4]
+radii = [10, 8, 3]
+p_ext = 0.001
+p_hum = 0.2
+p_act = 0.01
+"""
+
+
+def start_server(tmp_path, *args):
+    port_file = tmp_path / "port"
+    log = open(tmp_path / "server.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--port-file", str(port_file), *args],
+                            stdout=log, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60
+    while not port_file.exists():
+        assert proc.poll() is None, (tmp_path / "server.log").read_text()
+        assert time.monotonic() < deadline, "server did not start"
+        time.sleep(0.05)
+    return proc, f"ws://127.0.0.1:{port_file.read_text().strip()}"
+
+
+def test_streamed_run_equals_offline_sim(tmp_path, capsys):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE)
+    server, url = start_server(tmp_path, str(scene), "--ticks", "40")
+    try:
+        assert main(["watch", url, "--until", "40", "--out", str(tmp_path / "watched.npz")]) == 0
+        assert server.wait(timeout=60) == 0
+    finally:
+        server.kill()
+    out = capsys.readouterr().out
+    assert "hash ok" in out and "MISMATCH" not in out and "replica at tick 40 valid" in out
+    assert main(["sim", str(scene), "--ticks", "40", "--out", str(tmp_path / "sim.npz")]) == 0
+    with np.load(tmp_path / "watched.npz") as w, np.load(tmp_path / "sim.npz") as s:
+        assert int(w["tick"]) == int(s["tick"]) == 40
+        assert np.array_equal(w["atlas"], s["atlas"])
+        assert int(w["seed"]) == 5 and w["density"].shape == (12, 24, 32)
+    log = (tmp_path / "server.log").read_text()
+    assert "viewer 'watch' connected" in log and "closed" in log
+
+
+def test_sigterm_shuts_down_gracefully(tmp_path):
+    server, url = start_server(tmp_path)
+    watcher = subprocess.Popen([sys.executable, "-m", "flatcloud", "watch", url, "--no-reconnect", "--quiet"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.0)
+    server.send_signal(signal.SIGTERM)
+    assert server.wait(timeout=30) == 0
+    out, err = watcher.communicate(timeout=30)
+    log = (tmp_path / "server.log").read_text()
+    assert "signal received: shutting down" in log and "stopped at tick" in log
+    assert watcher.returncode == 0 and "replica at tick" in out and "valid" in out
+    assert "SHUTTING_DOWN" in err
+
+
+def test_watch_reports_an_unreachable_server(capsys):
+    assert main(["watch", "ws://127.0.0.1:9", "--no-reconnect"]) == 3
+    assert "cannot reach ws://127.0.0.1:9" in capsys.readouterr().err
+
+
+def test_serve_refuses_a_bad_scene_before_listening(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[grid]\nsize = [0, 1, 1]\n")
+    assert main(["serve", str(bad), "--port", "0"]) == 2
+    assert "[grid].size" in capsys.readouterr().err
+
+
+def test_demo_shows_two_viewers_in_sync(tmp_path, capsys):
+    assert main(["demo", "--ticks", "30", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "byte-identical" in out and out.count("replica at tick 30 valid") == 2
+    assert (tmp_path / "atlas.png").exists()

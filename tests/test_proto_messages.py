@@ -1,0 +1,160 @@
+"""Wire codec: the shipped test vectors both ways, and refusal of every kind of bad frame."""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+
+import numpy as np
+import pytest
+import zstandard
+
+from flatcloud.proto import limits
+from flatcloud.proto import messages as m
+from flatcloud.proto.atlas import AtlasLayout
+
+VECTORS = json.loads(resources.files("flatcloud.proto").joinpath("vectors/frames.json").read_text())
+
+
+def build(kind: str, fields: dict):
+    def value(name, v):
+        if isinstance(v, dict) and set(v) == {"hex"}:
+            return bytes.fromhex(v["hex"])
+        if name == "layout":
+            return AtlasLayout(**v)
+        if name == "light":
+            return m.Light(tuple(v["direction"]), v["albedo"], v["extinction"])
+        if name == "scene":
+            return m.SceneSummary(**{k: value(k, x) for k, x in v.items()})
+        if name == "code":
+            return m.ErrorCode[v]
+        if isinstance(v, list):
+            return tuple(v)
+        return v
+    return getattr(m, kind)(**{k: value(k, v) for k, v in fields.items()})
+
+
+@pytest.mark.parametrize("vector", VECTORS["frames"], ids=lambda v: v["name"])
+def test_vectors_both_ways(vector):
+    msg = build(vector["type"], vector["message"])
+    assert m.encode(msg).hex() == vector["hex"]
+    assert m.decode(bytes.fromhex(vector["hex"])) == msg
+
+
+def test_vectors_cover_every_message_type():
+    assert {v["type"] for v in VECTORS["frames"]} == {"Hello", "Welcome", "Keyframe", "Delta", "Error", "Ping", "Pong",
+                                                       "KeyframeRequest", "SceneUpdate"}
+
+
+def test_hello_vector_decoded_by_hand():
+    # 0a 14: field 1 (hello), 20 bytes; 08 01: version 1; 12 06 "secret"; 1a 08 "viewer-a"
+    assert bytes.fromhex(VECTORS["frames"][0]["hex"]) == b"\x0a\x14\x08\x01\x12\x06secret\x1a\x08viewer-a"
+
+
+BAD = [
+    (b"", "empty frame"),
+    (b"\xff\xff\xff", "not a flatcloud frame"),
+    (b"\x0a\x05\x08", "not a flatcloud frame"),                                         # truncated
+    (m.encode(m.Hello(1, "x" * (limits.MAX_TOKEN_BYTES + 1))), "token"),
+    (m.encode(m.Hello(1, "", "n" * 65)), "viewer name"),
+    (m.encode(m.Delta(5, 5, (), b"", b"h" * 16)), "does not go forward"),
+    (m.encode(m.Delta(1, 2, (3, 2), b"", b"h" * 16)), "strictly increasing"),
+    (m.encode(m.Delta(1, 2, (2, 2), b"", b"h" * 16)), "strictly increasing"),
+    (m.encode(m.Delta(1, 2, (), b"", b"short")), "atlas hash must be 16 bytes"),
+    (m.encode(m.Keyframe(1, b"", b"")), "atlas hash must be 16 bytes"),
+]
+
+
+@pytest.mark.parametrize("data, what", BAD, ids=[b[1] for b in BAD])
+def test_bad_frames_are_refused_with_a_reason(data, what):
+    with pytest.raises(m.ProtocolError) as info:
+        m.decode(data)
+    assert what in info.value.message and info.value.code is m.ErrorCode.BAD_FRAME
+
+
+def test_layout_fields_are_checked():
+    from flatcloud.proto import flatcloud_pb2 as pb
+
+    def welcome(**layout):
+        f = pb.Frame()
+        f.welcome.scene.atlas.CopyFrom(pb.AtlasLayout(**layout))
+        f.welcome.scene.tick_hz = 20
+        return f.SerializeToString()
+
+    m.decode(welcome(nx=4, ny=2, nz=3, bits=8, cols=3, rows=1))
+    for bad, what in [(dict(nx=4, ny=2, nz=3, bits=12, cols=3, rows=1), "8 or 16"),
+                      (dict(nx=4, ny=2, nz=3, bits=8, cols=2, rows=2), "does not match"),
+                      (dict(nx=0, ny=2, nz=3, bits=8, cols=3, rows=1), "empty or over"),
+                      (dict(nx=4096, ny=4096, nz=4096, bits=8, cols=64, rows=64), "empty or over")]:
+        with pytest.raises(m.ProtocolError, match=what):
+            m.decode(welcome(**bad))
+
+
+def test_oversize_frame_is_refused_before_parsing():
+    with pytest.raises(m.ProtocolError) as info:
+        m.decode(b"\x00" * 5000, max_size=4096)
+    assert info.value.code is m.ErrorCode.TOO_LARGE
+
+
+def test_unknown_error_code_and_future_fields_are_tolerated():
+    from flatcloud.proto import flatcloud_pb2 as pb
+
+    f = pb.Frame()
+    f.error.code = 77
+    f.error.message = "from the future"
+    assert m.decode(f.SerializeToString()) == m.Error(m.ErrorCode.UNSPECIFIED, "from the future")
+    # an unknown field number inside Ping (a newer minor revision) is skipped
+    data = m.encode(m.Ping(5, 6))
+    extended = data[:1] + bytes([data[1] + 2]) + data[2:] + b"\x78\x01"   # field 15 varint 1 inside ping
+    assert m.decode(extended) == m.Ping(5, 6)
+
+
+def test_random_and_mutated_frames_never_raise_anything_else():
+    rng = np.random.default_rng(1234)
+    seeds = [bytes.fromhex(v["hex"]) for v in VECTORS["frames"]]
+    results = {"ok": 0, "refused": 0}
+    for n in range(6000):
+        if n % 3 == 0:
+            data = rng.bytes(int(rng.integers(0, 200)))
+        else:
+            data = bytearray(seeds[n % len(seeds)])
+            if n % 3 == 1 and data:
+                for _ in range(int(rng.integers(1, 4))):
+                    data[int(rng.integers(0, len(data)))] ^= 1 << int(rng.integers(0, 8))
+            else:
+                data = data[: int(rng.integers(0, len(data) + 1))]
+        try:
+            m.decode(bytes(data))
+            results["ok"] += 1
+        except m.ProtocolError:
+            results["refused"] += 1
+    assert results["refused"] > 1000 and results["ok"] > 100
+
+
+def test_schema_file_and_generated_module_agree(tmp_path):
+    """The committed flatcloud_pb2.py is what protoc makes of flatcloud.proto today."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    here = Path(m.__file__).parent
+    spec = importlib.util.spec_from_file_location("generate", here / "generate.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    fresh = gen.generate(tmp_path)
+    assert fresh.read_text() == (here / "flatcloud_pb2.py").read_text(), "run: python proto/generate.py"
+    assert "generate" not in sys.modules
+
+
+def test_zstd_bomb_header_is_refused_before_allocation():
+    from flatcloud.proto.delta import decode_keyframe
+
+    layout = AtlasLayout(64, 64, 32)
+    bomb = zstandard.ZstdCompressor(level=19).compress(b"\x00" * (256 << 20))   # 256 MiB of zeros in a few KB
+    assert len(bomb) < 20000
+    with pytest.raises(m.ProtocolError, match="declares 268435456 bytes"):
+        decode_keyframe(bomb, layout)
+    # without a content size in the header
+    no_size = zstandard.ZstdCompressor(write_content_size=False).compress(b"\x00" * 1000)
+    with pytest.raises(m.ProtocolError, match="does not state its content size"):
+        decode_keyframe(no_size, layout)

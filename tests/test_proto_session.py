@@ -1,0 +1,102 @@
+"""Session state tables, driven with bytes only (no sockets)."""
+
+from __future__ import annotations
+
+import pytest
+
+from flatcloud.proto import messages as m
+from flatcloud.proto.atlas import AtlasLayout
+from flatcloud.proto.session import Closed, ServerSession, State, ViewerSession, Violation
+
+LAYOUT = AtlasLayout(4, 2, 3)
+WELCOME = m.Welcome(m.SceneSummary(LAYOUT, 20.0), epoch=1)
+KEY = m.Keyframe(5, b"k", b"h" * 16)
+DELTA = m.Delta(5, 6, (), b"d", b"h" * 16)
+
+
+def wire(*msgs) -> list[bytes]:
+    return [m.encode(x) for x in msgs]
+
+
+def decoded(session) -> list:
+    return [m.decode(b) for b in session.data_to_send()]
+
+
+def test_viewer_happy_path():
+    v = ViewerSession(token="t", viewer_name="a")
+    assert decoded(v) == [m.Hello(m.PROTOCOL_VERSION, "t", "a")]
+    assert v.state is State.AWAIT_WELCOME
+    assert v.receive(m.encode(WELCOME)) == [WELCOME] and v.state is State.AWAIT_KEYFRAME
+    assert v.receive(m.encode(DELTA)) == []                  # no baseline yet: dropped
+    assert v.receive(m.encode(KEY)) == [KEY] and v.state is State.STREAMING
+    assert v.receive(m.encode(DELTA)) == [DELTA]
+    assert v.receive(m.encode(m.Ping(3, 4))) == [] and decoded(v) == [m.Pong(3, 4)]
+    v.request_keyframe("hash mismatch")
+    assert decoded(v) == [m.KeyframeRequest("hash mismatch")] and v.state is State.AWAIT_KEYFRAME
+    assert v.receive(m.encode(m.Error(m.ErrorCode.SHUTTING_DOWN, "bye"))) == [Closed(m.ErrorCode.SHUTTING_DOWN, "bye")]
+    assert v.closed and v.receive(m.encode(KEY)) == []
+
+
+@pytest.mark.parametrize("first", [KEY, DELTA, m.Hello(), m.KeyframeRequest()], ids=lambda x: type(x).__name__)
+def test_viewer_refuses_out_of_order_messages(first):
+    v = ViewerSession()
+    v.data_to_send()
+    (event,) = v.receive(m.encode(first))
+    assert isinstance(event, Violation) and event.code is m.ErrorCode.UNEXPECTED_MESSAGE
+    assert v.closed and isinstance(decoded(v)[0], m.Error)
+
+
+def test_viewer_refuses_other_protocol_version():
+    v = ViewerSession()
+    (event,) = v.receive(m.encode(m.Welcome(WELCOME.scene, protocol_version=2)))
+    assert event.code is m.ErrorCode.UNSUPPORTED_VERSION and v.closed
+
+
+def test_server_happy_path():
+    s = ServerSession()
+    hello = m.Hello(m.PROTOCOL_VERSION, "", "a")
+    assert s.receive(m.encode(hello)) == [hello] and s.state is State.AWAIT_HELLO
+    s.accept(WELCOME)
+    assert decoded(s) == [WELCOME] and s.state is State.STREAMING
+    s.send(KEY)
+    s.send_encoded(m.encode(DELTA))
+    assert decoded(s) == [KEY, DELTA]
+    assert s.receive(m.encode(m.KeyframeRequest("x"))) == [m.KeyframeRequest("x")]
+    assert s.receive(m.encode(m.Ping(1, 2))) == [] and decoded(s) == [m.Pong(1, 2)]
+
+
+@pytest.mark.parametrize("msgs", [
+    [m.KeyframeRequest()], [m.Ping(), m.Welcome(WELCOME.scene)], [m.Hello(), m.Hello()], [KEY],
+], ids=["request before hello", "welcome from viewer", "two hellos", "keyframe from viewer"])
+def test_server_refuses_unexpected_messages(msgs):
+    s = ServerSession()
+    events = [e for data in wire(*msgs) for e in s.receive(data)]
+    assert isinstance(events[-1], Violation) and s.closed
+    assert isinstance(decoded(s)[-1], m.Error)
+    with pytest.raises(RuntimeError):
+        s.send(KEY)
+
+
+def test_server_reject_sends_error_and_closes():
+    s = ServerSession()
+    s.receive(m.encode(m.Hello(m.PROTOCOL_VERSION, "bad")))
+    s.reject(m.ErrorCode.UNAUTHORIZED, "wrong token")
+    assert decoded(s) == [m.Error(m.ErrorCode.UNAUTHORIZED, "wrong token")] and s.closed
+
+
+def test_server_refuses_garbage_and_oversize():
+    s = ServerSession(max_frame=64)
+    (event,) = s.receive(b"\x00" * 65)
+    assert event.code is m.ErrorCode.TOO_LARGE and s.closed
+    s = ServerSession()
+    (event,) = s.receive(b"\x07garbage")
+    assert event.code is m.ErrorCode.BAD_FRAME
+
+
+def test_split_inputs_give_the_same_events():
+    # Each WebSocket message is one frame; a frame cut anywhere is refused, never half-applied.
+    data = m.encode(m.Hello(m.PROTOCOL_VERSION, "tok", "name"))
+    for cut in range(1, len(data)):
+        s = ServerSession()
+        events = s.receive(data[:cut])
+        assert len(events) == 1 and isinstance(events[0], Violation) and s.hello is None
