@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     from flatcloud.bench import sim as bench_sim
 
     bench_sim.add_arguments(bench_sub.add_parser("sim", help="per-stage tick time, OpenCL against NumPy, effect savings"))
+    from flatcloud.bench import stream as bench_stream
+
+    bench_stream.add_arguments(bench_sub.add_parser("stream", help="bytes per tick, codec throughput, server CPU against viewer count"))
     return parser
 
 

@@ -158,3 +158,17 @@ def test_zstd_bomb_header_is_refused_before_allocation():
     no_size = zstandard.ZstdCompressor(write_content_size=False).compress(b"\x00" * 1000)
     with pytest.raises(m.ProtocolError, match="does not state its content size"):
         decode_keyframe(no_size, layout)
+
+
+def test_delta_and_keyframe_vectors_rebuild_the_documented_atlas():
+    from flatcloud.proto.delta import apply_delta, atlas_hash, decode_keyframe
+
+    a = VECTORS["atlas"]
+    layout = AtlasLayout(**a["layout"])
+    base = np.frombuffer(bytes.fromhex(a["base_hex"]), np.uint8).reshape(layout.shape).copy()
+    new = np.frombuffer(bytes.fromhex(a["new_hex"]), np.uint8).reshape(layout.shape)
+    frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
+    apply_delta(base, layout, frames["delta"].tiles, frames["delta"].diffs)
+    assert np.array_equal(base, new) and atlas_hash(base) == frames["delta"].atlas_hash
+    assert np.array_equal(decode_keyframe(frames["keyframe"].atlas, layout), new)
+    assert new[0:2, 4:8].tolist() == [[1, 2, 3, 4], [5, 6, 7, 255]]

@@ -275,3 +275,14 @@ def test_trilinear_sampling():
     vol[1, 2, 3] = 1.0
     pts = np.array([[3, 2, 1], [3.5, 2, 1], [3, 2.25, 1.5], [-2, 0, 0], [3, 2, 10]])
     assert trilinear(vol, pts).tolist() == pytest.approx([1.0, 0.5, 0.75 * 0.5, 0.0, 0.0])
+
+
+def test_readme_embedding_example_runs(capsys):
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("### Embedding in a game backend", 1)[1]
+    code = section.split("```python", 1)[1].split("```", 1)[0]
+    exec(compile(code, "README.md", "exec"), {"__name__": "readme_example"})
+    out = capsys.readouterr().out
+    assert "viewers connect to ws://127.0.0.1:" in out and "density where the players stand:" in out
