@@ -1,0 +1,146 @@
+"""Light and view settings, and the geometry of Algorithm 1 (Domanski 2006) shared by the GL
+renderer (``kernels/light_pass.glsl``) and its NumPy twin (``client/reference.py``).
+
+Conventions
+-----------
+* Volume coordinates: the density volume (nz, ny, nx) fills the box
+  [0, nx] × [0, ny] × [0, nz]; voxel (i, j, k) has its centre at
+  (i + ½, j + ½, k + ½); z is up.  Axis numbers: 0 = x, 1 = y, 2 = z.
+* ``direction`` points *toward* the light (unit length after normalising).
+* Opacity of a voxel over a unit path: α = 1 − exp(−e·d), e the extinction
+  ("absorption factor") per unit density per voxel length, d in [0, 1].
+
+Algorithm 1, as built here
+--------------------------
+1. The slice set is the axis m with the largest |l·axis| (ties: z, then y,
+   then x).  Slices are the voxel layers along m, processed from the one
+   nearest the light: from n_m − 1 down when l_m > 0, from 0 up otherwise.
+2. The light buffer holds transmittance T, filled with 1 (the light colour
+   c has alpha 1).  It lives in the frame of the first slice: moving one slice
+   away from the light, a light ray moves by −l_a/|l_m| along each other axis
+   a, so the voxel at a of the s-th slice projects to u = a + s·t_a,
+   t_a = l_a/|l_m|.  The buffer spans u in [lo_a, hi_a] = [min(0, (n_m−1)t_a),
+   n_a + max(0, (n_m−1)t_a)] at ``light_scale`` texels per voxel.
+3. For each slice, each voxel's centre projects to buffer texel
+   b = floor((a + ½ + s·t − lo)·scale) (ProjectPixel); τ is the sum of T over
+   the (2r+1)² window around b, texels outside the buffer reading 1 (no
+   cloud there).  ``paper``: I = τ·a·e/(4π²r²), exactly line 9 (undefined at
+   r = 0, and (2r+1)²/(πr²) too bright: 2.86 at r = 1).  ``normalised``
+   (default): I = a·τ/(2r+1)², the mean transmittance over the texels read,
+   defined for r = 0 and never above a ≤ 1.  The voxel's lit colour is c·I.
+4. DrawSlice: each buffer texel multiplies T by (1 − α_l), α_l = 1 −
+   exp(−e·d·L), with d the slice's density bilinearly sampled (0 outside the
+   slice) at a = u − s·t and L = 1/|l_m| the path through one slice along the
+   light (hardware blending: ZERO, ONE_MINUS_SRC_ALPHA).
+
+Modes: ``unlit`` (no light pass: colour 1), ``shadows`` (colour c·T at the
+voxel's own texel, no gather, no albedo), ``forward`` (Algorithm 1) and
+``single`` (Algorithm 1, times the phase 0.75(1 + cos²θ) toward the eye in
+the view pass, Harris & Lastra 2001).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+MODES = ("unlit", "shadows", "forward", "single")
+NORMALISATIONS = ("normalised", "paper")
+#: Axis preference when |l·axis| ties: z, then y, then x.
+AXIS_PREFERENCE = (2, 1, 0)
+
+
+class SettingsError(ValueError):
+    """A light or view setting is out of range; the message names it."""
+
+
+def major_axis(v) -> int:
+    """Axis (0 x, 1 y, 2 z) with the largest |component|; ties go to z, then y, then x."""
+    mags = [abs(float(c)) for c in v]
+    best = max(mags)
+    return next(a for a in AXIS_PREFERENCE if mags[a] == best)
+
+
+@dataclass(frozen=True)
+class LightSettings:
+    direction: tuple[float, float, float] = (0.3, 0.2, 0.93)
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    albedo: float = 0.9           # a, scattering coefficient
+    extinction: float = 8.0       # e, per unit density per voxel length
+    radius: int = 1               # r, gather half-width in light-buffer texels
+    normalisation: str = "normalised"
+    mode: str = "forward"
+    light_scale: float = 1.0      # light-buffer texels per voxel
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.direction, dtype=np.float64)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
+            raise SettingsError(f"light direction must be 3 finite numbers, not all 0; got {self.direction}")
+        object.__setattr__(self, "direction", tuple(float(x) for x in d / np.linalg.norm(d)))
+        if len(self.color) != 3 or not all(math.isfinite(c) and c >= 0 for c in self.color):
+            raise SettingsError(f"light colour must be 3 finite numbers >= 0, got {self.color}")
+        if self.mode not in MODES:
+            raise SettingsError(f"unknown lighting mode {self.mode!r} (known: {', '.join(MODES)})")
+        if self.normalisation not in NORMALISATIONS:
+            raise SettingsError(f"unknown normalisation {self.normalisation!r} (known: {', '.join(NORMALISATIONS)})")
+        if not (math.isfinite(self.extinction) and self.extinction >= 0):
+            raise SettingsError(f"extinction e must be finite and >= 0, got {self.extinction}")
+        if not (math.isfinite(self.albedo) and self.albedo >= 0):
+            raise SettingsError(f"albedo a must be finite and >= 0, got {self.albedo}")
+        if self.normalisation == "normalised" and self.albedo > 1:
+            raise SettingsError(f"albedo a = {self.albedo} > 1 would add light in the normalised mode; use a <= 1 (or --normalisation paper)")
+        if not isinstance(self.radius, int) or self.radius < 0:
+            raise SettingsError(f"gather radius r must be an integer >= 0, got {self.radius!r}")
+        if self.radius > 64:
+            raise SettingsError(f"gather radius r = {self.radius} is over the limit of 64 texels")
+        if self.normalisation == "paper" and self.radius == 0 and self.mode in ("forward", "single"):
+            raise SettingsError("the paper's normalisation a·e/(4π²r²) is undefined for r = 0; use r >= 1 or --normalisation normalised")
+        if not (math.isfinite(self.light_scale) and 0.125 <= self.light_scale <= 8):
+            raise SettingsError(f"light-buffer scale must be in 0.125..8 texels per voxel, got {self.light_scale}")
+
+    @property
+    def lit(self) -> bool:
+        return self.mode != "unlit"
+
+    def scale_factor(self) -> float:
+        """What multiplies τ (the window's sum of transmittance) into I."""
+        if self.mode == "shadows":
+            return 1.0
+        if self.normalisation == "paper":
+            return self.albedo * self.extinction / (4 * math.pi**2 * self.radius**2)
+        return self.albedo / (2 * self.radius + 1) ** 2
+
+
+@dataclass(frozen=True)
+class LightGeometry:
+    """Where slices project into the light buffer (step 2 above)."""
+
+    axis: int                     # m
+    others: tuple[int, int]       # the other two axes, increasing
+    first: int                    # index along m of the first slice (nearest the light)
+    step: int                     # +1 or -1: index change from one slice to the next
+    count: int                    # n_m
+    shift: tuple[float, float]    # t_a per slice for the two other axes
+    lo: tuple[float, float]       # buffer origin, voxel units
+    size: tuple[int, int]         # buffer texels along the two other axes
+    scale: float
+    path: float                   # L = 1/|l_m|
+
+    @classmethod
+    def create(cls, shape_zyx, settings: LightSettings) -> "LightGeometry":
+        n = (shape_zyx[2], shape_zyx[1], shape_zyx[0])          # (nx, ny, nz)
+        l = settings.direction
+        m = major_axis(l)
+        others = tuple(a for a in range(3) if a != m)
+        shift = tuple(l[a] / abs(l[m]) for a in others)
+        span = n[m] - 1
+        lo = tuple(min(0.0, span * t) for t in shift)
+        hi = tuple(n[a] + max(0.0, span * t) for a, t in zip(others, shift))
+        size = tuple(max(1, math.ceil((h - o) * settings.light_scale - 1e-9)) for o, h in zip(lo, hi))
+        first, step = (n[m] - 1, -1) if l[m] > 0 else (0, 1)
+        return cls(m, others, first, step, n[m], shift, lo, size, settings.light_scale, 1.0 / abs(l[m]))
+
+    def slice_index(self, s: int) -> int:
+        return self.first + s * self.step

@@ -1,0 +1,153 @@
+"""CPU reference renderer (NumPy, float64): the light pass and the view pass in the
+vocabulary of ``kernels/light_pass.glsl`` and ``kernels/view_pass.glsl``.
+
+The tests hold the GL renderer to these functions; the geometry is defined
+once in :mod:`flatcloud.client.lighting` and :mod:`flatcloud.client.camera`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flatcloud.client.camera import Camera
+from flatcloud.client.lighting import LightGeometry, LightSettings, major_axis
+
+
+def opacity(density: np.ndarray, extinction: float, path: float = 1.0) -> np.ndarray:
+    """α = 1 − exp(−e·d·path)."""
+    return -np.expm1(-extinction * density * path)
+
+
+def _bilinear_zero(slab: np.ndarray, a1: np.ndarray, a2: np.ndarray) -> np.ndarray:
+    """Sample a 2D slice (n1, n2) at continuous voxel coordinates (centres at +½), 0 outside."""
+    padded = np.pad(slab, 1)
+    x, y = a1 - 0.5 + 1, a2 - 0.5 + 1           # padded index space
+    i0, j0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - i0, y - j0
+    n1, n2 = padded.shape
+    def at(i, j):
+        ok = (i >= 0) & (i < n1) & (j >= 0) & (j < n2)
+        return np.where(ok, padded[np.clip(i, 0, n1 - 1), np.clip(j, 0, n2 - 1)], 0.0)
+    return ((1 - fx) * (1 - fy) * at(i0, j0) + fx * (1 - fy) * at(i0 + 1, j0)
+            + (1 - fx) * fy * at(i0, j0 + 1) + fx * fy * at(i0 + 1, j0 + 1))
+
+
+def light_pass(density: np.ndarray, settings: LightSettings) -> np.ndarray:
+    """Lit volume (nz, ny, nx, 4): rgb = light reaching each voxel × colour, a = α per voxel length.
+
+    (In ``unlit`` mode, rgb = 1: what the viewer would show without a light pass.)
+    """
+    density = np.asarray(density, dtype=np.float64)
+    nz, ny, nx = density.shape
+    lit = np.empty((nz, ny, nx, 4))
+    lit[..., 3] = opacity(density, settings.extinction)
+    if not settings.lit:
+        lit[..., :3] = 1.0
+        return lit
+    g = LightGeometry.create(density.shape, settings)
+    vol = np.moveaxis(density.transpose(2, 1, 0), g.axis, 0)          # (n_m, n_a1, n_a2)
+    out = np.moveaxis(lit.transpose(2, 1, 0, 3), g.axis, 0)           # a view into lit, same order
+    n1, n2 = vol.shape[1:]
+    T = np.ones(g.size)
+    r = settings.radius
+    c = np.asarray(settings.color, dtype=np.float64)
+    factor = settings.scale_factor()
+    centres1, centres2 = np.arange(n1) + 0.5, np.arange(n2) + 0.5
+    w1, w2 = np.arange(g.size[0]), np.arange(g.size[1])
+    for s in range(g.count):
+        k = g.slice_index(s)
+        # ProjectPixel: each voxel centre to its buffer texel
+        b1 = np.floor((centres1 + s * g.shift[0] - g.lo[0]) * g.scale).astype(int)
+        b2 = np.floor((centres2 + s * g.shift[1] - g.lo[1]) * g.scale).astype(int)
+        if settings.mode == "shadows":
+            tau = T[np.ix_(b1, b2)]
+        else:
+            # sum of T over the (2r+1)^2 window, texels outside the buffer reading 1
+            padded = np.pad(T, r + 1, constant_values=1.0)
+            padded[0, :] = 0.0
+            padded[:, 0] = 0.0
+            sat = padded.cumsum(0).cumsum(1)                          # sat[i, j] = sum of padded[:i+1, :j+1]
+            lo1, hi1 = b1 + 1 - 1, b1 + 1 + 2 * r                     # padded rows b-r .. b+r, shifted by r+1
+            lo2, hi2 = b2 + 1 - 1, b2 + 1 + 2 * r
+            tau = (sat[np.ix_(hi1, hi2)] - sat[np.ix_(lo1, hi2)] - sat[np.ix_(hi1, lo2)] + sat[np.ix_(lo1, lo2)])
+        out[k, :, :, :3] = (tau * factor)[..., None] * c
+        # DrawSlice: attenuate the buffer by this slice, seen along the light
+        u1 = g.lo[0] + (w1 + 0.5) / g.scale - s * g.shift[0]
+        u2 = g.lo[1] + (w2 + 0.5) / g.scale - s * g.shift[1]
+        d = _bilinear_zero(vol[k], u1[:, None], u2[None, :])
+        T *= 1.0 - opacity(d, settings.extinction, g.path)
+    return lit
+
+
+def _trilinear_clamped(lit: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Sample (nz, ny, nx, C) at points (N, 3) = (x, y, z), voxel centres at +½, clamp to edge."""
+    nz, ny, nx = lit.shape[:3]
+    q = np.clip(p - 0.5, 0, [nx - 1, ny - 1, nz - 1])
+    i0 = np.minimum(np.floor(q).astype(int), [nx - 1, ny - 1, nz - 1])
+    f = q - i0
+    i1 = np.minimum(i0 + 1, [nx - 1, ny - 1, nz - 1])
+    out = 0.0
+    for dz in (0, 1):
+        z = i1[:, 2] if dz else i0[:, 2]
+        wz = f[:, 2] if dz else 1 - f[:, 2]
+        for dy in (0, 1):
+            y = i1[:, 1] if dy else i0[:, 1]
+            wy = f[:, 1] if dy else 1 - f[:, 1]
+            for dx in (0, 1):
+                x = i1[:, 0] if dx else i0[:, 0]
+                wx = f[:, 0] if dx else 1 - f[:, 0]
+                out = out + (wz * wy * wx)[:, None] * lit[z, y, x]
+    return out
+
+
+def slice_positions(n_m: int, slices: int) -> np.ndarray:
+    return (np.arange(slices) + 0.5) * n_m / slices
+
+
+def view_pass(volume: np.ndarray, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
+              background=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Image (H, W, 4) in linear light, row 0 at the top: rgb over ``background``, a = cloud coverage.
+
+    ``volume`` is the lit volume (nz, ny, nx, 4) from :func:`light_pass`, or in
+    ``unlit`` mode the density (nz, ny, nx) itself (no light pass: colour 1,
+    opacity from the interpolated density).
+    """
+    unlit = settings.mode == "unlit"
+    lit = np.asarray(volume, dtype=np.float64)[..., None] if unlit else np.asarray(volume, dtype=np.float64)
+    nz, ny, nx = lit.shape[:3]
+    n = (nx, ny, nz)
+    w, h = size
+    eye = np.asarray(camera.eye, dtype=np.float64)
+    forward = camera.forward
+    m = major_axis(forward)
+    others = [a for a in range(3) if a != m]
+    rays = camera.rays(w, h).reshape(-1, 3)                           # unit directions, row-major from the top
+    depth_per_t = rays @ forward
+    spacing = n[m] / slices
+    acc = np.zeros((len(rays), 4))
+    planes = slice_positions(n[m], slices)
+    order = np.argsort(-np.abs(planes - eye[m]), kind="stable")       # back to front
+    light = np.asarray(settings.direction)
+    phase = 0.75 * (1 + (rays @ light) ** 2) if settings.mode == "single" else None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for p in planes[order]:
+            t = (p - eye[m]) / rays[:, m]
+            hit = np.isfinite(t) & (t > 0) & (t * depth_per_t >= camera.near) & (t * depth_per_t <= camera.far)
+            pos = eye + np.where(hit, t, 0.0)[:, None] * rays
+            for a in others:
+                hit &= (pos[:, a] >= 0) & (pos[:, a] <= n[a])
+            if not hit.any():
+                continue
+            sample = _trilinear_clamped(lit, pos[hit])
+            if unlit:
+                rgb, alpha = np.ones((len(sample), 3)), opacity(sample[:, 0], settings.extinction)
+            else:
+                rgb, alpha = sample[:, :3], sample[:, 3]
+            alpha = 1.0 - np.power(np.maximum(1.0 - alpha, 0.0), spacing / np.abs(rays[hit, m]))
+            if phase is not None:
+                rgb = rgb * phase[hit, None]
+            src = np.concatenate([rgb * alpha[:, None], alpha[:, None]], axis=1)
+            acc[hit] = src + (1.0 - alpha)[:, None] * acc[hit]
+    image = acc.reshape(h, w, 4)
+    image[..., :3] += (1.0 - image[..., 3:4]) * np.asarray(background, dtype=np.float64)
+    return image

@@ -1,0 +1,217 @@
+"""The moderngl renderer: atlas on the GPU, the light pass (Algorithm 1), the view pass.
+
+Headless through EGL (Mesa llvmpipe here, any GPU driver elsewhere) or on a
+window's context.  Needs OpenGL 4.3 (compute shaders, image store).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import moderngl
+import numpy as np
+
+from flatcloud.client import shaders
+from flatcloud.client.camera import Camera
+from flatcloud.client.lighting import LightGeometry, LightSettings, major_axis
+from flatcloud.client.reference import slice_positions
+from flatcloud.proto.atlas import AtlasLayout
+
+GL_REQUIRE = 430
+#: Largest render target a frame may ask for (per side).
+MAX_IMAGE_SIDE = 8192
+MAX_SLICES = 4096
+
+
+def create_headless_context() -> moderngl.Context:
+    """An OpenGL 4.3+ context without a window (EGL)."""
+    return moderngl.create_context(standalone=True, backend="egl", require=GL_REQUIRE)
+
+
+@dataclass
+class RenderStats:
+    uploads: int = 0            # full atlas uploads
+    tile_uploads: int = 0       # tiles uploaded after deltas
+    light_passes: int = 0
+    light_slices: int = 0
+    view_passes: int = 0
+    gl_calls: dict = field(default_factory=dict)
+
+
+def _set(program, name: str, value) -> None:
+    """Set a uniform if the compiled program kept it (unused uniforms are optimised away)."""
+    if name in program:
+        program[name].value = value
+
+
+class Renderer:
+    """Draws one atlas replica.  Not thread-safe; use it from the thread that owns the context."""
+
+    def __init__(self, layout: AtlasLayout, ctx: moderngl.Context | None = None) -> None:
+        self.ctx = ctx or create_headless_context()
+        self.layout = layout
+        self.stats = RenderStats()
+        h, w = layout.shape
+        ctx = self.ctx
+        self.density = ctx.texture((w, h), 1, dtype="f4")
+        self.lit = ctx.texture((w, h), 4, dtype="f4")
+        for tex in (self.density, self.lit):
+            tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            tex.repeat_x = tex.repeat_y = False
+        self.lit_valid = False
+        grid = (layout.nx, layout.ny, layout.nz)
+        self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE"))
+        self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX"),
+                                       fragment_shader=shaders.source("light_draw_slice.glsl", "FRAGMENT"))
+        self._views = {}
+        for mode, defines in (("lit", {}), ("unlit", {"UNLIT": 1}), ("single", {"SINGLE_SCATTERING": 1})):
+            self._views[mode] = ctx.program(vertex_shader=shaders.source("view_pass.glsl", "VERTEX", defines),
+                                            fragment_shader=shaders.source("view_pass.glsl", "FRAGMENT", defines))
+        for prog in (self._gather, self._draw_slice, *self._views.values()):
+            _set(prog, "u_grid", grid)
+            _set(prog, "u_cols", layout.cols)
+        quad = np.array([-1, -1, 1, -1, -1, 1, -1, 1, 1, -1, 1, 1], dtype="f4")
+        self._quad = ctx.vertex_array(self._draw_slice, [(ctx.buffer(quad.tobytes()), "2f", "in_corner")])
+        self._buffers = {}      # light buffers by size
+        self._targets = {}      # view targets by size
+        self._slice_vbo = None
+
+    # -- the atlas ------------------------------------------------------------
+    def _normalised(self, pixels: np.ndarray) -> np.ndarray:
+        return (pixels.astype(np.float32) / np.float32(self.layout.max_value)).astype("f4")
+
+    def upload_atlas(self, atlas: np.ndarray) -> None:
+        if atlas.shape != self.layout.shape:
+            raise ValueError(f"atlas shape {atlas.shape} does not match the layout {self.layout.shape}")
+        self.density.write(self._normalised(atlas).tobytes())
+        self.stats.uploads += 1
+        self.lit_valid = False
+
+    def update_tiles(self, atlas: np.ndarray, tiles) -> None:
+        """Upload only the listed slices (after a delta)."""
+        lay = self.layout
+        for z in tiles:
+            r, c = lay.tile_origin(z)
+            self.density.write(self._normalised(atlas[r:r + lay.ny, c:c + lay.nx]).tobytes(), viewport=(c, r, lay.nx, lay.ny))
+        self.stats.tile_uploads += len(tiles)
+        if len(tiles):
+            self.lit_valid = False
+
+    # -- light pass: Algorithm 1 ------------------------------------------------
+    def _light_buffer(self, size) -> tuple[moderngl.Texture, moderngl.Framebuffer]:
+        if size not in self._buffers:
+            tex = self.ctx.texture(size, 1, dtype="f4")
+            tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            self._buffers[size] = (tex, self.ctx.framebuffer(color_attachments=[tex]))
+        return self._buffers[size]
+
+    def light_pass(self, settings: LightSettings) -> None:
+        """Fill the lit atlas (rgb = light reaching each voxel, a = opacity per voxel length)."""
+        if not settings.lit:
+            raise ValueError("unlit mode has no light pass (the view pass reads the density)")
+        lay, ctx = self.layout, self.ctx
+        g = LightGeometry.create((lay.nz, lay.ny, lay.nx), settings)
+        buffer, fbo = self._light_buffer(g.size)
+        fbo.use()
+        fbo.viewport = (0, 0, *g.size)
+        fbo.clear(1.0, 1.0, 1.0, 1.0)                      # CreateAndFillBuffer(b, c): transmittance 1
+        gather, draw = self._gather, self._draw_slice
+        common = dict(u_axis=g.axis, u_others=g.others, u_shift=g.shift, u_lo=g.lo, u_scale=g.scale,
+                      u_extinction=settings.extinction)
+        for prog in (gather, draw):
+            for k, v in common.items():
+                _set(prog, k, v)
+        _set(gather, "u_buffer_size", g.size)
+        _set(gather, "u_radius", settings.radius)
+        _set(gather, "u_factor", settings.scale_factor())
+        _set(gather, "u_color", tuple(settings.color))
+        _set(gather, "u_shadows_only", settings.mode == "shadows")
+        _set(gather, "u_density", 0)
+        _set(gather, "u_light_buffer", 1)
+        _set(gather, "u_lit", 0)
+        _set(draw, "u_density", 0)
+        _set(draw, "u_path", g.path)
+        self.density.use(0)
+        buffer.use(1)
+        self.lit.bind_to_image(0, read=False, write=True)
+        n1, n2 = ((lay.nx, lay.ny, lay.nz)[a] for a in g.others)
+        groups = (math.ceil(n1 / 8), math.ceil(n2 / 8), 1)
+        ctx.blend_func = moderngl.ZERO, moderngl.ONE_MINUS_SRC_ALPHA
+        for s in range(g.count):
+            k = g.slice_index(s)
+            for prog in (gather, draw):
+                _set(prog, "u_slice", k)
+                _set(prog, "u_step", float(s))
+            gather.run(*groups)                             # lines 4-10: gather and SetPixelColor
+            ctx.memory_barrier()
+            ctx.enable(moderngl.BLEND)
+            fbo.use()
+            self._quad.render()                             # line 11: DrawSlice(b, s)
+            ctx.disable(moderngl.BLEND)
+        ctx.memory_barrier()
+        self.stats.light_passes += 1
+        self.stats.light_slices += g.count
+        self.lit_valid = True
+
+    def lit_volume(self) -> np.ndarray:
+        """The lit atlas read back as a volume (nz, ny, nx, 4), float32."""
+        lay = self.layout
+        h, w = lay.shape
+        flat = np.frombuffer(self.lit.read(), dtype="f4").reshape(h, w, 4)
+        return np.stack([lay.unpack(flat[..., c]) for c in range(4)], axis=-1)
+
+    # -- view pass ----------------------------------------------------------------
+    def _target(self, size) -> moderngl.Framebuffer:
+        if size not in self._targets:
+            self._targets[size] = self.ctx.framebuffer(color_attachments=[self.ctx.texture(size, 4, dtype="f4")])
+        return self._targets[size]
+
+    def view_pass(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
+                  background=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """Image (H, W, 4) float32 in linear light, row 0 at the top, composited over ``background``."""
+        w, h = size
+        if not (1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE):
+            raise ValueError(f"image size {w}x{h} outside 1..{MAX_IMAGE_SIDE}")
+        if not 1 <= slices <= MAX_SLICES:
+            raise ValueError(f"slice count {slices} outside 1..{MAX_SLICES}")
+        if settings.lit and not self.lit_valid:
+            self.light_pass(settings)
+        lay, ctx = self.layout, self.ctx
+        n = (lay.nx, lay.ny, lay.nz)
+        eye = np.asarray(camera.eye, float)
+        m = major_axis(camera.forward)
+        others = [a for a in range(3) if a != m]
+        planes = slice_positions(n[m], slices)
+        order = np.argsort(-np.abs(planes - eye[m]), kind="stable")      # back to front
+        corners = np.zeros((slices, 6, 3), dtype="f4")
+        square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
+        for v, (c1, c2) in enumerate(square):
+            corners[:, v, m] = planes[order]
+            corners[:, v, others[0]] = c1 * n[others[0]]
+            corners[:, v, others[1]] = c2 * n[others[1]]
+        prog = self._views["unlit" if not settings.lit else "single" if settings.mode == "single" else "lit"]
+        vbo = ctx.buffer(corners.tobytes())
+        vao = ctx.vertex_array(prog, [(vbo, "3f", "in_position")])
+        _set(prog, "u_view_projection", tuple(camera.view_projection(w, h).T.astype("f4").ravel()))
+        _set(prog, "u_eye", tuple(float(x) for x in eye))
+        _set(prog, "u_axis", m)
+        _set(prog, "u_spacing", n[m] / slices)
+        _set(prog, "u_light_dir", tuple(settings.direction))
+        _set(prog, "u_extinction", settings.extinction)
+        _set(prog, "u_volume", 0)
+        (self.density if not settings.lit else self.lit).use(0)
+        fbo = self._target((w, h))
+        fbo.use()
+        fbo.viewport = (0, 0, w, h)
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        ctx.enable(moderngl.BLEND)
+        ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
+        vao.render(moderngl.TRIANGLES)
+        ctx.disable(moderngl.BLEND)
+        image = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype="f4").reshape(h, w, 4)[::-1].copy()
+        vao.release()
+        vbo.release()
+        image[..., :3] += (1.0 - image[..., 3:4]) * np.asarray(background, dtype="f4")
+        self.stats.view_passes += 1
+        return image

@@ -1,0 +1,58 @@
+// Algorithm 1, lines 4-10, for one slice: ProjectPixel, the (2r+1)^2 gather of
+// the light buffer's transmittance, the scale, SetPixelColor into the lit atlas.
+// NumPy twin: client/reference.py light_pass.  Geometry: client/lighting.py.
+#if defined COMPUTE_SHADER
+layout(local_size_x = 8, local_size_y = 8) in;
+
+#include "flat3d.glsl"
+
+uniform sampler2D u_density;        // density atlas in [0, 1], R32F
+uniform sampler2D u_light_buffer;   // transmittance T, R32F, size u_buffer_size
+layout(rgba32f) uniform writeonly image2D u_lit;
+
+uniform int u_axis;                 // m
+uniform ivec2 u_others;             // the other two axes, increasing
+uniform int u_slice;                // index along m
+uniform float u_step;               // s: slices between this one and the light
+uniform vec2 u_shift;               // t_a
+uniform vec2 u_lo;                  // buffer origin (voxels)
+uniform float u_scale;              // buffer texels per voxel
+uniform ivec2 u_buffer_size;
+uniform int u_radius;               // r
+uniform float u_factor;             // a/(2r+1)^2 (normalised), a.e/(4 pi^2 r^2) (paper), 1 (shadows)
+uniform vec3 u_color;               // c
+uniform float u_extinction;         // e
+uniform bool u_shadows_only;
+
+float transmittance(ivec2 b)
+{
+    if (any(lessThan(b, ivec2(0))) || any(greaterThanEqual(b, u_buffer_size)))
+        return 1.0;                 // outside the buffer: nothing between there and the light
+    return texelFetch(u_light_buffer, b, 0).r;
+}
+
+void main()
+{
+    ivec2 a = ivec2(gl_GlobalInvocationID.xy);
+    ivec2 n = ivec2(u_grid[u_others.x], u_grid[u_others.y]);
+    if (a.x >= n.x || a.y >= n.y)
+        return;
+    ivec3 v;
+    v[u_axis] = u_slice;
+    v[u_others.x] = a.x;
+    v[u_others.y] = a.y;
+    // ProjectPixel: the voxel centre, seen along the light, in the buffer
+    ivec2 b = ivec2(floor((vec2(a) + 0.5 + u_step * u_shift - u_lo) * u_scale));
+    float tau = 0.0;
+    if (u_shadows_only) {
+        tau = transmittance(b);
+    } else {
+        for (int du = -u_radius; du <= u_radius; ++du)
+            for (int dv = -u_radius; dv <= u_radius; ++dv)
+                tau += transmittance(b + ivec2(du, dv));
+    }
+    float d = texelFetch(u_density, atlas_texel(v), 0).r;
+    float alpha = 1.0 - exp(-u_extinction * d);
+    imageStore(u_lit, atlas_texel(v), vec4(u_color * (tau * u_factor), alpha));
+}
+#endif
