@@ -22,7 +22,7 @@ Algorithm 1, as built here
    t_a = l_a/|l_m|.  The buffer spans u in [lo_a, hi_a] = [min(0, (n_m−1)t_a),
    n_a + max(0, (n_m−1)t_a)] at ``light_scale`` texels per voxel.
 3. For each slice, each voxel's centre projects to buffer texel
-   b = floor((a + ½ + s·t − lo)·scale) (ProjectPixel); τ is the sum of T over
+   b = floor((a + ½ + s·t − lo)·scale + 2⁻¹⁰) (ProjectPixel); τ is the sum of T over
    the (2r+1)² window around b, texels outside the buffer reading 1 (no
    cloud there).  ``paper``: I = τ·a·e/(4π²r²), exactly line 9 (undefined at
    r = 0, and (2r+1)²/(πr²) too bright: 2.86 at r = 1).  ``normalised``
@@ -48,6 +48,10 @@ import numpy as np
 
 MODES = ("unlit", "shadows", "forward", "single")
 NORMALISATIONS = ("normalised", "paper")
+#: ProjectPixel adds this many texels before taking the floor, so that projections
+#: landing exactly on a texel edge (shifts like 3/8 are exact) fall the same way in
+#: the GL renderer's float32 and the reference's float64.
+PROJECT_BIAS = 1.0 / 1024.0
 #: Axis preference when |l·axis| ties: z, then y, then x.
 AXIS_PREFERENCE = (2, 1, 0)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from flatcloud.client.camera import Camera
-from flatcloud.client.lighting import LightGeometry, LightSettings, major_axis
+from flatcloud.client.lighting import PROJECT_BIAS, LightGeometry, LightSettings, major_axis
 
 
 def opacity(density: np.ndarray, extinction: float, path: float = 1.0) -> np.ndarray:
@@ -57,8 +57,8 @@ def light_pass(density: np.ndarray, settings: LightSettings) -> np.ndarray:
     for s in range(g.count):
         k = g.slice_index(s)
         # ProjectPixel: each voxel centre to its buffer texel
-        b1 = np.floor((centres1 + s * g.shift[0] - g.lo[0]) * g.scale).astype(int)
-        b2 = np.floor((centres2 + s * g.shift[1] - g.lo[1]) * g.scale).astype(int)
+        b1 = np.floor((centres1 + s * g.shift[0] - g.lo[0]) * g.scale + PROJECT_BIAS).astype(int)
+        b2 = np.floor((centres2 + s * g.shift[1] - g.lo[1]) * g.scale + PROJECT_BIAS).astype(int)
         if settings.mode == "shadows":
             tau = T[np.ix_(b1, b2)]
         else:

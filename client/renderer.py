@@ -167,16 +167,18 @@ class Renderer:
             self._targets[size] = self.ctx.framebuffer(color_attachments=[self.ctx.texture(size, 4, dtype="f4")])
         return self._targets[size]
 
-    def view_pass(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
-                  background=(0.0, 0.0, 0.0)) -> np.ndarray:
-        """Image (H, W, 4) float32 in linear light, row 0 at the top, composited over ``background``."""
+    def draw_view(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings) -> None:
+        """Draw the slices into the bound framebuffer, blending premultiplied colour over what is there."""
         w, h = size
         if not (1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE):
             raise ValueError(f"image size {w}x{h} outside 1..{MAX_IMAGE_SIDE}")
         if not 1 <= slices <= MAX_SLICES:
             raise ValueError(f"slice count {slices} outside 1..{MAX_SLICES}")
         if settings.lit and not self.lit_valid:
-            self.light_pass(settings)
+            target, viewport = self.ctx.fbo, self.ctx.fbo.viewport
+            self.light_pass(settings)          # binds the light buffer: give the caller its target back
+            target.use()
+            target.viewport = viewport
         lay, ctx = self.layout, self.ctx
         n = (lay.nx, lay.ny, lay.nz)
         eye = np.asarray(camera.eye, float)
@@ -201,17 +203,25 @@ class Renderer:
         _set(prog, "u_extinction", settings.extinction)
         _set(prog, "u_volume", 0)
         (self.density if not settings.lit else self.lit).use(0)
-        fbo = self._target((w, h))
-        fbo.use()
-        fbo.viewport = (0, 0, w, h)
-        fbo.clear(0.0, 0.0, 0.0, 0.0)
         ctx.enable(moderngl.BLEND)
         ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA
         vao.render(moderngl.TRIANGLES)
         ctx.disable(moderngl.BLEND)
-        image = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype="f4").reshape(h, w, 4)[::-1].copy()
         vao.release()
         vbo.release()
-        image[..., :3] += (1.0 - image[..., 3:4]) * np.asarray(background, dtype="f4")
         self.stats.view_passes += 1
+
+    def view_pass(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
+                  background=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """Image (H, W, 4) float32 in linear light, row 0 at the top, composited over ``background``."""
+        w, h = size
+        if settings.lit and not self.lit_valid:
+            self.light_pass(settings)
+        fbo = self._target((w, h))
+        fbo.use()
+        fbo.viewport = (0, 0, w, h)
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        self.draw_view(camera, size, slices, settings)
+        image = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype="f4").reshape(h, w, 4)[::-1].copy()
+        image[..., :3] += (1.0 - image[..., 3:4]) * np.asarray(background, dtype="f4")
         return image

@@ -53,6 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     watch_mod.add_arguments(watch)
     watch.set_defaults(run=watch_mod.cmd_watch)
 
+    render = sub.add_parser("render", help="headless frames (PNG/EXR) of a server's stream, a scene or a state file")
+    from flatcloud import render as render_mod
+
+    render_mod.add_arguments(render)
+
     demo = sub.add_parser("demo", help="a server and two watchers over localhost, checked against an offline run")
     from flatcloud import demo as demo_mod
 
@@ -119,6 +124,7 @@ class _BadInput(ValueError):
 def main(argv: list[str] | None = None) -> int:
     import logging
 
+    from flatcloud.client.lighting import SettingsError
     from flatcloud.files import OutputError
     from flatcloud.server.scene import SceneError
     from flatcloud.server.state import StateError
@@ -129,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)
     try:
         return args.run(args)
-    except (SceneError, StateError, OutputError, _BadInput) as exc:
+    except (SceneError, StateError, OutputError, SettingsError, _BadInput) as exc:
         print(f"flatcloud: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -3,6 +3,7 @@
 // NumPy twin: client/reference.py light_pass.  Geometry: client/lighting.py.
 #if defined COMPUTE_SHADER
 layout(local_size_x = 8, local_size_y = 8) in;
+#define PROJECT_BIAS (1.0 / 1024.0)     // client/lighting.py PROJECT_BIAS
 
 #include "flat3d.glsl"
 
@@ -41,8 +42,10 @@ void main()
     v[u_axis] = u_slice;
     v[u_others.x] = a.x;
     v[u_others.y] = a.y;
-    // ProjectPixel: the voxel centre, seen along the light, in the buffer
-    ivec2 b = ivec2(floor((vec2(a) + 0.5 + u_step * u_shift - u_lo) * u_scale));
+    // ProjectPixel: the voxel centre, seen along the light, in the buffer.  The
+    // 1/1024-texel bias settles projections that land exactly on a texel edge
+    // (common: shifts like 3/8 are exact) the same way in float32 and float64.
+    ivec2 b = ivec2(floor((vec2(a) + 0.5 + u_step * u_shift - u_lo) * u_scale + PROJECT_BIAS));
     float tau = 0.0;
     if (u_shadows_only) {
         tau = transmittance(b);

@@ -12,6 +12,25 @@ from flatcloud.server.state import CloudState
 
 
 @pytest.fixture(scope="session")
+def gl_context():
+    """One headless OpenGL 4.3 context for the session (EGL; Mesa llvmpipe here)."""
+    from flatcloud.client.renderer import create_headless_context
+
+    ctx = create_headless_context()
+    yield ctx
+    ctx.release()
+
+
+@pytest.fixture
+def gl(gl_context):
+    """The GL context, failing the test on any GL error it leaves behind."""
+    assert gl_context.error == "GL_NO_ERROR"
+    yield gl_context
+    err = gl_context.error
+    assert err == "GL_NO_ERROR", f"OpenGL error: {err}"
+
+
+@pytest.fixture(scope="session")
 def runtime():
     from flatcloud.server.opencl import default_runtime
 
