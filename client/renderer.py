@@ -14,7 +14,7 @@ import numpy as np
 
 from flatcloud.client import shaders
 from flatcloud.client.camera import Camera
-from flatcloud.client.lighting import LightGeometry, LightSettings, major_axis
+from flatcloud.client.lighting import LightGeometry, LightSettings, SettingsError, major_axis
 from flatcloud.client.reference import slice_positions
 from flatcloud.proto.atlas import AtlasLayout
 
@@ -22,6 +22,14 @@ GL_REQUIRE = 430
 #: Largest render target a frame may ask for (per side).
 MAX_IMAGE_SIDE = 8192
 MAX_SLICES = 4096
+
+
+def check_view(size: tuple[int, int], slices: int) -> None:
+    w, h = size
+    if not (1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE):
+        raise SettingsError(f"image size {w}x{h} outside 1..{MAX_IMAGE_SIDE} per side")
+    if not 1 <= slices <= MAX_SLICES:
+        raise SettingsError(f"slice count {slices} outside 1..{MAX_SLICES}")
 
 
 def create_headless_context() -> moderngl.Context:
@@ -169,11 +177,8 @@ class Renderer:
 
     def draw_view(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings) -> None:
         """Draw the slices into the bound framebuffer, blending premultiplied colour over what is there."""
+        check_view(size, slices)
         w, h = size
-        if not (1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE):
-            raise ValueError(f"image size {w}x{h} outside 1..{MAX_IMAGE_SIDE}")
-        if not 1 <= slices <= MAX_SLICES:
-            raise ValueError(f"slice count {slices} outside 1..{MAX_SLICES}")
         if settings.lit and not self.lit_valid:
             target, viewport = self.ctx.fbo, self.ctx.fbo.viewport
             self.light_pass(settings)          # binds the light buffer: give the caller its target back
@@ -214,6 +219,7 @@ class Renderer:
     def view_pass(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
                   background=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Image (H, W, 4) float32 in linear light, row 0 at the top, composited over ``background``."""
+        check_view(size, slices)
         w, h = size
         if settings.lit and not self.lit_valid:
             self.light_pass(settings)

@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     render_mod.add_arguments(render)
 
+    view = sub.add_parser("view", help="interactive window on a server's weather (needs a display)")
+    render_mod.add_view_arguments(view)
+
     demo = sub.add_parser("demo", help="a server and two watchers over localhost, checked against an offline run")
     from flatcloud import demo as demo_mod
 
@@ -72,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     from flatcloud.bench import stream as bench_stream
 
     bench_stream.add_arguments(bench_sub.add_parser("stream", help="bytes per tick, codec throughput, server CPU against viewer count"))
+    from flatcloud.bench import render as bench_render
+
+    bench_render.add_arguments(bench_sub.add_parser("render", help="light pass and view pass ms per frame"))
     return parser
 
 

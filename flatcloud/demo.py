@@ -1,9 +1,10 @@
-"""``flatcloud demo`` (``make demo``): one server, two watchers over localhost, one offline run.
+"""``flatcloud demo`` (``make demo``): one server, viewers over localhost, one offline run.
 
-Starts ``flatcloud serve`` on the built-in scene for N ticks, two ``flatcloud
-watch`` processes that follow it until tick N, and ``flatcloud sim`` for the
-same N ticks; then checks that both replicas and the offline atlas are byte
-for byte the same, and says where the files are.
+Starts ``flatcloud serve`` on the built-in scene for N ticks; two ``flatcloud
+watch`` processes follow it until tick N and two ``flatcloud render``
+processes draw frames of the same weather from two cameras; ``flatcloud sim``
+runs the same N ticks offline.  Then it checks that both replicas and the
+offline atlas are byte for byte the same, and says where the files are.
 """
 
 from __future__ import annotations
@@ -48,9 +49,14 @@ def run(args) -> int:
             watchers = {name: subprocess.Popen(_cli("watch", url, "--until", str(n), "--name", name, "--quiet",
                                                     "--out", str(out / f"{name}.npz")), stdout=subprocess.PIPE, text=True)
                         for name in ("viewer-a", "viewer-b")}
+            cameras = {"view-a": "orbit:-60,20,0.9", "view-b": "orbit:135,35,0.8"}
+            renders = {name: subprocess.Popen(_cli("render", url, "--frames", "3", "--size", "480x360", "--camera", cam,
+                                                   "--out", str(out / f"{name}.png")), stdout=subprocess.PIPE, text=True)
+                       for name, cam in cameras.items()}
             sim = subprocess.run(_cli("sim", "--ticks", str(n), "--out", str(out / "sim.npz"), "--atlas-out", str(out / "atlas.png")),
                                  capture_output=True, text=True)
             results = {name: (w.communicate(timeout=START_TIMEOUT_S + n)[0], w.returncode) for name, w in watchers.items()}
+            rendered = {name: (r.communicate(timeout=START_TIMEOUT_S + n)[0], r.returncode) for name, r in renders.items()}
             server.wait(timeout=START_TIMEOUT_S)
         finally:
             if server.poll() is None:
@@ -74,5 +80,12 @@ def run(args) -> int:
     same = ok and all(np.array_equal(a, atlases["sim"]) for a in atlases.values())
     print(f"demo: both viewers verified every frame's hash; at tick {n} viewer-a, viewer-b and the offline run are "
           f"{'byte-identical' if same else 'NOT identical'}")
-    print(f"demo: files in {out}/: viewer-a.npz viewer-b.npz sim.npz atlas.png server.log")
+    for name, (text, code) in rendered.items():
+        frames = [line.split(": ", 1)[1] for line in text.splitlines() if line.startswith("tick")]
+        if code != 0 or len(frames) != 3:
+            ok = same = False
+            print(f"  {name}: render failed")
+        else:
+            print(f"  {name} ({cameras[name]}): {', '.join(frames)}")
+    print(f"demo: files in {out}/: viewer-a.npz viewer-b.npz sim.npz atlas.png view-a_*.png view-b_*.png server.log")
     return 0 if same else 1

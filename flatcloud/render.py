@@ -167,8 +167,11 @@ def run(args) -> int:
     from flatcloud.client.reference import opacity
     from flatcloud.client.renderer import Renderer
 
+    from flatcloud.client.renderer import check_view
+
     settings = settings_from(args)
     size = _size(args.size)
+    check_view(size, args.slices or 1)
     background = _floats(args.background, 3, "--background")
     if args.frames < 1:
         raise OutputError(f"--frames must be >= 1, got {args.frames}")
@@ -212,3 +215,21 @@ def run(args) -> int:
         print(f"flatcloud: error: OpenGL reported {err}", file=sys.stderr)
         return 1
     return 0
+
+
+def add_view_arguments(p) -> None:
+    p.add_argument("url", help="server address, e.g. ws://127.0.0.1:8765")
+    p.add_argument("--token", default="", help="access token, if the server asks for one")
+    p.add_argument("--exit-after", type=int, help="close after this many frames (scripts, tests)")
+    p.add_argument("--screenshot", help="with --exit-after: save the last frame (.png/.exr)")
+    add_light_arguments(p)
+    p.set_defaults(run=run_view, size="1024x768")
+
+
+def run_view(args) -> int:
+    from flatcloud.client.window import run_window
+
+    if args.screenshot:
+        check_image_path(args.screenshot)
+    return run_window(args.url, settings_from(args), args.camera, args.slices, _size(args.size),
+                      _floats(args.background, 3, "--background"), args.token, args.exit_after, args.screenshot)
