@@ -27,7 +27,7 @@ from flatcloud.proto.session import Closed, ViewerSession, Violation
 log = logging.getLogger("flatcloud.client")
 
 OPEN_TIMEOUT_S = 10.0
-BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.1, 2.0
+BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.1, 1.0
 
 
 def max_frame_for(layout) -> int:

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", metavar="STATE.npz", help="write the final state file")
     sim.add_argument("--atlas-out", metavar="FILE", help="write the final atlas image (.png/.tif keep the integers, .exr is linear float)")
     sim.add_argument("--backend", choices=("opencl", "numpy"), default="opencl", help="opencl (default) or the NumPy reference")
+    sim.add_argument("--checkpoint", metavar="DIR", help="write checkpoints into DIR (every --checkpoint-every ticks and at the end)")
+    sim.add_argument("--checkpoint-every", type=int, default=50, help="ticks between checkpoints (default 50)")
+    sim.add_argument("--resume", metavar="DIR", help="continue from the newest valid checkpoint in DIR for --ticks more ticks")
     sim.set_defaults(run=cmd_sim)
 
     serve = sub.add_parser("serve", help="run the weather daemon: simulate and stream to viewers over WebSocket")
@@ -88,6 +91,23 @@ def cmd_sim(args) -> int:
 
     # Everything the user gave is checked before the simulation starts.
     scene = load_scene(args.scene)
+    resumed = None
+    if args.resume:
+        from flatcloud.server.checkpoint import newest_valid
+        from flatcloud.server.scene import scene_to_dict
+
+        if args.init:
+            raise _BadInput("--init and --resume both give a starting state; use one")
+        if args.backend != "opencl":
+            raise _BadInput("--resume needs the opencl backend")
+        resumed = newest_valid(args.resume)
+        if resumed is None:
+            raise _BadInput(f"{args.resume}: no valid checkpoint to resume from")
+        if args.scene is not None and scene_to_dict(scene) != scene_to_dict(resumed.scene):
+            raise _BadInput(f"{resumed.path}: the checkpoint was written for another scene than {args.scene}")
+        scene = resumed.scene
+    if args.checkpoint and (args.backend != "opencl" or args.checkpoint_every < 1):
+        raise _BadInput("--checkpoint needs the opencl backend and --checkpoint-every >= 1")
     if args.out and Path(args.out).suffix != ".npz":
         raise _BadInput(f"{args.out}: state files are .npz")
     if args.atlas_out:
@@ -98,6 +118,9 @@ def cmd_sim(args) -> int:
         from flatcloud.server.pipeline import Pipeline
 
         sim = Pipeline(scene, state)
+        if resumed is not None:
+            sim.restore(resumed.snapshot)
+            print(f"resumed from {resumed.path} at tick {resumed.tick}")
     else:
         from flatcloud.server.reference import ReferenceSimulation
 
@@ -105,8 +128,13 @@ def cmd_sim(args) -> int:
     from tqdm import tqdm
 
     start = time.perf_counter()
+    if args.checkpoint:
+        from flatcloud.server.checkpoint import write_checkpoint
     for _ in tqdm(range(args.ticks), unit="tick", disable=None if args.ticks >= PROGRESS_MIN_TICKS else True, file=sys.stderr):
         sim.step()
+        if args.checkpoint and sim.tick % args.checkpoint_every == 0:
+            write_checkpoint(args.checkpoint, sim)
+    final_checkpoint = write_checkpoint(args.checkpoint, sim) if args.checkpoint else None
     atlas = sim.atlas()
     elapsed = time.perf_counter() - start
     final = sim.state()
@@ -117,7 +145,7 @@ def cmd_sim(args) -> int:
     per_tick = f", {elapsed / args.ticks * 1e3:.2f} ms/tick" if args.ticks else ""
     print(f"{scene.source}: tick {final.tick} ({args.ticks} simulated in {elapsed:.2f} s{per_tick}, {args.backend}); "
           f"{int(final.cld.sum())} cloud cells of {scene.cells}")
-    for label, path in (("state", args.out), ("atlas", args.atlas_out)):
+    for label, path in (("state", args.out), ("atlas", args.atlas_out), ("checkpoint", final_checkpoint)):
         if path:
             print(f"  {label}: {path}")
     return EXIT_OK

@@ -19,6 +19,8 @@ def add_arguments(p) -> None:
     p.add_argument("--zstd-level", type=int, default=1, help="zstd level of keyframes and deltas, -7..22 (default 1)")
     p.add_argument("--ticks", type=int, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
     p.add_argument("--max-viewers", type=int, default=256, help="viewers served at once (default 256)")
+    p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
+    p.add_argument("--checkpoint-every", type=int, default=100, help="ticks between checkpoints (default 100; one more on shutdown)")
     p.add_argument("--port-file", help="write the listening port to this file once serving (for scripts)")
 
 
@@ -26,8 +28,10 @@ async def serve(args) -> int:
     scene = load_scene(args.scene)
     if not -7 <= args.zstd_level <= 22:
         raise ValueError(f"--zstd-level must be in -7..22, got {args.zstd_level}")
+    if args.checkpoint_every < 1:
+        raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
     service = WeatherService(scene, args.host, args.port, zstd_level=args.zstd_level, max_ticks=args.ticks,
-                             max_viewers=args.max_viewers)
+                             max_viewers=args.max_viewers, checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every)
     await service.start()
     if args.port_file:
         from pathlib import Path

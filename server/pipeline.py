@@ -258,6 +258,52 @@ class Pipeline:
         self.growth_active = self.growth is not None
         self._act_any_read = None
 
+    # -- checkpoints ------------------------------------------------------------
+    def _buffers_to_save(self) -> dict[str, cl.Buffer]:
+        bufs = {"hum": self.planes[0], "act": self.planes[1], "cld": self.planes[2]}
+        if self.smoothing:
+            bufs["ring"] = self.ring
+            if self.spread > 1:
+                bufs.update(snap_older=self.snapshots[0], snap_newer=self.snapshots[1], snap_fresh=self.snapshots[2],
+                            sums_a=self.sums[0], sums_b=self.sums[1])
+        return bufs
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """Everything the next ticks depend on, as host arrays: resuming from it with
+        :meth:`restore` continues bit for bit (draws depend only on the tick)."""
+        self.sync()
+        out = {}
+        for name, buf in self._buffers_to_save().items():
+            host = np.empty(buf.size, np.uint8)
+            cl.enqueue_copy(self.queue, host, buf)
+            out[name] = host
+        self.queue.finish()
+        job = getattr(self, "_job", None)
+        out["meta"] = np.array([self.tick, int(self.growth_active), getattr(self, "_published_tick", self.tick),
+                                -1 if job is None else job["start"], -1 if job is None else job["z_done"]], np.int64)
+        return out
+
+    def restore(self, snap: dict[str, np.ndarray]) -> None:
+        """Load a :meth:`snapshot` taken from a pipeline of the same scene."""
+        bufs = self._buffers_to_save()
+        missing = set(bufs) - set(snap)
+        if missing:
+            raise ValueError(f"snapshot lacks {', '.join(sorted(missing))} (taken with other smoothing settings?)")
+        for name, buf in bufs.items():
+            if snap[name].nbytes != buf.size:
+                raise ValueError(f"snapshot {name} has {snap[name].nbytes} bytes, this pipeline needs {buf.size}")
+        self.sync()
+        for name, buf in bufs.items():
+            cl.enqueue_copy(self.queue, buf, np.ascontiguousarray(snap[name]))
+        self.queue.finish()
+        tick, growth_active, published, job_start, z_done = (int(x) for x in snap["meta"])
+        self.tick = tick
+        self.growth_active = bool(growth_active) and self.growth is not None
+        self._act_any_read = None
+        self._published_tick = published
+        self._job = None if job_start < 0 else {"start": job_start, "z_done": z_done}
+        self._atlas_tick = self._smoothed_tick = None
+
     def state(self) -> CloudState:
         self.sync()
         fields = []

@@ -40,9 +40,10 @@ import flatcloud
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.session import Closed, ServerSession, Violation
+from flatcloud.server.checkpoint import newest_valid, write_checkpoint
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.scene import Effect, Ellipsoid, Scene, revalidated
+from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
 
 log = logging.getLogger("flatcloud.server")
 
@@ -95,8 +96,11 @@ class WeatherService:
 
     def __init__(self, scene: Scene, host: str = "127.0.0.1", port: int = 8765, *, zstd_level: int = 1,
                  token: str | None = None, max_viewers: int = MAX_VIEWERS, light: m.Light | None = None,
-                 max_ticks: int | None = None, runtime=None) -> None:
+                 max_ticks: int | None = None, runtime=None, checkpoint_dir: str | None = None,
+                 checkpoint_every: int = 100) -> None:
         self.scene = scene
+        self.checkpoint_dir = checkpoint_dir
+        self.checkpoint_every = checkpoint_every
         self.host, self.port = host, port
         self.token = token
         self.max_viewers = max_viewers
@@ -118,7 +122,18 @@ class WeatherService:
 
     # -- life cycle -----------------------------------------------------------
     async def start(self) -> None:
+        resumed = await asyncio.to_thread(newest_valid, self.checkpoint_dir) if self.checkpoint_dir else None
+        if resumed is not None:
+            if resumed.scene.size != self.scene.size:
+                raise SceneError(f"{resumed.path}: checkpoint is for a {list(resumed.scene.size)} grid, the scene asks for {list(self.scene.size)}")
+            self.scene = resumed.scene
+            self._ellipsoids = dict(enumerate(self.scene.ellipsoids))
+            self._next_ellipsoid = itertools.count(len(self.scene.ellipsoids))
+            self.epoch = max(self.epoch, resumed.epoch + 1)
         self.pipeline = await asyncio.to_thread(Pipeline, self.scene, None, self._runtime)
+        if resumed is not None:
+            await asyncio.to_thread(self.pipeline.restore, resumed.snapshot)
+            log.info("resumed from %s at tick %d (epoch %d)", resumed.path, resumed.tick, self.epoch)
         self.encoder = DeltaEncoder(self.scene.layout, self.zstd_level)
         atlas = await asyncio.to_thread(self.pipeline.atlas)
         self.encoder.push(self.pipeline.tick, atlas)
@@ -149,8 +164,15 @@ class WeatherService:
             self._server.close()
             await self._server.wait_closed()
             self._server = None
+            if self.checkpoint_dir:
+                path = await asyncio.to_thread(self._checkpoint)
+                log.info("checkpoint on shutdown: %s", path)
             log.info("stopped at tick %d", self.tick)
         self.finished.set()
+
+    def _checkpoint(self):
+        with self._lock:
+            return write_checkpoint(self.checkpoint_dir, self.pipeline, self.epoch)
 
     async def __aenter__(self) -> "WeatherService":
         await self.start()
@@ -200,6 +222,8 @@ class WeatherService:
             atlas = self.pipeline.atlas()
             tick = self.pipeline.tick
         self.encoder.push(tick, atlas)
+        if self.checkpoint_dir and tick % self.checkpoint_every == 0:
+            self._checkpoint()
         self.stats.record_tick(time.perf_counter() - t0)
         return changed
 
