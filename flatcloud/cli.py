@@ -1,8 +1,9 @@
 """``flatcloud`` command line.
 
 Exit codes: 0 success, 1 failure (including a replica that ended invalid),
-2 bad input (usage, scene, state file or output path), 3 could not connect or
-refused by the server, 130 interrupted.
+2 bad input (usage, scene, state file, token file or output path), 3 could
+not connect or refused by the server, 4 the server could not listen (address
+in use), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+from flatcloud.errors import BadInput
 
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -64,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     view = sub.add_parser("view", help="interactive window on a server's weather (needs a display)")
     render_mod.add_view_arguments(view)
 
+    control = sub.add_parser("control", help="change a running server's weather (admin token)")
+    from flatcloud.client import control as control_mod
+
+    control_mod.add_arguments(control)
+
     demo = sub.add_parser("demo", help="a server and two watchers over localhost, checked against an offline run")
     from flatcloud import demo as demo_mod
 
@@ -97,19 +105,19 @@ def cmd_sim(args) -> int:
         from flatcloud.server.scene import scene_to_dict
 
         if args.init:
-            raise _BadInput("--init and --resume both give a starting state; use one")
+            raise BadInput("--init and --resume both give a starting state; use one")
         if args.backend != "opencl":
-            raise _BadInput("--resume needs the opencl backend")
+            raise BadInput("--resume needs the opencl backend")
         resumed = newest_valid(args.resume)
         if resumed is None:
-            raise _BadInput(f"{args.resume}: no valid checkpoint to resume from")
+            raise BadInput(f"{args.resume}: no valid checkpoint to resume from")
         if args.scene is not None and scene_to_dict(scene) != scene_to_dict(resumed.scene):
-            raise _BadInput(f"{resumed.path}: the checkpoint was written for another scene than {args.scene}")
+            raise BadInput(f"{resumed.path}: the checkpoint was written for another scene than {args.scene}")
         scene = resumed.scene
     if args.checkpoint and (args.backend != "opencl" or args.checkpoint_every < 1):
-        raise _BadInput("--checkpoint needs the opencl backend and --checkpoint-every >= 1")
+        raise BadInput("--checkpoint needs the opencl backend and --checkpoint-every >= 1")
     if args.out and Path(args.out).suffix != ".npz":
-        raise _BadInput(f"{args.out}: state files are .npz")
+        raise BadInput(f"{args.out}: state files are .npz")
     if args.atlas_out:
         check_image_path(args.atlas_out)
     state = load_state(args.init, scene) if args.init else None
@@ -151,14 +159,11 @@ def cmd_sim(args) -> int:
     return EXIT_OK
 
 
-class _BadInput(ValueError):
-    pass
-
-
 def main(argv: list[str] | None = None) -> int:
     import logging
 
     from flatcloud.client.lighting import SettingsError
+    from flatcloud.server.access import AccessError
     from flatcloud.files import OutputError
     from flatcloud.server.scene import SceneError
     from flatcloud.server.state import StateError
@@ -169,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)
     try:
         return args.run(args)
-    except (SceneError, StateError, OutputError, SettingsError, _BadInput) as exc:
+    except (SceneError, StateError, OutputError, SettingsError, AccessError, BadInput) as exc:
         print(f"flatcloud: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

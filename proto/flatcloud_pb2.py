@@ -24,41 +24,45 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x0f\x66latcloud.proto\x12\x0c\x66latcloud.v1\"\x8d\x03\n\x05\x46rame\x12$\n\x05hello\x18\x01 \x01(\x0b\x32\x13.flatcloud.v1.HelloH\x00\x12(\n\x07welcome\x18\x02 \x01(\x0b\x32\x15.flatcloud.v1.WelcomeH\x00\x12*\n\x08keyframe\x18\x03 \x01(\x0b\x32\x16.flatcloud.v1.KeyframeH\x00\x12$\n\x05\x64\x65lta\x18\x04 \x01(\x0b\x32\x13.flatcloud.v1.DeltaH\x00\x12$\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x13.flatcloud.v1.ErrorH\x00\x12\"\n\x04ping\x18\x06 \x01(\x0b\x32\x12.flatcloud.v1.PingH\x00\x12\"\n\x04pong\x18\x07 \x01(\x0b\x32\x12.flatcloud.v1.PongH\x00\x12\x39\n\x10keyframe_request\x18\x08 \x01(\x0b\x32\x1d.flatcloud.v1.KeyframeRequestH\x00\x12\x31\n\x0cscene_update\x18\t \x01(\x0b\x32\x19.flatcloud.v1.SceneUpdateH\x00\x42\x06\n\x04\x62ody\"E\n\x05Hello\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12\r\n\x05token\x18\x02 \x01(\t\x12\x13\n\x0bviewer_name\x18\x03 \x01(\t\"[\n\x0b\x41tlasLayout\x12\n\n\x02nx\x18\x01 \x01(\r\x12\n\n\x02ny\x18\x02 \x01(\r\x12\n\n\x02nz\x18\x03 \x01(\r\x12\x0c\n\x04\x62its\x18\x04 \x01(\r\x12\x0c\n\x04\x63ols\x18\x05 \x01(\r\x12\x0c\n\x04rows\x18\x06 \x01(\r\"X\n\x05Light\x12\r\n\x05\x64ir_x\x18\x01 \x01(\x02\x12\r\n\x05\x64ir_y\x18\x02 \x01(\x02\x12\r\n\x05\x64ir_z\x18\x03 \x01(\x02\x12\x0e\n\x06\x61lbedo\x18\x04 \x01(\x02\x12\x12\n\nextinction\x18\x05 \x01(\x02\"\x9a\x01\n\x0cSceneSummary\x12(\n\x05\x61tlas\x18\x01 \x01(\x0b\x32\x19.flatcloud.v1.AtlasLayout\x12\x0f\n\x07tick_hz\x18\x02 \x01(\x01\x12\x0f\n\x07\x65\x66\x66\x65\x63ts\x18\x03 \x03(\t\x12\"\n\x05light\x18\x04 \x01(\x0b\x32\x13.flatcloud.v1.Light\x12\x0c\n\x04seed\x18\x05 \x01(\x04\x12\x0c\n\x04name\x18\x06 \x01(\t\"m\n\x07Welcome\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12)\n\x05scene\x18\x02 \x01(\x0b\x32\x1a.flatcloud.v1.SceneSummary\x12\r\n\x05\x65poch\x18\x03 \x01(\x04\x12\x0e\n\x06server\x18\x04 \x01(\t\"O\n\x08Keyframe\x12\x0c\n\x04tick\x18\x01 \x01(\x04\x12\r\n\x05\x61tlas\x18\x02 \x01(\x0c\x12\x12\n\natlas_hash\x18\x03 \x01(\x0c\x12\x12\n\nsent_at_us\x18\x04 \x01(\x04\"n\n\x05\x44\x65lta\x12\x11\n\tbase_tick\x18\x01 \x01(\x04\x12\x0c\n\x04tick\x18\x02 \x01(\x04\x12\r\n\x05tiles\x18\x03 \x03(\r\x12\r\n\x05\x64iffs\x18\x04 \x01(\x0c\x12\x12\n\natlas_hash\x18\x05 \x01(\x0c\x12\x12\n\nsent_at_us\x18\x06 \x01(\x04\"?\n\x05\x45rror\x12%\n\x04\x63ode\x18\x01 \x01(\x0e\x32\x17.flatcloud.v1.ErrorCode\x12\x0f\n\x07message\x18\x02 \x01(\t\")\n\x04Ping\x12\r\n\x05nonce\x18\x01 \x01(\x04\x12\x12\n\nsent_at_us\x18\x02 \x01(\x04\")\n\x04Pong\x12\r\n\x05nonce\x18\x01 \x01(\x04\x12\x12\n\nsent_at_us\x18\x02 \x01(\x04\"!\n\x0fKeyframeRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"F\n\x0bSceneUpdate\x12\x0c\n\x04tick\x18\x01 \x01(\x04\x12)\n\x05scene\x18\x02 \x01(\x0b\x32\x1a.flatcloud.v1.SceneSummary*Q\n\x0fProtocolVersion\x12 \n\x1cPROTOCOL_VERSION_UNSPECIFIED\x10\x00\x12\x1c\n\x18PROTOCOL_VERSION_CURRENT\x10\x01*\xb5\x01\n\tErrorCode\x12\x15\n\x11\x45RROR_UNSPECIFIED\x10\x00\x12\r\n\tBAD_FRAME\x10\x01\x12\x17\n\x13UNSUPPORTED_VERSION\x10\x02\x12\x10\n\x0cUNAUTHORIZED\x10\x03\x12\x16\n\x12UNEXPECTED_MESSAGE\x10\x04\x12\r\n\tTOO_LARGE\x10\x05\x12\x0f\n\x0bSERVER_FULL\x10\x06\x12\x11\n\rSHUTTING_DOWN\x10\x07\x12\x0c\n\x08INTERNAL\x10\x08\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x0f\x66latcloud.proto\x12\x0c\x66latcloud.v1\"\xf9\x03\n\x05\x46rame\x12$\n\x05hello\x18\x01 \x01(\x0b\x32\x13.flatcloud.v1.HelloH\x00\x12(\n\x07welcome\x18\x02 \x01(\x0b\x32\x15.flatcloud.v1.WelcomeH\x00\x12*\n\x08keyframe\x18\x03 \x01(\x0b\x32\x16.flatcloud.v1.KeyframeH\x00\x12$\n\x05\x64\x65lta\x18\x04 \x01(\x0b\x32\x13.flatcloud.v1.DeltaH\x00\x12$\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x13.flatcloud.v1.ErrorH\x00\x12\"\n\x04ping\x18\x06 \x01(\x0b\x32\x12.flatcloud.v1.PingH\x00\x12\"\n\x04pong\x18\x07 \x01(\x0b\x32\x12.flatcloud.v1.PongH\x00\x12\x39\n\x10keyframe_request\x18\x08 \x01(\x0b\x32\x1d.flatcloud.v1.KeyframeRequestH\x00\x12\x31\n\x0cscene_update\x18\t \x01(\x0b\x32\x19.flatcloud.v1.SceneUpdateH\x00\x12\x35\n\x0eweather_change\x18\n \x01(\x0b\x32\x1b.flatcloud.v1.WeatherChangeH\x00\x12\x33\n\rchange_result\x18\x0b \x01(\x0b\x32\x1a.flatcloud.v1.ChangeResultH\x00\x42\x06\n\x04\x62ody\"E\n\x05Hello\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12\r\n\x05token\x18\x02 \x01(\t\x12\x13\n\x0bviewer_name\x18\x03 \x01(\t\"[\n\x0b\x41tlasLayout\x12\n\n\x02nx\x18\x01 \x01(\r\x12\n\n\x02ny\x18\x02 \x01(\r\x12\n\n\x02nz\x18\x03 \x01(\r\x12\x0c\n\x04\x62its\x18\x04 \x01(\r\x12\x0c\n\x04\x63ols\x18\x05 \x01(\r\x12\x0c\n\x04rows\x18\x06 \x01(\r\"X\n\x05Light\x12\r\n\x05\x64ir_x\x18\x01 \x01(\x02\x12\r\n\x05\x64ir_y\x18\x02 \x01(\x02\x12\r\n\x05\x64ir_z\x18\x03 \x01(\x02\x12\x0e\n\x06\x61lbedo\x18\x04 \x01(\x02\x12\x12\n\nextinction\x18\x05 \x01(\x02\"\x9a\x01\n\x0cSceneSummary\x12(\n\x05\x61tlas\x18\x01 \x01(\x0b\x32\x19.flatcloud.v1.AtlasLayout\x12\x0f\n\x07tick_hz\x18\x02 \x01(\x01\x12\x0f\n\x07\x65\x66\x66\x65\x63ts\x18\x03 \x03(\t\x12\"\n\x05light\x18\x04 \x01(\x0b\x32\x13.flatcloud.v1.Light\x12\x0c\n\x04seed\x18\x05 \x01(\x04\x12\x0c\n\x04name\x18\x06 \x01(\t\"m\n\x07Welcome\x12\x18\n\x10protocol_version\x18\x01 \x01(\r\x12)\n\x05scene\x18\x02 \x01(\x0b\x32\x1a.flatcloud.v1.SceneSummary\x12\r\n\x05\x65poch\x18\x03 \x01(\x04\x12\x0e\n\x06server\x18\x04 \x01(\t\"O\n\x08Keyframe\x12\x0c\n\x04tick\x18\x01 \x01(\x04\x12\r\n\x05\x61tlas\x18\x02 \x01(\x0c\x12\x12\n\natlas_hash\x18\x03 \x01(\x0c\x12\x12\n\nsent_at_us\x18\x04 \x01(\x04\"n\n\x05\x44\x65lta\x12\x11\n\tbase_tick\x18\x01 \x01(\x04\x12\x0c\n\x04tick\x18\x02 \x01(\x04\x12\r\n\x05tiles\x18\x03 \x03(\r\x12\r\n\x05\x64iffs\x18\x04 \x01(\x0c\x12\x12\n\natlas_hash\x18\x05 \x01(\x0c\x12\x12\n\nsent_at_us\x18\x06 \x01(\x04\"?\n\x05\x45rror\x12%\n\x04\x63ode\x18\x01 \x01(\x0e\x32\x17.flatcloud.v1.ErrorCode\x12\x0f\n\x07message\x18\x02 \x01(\t\")\n\x04Ping\x12\r\n\x05nonce\x18\x01 \x01(\x04\x12\x12\n\nsent_at_us\x18\x02 \x01(\x04\")\n\x04Pong\x12\r\n\x05nonce\x18\x01 \x01(\x04\x12\x12\n\nsent_at_us\x18\x02 \x01(\x04\"!\n\x0fKeyframeRequest\x12\x0e\n\x06reason\x18\x01 \x01(\t\"F\n\x0bSceneUpdate\x12\x0c\n\x04tick\x18\x01 \x01(\x04\x12)\n\x05scene\x18\x02 \x01(\x0b\x32\x1a.flatcloud.v1.SceneSummary\"H\n\rWeatherChange\x12\x13\n\x0b\x61\x64min_token\x18\x01 \x01(\t\x12\x12\n\nrequest_id\x18\x02 \x01(\x04\x12\x0e\n\x06\x63hange\x18\x03 \x01(\t\"c\n\x0c\x43hangeResult\x12\x12\n\nrequest_id\x18\x01 \x01(\x04\x12\n\n\x02ok\x18\x02 \x01(\x08\x12\x0f\n\x07message\x18\x03 \x01(\t\x12\x14\n\x0c\x65llipsoid_id\x18\x04 \x01(\x03\x12\x0c\n\x04tick\x18\x05 \x01(\x04*Q\n\x0fProtocolVersion\x12 \n\x1cPROTOCOL_VERSION_UNSPECIFIED\x10\x00\x12\x1c\n\x18PROTOCOL_VERSION_CURRENT\x10\x01*\xb5\x01\n\tErrorCode\x12\x15\n\x11\x45RROR_UNSPECIFIED\x10\x00\x12\r\n\tBAD_FRAME\x10\x01\x12\x17\n\x13UNSUPPORTED_VERSION\x10\x02\x12\x10\n\x0cUNAUTHORIZED\x10\x03\x12\x16\n\x12UNEXPECTED_MESSAGE\x10\x04\x12\r\n\tTOO_LARGE\x10\x05\x12\x0f\n\x0bSERVER_FULL\x10\x06\x12\x11\n\rSHUTTING_DOWN\x10\x07\x12\x0c\n\x08INTERNAL\x10\x08\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'flatcloud_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_PROTOCOLVERSION']._serialized_start=1406
-  _globals['_PROTOCOLVERSION']._serialized_end=1487
-  _globals['_ERRORCODE']._serialized_start=1490
-  _globals['_ERRORCODE']._serialized_end=1671
+  _globals['_PROTOCOLVERSION']._serialized_start=1689
+  _globals['_PROTOCOLVERSION']._serialized_end=1770
+  _globals['_ERRORCODE']._serialized_start=1773
+  _globals['_ERRORCODE']._serialized_end=1954
   _globals['_FRAME']._serialized_start=34
-  _globals['_FRAME']._serialized_end=431
-  _globals['_HELLO']._serialized_start=433
-  _globals['_HELLO']._serialized_end=502
-  _globals['_ATLASLAYOUT']._serialized_start=504
-  _globals['_ATLASLAYOUT']._serialized_end=595
-  _globals['_LIGHT']._serialized_start=597
-  _globals['_LIGHT']._serialized_end=685
-  _globals['_SCENESUMMARY']._serialized_start=688
-  _globals['_SCENESUMMARY']._serialized_end=842
-  _globals['_WELCOME']._serialized_start=844
-  _globals['_WELCOME']._serialized_end=953
-  _globals['_KEYFRAME']._serialized_start=955
-  _globals['_KEYFRAME']._serialized_end=1034
-  _globals['_DELTA']._serialized_start=1036
-  _globals['_DELTA']._serialized_end=1146
-  _globals['_ERROR']._serialized_start=1148
-  _globals['_ERROR']._serialized_end=1211
-  _globals['_PING']._serialized_start=1213
-  _globals['_PING']._serialized_end=1254
-  _globals['_PONG']._serialized_start=1256
-  _globals['_PONG']._serialized_end=1297
-  _globals['_KEYFRAMEREQUEST']._serialized_start=1299
-  _globals['_KEYFRAMEREQUEST']._serialized_end=1332
-  _globals['_SCENEUPDATE']._serialized_start=1334
-  _globals['_SCENEUPDATE']._serialized_end=1404
+  _globals['_FRAME']._serialized_end=539
+  _globals['_HELLO']._serialized_start=541
+  _globals['_HELLO']._serialized_end=610
+  _globals['_ATLASLAYOUT']._serialized_start=612
+  _globals['_ATLASLAYOUT']._serialized_end=703
+  _globals['_LIGHT']._serialized_start=705
+  _globals['_LIGHT']._serialized_end=793
+  _globals['_SCENESUMMARY']._serialized_start=796
+  _globals['_SCENESUMMARY']._serialized_end=950
+  _globals['_WELCOME']._serialized_start=952
+  _globals['_WELCOME']._serialized_end=1061
+  _globals['_KEYFRAME']._serialized_start=1063
+  _globals['_KEYFRAME']._serialized_end=1142
+  _globals['_DELTA']._serialized_start=1144
+  _globals['_DELTA']._serialized_end=1254
+  _globals['_ERROR']._serialized_start=1256
+  _globals['_ERROR']._serialized_end=1319
+  _globals['_PING']._serialized_start=1321
+  _globals['_PING']._serialized_end=1362
+  _globals['_PONG']._serialized_start=1364
+  _globals['_PONG']._serialized_end=1405
+  _globals['_KEYFRAMEREQUEST']._serialized_start=1407
+  _globals['_KEYFRAMEREQUEST']._serialized_end=1440
+  _globals['_SCENEUPDATE']._serialized_start=1442
+  _globals['_SCENEUPDATE']._serialized_end=1512
+  _globals['_WEATHERCHANGE']._serialized_start=1514
+  _globals['_WEATHERCHANGE']._serialized_end=1586
+  _globals['_CHANGERESULT']._serialized_start=1588
+  _globals['_CHANGERESULT']._serialized_end=1687
 # @@protoc_insertion_point(module_scope)

@@ -25,8 +25,10 @@ MAX_TICK_HZ = 1000.0
 MAX_ATLAS_BYTES = 2 * MAX_GRID_CELLS + (64 << 20)
 #: Largest frame a viewer accepts: a keyframe of the largest atlas, zstd's worst case included.
 MAX_FRAME_BYTES = MAX_ATLAS_BYTES + (MAX_ATLAS_BYTES >> 7) + (1 << 16)
-#: Largest frame the server accepts from a viewer (hello, pings, keyframe requests).
-MAX_CLIENT_FRAME_BYTES = 4096
+#: Largest frame the server accepts from a viewer (hello, pings, keyframe requests, weather changes).
+MAX_CLIENT_FRAME_BYTES = 8192
 #: Hello fields.
 MAX_TOKEN_BYTES = 256
 MAX_VIEWER_NAME_BYTES = 64
+#: Largest weather change (JSON) a WeatherChange may carry.
+MAX_CHANGE_BYTES = 4096

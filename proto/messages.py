@@ -132,7 +132,23 @@ class SceneUpdate:
     scene: SceneSummary
 
 
-Message = Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate
+@dataclass(frozen=True)
+class WeatherChange:
+    admin_token: str
+    request_id: int
+    change: str           # JSON, see flatcloud.proto
+
+
+@dataclass(frozen=True)
+class ChangeResult:
+    request_id: int
+    ok: bool
+    message: str = ""
+    ellipsoid_id: int = -1
+    tick: int = 0
+
+
+Message = Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate | WeatherChange | ChangeResult
 
 
 # -- encoding -------------------------------------------------------------------
@@ -170,6 +186,11 @@ def encode(msg: Message) -> bytes:
             f.keyframe_request.CopyFrom(pb.KeyframeRequest(reason=msg.reason))
         case SceneUpdate():
             f.scene_update.CopyFrom(pb.SceneUpdate(tick=msg.tick, scene=_scene_pb(msg.scene)))
+        case WeatherChange():
+            f.weather_change.CopyFrom(pb.WeatherChange(admin_token=msg.admin_token, request_id=msg.request_id, change=msg.change))
+        case ChangeResult():
+            f.change_result.CopyFrom(pb.ChangeResult(request_id=msg.request_id, ok=msg.ok, message=msg.message,
+                                                     ellipsoid_id=msg.ellipsoid_id, tick=msg.tick))
         case _:
             raise TypeError(f"not a protocol message: {msg!r}")
     return f.SerializeToString(deterministic=True)
@@ -266,4 +287,9 @@ def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
             if not m.HasField("scene"):
                 raise _bad("scene update without a scene summary")
             return SceneUpdate(m.tick, _scene(m.scene))
+        case "weather_change":
+            return WeatherChange(_text(m.admin_token, "admin token", limits.MAX_TOKEN_BYTES), m.request_id,
+                                 _text(m.change, "change", limits.MAX_CHANGE_BYTES))
+        case "change_result":
+            return ChangeResult(m.request_id, m.ok, _text(m.message, "message", 4096), m.ellipsoid_id, m.tick)
     raise _bad(f"unknown frame body {kind}")   # a newer schema than this build knows

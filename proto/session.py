@@ -16,7 +16,7 @@ Viewer side (``ViewerSession``), one table::
     AWAIT_KEYFRAME   Keyframe                       -> STREAMING        event
     AWAIT_KEYFRAME   Delta                          -> AWAIT_KEYFRAME   dropped (no baseline yet)
     STREAMING        Keyframe | Delta               -> STREAMING        event
-    any open         SceneUpdate | Pong             -> same             event
+    any open         SceneUpdate | Pong | ChangeResult -> same          event
     any open         Ping                           -> same             Pong queued
     any open         Error                          -> CLOSED           event
     any open         anything else / malformed      -> CLOSED           Error queued, Violation event
@@ -27,7 +27,7 @@ Server side (``ServerSession``)::
     AWAIT_HELLO      Hello                          -> AWAIT_HELLO      event; the server calls accept() or reject()
     AWAIT_HELLO      accept(welcome)                -> STREAMING        Welcome queued
     AWAIT_HELLO      reject(code, why)              -> CLOSED           Error queued
-    STREAMING        KeyframeRequest | Pong         -> STREAMING        event
+    STREAMING        KeyframeRequest | Pong | WeatherChange -> STREAMING event (the server checks the admin token)
     any open         Ping                           -> same             Pong queued
     any open         Error                          -> CLOSED           event
     any open         anything else / malformed      -> CLOSED           Error queued, Violation event
@@ -40,8 +40,8 @@ from dataclasses import dataclass
 
 from flatcloud.proto import limits
 from flatcloud.proto.messages import (
-    PROTOCOL_VERSION, Delta, Error, ErrorCode, Hello, Keyframe, KeyframeRequest, Message, Ping, Pong,
-    ProtocolError, SceneUpdate, Welcome, decode, encode,
+    PROTOCOL_VERSION, ChangeResult, Delta, Error, ErrorCode, Hello, Keyframe, KeyframeRequest, Message, Ping, Pong,
+    ProtocolError, SceneUpdate, WeatherChange, Welcome, decode, encode,
 )
 
 
@@ -131,6 +131,10 @@ class ViewerSession(_Session):
             self._queue(KeyframeRequest(reason))
             self.state = State.AWAIT_KEYFRAME
 
+    def change_weather(self, admin_token: str, request_id: int, change: str) -> None:
+        if self.state in (State.STREAMING, State.AWAIT_KEYFRAME):
+            self._queue(WeatherChange(admin_token, request_id, change))
+
     def ping(self, nonce: int, sent_at_us: int) -> None:
         if not self.closed:
             self._queue(Ping(nonce, sent_at_us))
@@ -150,7 +154,7 @@ class ViewerSession(_Session):
                 return []            # sent before our keyframe request arrived: no baseline to apply it to
             case State.STREAMING, Delta():
                 return [msg]
-            case State.AWAIT_KEYFRAME | State.STREAMING, SceneUpdate() | Pong():
+            case State.AWAIT_KEYFRAME | State.STREAMING, SceneUpdate() | Pong() | ChangeResult():
                 return [msg]
         return self._unexpected(msg)
 
@@ -171,7 +175,7 @@ class ServerSession(_Session):
     def reject(self, code: ErrorCode, message: str) -> None:
         self.close_with(code, message)
 
-    def send(self, msg: Keyframe | Delta | SceneUpdate | Ping) -> None:
+    def send(self, msg: Keyframe | Delta | SceneUpdate | Ping | ChangeResult) -> None:
         if self.state is not State.STREAMING:
             raise RuntimeError(f"cannot send {type(msg).__name__} while {self.state.value}")
         self._queue(msg)
@@ -189,6 +193,6 @@ class ServerSession(_Session):
                     return [self.close_with(ErrorCode.UNSUPPORTED_VERSION, f"viewer speaks version {msg.protocol_version}, this server {PROTOCOL_VERSION}")]
                 self.hello = msg
                 return [msg]
-            case State.STREAMING, KeyframeRequest() | Pong():
+            case State.STREAMING, KeyframeRequest() | Pong() | WeatherChange():
                 return [msg]
         return self._unexpected(msg)

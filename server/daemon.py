@@ -5,7 +5,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import ssl
 
+from flatcloud.errors import BadInput
+from flatcloud.server.access import Tokens
 from flatcloud.server.scene import load_scene
 from flatcloud.server.service import WeatherService
 
@@ -21,17 +24,32 @@ def add_arguments(p) -> None:
     p.add_argument("--max-viewers", type=int, default=256, help="viewers served at once (default 256)")
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
     p.add_argument("--checkpoint-every", type=int, default=100, help="ticks between checkpoints (default 100; one more on shutdown)")
+    p.add_argument("--token-file", help="TOML file with viewer = [...] and admin = [...] tokens; without it anyone may watch")
+    p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
+    p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
+    p.add_argument("--max-per-ip", type=int, default=16, help="connections at once from one address (default 16)")
     p.add_argument("--port-file", help="write the listening port to this file once serving (for scripts)")
 
 
 async def serve(args) -> int:
     scene = load_scene(args.scene)
     if not -7 <= args.zstd_level <= 22:
-        raise ValueError(f"--zstd-level must be in -7..22, got {args.zstd_level}")
+        raise BadInput(f"--zstd-level must be in -7..22, got {args.zstd_level}")
     if args.checkpoint_every < 1:
-        raise ValueError(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+        raise BadInput(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    tokens = Tokens.load(args.token_file) if args.token_file else None
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise BadInput("--tls-cert and --tls-key go together")
+    context = None
+    if args.tls_cert:
+        context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+        try:
+            context.load_cert_chain(args.tls_cert, args.tls_key)
+        except (OSError, ssl.SSLError) as exc:
+            raise BadInput(f"cannot load TLS certificate {args.tls_cert} / key {args.tls_key}: {exc}") from None
     service = WeatherService(scene, args.host, args.port, zstd_level=args.zstd_level, max_ticks=args.ticks,
-                             max_viewers=args.max_viewers, checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every)
+                             max_viewers=args.max_viewers, max_per_ip=args.max_per_ip, tokens=tokens, ssl=context,
+                             checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every)
     await service.start()
     if args.port_file:
         from pathlib import Path
@@ -59,4 +77,8 @@ async def serve(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    return asyncio.run(serve(args))
+    try:
+        return asyncio.run(serve(args))
+    except OSError as exc:          # e.g. the port is taken
+        log.error("cannot serve on %s:%s: %s", args.host, args.port, exc)
+        return 4

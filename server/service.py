@@ -25,8 +25,8 @@ the next tick; viewers see them through the same stream).
 from __future__ import annotations
 
 import asyncio
-import hmac
 import itertools
+import json
 import logging
 import threading
 import time
@@ -40,6 +40,7 @@ import flatcloud
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.session import Closed, ServerSession, Violation
+from flatcloud.server.access import Tokens
 from flatcloud.server.checkpoint import newest_valid, write_checkpoint
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
@@ -56,6 +57,8 @@ PING_INTERVAL_S = 10.0
 PING_TIMEOUT_S = 20.0
 #: Bytes queued in a viewer's socket before a send waits (the per-viewer memory bound, with one frame).
 WRITE_LIMIT_BYTES = 256 << 10
+#: Connections at once from one IP address.
+MAX_PER_IP = 16
 #: Seconds stop() gives senders to deliver the shutdown notice.
 SHUTDOWN_GRACE_S = 1.0
 
@@ -95,15 +98,19 @@ class WeatherService:
     """Simulate ``scene`` and stream it over WebSocket at ``ws://host:port``."""
 
     def __init__(self, scene: Scene, host: str = "127.0.0.1", port: int = 8765, *, zstd_level: int = 1,
-                 token: str | None = None, max_viewers: int = MAX_VIEWERS, light: m.Light | None = None,
+                 token: str | None = None, tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS,
+                 max_per_ip: int = MAX_PER_IP, ssl=None, light: m.Light | None = None,
                  max_ticks: int | None = None, runtime=None, checkpoint_dir: str | None = None,
                  checkpoint_every: int = 100) -> None:
         self.scene = scene
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_every = checkpoint_every
         self.host, self.port = host, port
-        self.token = token
+        self.tokens = tokens if tokens is not None else (Tokens.of(viewer=[token]) if token is not None else None)
         self.max_viewers = max_viewers
+        self.max_per_ip = max_per_ip
+        self.ssl = ssl
+        self._per_ip: dict[str, int] = {}
         self.light = light or m.Light()
         self.max_ticks = max_ticks
         self.zstd_level = zstd_level
@@ -113,6 +120,7 @@ class WeatherService:
         self.stats = ServiceStats()
         self._lock = threading.Lock()                  # the pipeline: tick thread vs density reads
         self._pending_scene: Scene | None = None
+        self._pending_lock = threading.Lock()          # the loop queues changes, the tick thread takes them
         self._ellipsoids = dict(enumerate(scene.ellipsoids))
         self._next_ellipsoid = itertools.count(len(scene.ellipsoids))
         self._density: tuple[int, np.ndarray] | None = None
@@ -139,7 +147,7 @@ class WeatherService:
         self.encoder.push(self.pipeline.tick, atlas)
         self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
-                                   open_timeout=HANDSHAKE_TIMEOUT_S)
+                                   open_timeout=HANDSHAKE_TIMEOUT_S, ssl=self.ssl)
         self.port = self._server.sockets[0].getsockname()[1]   # port 0 picks a free one
         self._tick_task = asyncio.create_task(self._tick_loop(), name="flatcloud-tick")
         log.info("serving %s on %s (%dx%dx%d, %.3g Hz, effects %s)", self.scene.source, self.url, *self.scene.size,
@@ -183,7 +191,7 @@ class WeatherService:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return f"{'wss' if self.ssl else 'ws'}://{self.host}:{self.port}"
 
     @property
     def tick(self) -> int:
@@ -212,8 +220,9 @@ class WeatherService:
     def _advance(self) -> Scene | None:
         """One tick, in the worker thread.  Returns the new scene if the weather changed."""
         t0 = time.perf_counter()
-        with self._lock:
+        with self._pending_lock:
             changed, self._pending_scene = self._pending_scene, None
+        with self._lock:
             if changed is not None:
                 self.pipeline.set_scene(changed)
                 self.scene = changed
@@ -234,8 +243,21 @@ class WeatherService:
                               scene.seed, scene.source)
 
     async def _handler(self, ws: ServerConnection) -> None:
+        ip = ws.remote_address[0] if ws.remote_address else "?"
+        self._per_ip[ip] = self._per_ip.get(ip, 0) + 1
+        try:
+            await self._serve_viewer(ws, ip)
+        finally:
+            self._per_ip[ip] -= 1
+            if not self._per_ip[ip]:
+                del self._per_ip[ip]
+
+    async def _serve_viewer(self, ws: ServerConnection, ip: str) -> None:
         peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
         session = ServerSession()
+        if self._per_ip[ip] > self.max_per_ip:
+            await self._refuse(ws, session, peer, m.ErrorCode.SERVER_FULL, f"too many connections from {ip} (limit {self.max_per_ip})")
+            return
         try:
             first = await asyncio.wait_for(ws.recv(), HANDSHAKE_TIMEOUT_S)
         except (TimeoutError, asyncio.TimeoutError):
@@ -249,7 +271,7 @@ class WeatherService:
             why = events[0].message if events and isinstance(events[0], (Violation, Closed)) else "expected a hello"
             await self._refuse(ws, session, peer, None, why)
             return
-        if self.token is not None and not hmac.compare_digest(hello.token.encode(), self.token.encode()):
+        if self.tokens is not None and not self.tokens.may_view(hello.token):
             await self._refuse(ws, session, peer, m.ErrorCode.UNAUTHORIZED, "wrong or missing token")
             return
         if len(self.viewers) >= self.max_viewers:
@@ -269,6 +291,8 @@ class WeatherService:
                     if isinstance(event, m.KeyframeRequest):
                         log.info("viewer %r asked for a keyframe (%s)", viewer.name, event.reason)
                         viewer.baseline = None
+                    elif isinstance(event, m.WeatherChange):
+                        session.send(self._weather_change(event, viewer))
                     elif isinstance(event, Violation):
                         reason = f"protocol violation: {event.message}"
                     elif isinstance(event, Closed):
@@ -331,6 +355,42 @@ class WeatherService:
         except websockets.ConnectionClosed:
             pass
 
+    def _weather_change(self, req: m.WeatherChange, viewer: Viewer) -> m.ChangeResult:
+        """A WeatherChange from the protocol: admin token first, then the same checks as the API."""
+        def refuse(why: str) -> m.ChangeResult:
+            log.info("weather change %d from %r refused: %s", req.request_id, viewer.name, why)
+            return m.ChangeResult(req.request_id, False, why)
+        if self.tokens is None or not self.tokens.admin:
+            self.stats.rejections += 1
+            return refuse("weather changes over the protocol are disabled (no admin tokens configured)")
+        if not self.tokens.may_change(req.admin_token):
+            self.stats.rejections += 1
+            return refuse("wrong admin token")
+        try:
+            change = json.loads(req.change)
+            if not isinstance(change, dict) or len(change) != 1:
+                raise ValueError("a change is a JSON object with exactly one key")
+            (kind, arg), = change.items()
+            new_id = -1
+            if kind == "wind":
+                self.set_wind(arg)
+            elif kind == "effects":
+                self.set_effects(arg)
+            elif kind == "probabilities":
+                self.set_probabilities(**arg)
+            elif kind == "add_ellipsoid":
+                new_id = self.add_ellipsoid(arg["center"], arg["radii"], p_ext=arg["p_ext"], p_hum=arg["p_hum"], p_act=arg["p_act"])
+            elif kind == "move_ellipsoid":
+                self.move_ellipsoid(int(arg["id"]), arg["center"])
+            elif kind == "remove_ellipsoid":
+                self.remove_ellipsoid(int(arg["id"]))
+            else:
+                raise ValueError(f"unknown change {kind!r} (known: wind, effects, probabilities, add_ellipsoid, move_ellipsoid, remove_ellipsoid)")
+        except (ValueError, TypeError, KeyError, SceneError) as exc:
+            return refuse(str(exc).strip("'\""))
+        log.info("weather change %d from %r: %s", req.request_id, viewer.name, kind)
+        return m.ChangeResult(req.request_id, True, "", new_id, self.tick + 1)
+
     # -- embedding API ----------------------------------------------------------
     async def density_at(self, positions) -> np.ndarray:
         """Density in [0, 1] at world positions (N, 3) = (x, y, z) in cells (cell (i, j, k) centred at (i, j, k)).
@@ -348,9 +408,10 @@ class WeatherService:
         return trilinear(density, pts)
 
     def _change(self, source: str, **fields) -> None:
-        base = self._pending_scene or self.scene
-        scene = replace(base, **fields)
-        self._pending_scene = revalidated(scene, f"{base.source} (changed at run time: {source})")
+        with self._pending_lock:
+            base = self._pending_scene or self.scene
+            scene = replace(base, **fields)
+            self._pending_scene = revalidated(scene, f"{base.source} (changed at run time: {source})")
 
     def set_wind(self, speeds) -> None:
         """Wind speeds per layer (cells per tick along +x), from the next tick."""
@@ -360,9 +421,8 @@ class WeatherService:
         self._change("effects", effects=frozenset(Effect(e) for e in effects))
 
     def set_probabilities(self, *, p_ext: float | None = None, p_hum: float | None = None, p_act: float | None = None) -> None:
-        base = self._pending_scene or self.scene
-        self._change("probabilities", p_ext=base.p_ext if p_ext is None else p_ext,
-                     p_hum=base.p_hum if p_hum is None else p_hum, p_act=base.p_act if p_act is None else p_act)
+        given = {k: v for k, v in (("p_ext", p_ext), ("p_hum", p_hum), ("p_act", p_act)) if v is not None}
+        self._change("probabilities", **given)
 
     def add_ellipsoid(self, center, radii, *, p_ext: float, p_hum: float, p_act: float) -> int:
         """Place a vapour source; returns its id for :meth:`move_ellipsoid` / :meth:`remove_ellipsoid`."""

@@ -43,7 +43,7 @@ def test_vectors_both_ways(vector):
 
 def test_vectors_cover_every_message_type():
     assert {v["type"] for v in VECTORS["frames"]} == {"Hello", "Welcome", "Keyframe", "Delta", "Error", "Ping", "Pong",
-                                                       "KeyframeRequest", "SceneUpdate"}
+                                                       "KeyframeRequest", "SceneUpdate", "WeatherChange", "ChangeResult"}
 
 
 def test_hello_vector_decoded_by_hand():

@@ -144,7 +144,7 @@ def test_hostile_connections_are_closed_while_a_good_viewer_stays_in_sync():
             return "closed"
 
     async def main():
-        async with WeatherService(scene, port=0) as svc:
+        async with WeatherService(scene, port=0, max_per_ip=64) as svc:
             sink = []
             good = asyncio.create_task(follow(svc.url, "good", 10**9, sink))
             replies = []
@@ -162,6 +162,37 @@ def test_hostile_connections_are_closed_while_a_good_viewer_stays_in_sync():
     assert sum(isinstance(r, m.Error) for r in replies) > 250 and rejections > 250
     assert sink and all(u.hash_ok for u, _ in sink) and len({u.tick for u, _ in sink}) == len(sink)
     assert late and late[0][0].hash_ok
+
+
+def test_per_ip_and_global_limits_refuse_clearly():
+    from flatcloud.proto.session import ViewerSession
+
+    async def hold(url):
+        ws = await connect(url, compression=None, ping_interval=None)
+        with contextlib.suppress(websockets.ConnectionClosed):    # a refusal may close before our hello is out
+            await ws.send(ViewerSession(viewer_name="holder").data_to_send()[0])
+        first = m.decode(await ws.recv())
+        return ws, first
+
+    async def main():
+        async with WeatherService(small_scene(), port=0, max_per_ip=3, max_viewers=100) as svc:
+            held = [await hold(svc.url) for _ in range(3)]
+            ws, refused = await hold(svc.url)
+            await ws.close()
+            for w, _ in held:
+                await w.close()
+        async with WeatherService(small_scene(), port=0, max_per_ip=10, max_viewers=2) as svc:
+            held2 = [await hold(svc.url) for _ in range(2)]
+            ws, full = await hold(svc.url)
+            await ws.close()
+            for w, _ in held2:
+                await w.close()
+        return [f for _, f in held], refused, full
+
+    held, refused, full = asyncio.run(main())
+    assert all(isinstance(f, m.Welcome) for f in held)
+    assert refused == m.Error(m.ErrorCode.SERVER_FULL, "too many connections from 127.0.0.1 (limit 3)")
+    assert full == m.Error(m.ErrorCode.SERVER_FULL, "server is full (2 viewers)")
 
 
 def test_wrong_token_gets_an_error_and_no_weather_state():

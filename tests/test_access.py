@@ -1,0 +1,116 @@
+"""Tokens, admin-only weather changes over the protocol, TLS."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import time
+
+import pytest
+
+from flatcloud.cli import main
+from flatcloud.client.control import ChangeRefused, WeatherControl
+from flatcloud.server.access import AccessError, Tokens
+from flatcloud.server.service import WeatherService
+from streaming import small_scene, wait_for
+
+VIEWER, ADMIN = "viewer-token-0123456789", "admin-token-abcdefghijkl"
+
+
+@pytest.mark.parametrize("text, what", [
+    ('viewer = ["short"]', "shorter than 16"),
+    (f'viewer = ["{VIEWER}"]\nadmin = ["{VIEWER}"]', "both a viewer and an admin"),
+    ("viewer = 3", "list of strings"),
+    ("guests = []", "unknown key"),
+    ("", "no tokens at all"),
+    ("viewer = [", "not a readable TOML"),
+])
+def test_token_file_mistakes(tmp_path, text, what):
+    p = tmp_path / "tokens.toml"
+    p.write_text(text)
+    with pytest.raises(AccessError, match=what):
+        Tokens.load(p)
+
+
+def test_token_checks():
+    t = Tokens.of(viewer=[VIEWER], admin=[ADMIN])
+    assert t.may_view(VIEWER) and t.may_view(ADMIN) and not t.may_view("guess") and not t.may_view("")
+    assert t.may_change(ADMIN) and not t.may_change(VIEWER)
+    assert not Tokens.of(viewer=[VIEWER]).may_change("")
+
+
+def test_admin_changes_over_the_protocol_and_viewers_cannot():
+    async def main():
+        tokens = Tokens.of(viewer=[VIEWER], admin=[ADMIN])
+        async with WeatherService(small_scene(), port=0, tokens=tokens) as svc:
+            async with WeatherControl(svc.url, ADMIN) as admin:
+                r = await admin.change({"add_ellipsoid": {"center": [5, 5, 3], "radii": [3, 3, 2], "p_ext": 0, "p_hum": 0.5, "p_act": 0.1}})
+                await admin.change({"wind": [0, 2]})
+                with pytest.raises(ChangeRefused, match="outside the grid"):
+                    await admin.change({"move_ellipsoid": {"id": r.ellipsoid_id, "center": [500, 5, 3]}})
+                with pytest.raises(ChangeRefused, match="unknown change 'rain'"):
+                    await admin.change({"rain": 1})
+                await admin.change({"remove_ellipsoid": {"id": r.ellipsoid_id}})
+            async with WeatherControl(svc.url, VIEWER) as viewer:
+                with pytest.raises(ChangeRefused, match="wrong admin token"):
+                    await viewer.change({"wind": [5]})
+            await wait_for(lambda: svc._pending_scene is None and svc.scene.wind == (0.0, 2.0))
+            return r, svc.scene
+
+    result, scene = asyncio.run(main())
+    assert result.ok and result.ellipsoid_id == 1 and scene.wind == (0.0, 2.0)
+    assert len(scene.ellipsoids) == 1             # added, then removed again
+
+
+def test_changes_are_disabled_without_admin_tokens():
+    async def main():
+        async with WeatherService(small_scene(), port=0) as svc:
+            async with WeatherControl(svc.url, "") as c:
+                with pytest.raises(ChangeRefused, match="disabled"):
+                    await c.change({"wind": [1]})
+
+    asyncio.run(main())
+
+
+def test_serve_with_token_file_and_tls(tmp_path):
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
+                    "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"], check=True, capture_output=True)
+    tokens = tmp_path / "tokens.toml"
+    tokens.write_text(f'viewer = ["{VIEWER}"]\nadmin = ["{ADMIN}"]\n')
+    admin_file = tmp_path / "admin.txt"
+    admin_file.write_text(ADMIN + "\n")
+    port_file = tmp_path / "port"
+    server = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--port-file", str(port_file), "--token-file",
+                               str(tokens), "--tls-cert", str(cert), "--tls-key", str(key)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not port_file.exists():
+            assert server.poll() is None, server.stderr.read()
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        url = f"wss://127.0.0.1:{port_file.read_text().strip()}"
+        env = {"SSL_CERT_FILE": str(cert), "PATH": "/usr/bin:/bin"}
+        run = lambda *a: subprocess.run([sys.executable, "-m", "flatcloud", *a], capture_output=True, text=True, timeout=60,  # noqa: E731
+                                        env=env)
+        ok = run("watch", url, "--ticks", "3", "--token", VIEWER, "--no-reconnect", "--quiet")
+        bad = run("watch", url, "--ticks", "3", "--token", "wrong-token-0000000000", "--no-reconnect")
+        changed = run("control", url, '{"wind": [1, 2]}', "--token-file", str(admin_file))
+        plain = run("watch", url.replace("wss", "ws"), "--ticks", "1", "--no-reconnect")
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert ok.returncode == 0 and "valid" in ok.stdout, ok.stderr
+    assert bad.returncode == 3 and "UNAUTHORIZED" in bad.stderr
+    assert changed.returncode == 0 and "applied from tick" in changed.stdout, changed.stderr
+    assert plain.returncode != 0                  # no plain-text WebSocket on a TLS port
+
+
+def test_serve_refuses_bad_access_settings(tmp_path, capsys):
+    bad = tmp_path / "tokens.toml"
+    bad.write_text('viewer = ["short"]')
+    assert main(["serve", "--port", "0", "--token-file", str(bad)]) == 2
+    assert "shorter than 16" in capsys.readouterr().err
+    assert main(["serve", "--port", "0", "--tls-cert", str(tmp_path / "c.pem")]) == 2
+    assert "go together" in capsys.readouterr().err
