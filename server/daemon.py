@@ -28,6 +28,9 @@ def add_arguments(p) -> None:
     p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
     p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
     p.add_argument("--max-per-ip", type=int, default=16, help="connections at once from one address (default 16)")
+    p.add_argument("--ops-port", type=int, help="serve /healthz and Prometheus /metrics on this port (off by default; 0 picks one)")
+    p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
     p.add_argument("--port-file", help="write the listening port to this file once serving (for scripts)")
 
 
@@ -51,12 +54,19 @@ async def serve(args) -> int:
                              max_viewers=args.max_viewers, max_per_ip=args.max_per_ip, tokens=tokens, ssl=context,
                              checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every)
     await service.start()
+    ops = None
+    if args.ops_port is not None:
+        from flatcloud.server.ops import OpsServer
+
+        ops = OpsServer(service, args.ops_host, args.ops_port)
+        await ops.start()
     if args.port_file:
         from pathlib import Path
 
         from flatcloud.files import atomic_write
 
-        atomic_write(args.port_file, lambda tmp: Path(tmp).write_text(f"{service.port}\n"))
+        ports = f"{service.port}\n" + (f"{ops.port}\n" if ops else "")
+        atomic_write(args.port_file, lambda tmp: Path(tmp).write_text(ports))
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -68,6 +78,8 @@ async def serve(args) -> int:
     if stop.is_set():
         log.info("signal received: shutting down")
     await service.stop()
+    if ops is not None:
+        await ops.stop()
     s = service.stats
     ticks = sorted(s.tick_s)
     if ticks:
@@ -76,7 +88,27 @@ async def serve(args) -> int:
     return 0
 
 
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, logger, message."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        import json
+
+        entry = {"ts": self.formatTime(record, "%Y-%m-%dT%H:%M:%S") + f".{int(record.msecs):03d}Z", "level": record.levelname.lower(),
+                 "logger": record.name, "msg": record.getMessage()}
+        if record.exc_info:
+            entry["exc"] = self.formatException(record.exc_info)
+        return json.dumps(entry)
+
+
 def cmd_serve(args) -> int:
+    if args.log_format == "json":
+        import time as _time
+
+        formatter = JsonFormatter()
+        formatter.converter = _time.gmtime
+        for handler in logging.getLogger().handlers:
+            handler.setFormatter(formatter)
     try:
         return asyncio.run(serve(args))
     except OSError as exc:          # e.g. the port is taken

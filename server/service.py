@@ -82,13 +82,29 @@ class ServiceStats:
     ticks: int = 0
     overruns: int = 0
     tick_s: list[float] = field(default_factory=list)   # last TICK_HISTORY tick durations
+    tick_s_total: float = 0.0
+    last_tick_at: float = field(default_factory=time.monotonic)
     connects: int = 0
-    rejections: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)   # by reason
+    resyncs: int = 0
+    # totals of viewers that have left (connected viewers keep their own)
+    bytes_sent: int = 0
+    skipped: int = 0
+    keyframes: int = 0
 
     TICK_HISTORY = 1024
 
+    @property
+    def rejections(self) -> int:
+        return sum(self.rejected.values())
+
+    def reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
     def record_tick(self, seconds: float) -> None:
         self.ticks += 1
+        self.tick_s_total += seconds
+        self.last_tick_at = time.monotonic()
         self.tick_s.append(seconds)
         if len(self.tick_s) > self.TICK_HISTORY:
             del self.tick_s[: len(self.tick_s) - self.TICK_HISTORY]
@@ -291,6 +307,7 @@ class WeatherService:
                     if isinstance(event, m.KeyframeRequest):
                         log.info("viewer %r asked for a keyframe (%s)", viewer.name, event.reason)
                         viewer.baseline = None
+                        self.stats.resyncs += 1
                     elif isinstance(event, m.WeatherChange):
                         session.send(self._weather_change(event, viewer))
                     elif isinstance(event, Violation):
@@ -311,13 +328,16 @@ class WeatherService:
             sender.cancel()
             await asyncio.gather(sender, return_exceptions=True)
             self.viewers.discard(viewer)
+            self.stats.bytes_sent += viewer.bytes_sent
+            self.stats.skipped += viewer.skipped
+            self.stats.keyframes += viewer.keyframes_sent
             log.info("viewer %r from %s closed: %s (sent %d frames, %d keyframes, skipped %d)", viewer.name, peer, reason,
                      viewer.frames_sent, viewer.keyframes_sent, viewer.skipped)
 
     async def _refuse(self, ws, session: ServerSession, peer: str, code: m.ErrorCode | None, why: str) -> None:
         if code is not None:
             session.reject(code, why)
-        self.stats.rejections += 1
+        self.stats.reject(code.name.lower() if code is not None else "protocol")
         log.info("refused %s: %s", peer, why)
         try:
             for data in session.data_to_send():
@@ -361,10 +381,10 @@ class WeatherService:
             log.info("weather change %d from %r refused: %s", req.request_id, viewer.name, why)
             return m.ChangeResult(req.request_id, False, why)
         if self.tokens is None or not self.tokens.admin:
-            self.stats.rejections += 1
+            self.stats.reject("change_disabled")
             return refuse("weather changes over the protocol are disabled (no admin tokens configured)")
         if not self.tokens.may_change(req.admin_token):
-            self.stats.rejections += 1
+            self.stats.reject("wrong_admin_token")
             return refuse("wrong admin token")
         try:
             change = json.loads(req.change)
