@@ -57,6 +57,8 @@ PING_INTERVAL_S = 10.0
 PING_TIMEOUT_S = 20.0
 #: Bytes queued in a viewer's socket before a send waits (the per-viewer memory bound, with one frame).
 WRITE_LIMIT_BYTES = 256 << 10
+#: Seconds a closing handshake may take before the socket is dropped (peers that never answer).
+CLOSE_TIMEOUT_S = 2.0
 #: Connections at once from one IP address.
 MAX_PER_IP = 16
 #: Seconds stop() gives senders to deliver the shutdown notice.
@@ -163,7 +165,7 @@ class WeatherService:
         self.encoder.push(self.pipeline.tick, atlas)
         self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
-                                   open_timeout=HANDSHAKE_TIMEOUT_S, ssl=self.ssl)
+                                   open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl)
         self.port = self._server.sockets[0].getsockname()[1]   # port 0 picks a free one
         self._tick_task = asyncio.create_task(self._tick_loop(), name="flatcloud-tick")
         log.info("serving %s on %s (%dx%dx%d, %.3g Hz, effects %s)", self.scene.source, self.url, *self.scene.size,
