@@ -32,3 +32,20 @@ MAX_TOKEN_BYTES = 256
 MAX_VIEWER_NAME_BYTES = 64
 #: Largest weather change (JSON) a WeatherChange may carry.
 MAX_CHANGE_BYTES = 4096
+
+# -- the daemon's connection limits (server/service.py enforces them) --------------
+#: Seconds a new connection has to send its Hello.
+HANDSHAKE_TIMEOUT_S = 5.0
+#: Viewers served at once.
+MAX_VIEWERS = 256
+#: WebSocket keep-alive.
+PING_INTERVAL_S = 10.0
+PING_TIMEOUT_S = 20.0
+#: Bytes queued in a viewer's socket before a send waits (the per-viewer memory bound, with one frame).
+WRITE_LIMIT_BYTES = 256 << 10
+#: Seconds a closing handshake may take before the socket is dropped (peers that never answer).
+CLOSE_TIMEOUT_S = 2.0
+#: Connections at once from one IP address.
+MAX_PER_IP = 16
+#: Seconds stop() gives senders to deliver the shutdown notice.
+SHUTDOWN_GRACE_S = 1.0

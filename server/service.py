@@ -39,6 +39,10 @@ from websockets.asyncio.server import ServerConnection, serve
 import flatcloud
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
+from flatcloud.proto.limits import (
+    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S,
+    SHUTDOWN_GRACE_S, WRITE_LIMIT_BYTES,
+)
 from flatcloud.proto.session import Closed, ServerSession, Violation
 from flatcloud.server.access import Tokens
 from flatcloud.server.checkpoint import newest_valid, write_checkpoint
@@ -47,22 +51,6 @@ from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
 
 log = logging.getLogger("flatcloud.server")
-
-#: Seconds a new connection has to send its Hello.
-HANDSHAKE_TIMEOUT_S = 5.0
-#: Viewers served at once.
-MAX_VIEWERS = 256
-#: WebSocket keep-alive.
-PING_INTERVAL_S = 10.0
-PING_TIMEOUT_S = 20.0
-#: Bytes queued in a viewer's socket before a send waits (the per-viewer memory bound, with one frame).
-WRITE_LIMIT_BYTES = 256 << 10
-#: Seconds a closing handshake may take before the socket is dropped (peers that never answer).
-CLOSE_TIMEOUT_S = 2.0
-#: Connections at once from one IP address.
-MAX_PER_IP = 16
-#: Seconds stop() gives senders to deliver the shutdown notice.
-SHUTDOWN_GRACE_S = 1.0
 
 
 @dataclass(eq=False)

@@ -172,3 +172,17 @@ def test_delta_and_keyframe_vectors_rebuild_the_documented_atlas():
     assert np.array_equal(base, new) and atlas_hash(base) == frames["delta"].atlas_hash
     assert np.array_equal(decode_keyframe(frames["keyframe"].atlas, layout), new)
     assert new[0:2, 4:8].tolist() == [[1, 2, 3, 4], [5, 6, 7, 255]]
+
+
+def test_limits_just_over_are_refused():
+    from flatcloud.server.scene import SceneError, parse_scene
+
+    ok_change = m.encode(m.WeatherChange("t", 1, "x" * limits.MAX_CHANGE_BYTES))
+    assert m.decode(ok_change).change == "x" * limits.MAX_CHANGE_BYTES
+    with pytest.raises(m.ProtocolError, match="change is longer"):
+        m.decode(m.encode(m.WeatherChange("t", 1, "x" * (limits.MAX_CHANGE_BYTES + 1))))
+    assert m.decode(m.encode(m.Hello(1, "t" * limits.MAX_TOKEN_BYTES))).token == "t" * limits.MAX_TOKEN_BYTES
+    many = "\n".join("[[ellipsoids]]\ncenter = [1, 1, 1]\nradii = [1, 1, 1]" for _ in range(limits.MAX_ELLIPSOIDS + 1))
+    with pytest.raises(SceneError, match="over the limit of 256"):
+        parse_scene("[grid]\nsize = [4, 4, 4]\n" + many)
+    parse_scene("[grid]\nsize = [4, 4, 4]\n" + "\n".join(many.split("\n")[3:]))     # exactly 256 is fine

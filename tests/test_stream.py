@@ -317,3 +317,36 @@ def test_readme_embedding_example_runs(capsys):
     exec(compile(code, "README.md", "exec"), {"__name__": "readme_example"})
     out = capsys.readouterr().out
     assert "viewers connect to ws://127.0.0.1:" in out and "density where the players stand:" in out
+
+
+def test_a_frame_just_over_the_client_limit_closes_only_that_connection():
+    from flatcloud.proto import limits
+
+    async def main():
+        async with WeatherService(small_scene(), port=0) as svc:
+            sink = []
+            good = asyncio.create_task(follow(svc.url, "good", 10**9, sink, keep_atlas=False))
+            await wait_for(lambda: len(sink) > 2)
+            results = []
+            for size in (limits.MAX_CLIENT_FRAME_BYTES, limits.MAX_CLIENT_FRAME_BYTES + 1):
+                async with connect(svc.url, compression=None, ping_interval=None, max_size=None) as ws:
+                    await ws.send(m.encode(m.Hello(viewer_name="big")))
+                    await ws.recv()                                   # welcome
+                    await ws.send(b"\x00" * size)
+                    try:
+                        while True:
+                            msg = m.decode(await asyncio.wait_for(ws.recv(), 5))
+                            if isinstance(msg, m.Error):
+                                results.append(msg.code)
+                                break
+                    except websockets.ConnectionClosed as exc:
+                        results.append(exc.rcvd.code if exc.rcvd else None)
+            n = len(sink)
+            await wait_for(lambda: len(sink) > n + 2)
+            good.cancel()
+            await asyncio.gather(good, return_exceptions=True)
+            return results
+
+    at_limit, over = asyncio.run(main())
+    assert at_limit == m.ErrorCode.BAD_FRAME      # read and refused by the decoder: zeros are no frame
+    assert over == 1009                           # refused by the transport: message too big
