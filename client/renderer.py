@@ -79,8 +79,14 @@ class Renderer:
         for prog in (self._gather, self._draw_slice, *self._views.values()):
             _set(prog, "u_grid", grid)
             _set(prog, "u_cols", layout.cols)
+        self._raymarch = ctx.program(vertex_shader=shaders.source("raymarch.glsl", "VERTEX"),
+                                     fragment_shader=shaders.source("raymarch.glsl", "FRAGMENT"))
+        _set(self._raymarch, "u_grid", grid)
+        _set(self._raymarch, "u_cols", layout.cols)
         quad = np.array([-1, -1, 1, -1, -1, 1, -1, 1, 1, -1, 1, 1], dtype="f4")
-        self._quad = ctx.vertex_array(self._draw_slice, [(ctx.buffer(quad.tobytes()), "2f", "in_corner")])
+        quad_buffer = ctx.buffer(quad.tobytes())
+        self._quad = ctx.vertex_array(self._draw_slice, [(quad_buffer, "2f", "in_corner")])
+        self._raymarch_quad = ctx.vertex_array(self._raymarch, [(quad_buffer, "2f", "in_corner")])
         self._buffers = {}      # light buffers by size
         self._targets = {}      # view targets by size
         self._slice_vbo = None
@@ -228,6 +234,35 @@ class Renderer:
         fbo.viewport = (0, 0, w, h)
         fbo.clear(0.0, 0.0, 0.0, 0.0)
         self.draw_view(camera, size, slices, settings)
+        image = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype="f4").reshape(h, w, 4)[::-1].copy()
+        image[..., :3] += (1.0 - image[..., 3:4]) * np.asarray(background, dtype="f4")
+        return image
+
+    # -- the ray-marched baseline --------------------------------------------------
+    def raymarch(self, camera: Camera, size: tuple[int, int], steps: int, shadow_steps: int, settings: LightSettings,
+                 background=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """What modern engines do instead of slicing: view rays with shadow rays (kernels/raymarch.glsl)."""
+        check_view(size, 1)
+        if not (1 <= steps <= 4096 and 1 <= shadow_steps <= 4096):
+            raise SettingsError(f"ray-march steps must be 1..4096, got {steps} and {shadow_steps}")
+        w, h = size
+        right, up, fwd = camera.basis()
+        th = math.tan(math.radians(camera.fov_y) / 2)
+        prog = self._raymarch
+        colour = np.asarray(settings.color) * (1.0 if not settings.lit else settings.albedo)
+        for name, value in (("u_eye", tuple(map(float, camera.eye))), ("u_right", tuple(right)), ("u_up", tuple(up)),
+                            ("u_forward", tuple(fwd)), ("u_tan_half", (th * w / h, th)), ("u_size", (float(w), float(h))),
+                            ("u_near", camera.near), ("u_steps", steps), ("u_shadow_steps", shadow_steps),
+                            ("u_light_dir", tuple(settings.direction)), ("u_color", tuple(map(float, colour))),
+                            ("u_extinction", settings.extinction), ("u_unlit", not settings.lit),
+                            ("u_single", settings.mode == "single"), ("u_density", 0)):
+            _set(prog, name, value)
+        self.density.use(0)
+        fbo = self._target((w, h))
+        fbo.use()
+        fbo.viewport = (0, 0, w, h)
+        fbo.clear(0.0, 0.0, 0.0, 0.0)
+        self._raymarch_quad.render(moderngl.TRIANGLES)
         image = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype="f4").reshape(h, w, 4)[::-1].copy()
         image[..., :3] += (1.0 - image[..., 3:4]) * np.asarray(background, dtype="f4")
         return image

@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     from flatcloud.bench import render as bench_render
 
     bench_render.add_arguments(bench_sub.add_parser("render", help="light pass and view pass ms per frame"))
+    from flatcloud.bench import accuracy as bench_accuracy
+
+    bench_accuracy.add_arguments(bench_sub.add_parser("accuracy", help="accuracy against time: slicing and ray marching against ground truth"))
     from flatcloud.bench import soak as bench_soak
 
     bench_soak.add_arguments(bench_sub.add_parser("soak", help="a long run with viewers: tick percentiles, skipped frames, RSS over time"))

@@ -1,0 +1,283 @@
+"""``flatcloud bench accuracy [--quick] --out DIR``: what accuracy costs in time, measured.
+
+One volume (the default scene scaled down, simulated until it has clouds), one
+camera, one light.  Each setting changes one knob from the defaults and is
+timed on the GL device (median of ``--repeats`` runs, ``ctx.finish`` around
+each) and compared with the float64 ground truth (client/truth.py: a fine
+Beer–Lambert march, T on a grid ``--supersample`` times finer than the
+voxels): RMSE and PSNR of the linear image, and for slicing the per-voxel RMSE
+of the lit volume against c·a·T at the voxel centres.  The ray-marched
+baseline runs on the same device in the same run.  On the server side the
+zstd level trades delta bytes against encode time.
+
+Writes results.csv (one row per setting), pareto.png (error against time,
+slicing and ray marching, Pareto fronts highlighted) and REPORT.md.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from flatcloud.bench.sim import scaled
+from flatcloud.files import atomic_write
+
+BACKGROUND = (0.35, 0.55, 0.85)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--quick", action="store_true", help="small volume and image, fewer repeats (under 2 minutes here)")
+    p.add_argument("--out", default="out/bench/accuracy", help="folder for results.csv, pareto.png, REPORT.md")
+    p.add_argument("--repeats", type=int, help="timed runs per setting (default 5, --quick 3)")
+    p.set_defaults(run=run)
+
+
+def _timed(ctx, fn, repeats: int):
+    result = fn()
+    ctx.finish()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ctx.finish()
+        times.append(time.perf_counter() - t0)
+    return result, statistics.median(times) * 1e3
+
+
+def settings_grid(n_slices: int, resolution: int):
+    """(knob, value, overrides) rows; overrides apply to the default slicing or ray-march setting."""
+    rows = [("default", "default", {})]
+    rows += [("slices", s, {"slices": s}) for s in (8, 16, 32, 64, 128) if s != n_slices]
+    rows += [("light_scale", s, {"light_scale": s}) for s in (0.5, 2.0, 4.0)]
+    rows += [("radius", r, {"radius": r}) for r in (0, 2, 4)]
+    rows += [("normalisation", "paper", {"normalisation": "paper"})]
+    rows += [("atlas_bits", 16, {"bits": 16})]
+    rows += [("resolution", resolution // 2, {"resolution": resolution // 2})]
+    rows += [("raymarch_steps", s, {"method": "raymarch", "steps": s, "shadow_steps": max(4, s // 4)}) for s in (8, 16, 32, 64, 128, 256)]
+    return rows
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from flatcloud.client import truth
+    from flatcloud.client.camera import Camera
+    from flatcloud.client.lighting import LightSettings, major_axis
+    from flatcloud.client.renderer import Renderer, create_headless_context
+    from flatcloud.proto.atlas import AtlasLayout
+    from flatcloud.proto.delta import Compressor
+    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.scene import default_scene
+
+    quick = args.quick
+    size = (32, 32, 16) if quick else (48, 48, 24)
+    resolution = 96 if quick else 160
+    repeats = args.repeats or (3 if quick else 5)
+    supersample = 3
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    scene = scaled(default_scene(), size)
+    pipe = Pipeline(scene)
+    pipe.step(40)
+    density = pipe.density().astype(np.float64)          # the continuous field both methods approximate
+    atlases = [pipe.atlas()]
+    for _ in range(10):
+        pipe.step()
+        atlases.append(pipe.atlas())
+    ctx = create_headless_context()
+    device = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
+    nx, ny, nz = size
+    base_light = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, radius=1, albedo=0.9)
+    camera = Camera.orbit((nx / 2, ny / 2, nz / 2), 1.3 * math.dist((0, 0, 0), size), -60, 20)
+    n_slices = size[major_axis(camera.forward)]
+
+    truths = {}
+
+    def truth_image(res):
+        if res not in truths:
+            t_grid = truth.light_truth(density, base_light, supersample=supersample)
+            truths[res] = truth.view_truth(density, t_grid, camera, (res, res), base_light, BACKGROUND)
+        return truths[res]
+
+    voxel_truth = truth.light_truth(density, base_light)                       # T at the voxel centres
+    lit_truth = voxel_truth[..., None] * np.asarray(base_light.color) * base_light.albedo
+
+    renderers = {}
+
+    def renderer(bits):
+        if bits not in renderers:
+            layout = AtlasLayout(nx, ny, nz, bits)
+            r = Renderer(layout, ctx)
+            quantised = np.rint(density * layout.max_value).astype(layout.dtype)
+            r.upload_atlas(layout.pack(quantised))
+            renderers[bits] = r
+        return renderers[bits]
+
+    rows = []
+    grid = settings_grid(n_slices, resolution)
+    for knob, value, o in tqdm(grid, unit="setting", disable=None, desc="accuracy"):
+        method = o.get("method", "slicing")
+        res = o.get("resolution", resolution)
+        bits = o.get("bits", 8)
+        light = replace(base_light, **{k: o[k] for k in ("light_scale", "radius", "normalisation") if k in o})
+        if light.normalisation == "paper":
+            light = replace(light, albedo=base_light.albedo)
+        r = renderer(bits)
+        row = {"method": method, "knob": knob, "value": value, "slices": o.get("slices", n_slices) if method == "slicing" else "",
+               "light_scale": light.light_scale, "radius": light.radius, "normalisation": light.normalisation, "atlas_bits": bits,
+               "resolution": res, "raymarch_steps": o.get("steps", ""), "shadow_steps": o.get("shadow_steps", "")}
+        if method == "slicing":
+            def light_pass():
+                r.light_pass(light)
+            _, light_ms = _timed(ctx, light_pass, repeats)
+            image, view_ms = _timed(ctx, lambda: r.view_pass(camera, (res, res), row["slices"], light, BACKGROUND), repeats)
+            lit = r.lit_volume()[..., :3]
+            row.update(light_ms=light_ms, view_ms=view_ms, frame_ms=light_ms + view_ms, lit_rmse=truth.rmse(lit, lit_truth))
+        else:
+            image, frame_ms = _timed(ctx, lambda: r.raymarch(camera, (res, res), o["steps"], o["shadow_steps"], light, BACKGROUND), repeats)
+            row.update(light_ms="", view_ms="", frame_ms=frame_ms, lit_rmse="")
+        ref_image = truth_image(res)
+        row.update(rmse=truth.rmse(image[..., :3], ref_image[..., :3]), psnr=truth.psnr(image[..., :3], ref_image[..., :3]))
+        rows.append(row)
+    # server side: zstd level, bytes against encode time on the scene's own deltas
+    layout = scene.layout
+    for level in (1, 3, 9, 19):
+        c = Compressor(level)
+        sizes, times = [], []
+        for a, b in zip(atlases, atlases[1:]):
+            t0 = time.perf_counter()
+            _, payload = c.delta(a, b, layout)
+            times.append(time.perf_counter() - t0)
+            sizes.append(len(payload))
+        rows.append({"method": "stream", "knob": "zstd_level", "value": level, "delta_bytes": statistics.median(sizes),
+                     "encode_ms": statistics.median(times) * 1e3})
+
+    fields = ["method", "knob", "value", "slices", "light_scale", "radius", "normalisation", "atlas_bits", "resolution",
+              "raymarch_steps", "shadow_steps", "light_ms", "view_ms", "frame_ms", "rmse", "psnr", "lit_rmse", "delta_bytes", "encode_ms"]
+
+    def write_csv(tmp):
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            w.writeheader()
+            w.writerows(rows)
+
+    atomic_write(out / "results.csv", write_csv)
+    images = [r for r in rows if r["method"] != "stream"]
+    plot_pareto(images, out / "pareto.png", device)
+    report = make_report(rows, device, size, resolution, repeats, supersample)
+    atomic_write(out / "REPORT.md", lambda tmp: Path(tmp).write_text(report))
+    atomic_write(out / "results.json", lambda tmp: Path(tmp).write_text(json.dumps({"device": device, "rows": rows}, indent=2, default=str)))
+    print(report)
+    print(f"wrote {out / 'results.csv'}, {out / 'pareto.png'}, {out / 'REPORT.md'}")
+    return 0
+
+
+def pareto_front(points):
+    """Indices of points (time, error) not beaten on both by another point, by increasing time."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def plot_pareto(rows, path: Path, device: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    for method, colour in (("slicing", "tab:blue"), ("raymarch", "tab:orange")):
+        pts = [(r["frame_ms"], r["rmse"], f"{r['knob']}={r['value']}") for r in rows if r["method"] == method]
+        if not pts:
+            continue
+        ax.scatter([p[0] for p in pts], [p[1] for p in pts], color=colour, alpha=0.45, label=method)
+        front = [pts[i] for i in pareto_front([(p[0], p[1]) for p in pts])]
+        ax.plot([p[0] for p in front], [p[1] for p in front], "-o", color=colour, lw=2, label=f"{method} Pareto front")
+        for t, e, label in front:
+            ax.annotate(label, (t, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("ms per frame (median)")
+    ax.set_ylabel("RMSE against the float64 Beer–Lambert reference (linear)")
+    ax.set_title(f"accuracy against time on {device.split(' (')[0]}", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+
+    def write(tmp):
+        fig.savefig(tmp, dpi=120)
+
+    atomic_write(path, write)
+    plt.close(fig)
+
+
+def make_report(rows, device, size, resolution, repeats, supersample) -> str:
+    img = [r for r in rows if r["method"] != "stream"]
+    stream = [r for r in rows if r["method"] == "stream"]
+    lines = ["# Accuracy against time", "",
+             f"Device: {device}.  Volume {size[0]}×{size[1]}×{size[2]} (the default scene scaled, 40 ticks), image {resolution}², "
+             f"median of {repeats} runs.  Reference: float64 Beer–Lambert march, 8 samples per voxel, light transmittance on a "
+             f"{supersample}× finer grid.  Regenerate with `flatcloud bench accuracy --out DIR` (`--quick` for the small run).", "",
+             "| method | knob | value | light ms | view ms | frame ms | image RMSE | PSNR dB | lit-volume RMSE |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    fmt = lambda v, f: (f.format(v) if isinstance(v, (int, float)) and v != "" else "")  # noqa: E731
+    for r in img:
+        lines.append(f"| {r['method']} | {r['knob']} | {r['value']} | {fmt(r['light_ms'], '{:.1f}')} | {fmt(r['view_ms'], '{:.1f}')} | "
+                     f"{r['frame_ms']:.1f} | {r['rmse']:.4f} | {r['psnr']:.1f} | {fmt(r['lit_rmse'], '{:.4f}')} |")
+    lines += ["", "| zstd level | steady delta bytes | encode ms |", "|---|---|---|"]
+    lines += [f"| {r['value']} | {r['delta_bytes']:.0f} | {r['encode_ms']:.2f} |" for r in stream]
+    default = next(r for r in img if r["knob"] == "default")
+    marches = [r for r in img if r["method"] == "raymarch"]
+    as_good = [r for r in marches if r["rmse"] <= default["rmse"]]
+    cheapest = min(as_good, key=lambda r: r["frame_ms"]) if as_good else None
+    best_slice = min((r for r in img if r["method"] == "slicing"), key=lambda r: r["rmse"])
+    # knobs in the order their cost rises: does the error fall at every step?
+    default_value = {"slices": default["slices"], "light_scale": default["light_scale"], "radius": default["radius"]}
+    non_monotone = []
+    for knob in ("slices", "light_scale", "radius", "raymarch_steps"):
+        pts = [(r["value"], r["rmse"]) for r in img if r["knob"] == knob]
+        if knob in default_value:
+            pts.append((default_value[knob], default["rmse"]))
+        pts.sort()
+        if any(b[1] > a[1] * 1.02 for a, b in zip(pts, pts[1:])):
+            non_monotone.append(knob)
+    lines += ["", "## What it shows", ""]
+    if cheapest:
+        lines.append(f"At the defaults slicing takes {default['frame_ms']:.1f} ms per frame (light pass {default['light_ms']:.1f} ms) "
+                     f"for an image RMSE of {default['rmse']:.4f}; the cheapest ray march at least as accurate "
+                     f"({cheapest['value']} steps) takes {cheapest['frame_ms']:.1f} ms, {cheapest['frame_ms'] / default['frame_ms']:.2f}× the time.")
+    else:
+        lines.append(f"At the defaults slicing takes {default['frame_ms']:.1f} ms for an image RMSE of {default['rmse']:.4f}, "
+                     "and no ray-march setting measured was less accurate than that.")
+    lines.append(f"The most accurate slicing setting here is {best_slice['knob']}={best_slice['value']} (RMSE {best_slice['rmse']:.4f}); "
+                 f"the ray marcher reaches {min(r['rmse'] for r in marches):.4f} at {max(marches, key=lambda r: r['frame_ms'])['frame_ms']:.0f} ms, "
+                 "so slicing buys speed with an error floor set by its discrete light model (one buffer texel per voxel and slice).")
+    why = {"slices": "more view slices stop helping once the light pass's discrete model dominates the error",
+           "radius": "a wider gather window is the paper's soft-light approximation: it blurs the shadow away from the "
+                     "point-wise Beer–Lambert transmittance of the reference instead of converging to it",
+           "light_scale": "a finer light buffer samples the same slice-wise attenuation, so it helps only until the slice spacing dominates",
+           "raymarch_steps": "past a few samples per voxel the remaining error is the reference's own (its light grid), not the march's"}
+    if non_monotone:
+        lines.append("Error does not fall at every step of cost along " + ", ".join(non_monotone) + ": " +
+                     "; ".join(why[k] for k in non_monotone) + ".")
+    else:
+        lines.append("Error falls at every step of cost along every knob measured.")
+    paper = next((r for r in img if r["knob"] == "normalisation"), None)
+    if paper and paper["rmse"] < default["rmse"] and paper["lit_rmse"] > default["lit_rmse"]:
+        lines.append(f"The paper's normalisation scores a lower image error ({paper['rmse']:.4f}) only because its over-bright light "
+                     f"offsets the slicer's darkening: its lit-volume error ({paper['lit_rmse']:.4f}) is the larger.")
+    lines += ["", "Not in this map yet: the path-traced model-error reference (Mitsuba 3) and the smoothing window "
+              "(changing it changes the field itself, so it needs its own reference per setting).", ""]
+    return "\n".join(lines)
