@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import subprocess
+import sys
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -81,3 +84,17 @@ class BareViewer:
         for out in self.session.data_to_send():
             await self.ws.send(out)
         return data
+
+
+def start_daemon(folder, *args, log=None):
+    """``flatcloud serve --port 0`` in a process; returns (process, ports from its port file, as ints)."""
+    port_file = folder / f"ports-{time.monotonic_ns()}"
+    proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port-file", str(port_file), *args],
+                            stdout=log or subprocess.DEVNULL, stderr=subprocess.STDOUT if log else subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not port_file.exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"the daemon did not start (exit code {proc.poll()})")
+        time.sleep(0.05)
+    return proc, [int(p) for p in port_file.read_text().split()]

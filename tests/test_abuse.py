@@ -6,8 +6,6 @@ import asyncio
 import base64
 import contextlib
 import os
-import subprocess
-import sys
 import time
 import urllib.request
 
@@ -16,6 +14,7 @@ import psutil
 
 from flatcloud.client.session import StreamViewer
 from flatcloud.proto import messages as m
+from streaming import start_daemon
 
 TOKEN = "viewer-token-0123456789"
 INPUTS = 10_000
@@ -39,15 +38,8 @@ def frame(payload: bytes, opcode: int = 2, claim: int | None = None) -> bytes:
 def test_ten_thousand_hostile_inputs(tmp_path):
     tokens = tmp_path / "tokens.toml"
     tokens.write_text(f'viewer = ["{TOKEN}"]\n')
-    ports = tmp_path / "ports"
-    server = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--ops-port", "0", "--port-file", str(ports),
-                               "--token-file", str(tokens), "--max-per-ip", "200"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server, (ws_port, ops_port) = start_daemon(tmp_path, "--port", "0", "--ops-port", "0", "--token-file", str(tokens), "--max-per-ip", "200")
     try:
-        deadline = time.monotonic() + 60
-        while not ports.exists():
-            assert server.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)
-        ws_port, ops_port = (int(p) for p in ports.read_text().split())
         result = asyncio.run(attack(ws_port, psutil.Process(server.pid)))
         health = urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/healthz", timeout=10).status
         alive = server.poll() is None

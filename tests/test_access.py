@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -13,7 +12,7 @@ from flatcloud.cli import main
 from flatcloud.client.control import ChangeRefused, WeatherControl
 from flatcloud.server.access import AccessError, Tokens
 from flatcloud.server.service import WeatherService
-from streaming import small_scene, wait_for
+from streaming import small_scene, start_daemon, wait_for
 
 VIEWER, ADMIN = "viewer-token-0123456789", "admin-token-abcdefghijkl"
 
@@ -81,16 +80,9 @@ def test_serve_with_token_file_and_tls(tmp_path):
     tokens.write_text(f'viewer = ["{VIEWER}"]\nadmin = ["{ADMIN}"]\n')
     admin_file = tmp_path / "admin.txt"
     admin_file.write_text(ADMIN + "\n")
-    port_file = tmp_path / "port"
-    server = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--port-file", str(port_file), "--token-file",
-                               str(tokens), "--tls-cert", str(cert), "--tls-key", str(key)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    server, (port,) = start_daemon(tmp_path, "--port", "0", "--token-file", str(tokens), "--tls-cert", str(cert), "--tls-key", str(key))
     try:
-        deadline = time.monotonic() + 60
-        while not port_file.exists():
-            assert server.poll() is None, server.stderr.read()
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
-        url = f"wss://127.0.0.1:{port_file.read_text().strip()}"
+        url = f"wss://127.0.0.1:{port}"
         env = {"SSL_CERT_FILE": str(cert), "PATH": "/usr/bin:/bin"}
         run = lambda *a: subprocess.run([sys.executable, "-m", "flatcloud", *a], capture_output=True, text=True, timeout=60,  # noqa: E731
                                         env=env)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from flatcloud.client import reference as ref
 from flatcloud.client.lighting import LightSettings
 from flatcloud.files import read_image
 from flatcloud.proto.atlas import AtlasLayout
+from streaming import start_daemon
 
 SCENE = "[grid]\nsize = [24, 20, 10]\n[sim]\nseed = 2\ntick_hz = 50\n[[ellipsoids]]\ncenter = [12, 10, 4]\nradii = [8, 7, 3]\np_ext = 0.001\np_hum = 0.3\np_act = 0.02\n"
 
@@ -53,15 +53,9 @@ def test_render_frames_of_a_scene_as_exr(tmp_path, scene):
 
 
 def test_render_a_server_stream(tmp_path, scene):
-    port_file = tmp_path / "port"
-    server = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", str(scene), "--port", "0", "--port-file", str(port_file)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server, (port,) = start_daemon(tmp_path, str(scene), "--port", "0")
     try:
-        deadline = time.monotonic() + 60
-        while not port_file.exists():
-            assert server.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)
-        url = f"ws://127.0.0.1:{port_file.read_text().strip()}"
+        url = f"ws://127.0.0.1:{port}"
         proc = subprocess.run([sys.executable, "-m", "flatcloud", "render", url, "--frames", "4", "--out", str(tmp_path / "s.png"),
                                "--size", "40x30", "--camera", "orbit:30,30"], capture_output=True, text=True, timeout=120)
     finally:
@@ -102,17 +96,11 @@ def test_view_window_under_xvfb(tmp_path, scene):
 
     if shutil.which("xvfb-run") is None:
         pytest.skip("xvfb-run is not installed; the windowed viewer needs an X display")
-    port_file = tmp_path / "port"
-    server = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", str(scene), "--port", "0", "--port-file", str(port_file)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server, (port,) = start_daemon(tmp_path, str(scene), "--port", "0")
     try:
-        deadline = time.monotonic() + 60
-        while not port_file.exists():
-            assert server.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)
         shot = tmp_path / "window.png"
         proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 800x600x24", sys.executable, "-m", "flatcloud", "view",
-                               f"ws://127.0.0.1:{port_file.read_text().strip()}", "--exit-after", "10", "--screenshot", str(shot),
+                               f"ws://127.0.0.1:{port}", "--exit-after", "10", "--screenshot", str(shot),
                                "--size", "320x240", "--camera", "orbit:-40,30,0.8"], capture_output=True, text=True, timeout=120)
     finally:
         server.terminate()

@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from flatcloud.cli import main
+from streaming import start_daemon
 
 SCENE = """
 [grid]
@@ -27,16 +28,8 @@ p_act = 0.01
 
 
 def start_server(tmp_path, *args):
-    port_file = tmp_path / "port"
-    log = open(tmp_path / "server.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--port-file", str(port_file), *args],
-                            stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 60
-    while not port_file.exists():
-        assert proc.poll() is None, (tmp_path / "server.log").read_text()
-        assert time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    return proc, f"ws://127.0.0.1:{port_file.read_text().strip()}"
+    proc, (port,) = start_daemon(tmp_path, "--port", "0", *args, log=open(tmp_path / "server.log", "w"))
+    return proc, f"ws://127.0.0.1:{port}"
 
 
 def test_streamed_run_equals_offline_sim(tmp_path, capsys):

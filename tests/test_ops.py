@@ -6,7 +6,6 @@ import json
 import re
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 
@@ -14,21 +13,15 @@ import pytest
 import yaml
 
 from flatcloud.cli import build_parser
+from streaming import start_daemon
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_healthz_and_metrics_of_a_running_daemon(tmp_path):
-    port_file = tmp_path / "ports"
     log = tmp_path / "server.log"
-    server = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--ops-port", "0", "--port-file", str(port_file),
-                               "--log-format", "json"], stdout=open(log, "w"), stderr=subprocess.STDOUT)
+    server, (ws_port, ops_port) = start_daemon(tmp_path, "--port", "0", "--ops-port", "0", "--log-format", "json", log=open(log, "w"))
     try:
-        deadline = time.monotonic() + 60
-        while not port_file.exists():
-            assert server.poll() is None and time.monotonic() < deadline
-            time.sleep(0.05)
-        ws_port, ops_port = port_file.read_text().split()
         watch = subprocess.run([sys.executable, "-m", "flatcloud", "watch", f"ws://127.0.0.1:{ws_port}", "--ticks", "10", "--quiet",
                                 "--no-reconnect"], capture_output=True, text=True, timeout=60)
         assert watch.returncode == 0

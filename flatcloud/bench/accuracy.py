@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.bench.render import timed_gl
 from flatcloud.bench.sim import scaled
 from flatcloud.files import atomic_write
 
@@ -37,18 +38,6 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default="out/bench/accuracy", help="folder for results.csv, pareto.png, REPORT.md")
     p.add_argument("--repeats", type=int, help="timed runs per setting (default 5, --quick 3)")
     p.set_defaults(run=run)
-
-
-def _timed(ctx, fn, repeats: int):
-    result = fn()
-    ctx.finish()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ctx.finish()
-        times.append(time.perf_counter() - t0)
-    return result, statistics.median(times) * 1e3
 
 
 def settings_grid(n_slices: int, resolution: int):
@@ -137,12 +126,12 @@ def run(args) -> int:
         if method == "slicing":
             def light_pass():
                 r.light_pass(light)
-            _, light_ms = _timed(ctx, light_pass, repeats)
-            image, view_ms = _timed(ctx, lambda: r.view_pass(camera, (res, res), row["slices"], light, BACKGROUND), repeats)
+            _, light_ms = timed_gl(ctx, light_pass, repeats)
+            image, view_ms = timed_gl(ctx, lambda: r.view_pass(camera, (res, res), row["slices"], light, BACKGROUND), repeats)
             lit = r.lit_volume()[..., :3]
             row.update(light_ms=light_ms, view_ms=view_ms, frame_ms=light_ms + view_ms, lit_rmse=truth.rmse(lit, lit_truth))
         else:
-            image, frame_ms = _timed(ctx, lambda: r.raymarch(camera, (res, res), o["steps"], o["shadow_steps"], light, BACKGROUND), repeats)
+            image, frame_ms = timed_gl(ctx, lambda: r.raymarch(camera, (res, res), o["steps"], o["shadow_steps"], light, BACKGROUND), repeats)
             row.update(light_ms="", view_ms="", frame_ms=frame_ms, lit_rmse="")
         ref_image = truth_image(res)
         row.update(rmse=truth.rmse(image[..., :3], ref_image[..., :3]), psnr=truth.psnr(image[..., :3], ref_image[..., :3]))

@@ -25,8 +25,9 @@ def add_arguments(p) -> None:
     p.set_defaults(run=run)
 
 
-def _timed(ctx, fn, repeats: int) -> float:
-    fn()
+def timed_gl(ctx, fn, repeats: int):
+    """(fn's result, median ms of ``repeats`` runs after one warm-up), the GL pipeline drained around each."""
+    result = fn()
     ctx.finish()
     times = []
     for _ in range(repeats):
@@ -34,7 +35,7 @@ def _timed(ctx, fn, repeats: int) -> float:
         fn()
         ctx.finish()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    return result, statistics.median(times) * 1e3
 
 
 def run(args) -> int:
@@ -55,10 +56,10 @@ def run(args) -> int:
         pipe.step(args.ticks)
         renderer = Renderer(scene.layout, ctx)
         renderer.upload_atlas(pipe.atlas())
-        light_ms = _timed(ctx, lambda: renderer.light_pass(settings), args.repeats)
+        _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(settings), args.repeats)
         camera = Camera.orbit((n / 2, n / 2, n / 2), 1.6 * n * 3**0.5, -60, 20)
         for res in (int(s) for s in args.resolutions.split(",")):
-            view_ms = _timed(ctx, lambda: renderer.view_pass(camera, (res, res), n, settings), args.repeats)
+            _, view_ms = timed_gl(ctx, lambda: renderer.view_pass(camera, (res, res), n, settings), args.repeats)
             rows.append({"size": n, "slices": n, "resolution": res, "light_pass_ms": light_ms, "view_pass_ms": view_ms,
                          "frame_ms": light_ms + view_ms})
     _print_table(["volume", "slices", "image", "light pass ms", "view pass ms", "frame ms"],
