@@ -17,6 +17,7 @@ import math
 import threading
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -174,7 +175,7 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
                 from flatcloud.render import save_frame
 
                 pixels = np.frombuffer(ctx.screen.read(components=3, dtype="f4"), "f4").reshape(h, w, 3)[::-1]
-                save_frame(__import__("pathlib").Path(screenshot), np.concatenate([pixels, np.ones((h, w, 1), "f4")], -1))
+                save_frame(Path(screenshot), np.concatenate([pixels, np.ones((h, w, 1), "f4")], -1))
             glfw.swap_buffers(window)
             frames += 1
             fps_n += 1
