@@ -94,3 +94,22 @@ def test_ground_truth_converges_with_its_light_grid():
     fine = truth.raymarch(d, cam, (24, 20), 256, 128, st)
     errs = [truth.rmse(i, fine) for i in images]
     assert errs[2] < errs[1] < errs[0] and errs[2] < 1e-3
+
+
+def test_path_tracer_conventions_match_the_reference():
+    """Where the models coincide the path tracer must agree with the Beer–Lambert reference (needs Mitsuba 3)."""
+    from flatcloud.client import pathtrace
+
+    if not pathtrace.available():
+        pytest.skip("Mitsuba 3 is not installed (pip install 'flatcloud[pathtrace]')")
+    z, y, x = np.indices((8, 10, 12)) + 0.5
+    d = np.clip(1.2 - ((x - 4) ** 2 / 9 + (y - 5) ** 2 / 9 + (z - 4) ** 2 / 6), 0, 1)    # off-centre: a mirrored camera would show
+    cam = Camera.orbit((6, 5, 4), 30, 35, 25)
+    absorb = LightSettings(direction=(0.3, 0.4, 0.86), extinction=1.5, albedo=0.0)
+    bg = (0.3, 0.5, 0.8)
+    ref = truth.view_truth(d, truth.light_truth(d, absorb), cam, (48, 36), absorb, bg, samples_per_voxel=16)
+    assert truth.rmse(pathtrace.render(d, cam, (48, 36), absorb, bg, spp=256), ref[..., :3]) < 6e-3     # noise only
+    single = LightSettings(direction=(0.3, 0.4, 0.86), extinction=1.5, albedo=0.9)
+    ref = truth.view_truth(d, truth.light_truth(d, single, supersample=3), cam, (48, 36), single)
+    pt = pathtrace.render(d, cam, (48, 36), single, spp=256, max_depth=2, sky_light=False)     # single scattering only
+    assert truth.rmse(pt, ref[..., :3]) < 8e-3 and pt.mean() == pytest.approx(ref[..., :3].mean(), rel=0.02)

@@ -96,6 +96,16 @@ def run(args) -> int:
             truths[res] = truth.view_truth(density, t_grid, camera, (res, res), base_light, BACKGROUND)
         return truths[res]
 
+    from flatcloud.client import pathtrace
+
+    pt_spp = 64 if quick else 256
+    path_traced = {}
+
+    def path_traced_image(res):
+        if pathtrace.available() and res not in path_traced:
+            path_traced[res] = pathtrace.render(density, camera, (res, res), base_light, BACKGROUND, spp=pt_spp)
+        return path_traced.get(res)
+
     voxel_truth = truth.light_truth(density, base_light)                       # T at the voxel centres
     lit_truth = voxel_truth[..., None] * np.asarray(base_light.color) * base_light.albedo
 
@@ -135,7 +145,14 @@ def run(args) -> int:
             row.update(light_ms="", view_ms="", frame_ms=frame_ms, lit_rmse="")
         ref_image = truth_image(res)
         row.update(rmse=truth.rmse(image[..., :3], ref_image[..., :3]), psnr=truth.psnr(image[..., :3], ref_image[..., :3]))
+        pt = path_traced_image(res)
+        if pt is not None:
+            row.update(pt_rmse=truth.rmse(image[..., :3], pt), pt_psnr=truth.psnr(image[..., :3], pt))
         rows.append(row)
+    if path_traced:
+        rows.append({"method": "reference", "knob": "beer_lambert", "value": "float64", "resolution": resolution,
+                     "pt_rmse": truth.rmse(truth_image(resolution)[..., :3], path_traced[resolution]),
+                     "pt_psnr": truth.psnr(truth_image(resolution)[..., :3], path_traced[resolution])})
     # server side: zstd level, bytes against encode time on the scene's own deltas
     layout = scene.layout
     for level in (1, 3, 9, 19):
@@ -150,7 +167,8 @@ def run(args) -> int:
                      "encode_ms": statistics.median(times) * 1e3})
 
     fields = ["method", "knob", "value", "slices", "light_scale", "radius", "normalisation", "atlas_bits", "resolution",
-              "raymarch_steps", "shadow_steps", "light_ms", "view_ms", "frame_ms", "rmse", "psnr", "lit_rmse", "delta_bytes", "encode_ms"]
+              "raymarch_steps", "shadow_steps", "light_ms", "view_ms", "frame_ms", "rmse", "psnr", "lit_rmse", "pt_rmse", "pt_psnr",
+              "delta_bytes", "encode_ms"]
 
     def write_csv(tmp):
         with open(tmp, "w", newline="") as f:
@@ -159,9 +177,9 @@ def run(args) -> int:
             w.writerows(rows)
 
     atomic_write(out / "results.csv", write_csv)
-    images = [r for r in rows if r["method"] != "stream"]
+    images = [r for r in rows if r["method"] in ("slicing", "raymarch")]
     plot_pareto(images, out / "pareto.png", device)
-    report = make_report(rows, device, size, resolution, repeats, supersample)
+    report = make_report(rows, device, size, resolution, repeats, supersample, pt_spp if path_traced else None)
     atomic_write(out / "REPORT.md", lambda tmp: Path(tmp).write_text(report))
     atomic_write(out / "results.json", lambda tmp: Path(tmp).write_text(json.dumps({"device": device, "rows": rows}, indent=2, default=str)))
     print(report)
@@ -212,19 +230,20 @@ def plot_pareto(rows, path: Path, device: str) -> None:
     plt.close(fig)
 
 
-def make_report(rows, device, size, resolution, repeats, supersample) -> str:
-    img = [r for r in rows if r["method"] != "stream"]
+def make_report(rows, device, size, resolution, repeats, supersample, pt_spp=None) -> str:
+    img = [r for r in rows if r["method"] in ("slicing", "raymarch")]
     stream = [r for r in rows if r["method"] == "stream"]
     lines = ["# Accuracy against time", "",
              f"Device: {device}.  Volume {size[0]}×{size[1]}×{size[2]} (the default scene scaled, 40 ticks), image {resolution}², "
              f"median of {repeats} runs.  Reference: float64 Beer–Lambert march, 8 samples per voxel, light transmittance on a "
              f"{supersample}× finer grid.  Regenerate with `flatcloud bench accuracy --out DIR` (`--quick` for the small run).", "",
-             "| method | knob | value | light ms | view ms | frame ms | image RMSE | PSNR dB | lit-volume RMSE |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| method | knob | value | light ms | view ms | frame ms | image RMSE | PSNR dB | lit-volume RMSE | RMSE vs path tracer |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda v, f: (f.format(v) if isinstance(v, (int, float)) and v != "" else "")  # noqa: E731
     for r in img:
         lines.append(f"| {r['method']} | {r['knob']} | {r['value']} | {fmt(r['light_ms'], '{:.1f}')} | {fmt(r['view_ms'], '{:.1f}')} | "
-                     f"{r['frame_ms']:.1f} | {r['rmse']:.4f} | {r['psnr']:.1f} | {fmt(r['lit_rmse'], '{:.4f}')} |")
+                     f"{r['frame_ms']:.1f} | {r['rmse']:.4f} | {r['psnr']:.1f} | {fmt(r['lit_rmse'], '{:.4f}')} | "
+                     f"{fmt(r.get('pt_rmse', ''), '{:.4f}')} |")
     lines += ["", "| zstd level | steady delta bytes | encode ms |", "|---|---|---|"]
     lines += [f"| {r['value']} | {r['delta_bytes']:.0f} | {r['encode_ms']:.2f} |" for r in stream]
     default = next(r for r in img if r["knob"] == "default")
@@ -267,6 +286,14 @@ def make_report(rows, device, size, resolution, repeats, supersample) -> str:
     if paper and paper["rmse"] < default["rmse"] and paper["lit_rmse"] > default["lit_rmse"]:
         lines.append(f"The paper's normalisation scores a lower image error ({paper['rmse']:.4f}) only because its over-bright light "
                      f"offsets the slicer's darkening: its lit-volume error ({paper['lit_rmse']:.4f}) is the larger.")
-    lines += ["", "Not in this map yet: the path-traced model-error reference (Mitsuba 3) and the smoothing window "
-              "(changing it changes the field itself, so it needs its own reference per setting).", ""]
+    reference = next((r for r in rows if r["method"] == "reference"), None)
+    if reference is not None:
+        lines.append(f"Model error: against Mitsuba 3 (`volpath`, `heterogeneous` medium, {pt_spp} spp: multiple scattering, "
+                     f"isotropic phase and the sky's light on the cloud), the Beer–Lambert reference itself is at RMSE "
+                     f"{reference['pt_rmse']:.4f} and default slicing at {default['pt_rmse']:.4f}: the single-scattering light "
+                     "model, not its implementation, is the larger error.")
+    else:
+        lines.append("Model error: Mitsuba 3 is not installed (`pip install 'flatcloud[pathtrace]'`), so there is no path-traced column.")
+    lines += ["", "Not in this map: the smoothing window (changing it changes the field itself, so it needs its own "
+              "reference per setting).", ""]
     return "\n".join(lines)
