@@ -8,6 +8,7 @@ import signal
 import ssl
 
 from flatcloud.errors import BadInput
+from flatcloud.proto import limits
 from flatcloud.server.access import Tokens
 from flatcloud.server.scene import load_scene
 from flatcloud.server.service import WeatherService
@@ -21,17 +22,17 @@ def add_arguments(p) -> None:
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one and logs it)")
     p.add_argument("--zstd-level", type=int, default=1, help="zstd level of keyframes and deltas, -7..22 (default 1)")
     p.add_argument("--ticks", type=int, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
-    p.add_argument("--max-viewers", type=int, default=256, help="viewers served at once (default 256)")
+    p.add_argument("--max-viewers", type=int, default=limits.MAX_VIEWERS, help=f"viewers served at once (default {limits.MAX_VIEWERS})")
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
     p.add_argument("--checkpoint-every", type=int, default=100, help="ticks between checkpoints (default 100; one more on shutdown)")
     p.add_argument("--token-file", help="TOML file with viewer = [...] and admin = [...] tokens; without it anyone may watch")
     p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
     p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
-    p.add_argument("--max-per-ip", type=int, default=16, help="connections at once from one address (default 16)")
+    p.add_argument("--max-per-ip", type=int, default=limits.MAX_PER_IP, help=f"connections at once from one address (default {limits.MAX_PER_IP})")
     p.add_argument("--ops-port", type=int, help="serve /healthz and Prometheus /metrics on this port (off by default; 0 picks one)")
     p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
     p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
-    p.add_argument("--port-file", help="write the listening port to this file once serving (for scripts)")
+    p.add_argument("--port-file", help="once serving, write the WebSocket port (and on a second line the ops port) to this file")
 
 
 async def serve(args) -> int:

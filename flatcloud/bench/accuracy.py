@@ -122,6 +122,10 @@ def run(args) -> int:
 
     rows = []
     grid = settings_grid(n_slices, resolution)
+    # references first: a path tracer's worker threads must not share the CPU with the timings
+    for res in {o.get("resolution", resolution) for _, _, o in grid}:
+        truth_image(res)
+        path_traced_image(res)
     for knob, value, o in tqdm(grid, unit="setting", disable=None, desc="accuracy"):
         method = o.get("method", "slicing")
         res = o.get("resolution", resolution)
