@@ -41,7 +41,8 @@ def add_arguments(p) -> None:
 
 
 def settings_grid(n_slices: int, resolution: int):
-    """(knob, value, overrides) rows; overrides apply to the default slicing or ray-march setting."""
+    """Viewer-side knobs; the smoothing window (a server knob that changes the field) is measured separately."""
+    # (knob, value, overrides) rows; overrides apply to the default slicing or ray-march setting
     rows = [("default", "default", {})]
     rows += [("slices", s, {"slices": s}) for s in (8, 16, 32, 64, 128) if s != n_slices]
     rows += [("light_scale", s, {"light_scale": s}) for s in (0.5, 2.0, 4.0)]
@@ -157,6 +158,54 @@ def run(args) -> int:
         rows.append({"method": "reference", "knob": "beer_lambert", "value": "float64", "resolution": resolution,
                      "pt_rmse": truth.rmse(truth_image(resolution)[..., :3], path_traced[resolution]),
                      "pt_psnr": truth.psnr(truth_image(resolution)[..., :3], path_traced[resolution])})
+    # the smoothing window: each window is a field of its own, so each gets its own references;
+    # its cost is the server's (smoothing + atlas device ms per tick), the viewer's frame beside it
+    from flatcloud.server.scene import Smoothing, SmoothingKernel
+
+    windows = [("box r=0 frames=1", Smoothing(0, 1)), ("box r=2 frames=4", Smoothing(2, 4)),
+               ("gaussian r=2 frames=3", Smoothing(2, 3, SmoothingKernel.GAUSSIAN))]
+    fields_ = []
+    for label, sm in windows:
+        p = Pipeline(replace(scene, smoothing=sm))
+        p.step(40)
+        server = []
+        for _ in range(10):
+            before = p.stats["smoothing"].device_s + p.stats["atlas"].device_s
+            p.step()
+            p.enqueue_atlas()
+            p.sync()
+            server.append((p.stats["smoothing"].device_s + p.stats["atlas"].device_s - before) * 1e3)
+        field = p.density().astype(np.float64)
+        t_grid = truth.light_truth(field, base_light, supersample=supersample)
+        ref = truth.view_truth(field, t_grid, camera, (resolution, resolution), base_light, BACKGROUND)
+        pt = pathtrace.render(field, camera, (resolution, resolution), base_light, BACKGROUND, spp=pt_spp) if pathtrace.available() else None
+        lit_ref = truth.light_truth(field, base_light)[..., None] * np.asarray(base_light.color) * base_light.albedo
+        fields_.append((label, sm, field, ref, pt, lit_ref, statistics.median(server)))
+    for label, sm, field, ref, pt, lit_ref, server_ms in fields_:
+        layout8 = AtlasLayout(nx, ny, nz, 8)
+        r = Renderer(layout8, ctx)
+        r.upload_atlas(layout8.pack(np.rint(field * 255).astype(np.uint8)))
+        _, light_ms = timed_gl(ctx, lambda: r.light_pass(base_light), repeats)
+        image, view_ms = timed_gl(ctx, lambda: r.view_pass(camera, (resolution, resolution), n_slices, base_light, BACKGROUND), repeats)
+        row = {"method": "slicing", "knob": "smoothing", "value": label, "slices": n_slices, "light_scale": base_light.light_scale,
+               "radius": base_light.radius, "normalisation": base_light.normalisation, "atlas_bits": 8, "resolution": resolution,
+               "raymarch_steps": "", "shadow_steps": "", "light_ms": light_ms, "view_ms": view_ms, "frame_ms": light_ms + view_ms,
+               "server_smoothing_ms": server_ms, "rmse": truth.rmse(image[..., :3], ref[..., :3]),
+               "psnr": truth.psnr(image[..., :3], ref[..., :3]), "lit_rmse": truth.rmse(r.lit_volume()[..., :3], lit_ref)}
+        if pt is not None:
+            row.update(pt_rmse=truth.rmse(image[..., :3], pt), pt_psnr=truth.psnr(image[..., :3], pt))
+        rows.append(row)
+    default_server = Pipeline(scene)
+    default_server.step(40)
+    ms = []
+    for _ in range(10):
+        before = default_server.stats["smoothing"].device_s + default_server.stats["atlas"].device_s
+        default_server.step()
+        default_server.enqueue_atlas()
+        default_server.sync()
+        ms.append((default_server.stats["smoothing"].device_s + default_server.stats["atlas"].device_s - before) * 1e3)
+    next(r for r in rows if r["knob"] == "default")["server_smoothing_ms"] = statistics.median(ms)
+
     # server side: zstd level, bytes against encode time on the scene's own deltas
     layout = scene.layout
     for level in (1, 3, 9, 19):
@@ -171,7 +220,8 @@ def run(args) -> int:
                      "encode_ms": statistics.median(times) * 1e3})
 
     fields = ["method", "knob", "value", "slices", "light_scale", "radius", "normalisation", "atlas_bits", "resolution",
-              "raymarch_steps", "shadow_steps", "light_ms", "view_ms", "frame_ms", "rmse", "psnr", "lit_rmse", "pt_rmse", "pt_psnr",
+              "raymarch_steps", "shadow_steps", "light_ms", "view_ms", "frame_ms", "server_smoothing_ms", "rmse", "psnr", "lit_rmse",
+              "pt_rmse", "pt_psnr",
               "delta_bytes", "encode_ms"]
 
     def write_csv(tmp):
@@ -298,6 +348,13 @@ def make_report(rows, device, size, resolution, repeats, supersample, pt_spp=Non
                      "model, not its implementation, is the larger error.")
     else:
         lines.append("Model error: Mitsuba 3 is not installed (`pip install 'flatcloud[pathtrace]'`), so there is no path-traced column.")
-    lines += ["", "Not in this map: the smoothing window (changing it changes the field itself, so it needs its own "
-              "reference per setting).", ""]
+    smooth = [r for r in img if r["knob"] == "smoothing"]
+    if smooth:
+        lines.append("Smoothing windows are fields of their own, each measured against references computed on its own density: "
+                     + "; ".join(f"{r['value']} costs the server {r['server_smoothing_ms']:.2f} ms a tick and renders at RMSE {r['rmse']:.4f}"
+                                 for r in smooth)
+                     + f" (the default window: {default.get('server_smoothing_ms', float('nan')):.2f} ms, RMSE {default['rmse']:.4f})."
+                     + ("  The unsmoothed field renders worst: a wider window smooths what the viewer has to reproduce, where slicing's "
+                        "coarse light model errs least." if max(smooth, key=lambda r: r["rmse"])["value"].startswith("box r=0") else ""))
+    lines.append("")
     return "\n".join(lines)
