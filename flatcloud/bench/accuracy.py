@@ -166,22 +166,14 @@ def run(args) -> int:
                ("gaussian r=2 frames=3", Smoothing(2, 3, SmoothingKernel.GAUSSIAN))]
     fields_ = []
     for label, sm in windows:
-        p = Pipeline(replace(scene, smoothing=sm))
-        p.step(40)
-        server = []
-        for _ in range(10):
-            before = p.stats["smoothing"].device_s + p.stats["atlas"].device_s
-            p.step()
-            p.enqueue_atlas()
-            p.sync()
-            server.append((p.stats["smoothing"].device_s + p.stats["atlas"].device_s - before) * 1e3)
+        p, server_ms = server_smoothing(replace(scene, smoothing=sm))
         field = p.density().astype(np.float64)
         t_grid = truth.light_truth(field, base_light, supersample=supersample)
         ref = truth.view_truth(field, t_grid, camera, (resolution, resolution), base_light, BACKGROUND)
         pt = pathtrace.render(field, camera, (resolution, resolution), base_light, BACKGROUND, spp=pt_spp) if pathtrace.available() else None
         lit_ref = truth.light_truth(field, base_light)[..., None] * np.asarray(base_light.color) * base_light.albedo
-        fields_.append((label, sm, field, ref, pt, lit_ref, statistics.median(server)))
-    for label, sm, field, ref, pt, lit_ref, server_ms in fields_:
+        fields_.append((label, field, ref, pt, lit_ref, server_ms))
+    for label, field, ref, pt, lit_ref, server_ms in fields_:
         layout8 = AtlasLayout(nx, ny, nz, 8)
         r = Renderer(layout8, ctx)
         r.upload_atlas(layout8.pack(np.rint(field * 255).astype(np.uint8)))
@@ -195,16 +187,7 @@ def run(args) -> int:
         if pt is not None:
             row.update(pt_rmse=truth.rmse(image[..., :3], pt), pt_psnr=truth.psnr(image[..., :3], pt))
         rows.append(row)
-    default_server = Pipeline(scene)
-    default_server.step(40)
-    ms = []
-    for _ in range(10):
-        before = default_server.stats["smoothing"].device_s + default_server.stats["atlas"].device_s
-        default_server.step()
-        default_server.enqueue_atlas()
-        default_server.sync()
-        ms.append((default_server.stats["smoothing"].device_s + default_server.stats["atlas"].device_s - before) * 1e3)
-    next(r for r in rows if r["knob"] == "default")["server_smoothing_ms"] = statistics.median(ms)
+    next(r for r in rows if r["knob"] == "default")["server_smoothing_ms"] = server_smoothing(scene)[1]
 
     # server side: zstd level, bytes against encode time on the scene's own deltas
     layout = scene.layout
@@ -239,6 +222,26 @@ def run(args) -> int:
     print(report)
     print(f"wrote {out / 'results.csv'}, {out / 'pareto.png'}, {out / 'REPORT.md'}")
     return 0
+
+
+def server_smoothing(scene, warmup: int = 40, ticks: int = 10):
+    """(the pipeline after ``warmup + ticks`` ticks, median device ms of smoothing + atlas per tick)."""
+    from flatcloud.server.pipeline import Pipeline
+
+    p = Pipeline(scene)
+    p.step(warmup)
+
+    def spent() -> float:
+        return p.stats["smoothing"].device_s + p.stats["atlas"].device_s
+
+    ms = []
+    for _ in range(ticks):
+        before = spent()
+        p.step()
+        p.enqueue_atlas()
+        p.sync()
+        ms.append((spent() - before) * 1e3)
+    return p, statistics.median(ms)
 
 
 def pareto_front(points):
