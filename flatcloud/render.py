@@ -107,17 +107,9 @@ def save_lit(path: str, lit: np.ndarray, tick: int | None) -> None:
 # -- sources: each yields (tick, atlas, changed tiles or None for all) --------------
 
 def _state_frames(path: str, frames: int):
-    from flatcloud.proto.atlas import AtlasLayout
+    from flatcloud.server.state import load_state_atlas
 
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            atlas, tick = f["atlas"], int(f["tick"]) if "tick" in f.files else None
-            shape = f["density"].shape if "density" in f.files else f["cld"].shape
-    except (OSError, KeyError, ValueError) as exc:
-        raise OutputError(f"{path}: not a state file with an atlas ({exc})") from None
-    layout = AtlasLayout(shape[2], shape[1], shape[0], 8 if atlas.dtype == np.uint8 else 16)
-    if atlas.shape != layout.shape:
-        raise OutputError(f"{path}: atlas shape {atlas.shape} does not match its volume {shape}")
+    layout, atlas, tick = load_state_atlas(path)     # StateError: checked from the headers before reading
     yield layout
     for _ in range(frames):
         yield tick, atlas, None
