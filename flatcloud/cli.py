@@ -45,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--checkpoint", metavar="DIR", help="write checkpoints into DIR (every --checkpoint-every ticks and at the end)")
     sim.add_argument("--checkpoint-every", type=int, default=50, help="ticks between checkpoints (default 50)")
     sim.add_argument("--resume", metavar="DIR", help="continue from the newest valid checkpoint in DIR for --ticks more ticks")
+    sim.add_argument("--checkpoint-key", metavar="FILE", help="key file of keyed checkpoint checksums (see serve --checkpoint-key)")
     sim.set_defaults(run=cmd_sim)
 
     serve = sub.add_parser("serve", help="run the weather daemon: simulate and stream to viewers over WebSocket")
@@ -105,23 +106,33 @@ def cmd_sim(args) -> int:
 
     # Everything the user gave is checked before the simulation starts.
     scene = load_scene(args.scene)
-    resumed = None
+    resumed = writer = key = None
+    if args.checkpoint_key:
+        from flatcloud.server.checkpoint import load_key
+
+        if not (args.checkpoint or args.resume):
+            raise BadInput("--checkpoint-key goes with --checkpoint or --resume")
+        key = load_key(args.checkpoint_key, args.checkpoint or args.resume)
+    if args.checkpoint and (args.backend != "opencl" or args.checkpoint_every < 1):
+        raise BadInput("--checkpoint needs the opencl backend and --checkpoint-every >= 1")
+    if args.checkpoint:
+        from flatcloud.server.checkpoint import CheckpointWriter
+
+        writer = CheckpointWriter(args.checkpoint, key)     # locked until exit: one writer per directory
+    same_dir = bool(args.resume and args.checkpoint) and Path(args.resume).resolve() == Path(args.checkpoint).resolve()
     if args.resume:
-        from flatcloud.server.checkpoint import newest_valid
-        from flatcloud.server.scene import scene_to_dict
+        from flatcloud.server.checkpoint import resume_point
 
         if args.init:
             raise BadInput("--init and --resume both give a starting state; use one")
         if args.backend != "opencl":
             raise BadInput("--resume needs the opencl backend")
-        resumed = newest_valid(args.resume)
+        resumed = writer.resume_point(scene, args.scene is not None) if same_dir else resume_point(args.resume, scene, args.scene is not None, key)
         if resumed is None:
             raise BadInput(f"{args.resume}: no valid checkpoint to resume from")
-        if args.scene is not None and scene_to_dict(scene) != scene_to_dict(resumed.scene):
-            raise BadInput(f"{resumed.path}: the checkpoint was written for another scene than {args.scene}")
         scene = resumed.scene
-    if args.checkpoint and (args.backend != "opencl" or args.checkpoint_every < 1):
-        raise BadInput("--checkpoint needs the opencl backend and --checkpoint-every >= 1")
+    if writer is not None and not same_dir:
+        writer.start_fresh(resumed.base_scene or resumed.scene if resumed else scene)
     if args.out and Path(args.out).suffix != ".npz":
         raise BadInput(f"{args.out}: state files are .npz")
     if args.atlas_out:
@@ -142,13 +153,11 @@ def cmd_sim(args) -> int:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    if args.checkpoint:
-        from flatcloud.server.checkpoint import write_checkpoint
     for _ in tqdm(range(args.ticks), unit="tick", disable=None if args.ticks >= PROGRESS_MIN_TICKS else True, file=sys.stderr):
         sim.step()
-        if args.checkpoint and sim.tick % args.checkpoint_every == 0:
-            write_checkpoint(args.checkpoint, sim)
-    final_checkpoint = write_checkpoint(args.checkpoint, sim) if args.checkpoint else None
+        if writer and sim.tick % args.checkpoint_every == 0:
+            writer.write(sim)
+    final_checkpoint = writer.write(sim) if writer else None
     atlas = sim.atlas()
     elapsed = time.perf_counter() - start
     final = sim.state()
@@ -170,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from flatcloud.client.lighting import SettingsError
     from flatcloud.server.access import AccessError
+    from flatcloud.server.checkpoint import CheckpointError
     from flatcloud.files import OutputError
     from flatcloud.server.scene import SceneError
     from flatcloud.server.state import StateError
@@ -180,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("websockets").setLevel(logging.WARNING)
     try:
         return args.run(args)
-    except (SceneError, StateError, OutputError, SettingsError, AccessError, BadInput) as exc:
+    except (SceneError, StateError, OutputError, SettingsError, AccessError, BadInput, CheckpointError) as exc:
         print(f"flatcloud: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

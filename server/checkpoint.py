@@ -396,6 +396,10 @@ class CheckpointWriter:
             os.close(self._fd)          # releases the lock
             self._fd = None
 
+    def __del__(self) -> None:
+        if getattr(self, "_fd", None) is not None:
+            self.close()
+
     def __enter__(self) -> "CheckpointWriter":
         return self
 

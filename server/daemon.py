@@ -25,6 +25,8 @@ def add_arguments(p) -> None:
     p.add_argument("--max-viewers", type=int, default=limits.MAX_VIEWERS, help=f"viewers served at once (default {limits.MAX_VIEWERS})")
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
     p.add_argument("--checkpoint-every", type=int, default=100, help="ticks between checkpoints (default 100; one more on shutdown)")
+    p.add_argument("--checkpoint-key", metavar="FILE", help="key file (16+ random bytes, mode 600, outside DIR): checkpoints carry a "
+                   "keyed checksum and files without it are refused")
     p.add_argument("--token-file", help="TOML file with viewer = [...] and admin = [...] tokens; without it anyone may watch")
     p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
     p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
@@ -41,6 +43,13 @@ async def serve(args) -> int:
         raise BadInput(f"--zstd-level must be in -7..22, got {args.zstd_level}")
     if args.checkpoint_every < 1:
         raise BadInput(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
+    checkpoint_key = None
+    if args.checkpoint_key:
+        from flatcloud.server.checkpoint import load_key
+
+        if not args.checkpoint:
+            raise BadInput("--checkpoint-key goes with --checkpoint DIR")
+        checkpoint_key = load_key(args.checkpoint_key, args.checkpoint)
     tokens = Tokens.load(args.token_file) if args.token_file else None
     if bool(args.tls_cert) != bool(args.tls_key):
         raise BadInput("--tls-cert and --tls-key go together")
@@ -53,7 +62,8 @@ async def serve(args) -> int:
             raise BadInput(f"cannot load TLS certificate {args.tls_cert} / key {args.tls_key}: {exc}") from None
     service = WeatherService(scene, args.host, args.port, zstd_level=args.zstd_level, max_ticks=args.ticks,
                              max_viewers=args.max_viewers, max_per_ip=args.max_per_ip, tokens=tokens, ssl=context,
-                             checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every)
+                             checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every,
+                             checkpoint_key=checkpoint_key, scene_was_given=args.scene is not None)
     await service.start()
     ops = None
     if args.ops_port is not None:

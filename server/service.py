@@ -45,7 +45,7 @@ from flatcloud.proto.limits import (
 )
 from flatcloud.proto.session import Closed, ServerSession, Violation
 from flatcloud.server.access import Tokens
-from flatcloud.server.checkpoint import newest_valid, write_checkpoint
+from flatcloud.server.checkpoint import CheckpointWriter
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
@@ -107,9 +107,12 @@ class WeatherService:
                  token: str | None = None, tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS,
                  max_per_ip: int = MAX_PER_IP, ssl=None, light: m.Light | None = None,
                  max_ticks: int | None = None, runtime=None, checkpoint_dir: str | None = None,
-                 checkpoint_every: int = 100) -> None:
+                 checkpoint_every: int = 100, checkpoint_key: bytes | None = None, scene_was_given: bool = True) -> None:
         self.scene = scene
         self.checkpoint_dir = checkpoint_dir
+        self.checkpoint_key = checkpoint_key
+        self.scene_was_given = scene_was_given   # False: the built-in default; a checkpoint's scene wins
+        self._checkpoints: CheckpointWriter | None = None
         self.checkpoint_every = checkpoint_every
         self.host, self.port = host, port
         self.tokens = tokens if tokens is not None else (Tokens.of(viewer=[token]) if token is not None else None)
@@ -136,10 +139,19 @@ class WeatherService:
 
     # -- life cycle -----------------------------------------------------------
     async def start(self) -> None:
-        resumed = await asyncio.to_thread(newest_valid, self.checkpoint_dir) if self.checkpoint_dir else None
+        try:
+            await self._start()
+        except BaseException:
+            if self._checkpoints is not None:     # a failed start gives the checkpoint directory back
+                self._checkpoints.close()
+            raise
+
+    async def _start(self) -> None:
+        resumed = None
+        if self.checkpoint_dir:      # the lock is held until stop(); another scene than the checkpoints' is refused
+            self._checkpoints = CheckpointWriter(self.checkpoint_dir, self.checkpoint_key)
+            resumed = await asyncio.to_thread(self._checkpoints.resume_point, self.scene, self.scene_was_given)
         if resumed is not None:
-            if resumed.scene.size != self.scene.size:
-                raise SceneError(f"{resumed.path}: checkpoint is for a {list(resumed.scene.size)} grid, the scene asks for {list(self.scene.size)}")
             self.scene = resumed.scene
             self._ellipsoids = dict(enumerate(self.scene.ellipsoids))
             self._next_ellipsoid = itertools.count(len(self.scene.ellipsoids))
@@ -182,11 +194,13 @@ class WeatherService:
                 path = await asyncio.to_thread(self._checkpoint)
                 log.info("checkpoint on shutdown: %s", path)
             log.info("stopped at tick %d", self.tick)
+        if self._checkpoints is not None:
+            self._checkpoints.close()
         self.finished.set()
 
     def _checkpoint(self):
         with self._lock:
-            return write_checkpoint(self.checkpoint_dir, self.pipeline, self.epoch)
+            return self._checkpoints.write(self.pipeline, self.epoch)
 
     async def __aenter__(self) -> "WeatherService":
         await self.start()

@@ -46,7 +46,7 @@ def test_cli_checkpoint_then_resume_equals_one_run(tmp_path):
         assert int(a["tick"]) == int(b["tick"]) == 100
         for key in ("hum", "act", "cld", "atlas", "density"):
             assert np.array_equal(a[key], b[key]), key
-    assert not [p for p in ck.iterdir() if p.name.startswith(".")]          # no temporary files left
+    assert not [p for p in ck.iterdir() if p.name.startswith(".") and p.name != ".lock"]   # no temporary files left
 
 
 @pytest.mark.parametrize("damage", ["truncate", "flip", "magic", "empty"])
