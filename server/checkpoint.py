@@ -365,6 +365,7 @@ class CheckpointWriter:
         except OSError as exc:
             holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip()
             os.close(self._fd)
+            self._fd = None
             if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
                 raise CheckpointError(f"{self.directory}: another process{f' (pid {holder})' if holder.isdigit() else ''} holds "
                                       f"{LOCK_NAME} and writes checkpoints there; one server or sim per checkpoint directory") from None
