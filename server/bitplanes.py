@@ -1,32 +1,3 @@
-"""Bit-plane packing: 32 cells of a row per uint32 word, bit b of word w is cell i = 32 w + b.
+"""Bit-plane packing, shared with the viewers: see :mod:`flatcloud.proto.bitplanes`."""
 
-Shape of a plane: (nz, ny, nxw) with nxw = ceil(nx / 32); the padding bits past
-nx are always 0 (the kernels rely on it).
-"""
-
-from __future__ import annotations
-
-import numpy as np
-
-
-def words_per_row(nx: int) -> int:
-    return -(-nx // 32)
-
-
-def last_word_mask(nx: int) -> int:
-    rem = nx % 32
-    return 0xFFFFFFFF if rem == 0 else (1 << rem) - 1
-
-
-def pack(field: np.ndarray) -> np.ndarray:
-    """(nz, ny, nx) bool → (nz, ny, nxw) uint32."""
-    nz, ny, nx = field.shape
-    padded = np.zeros((nz, ny, words_per_row(nx) * 32), dtype=np.uint8)
-    padded[..., :nx] = field
-    return np.packbits(padded, axis=-1, bitorder="little").view("<u4")
-
-
-def unpack(words: np.ndarray, nx: int) -> np.ndarray:
-    """(nz, ny, nxw) uint32 → (nz, ny, nx) bool."""
-    bits = np.unpackbits(np.ascontiguousarray(words, dtype="<u4").view(np.uint8), axis=-1, bitorder="little")
-    return bits[..., :nx].astype(bool)
+from flatcloud.proto.bitplanes import last_word_mask, pack, unpack, words_per_row  # noqa: F401

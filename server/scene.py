@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from flatcloud.proto import limits
+from flatcloud.proto import limits, wind
 from flatcloud.proto.atlas import AtlasLayout
 
 #: Random draws are 24-bit: an event of probability p happens when
@@ -180,7 +180,7 @@ class Scene:
     @functools.cached_property
     def _wind_fractions(self) -> tuple[Fraction, ...]:
         # The nearest fraction with a denominator <= 10**6: 0.3333333333333333 means 1/3.
-        return tuple(Fraction(self.wind_speed(k)).limit_denominator(WIND_DENOMINATOR) for k in range(self.nz))
+        return wind.layer_fractions(self.wind, self.nz)
 
     def wind_shifts(self, tick: int) -> np.ndarray:
         """Integer shift along +x of each layer during the step from ``tick`` to ``tick + 1``.
@@ -190,8 +190,7 @@ class Scene:
         floor(v * (t + 1)) - floor(v * t).  Exact rational arithmetic makes this
         a function of the tick alone (no accumulator to checkpoint).
         """
-        moved = {v: math.floor(v * (tick + 1)) - math.floor(v * tick) for v in set(self._wind_fractions)}
-        return np.array([moved[v] for v in self._wind_fractions], dtype=np.int32)
+        return wind.shifts_for(self._wind_fractions, tick)   # the rule lives in the protocol: proto/wind.py
 
     def wind_moves(self) -> bool:
         return self.wants(Effect.WIND) and any(v != 0 for v in self.wind)
