@@ -1,0 +1,451 @@
+"""Cell keyframes and cell deltas: the automaton's cloud bit-plane on the wire (sans-I/O).
+
+The cell codec sends what the automaton changed instead of what the smoothing
+smeared: a viewer holding the ``cld`` planes of the smoothing window runs the
+same integer smoothing as the server and gets the exact atlas.  Formats are
+documented in proto/README.md ("Cell codec"); in short, all integers
+little-endian:
+
+* **Cell delta** of one tick t → t + 1: ``changes = cld[t+1] XOR wind(cld[t], shifts(t))``
+  where ``wind`` shifts layer k along +x by ``shifts(t)[k]`` cells (cells that
+  enter from outside the grid are 0) and ``shifts`` is :func:`flatcloud.proto.wind.wind_shifts`.
+  One method byte, then the method's body:
+
+  - ``0 XOR``: one zstd frame of the packed changes (the bit-plane layout of
+    :mod:`flatcloud.proto.bitplanes`), content size = the plane's bytes.
+  - ``1 POSITIONS``: one *stream* of the flat indices ``i + nx·(j + ny·k)`` of the changed cells.
+  - ``2 RUNS``: one stream of run lengths over the flat cells: zero-run, one-run − 1,
+    zero-run, one-run − 1, ... (an even count; zeros after the last one-run are implied).
+  - ``3 SPLIT``: two streams: the changed cells among the *set* cells of the
+    shifted base (deaths), numbered by rank among those cells, then the
+    changed cells among its clear cells (births), numbered likewise.
+
+  A stream is ``u32 count``, then, if count > 0, ``u32 frame_bytes`` and one
+  zstd frame (content size stated) of ``count`` LEB128 varints: the gaps
+  ``p[0], p[1] - p[0] - 1, ...`` of a strictly increasing sequence.
+
+* **Cell keyframe**: the planes of the smoothing window and, for spread
+  smoothing, which of those ticks the two finished snapshots and the running
+  job smooth (the viewer recomputes their integer sums from the planes; see
+  :class:`SpreadState`).
+
+Decoding never trusts the sender: every count, length and zstd content size
+is checked against the known grid *before* anything is decompressed, and a
+position outside the grid is refused (:class:`CellCodecError`, a
+:class:`~flatcloud.proto.messages.ProtocolError` with code ``BAD_FRAME`` or
+``TOO_LARGE``).
+"""
+
+from __future__ import annotations
+
+import enum
+import struct
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import zstandard
+
+from flatcloud.proto import bitplanes, limits
+from flatcloud.proto.messages import ErrorCode, ProtocolError
+
+DEFAULT_ZSTD_LEVEL = 1
+#: Most planes a keyframe may carry: the oldest snapshot of a spread job is at most 3·spread − 2 ticks old, plus its window.
+MAX_KEYFRAME_PLANES = 3 * limits.MAX_SMOOTHING_SPREAD + limits.MAX_SMOOTHING_FRAMES
+#: ``job_age`` meaning "no spread job is running".
+NO_JOB = 0xFFFFFFFF
+
+_U32 = struct.Struct("<I")
+_KEY_HEAD = struct.Struct("<BH")        # flags, plane count
+_SPREAD = struct.Struct("<IIII")        # older_age, newer_age, published_age, job_age
+
+
+class CellCodecError(ProtocolError):
+    """A cell payload that does not fit the known grid or is corrupt."""
+
+    def __init__(self, message: str, code: ErrorCode = ErrorCode.BAD_FRAME) -> None:
+        super().__init__(code, message)
+
+
+class Method(enum.IntEnum):
+    XOR = 0
+    POSITIONS = 1
+    RUNS = 2
+    SPLIT = 3
+
+
+Shape = tuple[int, int, int]   # (nz, ny, nx)
+
+
+def _check_shape(shape: Shape) -> tuple[int, int, int]:
+    nz, ny, nx = (int(x) for x in shape)
+    if min(nz, ny, nx) < 1 or nz * ny * nx > limits.MAX_GRID_CELLS:
+        raise ValueError(f"grid {nx}x{ny}x{nz} is not a valid grid (1..{limits.MAX_GRID_CELLS} cells)")
+    return nz, ny, nx
+
+
+# -- wind on packed planes ---------------------------------------------------------
+
+def shift_plane(words: np.ndarray, shifts: Sequence[int], nx: int) -> np.ndarray:
+    """The wind step on a packed plane: layer k moves ``shifts[k]`` cells along +x; cells entering are 0.
+
+    The NumPy twin of kernels/automaton.cl ``wind`` (and of server/reference.py ``wind``), on words.
+    """
+    words = np.asarray(words, dtype=np.uint32)
+    shifts = np.asarray(shifts, dtype=np.int64)
+    if shifts.shape != (words.shape[0],):
+        raise ValueError(f"{len(shifts)} shifts for a plane of {words.shape[0]} layers")
+    if not shifts.any():
+        return words.copy()
+    out = words.copy()
+    for k in np.flatnonzero(shifts):
+        s = int(shifts[k])
+        layer = bitplanes.unpack(words[k:k + 1], nx)
+        moved = np.zeros_like(layer)
+        if abs(s) < nx:
+            if s > 0:
+                moved[..., s:] = layer[..., :nx - s]
+            else:
+                moved[..., :nx + s] = layer[..., -s:]
+        out[k] = bitplanes.pack(moved)[0]
+    return out
+
+
+# -- varint streams ------------------------------------------------------------------
+
+def _varints(values: np.ndarray) -> bytes:
+    """LEB128 of non-negative integers (vectorised)."""
+    v = np.asarray(values, dtype=np.uint64)
+    if v.size == 0:
+        return b""
+    nbytes = np.ones(v.shape, dtype=np.int64)
+    for j in range(1, 10):
+        nbytes += v >= np.uint64(1 << (7 * j))
+    width = int(nbytes.max())
+    cols = np.arange(width, dtype=np.uint64)
+    digits = ((v[:, None] >> (np.uint64(7) * cols)) & np.uint64(0x7F)).astype(np.uint8)
+    digits[np.arange(width)[None, :] < (nbytes[:, None] - 1)] |= 0x80
+    return digits[np.arange(width)[None, :] < nbytes[:, None]].tobytes()
+
+
+def _max_varint_bytes(limit: int) -> int:
+    """Bytes of the longest varint of a value < limit."""
+    return max(1, -(-max(limit - 1, 1).bit_length() // 7))
+
+
+def _parse_varints(raw: bytes, count: int, limit: int, what: str) -> np.ndarray:
+    """Exactly ``count`` canonical varints each < ``limit`` filling ``raw`` (int64)."""
+    b = np.frombuffer(raw, dtype=np.uint8)
+    ends = np.flatnonzero(b < 0x80)
+    if len(ends) != count or (count and ends[-1] != len(b) - 1):
+        raise CellCodecError(f"{what}: holds {len(ends)} complete numbers in {len(b)} bytes, expected {count}")
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    lengths = ends - starts + 1
+    width = _max_varint_bytes(limit)
+    if lengths.max() > width:
+        raise CellCodecError(f"{what}: a number of {int(lengths.max())} bytes, the grid allows at most {width}")
+    if (b[ends[lengths > 1]] == 0).any():
+        raise CellCodecError(f"{what}: a number is not in its shortest form")
+    out = np.zeros(count, dtype=np.int64)
+    for j in range(int(lengths.max())):
+        sel = lengths > j
+        out[sel] |= (b[starts[sel] + j] & 0x7F).astype(np.int64) << (7 * j)
+    if (out >= limit).any():
+        raise CellCodecError(f"{what}: a value of {int(out.max())}, the grid allows less than {limit}")
+    return out
+
+
+class _Reader:
+    def __init__(self, payload: bytes, what: str) -> None:
+        self.data, self.pos, self.what = memoryview(payload), 0, what
+
+    def take(self, n: int, what: str) -> memoryview:
+        if n > len(self.data) - self.pos:
+            raise CellCodecError(f"{self.what}: truncated in {what} ({len(self.data) - self.pos} bytes left, {n} needed)")
+        out = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return out
+
+    def u32(self, what: str) -> int:
+        return _U32.unpack(self.take(4, what))[0]
+
+    def end(self) -> None:
+        if self.pos != len(self.data):
+            raise CellCodecError(f"{self.what}: {len(self.data) - self.pos} bytes of trailing data")
+
+
+def _checked_decompress(frame: bytes, low: int, high: int, what: str) -> bytes:
+    """Decompress one zstd frame whose declared content size must be in [low, high]; checked first."""
+    try:
+        declared = zstandard.frame_content_size(frame)
+    except zstandard.ZstdError:
+        raise CellCodecError(f"{what} is not a zstd frame") from None
+    if declared < 0:
+        raise CellCodecError(f"{what}: zstd frame does not state its content size")
+    if not low <= declared <= high:
+        code = ErrorCode.TOO_LARGE if declared > high else ErrorCode.BAD_FRAME
+        raise CellCodecError(f"{what} declares {declared} bytes, the grid allows {low}..{high}", code)
+    try:
+        raw = zstandard.ZstdDecompressor().decompress(frame, max_output_size=declared, allow_extra_data=False)
+    except zstandard.ZstdError as exc:
+        raise CellCodecError(f"{what}: corrupt zstd data ({exc})") from None
+    if len(raw) != declared:
+        raise CellCodecError(f"{what} decompressed to {len(raw)} bytes, it declares {declared}")
+    return raw
+
+
+def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray) -> bytes:
+    v = np.asarray(sorted_values, dtype=np.int64)
+    if v.size == 0:
+        return _U32.pack(0)
+    frame = z.compress(_varints(np.diff(v, prepend=-1) - 1))
+    return _U32.pack(len(v)) + _U32.pack(len(frame)) + frame
+
+
+def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = None) -> np.ndarray:
+    """A strictly increasing sequence of values < ``universe`` (positions), or with ``total``
+    given, ``count`` raw non-negative values whose sum is at most ``total`` (runs)."""
+    count = r.u32(f"{what} count")
+    bound = universe if total is None else total + 1
+    max_count = universe if total is None else 2 * universe
+    if count > max_count:
+        raise CellCodecError(f"{what}: {count} entries, the grid has room for at most {max_count}", ErrorCode.TOO_LARGE)
+    if count == 0:
+        return np.zeros(0, dtype=np.int64)
+    frame_bytes = r.u32(f"{what} frame size")
+    frame = r.take(frame_bytes, f"{what} frame")
+    raw = _checked_decompress(bytes(frame), count, count * _max_varint_bytes(bound), what)
+    values = _parse_varints(raw, count, bound, what)
+    if total is not None:
+        if int(values.sum()) > total:
+            raise CellCodecError(f"{what}: runs cover {int(values.sum())} cells, the grid has {total}")
+        return values
+    positions = np.cumsum(values + 1) - 1
+    if positions[-1] >= universe:
+        raise CellCodecError(f"{what}: position {int(positions[-1])} lies outside the {universe} cells it numbers")
+    return positions
+
+
+# -- cell deltas -----------------------------------------------------------------------
+
+class CellCompressor:
+    """Encodes cell deltas and keyframes with one zstd level; not thread-safe (one per encoding thread)."""
+
+    def __init__(self, level: int = DEFAULT_ZSTD_LEVEL) -> None:
+        if not -7 <= level <= 22:
+            raise ValueError(f"zstd level must be in -7..22, got {level}")
+        self.level = level
+        self._z = zstandard.ZstdCompressor(level=level, write_content_size=True)
+
+    def delta_payloads(self, shifted_base: np.ndarray, new: np.ndarray, nx: int,
+                       methods: Sequence[Method] = tuple(Method)) -> dict[Method, bytes]:
+        """The payload of each method for the step whose wind-shifted base plane is ``shifted_base``."""
+        shifted_base = np.ascontiguousarray(shifted_base, dtype="<u4")
+        new = np.ascontiguousarray(new, dtype="<u4")
+        if shifted_base.shape != new.shape or new.ndim != 3 or new.shape[2] != bitplanes.words_per_row(nx):
+            raise ValueError(f"planes {shifted_base.shape} and {new.shape} do not match a grid {nx} cells wide")
+        changes = shifted_base ^ new
+        out = {}
+        if Method.XOR in methods:
+            out[Method.XOR] = bytes([Method.XOR]) + self._z.compress(changes.data)
+        if any(m in methods for m in (Method.POSITIONS, Method.RUNS, Method.SPLIT)):
+            flat = bitplanes.unpack(changes, nx).ravel()
+            pos = np.flatnonzero(flat)
+            if Method.POSITIONS in methods:
+                out[Method.POSITIONS] = bytes([Method.POSITIONS]) + _encode_stream(self._z, pos)
+            if Method.RUNS in methods:
+                out[Method.RUNS] = bytes([Method.RUNS]) + self._encode_runs(pos)
+            if Method.SPLIT in methods:
+                base = bitplanes.unpack(shifted_base, nx).ravel()
+                set_cells = np.flatnonzero(base)
+                was_set = base[pos]
+                deaths = np.searchsorted(set_cells, pos[was_set])
+                born = pos[~was_set]
+                births = born - np.searchsorted(set_cells, born)
+                out[Method.SPLIT] = bytes([Method.SPLIT]) + _encode_stream(self._z, deaths) + _encode_stream(self._z, births)
+        return out
+
+    def _encode_runs(self, pos: np.ndarray) -> bytes:
+        if pos.size == 0:
+            return _U32.pack(0)
+        breaks = np.flatnonzero(np.diff(pos) != 1) + 1
+        starts = pos[np.concatenate(([0], breaks))]
+        ends = pos[np.concatenate((breaks - 1, [len(pos) - 1]))] + 1     # exclusive
+        zeros = starts - np.concatenate(([0], ends[:-1]))
+        runs = np.empty(2 * len(starts), dtype=np.int64)
+        runs[0::2], runs[1::2] = zeros, ends - starts - 1
+        frame = self._z.compress(_varints(runs))
+        return _U32.pack(len(runs)) + _U32.pack(len(frame)) + frame
+
+    def delta(self, shifted_base: np.ndarray, new: np.ndarray, nx: int,
+              methods: Sequence[Method] = (Method.XOR, Method.POSITIONS, Method.SPLIT)) -> bytes:
+        """The smallest payload of ``methods`` (ties: the lowest method number)."""
+        payloads = self.delta_payloads(shifted_base, new, nx, methods)
+        return min(payloads.values(), key=lambda p: (len(p), p[0]))
+
+    def keyframe(self, planes: Sequence[np.ndarray], shifts: Sequence[Sequence[int]], nx: int,
+                 spread: "SpreadState | None" = None) -> bytes:
+        """Payload of the window ``planes`` (newest first); ``shifts[i]`` is the wind step from
+        ``planes[i + 1]`` to ``planes[i]`` (any shifts decode exactly: the true wind makes it small)."""
+        if not 1 <= len(planes) <= MAX_KEYFRAME_PLANES:
+            raise ValueError(f"a keyframe carries 1..{MAX_KEYFRAME_PLANES} planes, got {len(planes)}")
+        if len(shifts) != len(planes) - 1:
+            raise ValueError(f"{len(planes)} planes need {len(planes) - 1} wind steps, got {len(shifts)}")
+        nz = planes[0].shape[0]
+        steps = np.asarray(shifts, dtype="<i4").reshape(len(planes) - 1, nz)[::-1]     # oldest step first
+        chron = [np.asarray(p, dtype="<u4") for p in planes[::-1]]
+        out = [_KEY_HEAD.pack(1 if spread is not None else 0, len(planes))]
+        if spread is not None:
+            if spread.older_age + 1 > len(planes) or spread.published_age > spread.older_age:
+                raise ValueError(f"{spread} does not fit a keyframe of {len(planes)} planes")
+            out.append(_SPREAD.pack(spread.older_age, spread.newer_age, spread.published_age,
+                                    NO_JOB if spread.job_age is None else spread.job_age))
+        out.append(np.ascontiguousarray(steps).tobytes())
+        prev = np.zeros_like(chron[0])
+        for n, plane in enumerate(chron):
+            base = prev if n == 0 else shift_plane(prev, steps[n - 1], nx)
+            record = self.delta(base, plane, nx)
+            out.append(_U32.pack(len(record)) + record)
+            prev = plane
+        return b"".join(out)
+
+
+def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np.ndarray:
+    """The packed plane ``shifted_base XOR changes`` a delta payload describes (validated first).
+
+    ``shifted_base`` is the viewer's plane of tick t after :func:`shift_plane` with the
+    step's shifts; the result is the plane of tick t + 1.  Nothing is decompressed
+    before its declared size has been checked against ``shape``.
+    """
+    nz, ny, nx = _check_shape(shape)
+    cells = nz * ny * nx
+    words_shape = bitplanes.plane_shape((nz, ny, nx))
+    shifted_base = np.asarray(shifted_base, dtype=np.uint32)
+    if shifted_base.shape != words_shape:
+        raise ValueError(f"base plane {shifted_base.shape} does not match the grid's {words_shape}")
+    r = _Reader(payload, "cell delta")
+    method_byte = r.take(1, "method")[0]
+    try:
+        method = Method(method_byte)
+    except ValueError:
+        raise CellCodecError(f"cell delta: unknown method {method_byte} (known: {', '.join(f'{m.value} {m.name}' for m in Method)})") from None
+    if method is Method.XOR:
+        need = bitplanes.plane_bytes((nz, ny, nx))
+        raw = _checked_decompress(bytes(r.take(len(r.data) - r.pos, "frame")), need, need, "cell delta xor plane")
+        changes = np.frombuffer(raw, dtype="<u4").reshape(words_shape)
+        if not bitplanes.padding_clear(changes, nx):
+            raise CellCodecError(f"cell delta xor plane sets padding bits past x = {nx}")
+        r.end()
+        return shifted_base ^ changes
+    if method is Method.POSITIONS:
+        pos = _decode_stream(r, cells, "cell delta positions")
+        r.end()
+        flat = bitplanes.unpack(shifted_base, nx).ravel()
+        flat[pos] ^= True
+    elif method is Method.RUNS:
+        runs = _decode_stream(r, cells, "cell delta runs", total=cells)
+        r.end()
+        if len(runs) % 2:
+            raise CellCodecError(f"cell delta runs: {len(runs)} run lengths, expected zero-run/one-run pairs")
+        lengths = runs.copy()
+        lengths[1::2] += 1
+        if int(lengths.sum()) > cells:
+            raise CellCodecError(f"cell delta runs cover {int(lengths.sum())} cells, the grid has {cells}")
+        flat = bitplanes.unpack(shifted_base, nx).ravel()
+        if len(lengths):
+            ones = lengths[1::2]
+            starts = np.cumsum(lengths)[0::2]                 # each one-run starts where its zero-run ends
+            first = np.cumsum(ones) - ones                    # index of each run's first flip among all flips
+            flat[np.arange(int(ones.sum())) + np.repeat(starts - first, ones)] ^= True
+    else:
+        flat = bitplanes.unpack(shifted_base, nx).ravel()
+        set_cells = np.flatnonzero(flat)
+        deaths = _decode_stream(r, len(set_cells), "cell delta deaths")
+        clear = cells - len(set_cells)
+        births = _decode_stream(r, clear, "cell delta births")
+        r.end()
+        born = births
+        if len(born):
+            # the n-th clear cell: n plus the set cells before it (searchsorted over the clear ranks of set cells)
+            set_rank = set_cells - np.arange(len(set_cells))          # clear cells before each set cell
+            born = births + np.searchsorted(set_rank, births, side="right")
+        flat[set_cells[deaths]] = False
+        flat[born] = True
+    return bitplanes.pack(flat.reshape(nz, ny, nx))
+
+
+def apply_delta(plane: np.ndarray, shape: Shape, shifts: Sequence[int], payload: bytes) -> np.ndarray:
+    """The plane of tick t + 1 from the plane of tick t, the step's wind shifts and the cell delta."""
+    nz, ny, nx = _check_shape(shape)
+    plane = np.asarray(plane, dtype=np.uint32)
+    if plane.shape != bitplanes.plane_shape((nz, ny, nx)):
+        raise ValueError(f"plane {plane.shape} does not match the grid's {bitplanes.plane_shape((nz, ny, nx))}")
+    return decode_changes(payload, shape, shift_plane(plane, shifts, nx))
+
+
+# -- cell keyframes ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SpreadState:
+    """Where a spread smoothing stands at the keyframe's tick T, as ages (T minus a tick).
+
+    * ``older_age``, ``newer_age``: ticks of the two finished snapshots; each
+      snapshot is the integer smoothing sum of the ``frames`` planes ending at
+      its tick (planes before a history restart equal the restart's plane).
+    * ``published_age``: when the newer snapshot was published; the atlas
+      blends ``m + 1`` parts of spread of the newer one, m = min(published_age, spread − 1).
+    * ``job_age``: tick of the snapshot being smoothed now (published at its
+      tick + spread − 1), or None when no job runs (just after a restart).
+      Later jobs start at every tick that is a multiple of spread.
+    """
+
+    older_age: int
+    newer_age: int
+    published_age: int
+    job_age: int | None = None
+
+
+@dataclass(frozen=True)
+class CellKeyframe:
+    planes: tuple[np.ndarray, ...]          # newest first, packed (nz, ny, nxw) uint32
+    spread: SpreadState | None
+
+
+def keyframe_planes(frames: int, spread: SpreadState | None) -> int:
+    """Planes a keyframe carries: the window, or back to the older snapshot's window."""
+    return frames if spread is None else spread.older_age + frames
+
+
+def decode_keyframe(payload: bytes, shape: Shape, frames: int = 1, spread: int = 1) -> CellKeyframe:
+    """Read a cell keyframe for a grid of ``shape`` and the scene's smoothing ``frames``/``spread``
+    (no smoothing: frames = spread = 1).  Every size is checked before anything is decompressed."""
+    nz, ny, nx = _check_shape(shape)
+    if not 1 <= frames <= limits.MAX_SMOOTHING_FRAMES or not 1 <= spread <= limits.MAX_SMOOTHING_SPREAD:
+        raise ValueError(f"smoothing frames {frames} / spread {spread} outside the scene limits")
+    r = _Reader(payload, "cell keyframe")
+    flags, count = _KEY_HEAD.unpack(r.take(_KEY_HEAD.size, "header"))
+    if flags not in (0, 1):
+        raise CellCodecError(f"cell keyframe: unknown flags {flags:#x}")
+    if (flags == 1) != (spread > 1):
+        raise CellCodecError(f"cell keyframe {'carries' if flags else 'lacks'} a spread state, the scene's spread is {spread}")
+    state = None
+    if flags:
+        older, newer, published, job = _SPREAD.unpack(r.take(_SPREAD.size, "spread state"))
+        state = SpreadState(older, newer, published, None if job == NO_JOB else job)
+        if not (published <= newer <= older <= 3 * spread) or (
+                state.job_age is not None and not state.job_age < min(published, spread)):
+            raise CellCodecError(f"cell keyframe: impossible spread state {state} for spread {spread}")
+    need = keyframe_planes(frames, state)
+    if count != need:
+        raise CellCodecError(f"cell keyframe carries {count} planes, the scene's smoothing needs {need}")
+    steps = np.frombuffer(bytes(r.take(4 * nz * (count - 1), "wind steps")), dtype="<i4").reshape(count - 1, nz)
+    prev = np.zeros(bitplanes.plane_shape((nz, ny, nx)), dtype=np.uint32)
+    chron = []
+    for n in range(count):
+        size = r.u32(f"plane {n} size")
+        record = bytes(r.take(size, f"plane {n}"))
+        base = prev if n == 0 else shift_plane(prev, steps[n - 1], nx)
+        prev = decode_changes(record, (nz, ny, nx), base)
+        chron.append(prev)
+    r.end()
+    return CellKeyframe(tuple(chron[::-1]), state)
