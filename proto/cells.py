@@ -50,8 +50,8 @@ from flatcloud.proto import bitplanes, limits
 from flatcloud.proto.messages import ErrorCode, ProtocolError
 
 DEFAULT_ZSTD_LEVEL = 1
-#: Most planes a keyframe may carry: the oldest snapshot of a spread job is at most 3·spread − 2 ticks old, plus its window.
-MAX_KEYFRAME_PLANES = 3 * limits.MAX_SMOOTHING_SPREAD + limits.MAX_SMOOTHING_FRAMES
+#: Most planes a keyframe may carry: the older snapshot of a spread smoothing is at most 3·spread − 2 ticks old, plus its window.
+MAX_KEYFRAME_PLANES = 3 * limits.MAX_SMOOTHING_SPREAD - 2 + limits.MAX_SMOOTHING_FRAMES
 #: ``job_age`` meaning "no spread job is running".
 NO_JOB = 0xFFFFFFFF
 
@@ -411,6 +411,17 @@ class CellKeyframe:
     spread: SpreadState | None
 
 
+def check_spread_state(state: SpreadState, spread: int) -> None:
+    """Refuse a state a spread smoothing cannot reach: the snapshots are at most 3·spread − 2
+    ticks old, the newer not older than the older, published at or after the newer's tick,
+    and a running job started after that publication and less than spread ticks ago."""
+    ok = state.published_age <= state.newer_age <= state.older_age <= 3 * spread - 2
+    if state.job_age is not None:
+        ok = ok and state.job_age < min(state.published_age, spread)
+    if not ok:
+        raise CellCodecError(f"cell keyframe: impossible spread state {state} for spread {spread}")
+
+
 def keyframe_planes(frames: int, spread: SpreadState | None) -> int:
     """Planes a keyframe carries: the window, or back to the older snapshot's window."""
     return frames if spread is None else spread.older_age + frames
@@ -432,9 +443,7 @@ def decode_keyframe(payload: bytes, shape: Shape, frames: int = 1, spread: int =
     if flags:
         older, newer, published, job = _SPREAD.unpack(r.take(_SPREAD.size, "spread state"))
         state = SpreadState(older, newer, published, None if job == NO_JOB else job)
-        if not (published <= newer <= older <= 3 * spread) or (
-                state.job_age is not None and not state.job_age < min(published, spread)):
-            raise CellCodecError(f"cell keyframe: impossible spread state {state} for spread {spread}")
+        check_spread_state(state, spread)
     need = keyframe_planes(frames, state)
     if count != need:
         raise CellCodecError(f"cell keyframe carries {count} planes, the scene's smoothing needs {need}")
