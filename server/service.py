@@ -2,102 +2,57 @@
 
 Theory of operation
 -------------------
-One asyncio task ticks at the scene's rate.  Each tick runs in a worker
-thread (the OpenCL pipeline and the encoder release the GIL): apply pending
-weather changes, step the automaton, read the atlas, push it to the
-:class:`~flatcloud.server.encoder.DeltaEncoder`, which encodes the tick's
-delta once.  Then every viewer's sender task is woken.
+:class:`WeatherService` owns the life cycle (``start``/``stop``, resuming
+from and writing checkpoints), the tick loop and the embedding API.
 
-Each viewer has a *latest-only mailbox*: its sender wakes, asks the encoder
-for the frame from the viewer's baseline to the newest tick, sends it, and
-moves the baseline.  Ticks that passed while a send was blocked are skipped,
-never queued, so a slow or stalled viewer costs the tick loop nothing and
-holds at most one frame (plus the socket's write buffer) on the server.
-All writes to a socket go through its sender task; the receive loop only
-feeds the sans-I/O :class:`~flatcloud.proto.session.ServerSession`.
+One asyncio task ticks at the scene's rate.  Each tick runs in a worker
+thread (the OpenCL pipeline and the encoder release the GIL): apply the
+pending weather change, step the automaton, read the atlas, push it to the
+:class:`~flatcloud.server.encoder.DeltaEncoder`, which encodes the tick's
+delta once.  Then every viewer's sender is woken; what a viewer is sent,
+and when, is its connection's business (``connection.py``: one
+:class:`~flatcloud.server.connection.ViewerConnection` per WebSocket, each
+viewer with a latest-only mailbox), so the tick loop never waits for one.
+
+Weather changes, from the embedding API or from an admin's WeatherChange,
+go through one table (``changes.py``) that validates the new scene against
+the newest one (queued or running); the newest valid scene is queued and
+the tick thread takes it at the next tick.
 
 Embedding: ``async with WeatherService(scene) as svc: ...`` inside a game
-backend; :meth:`density_at` samples the current density for gameplay and the
-``set_*``/``*_ellipsoid`` methods change the weather at run time (applied at
-the next tick; viewers see them through the same stream).
+backend; :meth:`density_at` samples the current density for gameplay
+(``sampling.py``) and the ``set_*``/``*_ellipsoid`` methods change the
+weather at run time (applied at the next tick; viewers see them through the
+same stream).
 """
 
 from __future__ import annotations
 
 import asyncio
-import itertools
-import json
 import logging
 import threading
 import time
-from dataclasses import dataclass, field, replace
 
 import numpy as np
-import websockets
 from websockets.asyncio.server import ServerConnection, serve
 
-import flatcloud
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.limits import (
     CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S,
     SHUTDOWN_GRACE_S, WRITE_LIMIT_BYTES,
 )
-from flatcloud.proto.session import Closed, ServerSession, Violation
+from flatcloud.server import changes
 from flatcloud.server.access import Tokens
 from flatcloud.server.checkpoint import newest_valid, write_checkpoint
+from flatcloud.server.connection import Viewer, ViewerConnection
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
+from flatcloud.server.sampling import trilinear
+from flatcloud.server.scene import Scene, SceneError
+from flatcloud.server.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.server")
-
-
-@dataclass(eq=False)
-class Viewer:
-    name: str
-    peer: str
-    session: ServerSession
-    ws: ServerConnection | None = None
-    wake: asyncio.Event = field(default_factory=asyncio.Event)
-    baseline: int | None = None
-    frames_sent: int = 0
-    keyframes_sent: int = 0
-    bytes_sent: int = 0
-    skipped: int = 0
-
-
-@dataclass
-class ServiceStats:
-    ticks: int = 0
-    overruns: int = 0
-    tick_s: list[float] = field(default_factory=list)   # last TICK_HISTORY tick durations
-    tick_s_total: float = 0.0
-    last_tick_at: float = field(default_factory=time.monotonic)
-    connects: int = 0
-    rejected: dict[str, int] = field(default_factory=dict)   # by reason
-    resyncs: int = 0
-    # totals of viewers that have left (connected viewers keep their own)
-    bytes_sent: int = 0
-    skipped: int = 0
-    keyframes: int = 0
-
-    TICK_HISTORY = 1024
-
-    @property
-    def rejections(self) -> int:
-        return sum(self.rejected.values())
-
-    def reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-
-    def record_tick(self, seconds: float) -> None:
-        self.ticks += 1
-        self.tick_s_total += seconds
-        self.last_tick_at = time.monotonic()
-        self.tick_s.append(seconds)
-        if len(self.tick_s) > self.TICK_HISTORY:
-            del self.tick_s[: len(self.tick_s) - self.TICK_HISTORY]
 
 
 class WeatherService:
@@ -127,8 +82,7 @@ class WeatherService:
         self._lock = threading.Lock()                  # the pipeline: tick thread vs density reads
         self._pending_scene: Scene | None = None
         self._pending_lock = threading.Lock()          # the loop queues changes, the tick thread takes them
-        self._ellipsoids = dict(enumerate(scene.ellipsoids))
-        self._next_ellipsoid = itertools.count(len(scene.ellipsoids))
+        self._ellipsoids = changes.EllipsoidIds(scene.ellipsoids)   # the API's ids; changed with the pending scene
         self._density: tuple[int, np.ndarray] | None = None
         self._server = None
         self._tick_task: asyncio.Task | None = None
@@ -141,8 +95,7 @@ class WeatherService:
             if resumed.scene.size != self.scene.size:
                 raise SceneError(f"{resumed.path}: checkpoint is for a {list(resumed.scene.size)} grid, the scene asks for {list(self.scene.size)}")
             self.scene = resumed.scene
-            self._ellipsoids = dict(enumerate(self.scene.ellipsoids))
-            self._next_ellipsoid = itertools.count(len(self.scene.ellipsoids))
+            self._ellipsoids = changes.EllipsoidIds(self.scene.ellipsoids)
             self.epoch = max(self.epoch, resumed.epoch + 1)
         self.pipeline = await asyncio.to_thread(Pipeline, self.scene, None, self._runtime)
         if resumed is not None:
@@ -249,157 +202,15 @@ class WeatherService:
                               scene.seed, scene.source)
 
     async def _handler(self, ws: ServerConnection) -> None:
+        """One WebSocket: counted against its IP address while its :class:`ViewerConnection` serves it."""
         ip = ws.remote_address[0] if ws.remote_address else "?"
         self._per_ip[ip] = self._per_ip.get(ip, 0) + 1
         try:
-            await self._serve_viewer(ws, ip)
+            await ViewerConnection(self, ws, ip).serve()
         finally:
             self._per_ip[ip] -= 1
             if not self._per_ip[ip]:
                 del self._per_ip[ip]
-
-    async def _serve_viewer(self, ws: ServerConnection, ip: str) -> None:
-        peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
-        session = ServerSession()
-        if self._per_ip[ip] > self.max_per_ip:
-            await self._refuse(ws, session, peer, m.ErrorCode.SERVER_FULL, f"too many connections from {ip} (limit {self.max_per_ip})")
-            return
-        try:
-            first = await asyncio.wait_for(ws.recv(), HANDSHAKE_TIMEOUT_S)
-        except (TimeoutError, asyncio.TimeoutError):
-            await self._refuse(ws, session, peer, m.ErrorCode.BAD_FRAME, f"no hello within {HANDSHAKE_TIMEOUT_S:g} s")
-            return
-        except websockets.ConnectionClosed:
-            return
-        events = _feed(session, first)
-        hello = events[0] if events and isinstance(events[0], m.Hello) else None
-        if hello is None:
-            why = events[0].message if events and isinstance(events[0], (Violation, Closed)) else "expected a hello"
-            await self._refuse(ws, session, peer, None, why)
-            return
-        if self.tokens is not None and not self.tokens.may_view(hello.token):
-            await self._refuse(ws, session, peer, m.ErrorCode.UNAUTHORIZED, "wrong or missing token")
-            return
-        if len(self.viewers) >= self.max_viewers:
-            await self._refuse(ws, session, peer, m.ErrorCode.SERVER_FULL, f"server is full ({self.max_viewers} viewers)")
-            return
-        session.accept(m.Welcome(self.summary(), self.epoch, f"flatcloud {flatcloud.__version__}"))
-        viewer = Viewer(hello.viewer_name or "anonymous", peer, session, ws)
-        self.viewers.add(viewer)
-        self.stats.connects += 1
-        log.info("viewer %r connected from %s (%d viewers)", viewer.name, peer, len(self.viewers))
-        viewer.wake.set()
-        sender = asyncio.create_task(self._send_loop(ws, viewer), name=f"flatcloud-send-{viewer.name}")
-        reason = "connection closed by the viewer"
-        try:
-            async for data in ws:
-                for event in _feed(session, data):
-                    if isinstance(event, m.KeyframeRequest):
-                        log.info("viewer %r asked for a keyframe (%s)", viewer.name, event.reason)
-                        viewer.baseline = None
-                        self.stats.resyncs += 1
-                    elif isinstance(event, m.WeatherChange):
-                        session.send(self._weather_change(event, viewer))
-                    elif isinstance(event, Violation):
-                        reason = f"protocol violation: {event.message}"
-                    elif isinstance(event, Closed):
-                        reason = f"viewer sent error {event.code.name}: {event.message}"
-                viewer.wake.set()
-                if session.closed:
-                    break
-        except websockets.ConnectionClosed as exc:
-            reason = f"connection lost ({exc.rcvd.reason if exc.rcvd and exc.rcvd.reason else 'no close frame'})"
-        finally:
-            if session.closed and not sender.done():
-                try:
-                    await asyncio.wait_for(asyncio.shield(sender), SHUTDOWN_GRACE_S)
-                except (TimeoutError, asyncio.TimeoutError):
-                    pass
-            sender.cancel()
-            await asyncio.gather(sender, return_exceptions=True)
-            self.viewers.discard(viewer)
-            self.stats.bytes_sent += viewer.bytes_sent
-            self.stats.skipped += viewer.skipped
-            self.stats.keyframes += viewer.keyframes_sent
-            log.info("viewer %r from %s closed: %s (sent %d frames, %d keyframes, skipped %d)", viewer.name, peer, reason,
-                     viewer.frames_sent, viewer.keyframes_sent, viewer.skipped)
-
-    async def _refuse(self, ws, session: ServerSession, peer: str, code: m.ErrorCode | None, why: str) -> None:
-        if code is not None:
-            session.reject(code, why)
-        self.stats.reject(code.name.lower() if code is not None else "protocol")
-        log.info("refused %s: %s", peer, why)
-        try:
-            for data in session.data_to_send():
-                await ws.send(data)
-            await ws.close(1008 if code is m.ErrorCode.UNAUTHORIZED else 1002, why[:120])
-        except websockets.ConnectionClosed:
-            pass
-
-    async def _send_loop(self, ws: ServerConnection, viewer: Viewer) -> None:
-        session = viewer.session
-        try:
-            while True:
-                await viewer.wake.wait()
-                viewer.wake.clear()
-                for data in session.data_to_send():
-                    await ws.send(data)
-                if session.closed:
-                    await ws.close()
-                    return
-                enc = self.encoder.frame_for(viewer.baseline)
-                if enc is None:
-                    continue
-                if viewer.baseline is not None:
-                    viewer.skipped += enc.tick - viewer.baseline - 1    # ticks it never saw one by one
-                if enc.base_tick is None:
-                    viewer.keyframes_sent += 1
-                    if viewer.baseline is not None:
-                        log.info("viewer %r fell %d ticks behind its baseline: keyframe", viewer.name, enc.tick - viewer.baseline)
-                session.send_encoded(enc.data)
-                for data in session.data_to_send():
-                    await ws.send(data)
-                viewer.baseline = enc.tick
-                viewer.frames_sent += 1
-                viewer.bytes_sent += len(enc.data)
-        except websockets.ConnectionClosed:
-            pass
-
-    def _weather_change(self, req: m.WeatherChange, viewer: Viewer) -> m.ChangeResult:
-        """A WeatherChange from the protocol: admin token first, then the same checks as the API."""
-        def refuse(why: str) -> m.ChangeResult:
-            log.info("weather change %d from %r refused: %s", req.request_id, viewer.name, why)
-            return m.ChangeResult(req.request_id, False, why)
-        if self.tokens is None or not self.tokens.admin:
-            self.stats.reject("change_disabled")
-            return refuse("weather changes over the protocol are disabled (no admin tokens configured)")
-        if not self.tokens.may_change(req.admin_token):
-            self.stats.reject("wrong_admin_token")
-            return refuse("wrong admin token")
-        try:
-            change = json.loads(req.change)
-            if not isinstance(change, dict) or len(change) != 1:
-                raise ValueError("a change is a JSON object with exactly one key")
-            (kind, arg), = change.items()
-            new_id = -1
-            if kind == "wind":
-                self.set_wind(arg)
-            elif kind == "effects":
-                self.set_effects(arg)
-            elif kind == "probabilities":
-                self.set_probabilities(**arg)
-            elif kind == "add_ellipsoid":
-                new_id = self.add_ellipsoid(arg["center"], arg["radii"], p_ext=arg["p_ext"], p_hum=arg["p_hum"], p_act=arg["p_act"])
-            elif kind == "move_ellipsoid":
-                self.move_ellipsoid(int(arg["id"]), arg["center"])
-            elif kind == "remove_ellipsoid":
-                self.remove_ellipsoid(int(arg["id"]))
-            else:
-                raise ValueError(f"unknown change {kind!r} (known: wind, effects, probabilities, add_ellipsoid, move_ellipsoid, remove_ellipsoid)")
-        except (ValueError, TypeError, KeyError, SceneError) as exc:
-            return refuse(str(exc).strip("'\""))
-        log.info("weather change %d from %r: %s", req.request_id, viewer.name, kind)
-        return m.ChangeResult(req.request_id, True, "", new_id, self.tick + 1)
 
     # -- embedding API ----------------------------------------------------------
     async def density_at(self, positions) -> np.ndarray:
@@ -417,68 +228,32 @@ class WeatherService:
             density = self._density[1]
         return trilinear(density, pts)
 
-    def _change(self, source: str, **fields) -> None:
+    def _queue_change(self, kind: str, arg) -> int:
+        """Validate change ``kind`` (``changes.CHANGES``) against the newest scene and queue it for the next tick.
+
+        Returns the new ellipsoid's id (-1 for other kinds); a refused change raises and queues nothing.
+        """
         with self._pending_lock:
             base = self._pending_scene or self.scene
-            scene = replace(base, **fields)
-            self._pending_scene = revalidated(scene, f"{base.source} (changed at run time: {source})")
+            self._pending_scene, new_id = changes.apply(kind, base, self._ellipsoids, arg)
+        return new_id
 
     def set_wind(self, speeds) -> None:
         """Wind speeds per layer (cells per tick along +x), from the next tick."""
-        self._change("wind", wind=tuple(float(v) for v in np.atleast_1d(speeds)))
+        self._queue_change("wind", speeds)
 
     def set_effects(self, effects) -> None:
-        self._change("effects", effects=frozenset(Effect(e) for e in effects))
+        self._queue_change("effects", effects)
 
     def set_probabilities(self, *, p_ext: float | None = None, p_hum: float | None = None, p_act: float | None = None) -> None:
-        given = {k: v for k, v in (("p_ext", p_ext), ("p_hum", p_hum), ("p_act", p_act)) if v is not None}
-        self._change("probabilities", **given)
+        self._queue_change("probabilities", {"p_ext": p_ext, "p_hum": p_hum, "p_act": p_act})
 
     def add_ellipsoid(self, center, radii, *, p_ext: float, p_hum: float, p_act: float) -> int:
         """Place a vapour source; returns its id for :meth:`move_ellipsoid` / :meth:`remove_ellipsoid`."""
-        key = next(self._next_ellipsoid)
-        candidate = dict(self._ellipsoids)
-        candidate[key] = Ellipsoid(tuple(map(float, center)), tuple(map(float, radii)), p_ext, p_hum, p_act)
-        self._change("ellipsoids", ellipsoids=tuple(candidate.values()))
-        self._ellipsoids = candidate
-        return key
+        return self._queue_change("add_ellipsoid", {"center": center, "radii": radii, "p_ext": p_ext, "p_hum": p_hum, "p_act": p_act})
 
     def move_ellipsoid(self, key: int, center) -> None:
-        candidate = dict(self._ellipsoids)
-        candidate[key] = replace(candidate[self._ellipsoid(key)], center=tuple(map(float, center)))
-        self._change("ellipsoids", ellipsoids=tuple(candidate.values()))
-        self._ellipsoids = candidate
+        self._queue_change("move_ellipsoid", {"id": key, "center": center})
 
     def remove_ellipsoid(self, key: int) -> None:
-        candidate = dict(self._ellipsoids)
-        del candidate[self._ellipsoid(key)]
-        self._change("ellipsoids", ellipsoids=tuple(candidate.values()))
-        self._ellipsoids = candidate
-
-    def _ellipsoid(self, key: int) -> int:
-        if key not in self._ellipsoids:
-            raise KeyError(f"no ellipsoid with id {key} (ids: {sorted(self._ellipsoids)})")
-        return key
-
-
-def _feed(session: ServerSession, data: bytes | str) -> list:
-    if isinstance(data, str):
-        return [session.close_with(m.ErrorCode.BAD_FRAME, "text messages are not part of the protocol; frames are binary")]
-    return session.receive(data)
-
-
-def trilinear(volume: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Sample a (nz, ny, nx) volume at (x, y, z) points; 0 outside."""
-    nz, ny, nx = volume.shape
-    padded = np.pad(volume, 1)
-    x, y, z = (pts[:, a] + 1.0 for a in range(3))   # padded coordinates
-    inside = (x >= 0) & (x <= nx + 1) & (y >= 0) & (y <= ny + 1) & (z >= 0) & (z <= nz + 1)
-    x, y, z = np.clip(x, 0, nx + 1), np.clip(y, 0, ny + 1), np.clip(z, 0, nz + 1)
-    i0, j0, k0 = (np.minimum(np.floor(c).astype(int), n) for c, n in ((x, nx), (y, ny), (z, nz)))
-    fx, fy, fz = x - i0, y - j0, z - k0
-    out = np.zeros(len(pts))
-    for dk, wz in ((0, 1 - fz), (1, fz)):
-        for dj, wy in ((0, 1 - fy), (1, fy)):
-            for di, wx in ((0, 1 - fx), (1, fx)):
-                out += wz * wy * wx * padded[k0 + dk, j0 + dj, i0 + di]
-    return np.where(inside, out, 0.0)
+        self._queue_change("remove_ellipsoid", {"id": key})

@@ -1,0 +1,212 @@
+"""One viewer's connection: the protocol spoken over one WebSocket.
+
+Theory of operation
+-------------------
+The service makes one :class:`ViewerConnection` per accepted WebSocket and
+awaits :meth:`~ViewerConnection.serve`.  The connection reads the Hello
+(within ``HANDSHAKE_TIMEOUT_S``), refuses it or answers Welcome, then runs
+two tasks until either side closes:
+
+* the *receive loop* feeds every message to the sans-I/O
+  :class:`~flatcloud.proto.session.ServerSession` and acts on its events:
+  a KeyframeRequest drops the viewer's baseline, a WeatherChange is checked
+  against the admin tokens and applied through the service
+  (``changes.py``), a violation or an Error ends the connection;
+* the *sender task* owns all writes to the socket.  Its viewer has a
+  *latest-only mailbox*: the tick loop only sets :attr:`Viewer.wake`; the
+  sender wakes, asks the encoder for the frame from the viewer's baseline to
+  the newest tick, sends it and moves the baseline.  Ticks that passed while
+  a send was blocked are skipped, never queued, so a slow or stalled viewer
+  costs the tick loop nothing and holds at most one frame (plus the socket's
+  write buffer) on the server.
+
+Whatever one connection may spend (messages, bytes, log lines) is decided
+here, per connection; the service only counts.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import websockets
+from websockets.asyncio.server import ServerConnection
+
+import flatcloud
+from flatcloud.proto import messages as m
+from flatcloud.proto.limits import HANDSHAKE_TIMEOUT_S, SHUTDOWN_GRACE_S
+from flatcloud.proto.session import Closed, ServerSession, Violation
+from flatcloud.server import changes
+
+if TYPE_CHECKING:
+    from flatcloud.server.service import WeatherService
+
+log = logging.getLogger("flatcloud.server")
+
+
+@dataclass(eq=False)
+class Viewer:
+    """A welcomed viewer, as the service sees it: its session, its mailbox and what it was sent."""
+
+    name: str
+    peer: str
+    session: ServerSession
+    ws: ServerConnection | None = None
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+    baseline: int | None = None
+    frames_sent: int = 0
+    keyframes_sent: int = 0
+    bytes_sent: int = 0
+    skipped: int = 0
+
+
+class ViewerConnection:
+    """Serve one WebSocket ``ws`` from ``ip`` for ``service``: handshake, receive loop, sender task."""
+
+    def __init__(self, service: WeatherService, ws: ServerConnection, ip: str) -> None:
+        self.service = service
+        self.ws = ws
+        self.ip = ip
+        self.peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
+        self.session = ServerSession()
+        self.viewer: Viewer | None = None
+
+    async def serve(self) -> None:
+        """Run the connection until it closes; the viewer is in ``service.viewers`` while it is welcomed."""
+        svc, ws, session, peer, ip = self.service, self.ws, self.session, self.peer, self.ip
+        if svc._per_ip[ip] > svc.max_per_ip:
+            await self._refuse(m.ErrorCode.SERVER_FULL, f"too many connections from {ip} (limit {svc.max_per_ip})")
+            return
+        try:
+            first = await asyncio.wait_for(ws.recv(), HANDSHAKE_TIMEOUT_S)
+        except (TimeoutError, asyncio.TimeoutError):
+            await self._refuse(m.ErrorCode.BAD_FRAME, f"no hello within {HANDSHAKE_TIMEOUT_S:g} s")
+            return
+        except websockets.ConnectionClosed:
+            return
+        events = _feed(session, first)
+        hello = events[0] if events and isinstance(events[0], m.Hello) else None
+        if hello is None:
+            why = events[0].message if events and isinstance(events[0], (Violation, Closed)) else "expected a hello"
+            await self._refuse(None, why)
+            return
+        if svc.tokens is not None and not svc.tokens.may_view(hello.token):
+            await self._refuse(m.ErrorCode.UNAUTHORIZED, "wrong or missing token")
+            return
+        if len(svc.viewers) >= svc.max_viewers:
+            await self._refuse(m.ErrorCode.SERVER_FULL, f"server is full ({svc.max_viewers} viewers)")
+            return
+        session.accept(m.Welcome(svc.summary(), svc.epoch, f"flatcloud {flatcloud.__version__}"))
+        viewer = self.viewer = Viewer(hello.viewer_name or "anonymous", peer, session, ws)
+        svc.viewers.add(viewer)
+        svc.stats.connects += 1
+        log.info("viewer %r connected from %s (%d viewers)", viewer.name, peer, len(svc.viewers))
+        viewer.wake.set()
+        sender = asyncio.create_task(self._send_loop(), name=f"flatcloud-send-{viewer.name}")
+        reason = "connection closed by the viewer"
+        try:
+            async for data in ws:
+                for event in _feed(session, data):
+                    if isinstance(event, m.KeyframeRequest):
+                        log.info("viewer %r asked for a keyframe (%s)", viewer.name, event.reason)
+                        viewer.baseline = None
+                        svc.stats.resyncs += 1
+                    elif isinstance(event, m.WeatherChange):
+                        session.send(self._weather_change(event))
+                    elif isinstance(event, Violation):
+                        reason = f"protocol violation: {event.message}"
+                    elif isinstance(event, Closed):
+                        reason = f"viewer sent error {event.code.name}: {event.message}"
+                viewer.wake.set()
+                if session.closed:
+                    break
+        except websockets.ConnectionClosed as exc:
+            reason = f"connection lost ({exc.rcvd.reason if exc.rcvd and exc.rcvd.reason else 'no close frame'})"
+        finally:
+            if session.closed and not sender.done():
+                try:
+                    await asyncio.wait_for(asyncio.shield(sender), SHUTDOWN_GRACE_S)
+                except (TimeoutError, asyncio.TimeoutError):
+                    pass
+            sender.cancel()
+            await asyncio.gather(sender, return_exceptions=True)
+            svc.viewers.discard(viewer)
+            svc.stats.bytes_sent += viewer.bytes_sent
+            svc.stats.skipped += viewer.skipped
+            svc.stats.keyframes += viewer.keyframes_sent
+            log.info("viewer %r from %s closed: %s (sent %d frames, %d keyframes, skipped %d)", viewer.name, peer, reason,
+                     viewer.frames_sent, viewer.keyframes_sent, viewer.skipped)
+
+    async def _refuse(self, code: m.ErrorCode | None, why: str) -> None:
+        """Say why (an Error frame when ``code`` is given), count the refusal and close."""
+        ws, session = self.ws, self.session
+        if code is not None:
+            session.reject(code, why)
+        self.service.stats.reject(code.name.lower() if code is not None else "protocol")
+        log.info("refused %s: %s", self.peer, why)
+        try:
+            for data in session.data_to_send():
+                await ws.send(data)
+            await ws.close(1008 if code is m.ErrorCode.UNAUTHORIZED else 1002, why[:120])
+        except websockets.ConnectionClosed:
+            pass
+
+    async def _send_loop(self) -> None:
+        """The sender task: the only writer to the socket once the viewer is welcomed."""
+        ws, viewer, encoder = self.ws, self.viewer, self.service.encoder
+        session = viewer.session
+        try:
+            while True:
+                await viewer.wake.wait()
+                viewer.wake.clear()
+                for data in session.data_to_send():
+                    await ws.send(data)
+                if session.closed:
+                    await ws.close()
+                    return
+                enc = encoder.frame_for(viewer.baseline)
+                if enc is None:
+                    continue
+                if viewer.baseline is not None:
+                    viewer.skipped += enc.tick - viewer.baseline - 1    # ticks it never saw one by one
+                if enc.base_tick is None:
+                    viewer.keyframes_sent += 1
+                    if viewer.baseline is not None:
+                        log.info("viewer %r fell %d ticks behind its baseline: keyframe", viewer.name, enc.tick - viewer.baseline)
+                session.send_encoded(enc.data)
+                for data in session.data_to_send():
+                    await ws.send(data)
+                viewer.baseline = enc.tick
+                viewer.frames_sent += 1
+                viewer.bytes_sent += len(enc.data)
+        except websockets.ConnectionClosed:
+            pass
+
+    def _weather_change(self, req: m.WeatherChange) -> m.ChangeResult:
+        """A WeatherChange from the protocol: admin token first, then the same table as the API (``changes.py``)."""
+        svc, viewer = self.service, self.viewer
+
+        def refuse(why: str) -> m.ChangeResult:
+            log.info("weather change %d from %r refused: %s", req.request_id, viewer.name, why)
+            return m.ChangeResult(req.request_id, False, why)
+        if svc.tokens is None or not svc.tokens.admin:
+            svc.stats.reject("change_disabled")
+            return refuse("weather changes over the protocol are disabled (no admin tokens configured)")
+        if not svc.tokens.may_change(req.admin_token):
+            svc.stats.reject("wrong_admin_token")
+            return refuse("wrong admin token")
+        try:
+            kind, arg = changes.parse(req.change)
+            new_id = svc._queue_change(kind, arg)
+        except changes.CHANGE_ERRORS as exc:
+            return refuse(str(exc).strip("'\""))
+        log.info("weather change %d from %r: %s", req.request_id, viewer.name, kind)
+        return m.ChangeResult(req.request_id, True, "", new_id, svc.tick + 1)
+
+
+def _feed(session: ServerSession, data: bytes | str) -> list:
+    if isinstance(data, str):
+        return [session.close_with(m.ErrorCode.BAD_FRAME, "text messages are not part of the protocol; frames are binary")]
+    return session.receive(data)
