@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+
+from flatcloud.ports import ServerDidNotStart, wait_for_port_file
 
 START_TIMEOUT_S = 60.0
 
@@ -38,13 +39,12 @@ def run(args) -> int:
         server = subprocess.Popen(_cli("serve", "--port", "0", "--port-file", str(port_file), "--ticks", str(n)),
                                   stdout=server_log, stderr=subprocess.STDOUT)
         try:
-            deadline = time.monotonic() + START_TIMEOUT_S
-            while not port_file.exists():
-                if server.poll() is not None or time.monotonic() > deadline:
-                    print(f"demo: the server did not start; see {out / 'server.log'}", file=sys.stderr)
-                    return 1
-                time.sleep(0.05)
-            url = f"ws://127.0.0.1:{port_file.read_text().strip()}"
+            try:
+                port, = wait_for_port_file(port_file, server, START_TIMEOUT_S)
+            except ServerDidNotStart:
+                print(f"demo: the server did not start; see {out / 'server.log'}", file=sys.stderr)
+                return 1
+            url = f"ws://127.0.0.1:{port}"
             print(f"demo: server on {url}, streaming the built-in scene for {n} ticks")
             watchers = {name: subprocess.Popen(_cli("watch", url, "--until", str(n), "--name", name, "--quiet",
                                                     "--out", str(out / f"{name}.npz")), stdout=subprocess.PIPE, text=True)

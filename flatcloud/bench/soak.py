@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.ports import ServerDidNotStart, wait_for_port_file
+
 
 def add_arguments(p) -> None:
     p.add_argument("--minutes", type=float, default=10.0, help="length of the run (default 10)")
@@ -51,13 +53,11 @@ def run(args) -> int:
                                "--max-per-ip", str(args.viewers + 8)], stdout=open(out / "server.log", "w"), stderr=subprocess.STDOUT)
     sink = None
     try:
-        deadline = time.monotonic() + 60
-        while not ports.exists():
-            if server.poll() is not None or time.monotonic() > deadline:
-                print(f"soak: the server did not start; see {out / 'server.log'}", file=sys.stderr)
-                return 1
-            time.sleep(0.05)
-        ws_port, ops_port = ports.read_text().split()
+        try:
+            ws_port, ops_port = wait_for_port_file(ports, server, 60)
+        except ServerDidNotStart:
+            print(f"soak: the server did not start; see {out / 'server.log'}", file=sys.stderr)
+            return 1
         sink = subprocess.Popen([sys.executable, "-m", "flatcloud", "bench", "stream", "--sink", f"ws://127.0.0.1:{ws_port}",
                                  str(args.viewers), str(seconds + 60)], stdout=subprocess.DEVNULL)
         proc = psutil.Process(server.pid)
