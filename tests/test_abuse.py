@@ -14,7 +14,7 @@ import psutil
 
 from flatcloud.client.session import StreamViewer
 from flatcloud.proto import messages as m
-from streaming import start_daemon
+from helpers import start_daemon
 
 TOKEN = "viewer-token-0123456789"
 INPUTS = 10_000

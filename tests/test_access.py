@@ -12,7 +12,7 @@ from flatcloud.cli import main
 from flatcloud.client.control import ChangeRefused, WeatherControl
 from flatcloud.server.access import AccessError, Tokens
 from flatcloud.server.service import WeatherService
-from streaming import small_scene, start_daemon, wait_for
+from helpers import small_scene, start_daemon, wait_for
 
 VIEWER, ADMIN = "viewer-token-0123456789", "admin-token-abcdefghijkl"
 

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import make_scene, random_state
+from helpers import make_scene, random_state
 from flatcloud.cli import main
 from flatcloud.server.checkpoint import CheckpointError, list_checkpoints, newest_valid, read_checkpoint, write_checkpoint
 from flatcloud.server.pipeline import Pipeline

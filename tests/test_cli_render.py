@@ -13,7 +13,7 @@ from flatcloud.client import reference as ref
 from flatcloud.client.lighting import LightSettings
 from flatcloud.files import read_image
 from flatcloud.proto.atlas import AtlasLayout
-from streaming import start_daemon
+from helpers import start_daemon
 
 SCENE = "[grid]\nsize = [24, 20, 10]\n[sim]\nseed = 2\ntick_hz = 50\n[[ellipsoids]]\ncenter = [12, 10, 4]\nradii = [8, 7, 3]\np_ext = 0.001\np_hum = 0.3\np_act = 0.02\n"
 

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from flatcloud.cli import main
-from streaming import start_daemon
+from helpers import start_daemon
 
 SCENE = """
 [grid]

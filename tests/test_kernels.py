@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import make_scene, random_state
+from helpers import make_scene, random_state
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.reference import ReferenceSimulation
 from flatcloud.server.scene import Effect, Ellipsoid

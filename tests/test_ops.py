@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from flatcloud.cli import build_parser
-from streaming import start_daemon
+from helpers import start_daemon
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import make_scene, random_state
+from helpers import make_scene, random_state
 from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
 from flatcloud.server.reference import ReferenceSimulation
 from flatcloud.server.scene import Effect

@@ -156,7 +156,7 @@ def test_atlas_layout_refuses_bad_input():
 
 
 def test_spread_smoothing_blends_the_last_two_snapshots():
-    from conftest import make_scene, random_state
+    from helpers import make_scene, random_state
     from flatcloud.server.reference import ReferenceSimulation
 
     n = 3

@@ -17,8 +17,9 @@ from flatcloud.client.session import ServerRefused, StreamViewer
 from flatcloud.proto import messages as m
 from flatcloud.proto.delta import atlas_hash
 from flatcloud.server.scene import Effect, Ellipsoid, SceneError
-from flatcloud.server.service import WRITE_LIMIT_BYTES, WeatherService, trilinear
-from streaming import BareViewer, offline_atlases, small_scene, wait_for
+from flatcloud.server.sampling import trilinear
+from flatcloud.server.service import WRITE_LIMIT_BYTES, WeatherService
+from helpers import BareViewer, offline_atlases, small_scene, wait_for
 
 
 async def follow(url, name, until, sink, keep_atlas=True, **kw):

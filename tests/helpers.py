@@ -1,4 +1,7 @@
-"""Helpers for the streaming tests: scenes, offline atlases, a bare viewer over a raw socket."""
+"""Test helpers: scenes built in code, random states, offline atlases, a bare viewer, a daemon in a process.
+
+Fixtures live in ``conftest.py``; tests import these with ``from helpers import ...``.
+"""
 
 from __future__ import annotations
 
@@ -7,27 +10,55 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 from websockets.asyncio.client import connect
 
 from flatcloud.client.replica import AtlasReplica
+from flatcloud.ports import ServerDidNotStart, wait_for_port_file
 from flatcloud.proto import messages as m
 from flatcloud.proto.session import ViewerSession
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.scene import Ellipsoid, default_scene
+from flatcloud.server.scene import Effect, Ellipsoid, Scene, Smoothing, SmoothingKernel, default_scene
+from flatcloud.server.state import CloudState
+
+DAEMON_START_TIMEOUT_S = 60.0
 
 
-def small_scene(tick_hz=100.0, size=(32, 24, 12), **kw):
+# -- scenes ----------------------------------------------------------------------
+
+def make_scene(size=(37, 19, 5), effects=tuple(Effect), wind=(0.0, 1.0, -0.5, 2.25), radius=1, frames=2,
+               kernel="box", spread=1, bits=8, seed=11, p_ext=0.05, p_hum=0.02, p_act=0.005, ellipsoids=None,
+               tick_hz=Scene.tick_hz, source="<test>") -> Scene:
+    """The one test-scene builder; by default a scene exercising every rule on a small, odd-sized grid."""
+    nx, ny, nz = size
+    if ellipsoids is None:
+        ellipsoids = (Ellipsoid(center=((nx - 1) / 2, (ny - 1) / 2, (nz - 1) / 3), radii=(nx / 3, ny / 3, max(nz / 2, 1)),
+                                p_ext=p_ext / 10, p_hum=min(1.0, p_hum * 10), p_act=min(1.0, p_act * 20)),)
+    return Scene(size=size, seed=seed, tick_hz=tick_hz, effects=frozenset(Effect(e) for e in effects), p_ext=p_ext, p_hum=p_hum,
+                 p_act=p_act, ellipsoids=ellipsoids, wind=tuple(wind[: nz]), smoothing=Smoothing(radius, frames, SmoothingKernel(kernel), spread),
+                 atlas_bits=bits, source=source)
+
+
+def small_scene(tick_hz=100.0, size=(32, 24, 12), **kw) -> Scene:
+    """The streaming tests' scene: the built-in scene's rules and rates on a small grid, one vapour source, a breeze aloft."""
     base = default_scene()
     nx, ny, nz = size
     e = Ellipsoid(((nx - 1) / 2, (ny - 1) / 2, nz / 3), (nx / 3, ny / 3, nz / 4), 0.001, 0.2, 0.01)
-    fields = dict(size=size, tick_hz=tick_hz, ellipsoids=(e,), wind=(0.0, 0.5, 1.0), source="<stream test>")
-    return replace(base, **{**fields, **kw})
+    like_base = dict(effects=base.effects, seed=base.seed, p_ext=base.p_ext, p_hum=base.p_hum, p_act=base.p_act,
+                     radius=base.smoothing.radius, frames=base.smoothing.frames, kernel=base.smoothing.kernel,
+                     spread=base.smoothing.spread, bits=base.atlas_bits)
+    return make_scene(size, **{**like_base, "tick_hz": tick_hz, "ellipsoids": (e,), "wind": (0.0, 0.5, 1.0),
+                               "source": "<stream test>", **kw})
+
+
+def random_state(shape, seed=0, density=(0.4, 0.1, 0.2), tick=0) -> CloudState:
+    rng = np.random.default_rng(seed)
+    return CloudState(*(rng.random(shape) < d for d in density), tick=tick)
 
 
 def offline_atlases(scene, ticks: int) -> dict[int, np.ndarray]:
+    """The atlases of ticks 0..ticks, simulated in this process."""
     p = Pipeline(scene)
     out = {0: p.atlas()}
     for t in range(1, ticks + 1):
@@ -35,6 +66,8 @@ def offline_atlases(scene, ticks: int) -> dict[int, np.ndarray]:
         out[t] = p.atlas()
     return out
 
+
+# -- streaming -------------------------------------------------------------------
 
 async def wait_for(predicate, timeout=30.0, step=0.01):
     loop = asyncio.get_running_loop()
@@ -91,10 +124,8 @@ def start_daemon(folder, *args, log=None):
     port_file = folder / f"ports-{time.monotonic_ns()}"
     proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port-file", str(port_file), *args],
                             stdout=log or subprocess.DEVNULL, stderr=subprocess.STDOUT if log else subprocess.DEVNULL)
-    deadline = time.monotonic() + 60
-    while not port_file.exists():
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError(f"the daemon did not start (exit code {proc.poll()})")
-        time.sleep(0.05)
-    return proc, [int(p) for p in port_file.read_text().split()]
+    try:
+        return proc, wait_for_port_file(port_file, proc, DAEMON_START_TIMEOUT_S)
+    except ServerDidNotStart as exc:
+        proc.kill()
+        raise RuntimeError(f"the daemon did not start: {exc}") from None
