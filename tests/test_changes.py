@@ -1,0 +1,49 @@
+"""The change table (server/changes.py): each kind gives a validated new Scene; a refused change changes nothing."""
+
+from __future__ import annotations
+
+import pytest
+
+from flatcloud.server import changes
+from flatcloud.server.scene import Effect, Ellipsoid, SceneError
+from helpers import small_scene
+
+
+def test_each_kind_gives_the_new_scene_and_keeps_ids():
+    scene = small_scene()
+    ids = changes.EllipsoidIds(scene.ellipsoids)
+    scene, key = changes.apply("add_ellipsoid", scene, ids, {"center": [5, 5, 3], "radii": [3, 3, 2], "p_ext": 0, "p_hum": 0.5, "p_act": 0.1})
+    assert key == 1 and scene.ellipsoids[1] == Ellipsoid((5.0, 5.0, 3.0), (3.0, 3.0, 2.0), 0, 0.5, 0.1)
+    scene, none = changes.apply("move_ellipsoid", scene, ids, {"id": 1, "center": [6, 5, 3]})
+    assert none == -1 and scene.ellipsoids[1].center == (6.0, 5.0, 3.0)
+    scene, _ = changes.apply("remove_ellipsoid", scene, ids, {"id": 0})
+    assert scene.ellipsoids == (ids.by_id[1],) and sorted(ids.by_id) == [1]     # id 1 still names the moved one
+    scene, _ = changes.apply("wind", scene, ids, [0, 2])
+    scene, _ = changes.apply("effects", scene, ids, ["growth", "wind"])
+    scene, _ = changes.apply("probabilities", scene, ids, {"p_hum": 0.01, "p_act": None})
+    assert scene.wind == (0.0, 2.0) and scene.effects == {Effect.GROWTH, Effect.WIND} and scene.p_hum == 0.01
+    assert scene.p_act == small_scene().p_act and "changed at run time: probabilities" in scene.source
+
+
+@pytest.mark.parametrize("kind, arg, error, why", [
+    ("move_ellipsoid", {"id": 0, "center": [500, 5, 3]}, SceneError, "outside the grid"),
+    ("remove_ellipsoid", {"id": 7}, KeyError, r"no ellipsoid with id 7 \(ids: \[0\]\)"),
+    ("add_ellipsoid", {"center": [5, 5, 3]}, KeyError, "radii"),
+    ("effects", ["rain"], ValueError, "'rain' is not a valid Effect"),
+    ("wind", [], SceneError, "needs at least one value"),
+    ("rain", 1, ValueError, "unknown change 'rain' \\(known: wind, effects, probabilities, add_ellipsoid, move_ellipsoid, remove_ellipsoid\\)"),
+])
+def test_a_refused_change_changes_nothing(kind, arg, error, why):
+    scene = small_scene()
+    ids = changes.EllipsoidIds(scene.ellipsoids)
+    before = dict(ids.by_id)
+    with pytest.raises(error, match=why):
+        changes.apply(kind, scene, ids, arg)
+    assert ids.by_id == before
+
+
+@pytest.mark.parametrize("text, why", [("[1]", "exactly one key"), ('{"wind": 1, "effects": []}', "exactly one key"), ("{", "Expecting")])
+def test_parse_wants_one_kind(text, why):
+    with pytest.raises(ValueError, match=why):
+        changes.parse(text)
+    assert changes.parse('{"wind": [1, 2]}') == ("wind", [1, 2])
