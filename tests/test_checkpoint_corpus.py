@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import make_scene
+from helpers import make_scene
 from flatcloud.cli import main
 from flatcloud.server.checkpoint import (MAGIC, CheckpointError, CheckpointWriter, expected_buffers, list_checkpoints, load_key,
                                          newest_valid, read_checkpoint, resume_point, write_checkpoint)
@@ -223,7 +223,7 @@ def test_a_full_disk_gives_a_clean_error_and_no_partial_file(tmp_path):
     """RLIMIT_FSIZE makes the write fail as a full disk would (EFBIG instead of ENOSPC)."""
     code = f"""
 import resource, signal
-from conftest import make_scene
+from helpers import make_scene
 from flatcloud.server.checkpoint import CheckpointError, write_checkpoint
 from flatcloud.server.pipeline import Pipeline
 p = Pipeline(make_scene((64, 32, 16)))

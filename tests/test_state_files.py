@@ -11,7 +11,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from conftest import make_scene
+from helpers import make_scene
 from flatcloud.cli import main
 from flatcloud.server.state import MAX_TICK, CloudState, StateError, load_state, load_state_atlas, save_state
 
