@@ -31,8 +31,8 @@ BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.1, 1.0
 
 
 def max_frame_for(layout) -> int:
-    n = atlas_bytes(layout)
-    return n + n // 128 + 4096
+    """Largest frame a server may send for ``layout`` (the protocol's one formula, in proto/limits.py)."""
+    return limits.max_frame_bytes(atlas_bytes(layout))
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ class StreamViewer:
         # limit can be tightened, so the connection starts at the protocol-wide
         # bound and narrows to this atlas's worst-case keyframe once welcomed.
         async with connect(self.url, compression=None, max_size=limits.MAX_FRAME_BYTES, open_timeout=OPEN_TIMEOUT_S,
-                           ping_interval=10, ping_timeout=20) as ws:
+                           ping_interval=limits.PING_INTERVAL_S, ping_timeout=limits.PING_TIMEOUT_S) as ws:
             for data in session.data_to_send():
                 await ws.send(data)
             async for data in ws:

@@ -21,6 +21,7 @@ import hashlib
 import numpy as np
 import zstandard
 
+from flatcloud.proto import limits
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.messages import ErrorCode, ProtocolError
 
@@ -67,9 +68,7 @@ class Compressor:
     """zstd at one level; not thread-safe (one per encoding thread)."""
 
     def __init__(self, level: int = DEFAULT_ZSTD_LEVEL) -> None:
-        if not -7 <= level <= 22:
-            raise ValueError(f"zstd level must be in -7..22, got {level}")
-        self.level = level
+        self.level = limits.check_zstd_level(level)
         self._z = zstandard.ZstdCompressor(level=level, write_content_size=True)
 
     def keyframe(self, atlas: np.ndarray) -> bytes:

@@ -23,8 +23,22 @@ MAX_TICK_HZ = 1000.0
 
 #: Largest atlas in bytes (a 16-bit atlas of the largest grid, unused tiles included, with margin).
 MAX_ATLAS_BYTES = 2 * MAX_GRID_CELLS + (64 << 20)
-#: Largest frame a viewer accepts: a keyframe of the largest atlas, zstd's worst case included.
-MAX_FRAME_BYTES = MAX_ATLAS_BYTES + (MAX_ATLAS_BYTES >> 7) + (1 << 16)
+#: Bytes a frame may carry besides its zstd payload: protobuf framing, hashes and a
+#: delta's tile list (up to MAX_GRID_SIDE indices of two or three bytes each).
+FRAME_OVERHEAD_BYTES = 1 << 16
+
+
+def max_frame_bytes(atlas_bytes: int) -> int:
+    """Largest frame that brings an atlas of ``atlas_bytes`` raw bytes up to date.
+
+    A keyframe's worst case: zstd never grows its input by more than 1/128
+    (its bound is 1/256 plus a few hundred bytes), plus the frame's overhead.
+    """
+    return atlas_bytes + (atlas_bytes >> 7) + FRAME_OVERHEAD_BYTES
+
+
+#: Largest frame a viewer accepts before it knows the atlas: a keyframe of the largest atlas.
+MAX_FRAME_BYTES = max_frame_bytes(MAX_ATLAS_BYTES)
 #: Largest frame the server accepts from a viewer (hello, pings, keyframe requests, weather changes).
 MAX_CLIENT_FRAME_BYTES = 8192
 #: Hello fields.
@@ -32,13 +46,22 @@ MAX_TOKEN_BYTES = 256
 MAX_VIEWER_NAME_BYTES = 64
 #: Largest weather change (JSON) a WeatherChange may carry.
 MAX_CHANGE_BYTES = 4096
+#: zstd levels the server may compress with (negative: zstd's fast modes).
+MIN_ZSTD_LEVEL, MAX_ZSTD_LEVEL = -7, 22
 
-# -- the daemon's connection limits (server/service.py enforces them) --------------
+
+def check_zstd_level(level: int) -> int:
+    """``level`` if zstd may use it; ValueError naming the range otherwise."""
+    if not MIN_ZSTD_LEVEL <= level <= MAX_ZSTD_LEVEL:
+        raise ValueError(f"zstd level must be in {MIN_ZSTD_LEVEL}..{MAX_ZSTD_LEVEL}, got {level}")
+    return level
+
+# -- connection limits (server/service.py enforces them; viewers use the same keep-alive) --
 #: Seconds a new connection has to send its Hello.
 HANDSHAKE_TIMEOUT_S = 5.0
 #: Viewers served at once.
 MAX_VIEWERS = 256
-#: WebSocket keep-alive.
+#: WebSocket keep-alive: a ping every PING_INTERVAL_S, the peer dropped after PING_TIMEOUT_S without a pong.
 PING_INTERVAL_S = 10.0
 PING_TIMEOUT_S = 20.0
 #: Bytes queued in a viewer's socket before a send waits (the per-viewer memory bound, with one frame).

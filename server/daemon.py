@@ -20,7 +20,7 @@ def add_arguments(p) -> None:
     p.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one and logs it)")
-    p.add_argument("--zstd-level", type=int, default=1, help="zstd level of keyframes and deltas, -7..22 (default 1)")
+    p.add_argument("--zstd-level", type=int, default=1, help=f"zstd level of keyframes and deltas, {limits.MIN_ZSTD_LEVEL}..{limits.MAX_ZSTD_LEVEL} (default 1)")
     p.add_argument("--ticks", type=int, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
     p.add_argument("--max-viewers", type=int, default=limits.MAX_VIEWERS, help=f"viewers served at once (default {limits.MAX_VIEWERS})")
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
@@ -37,8 +37,10 @@ def add_arguments(p) -> None:
 
 async def serve(args) -> int:
     scene = load_scene(args.scene)
-    if not -7 <= args.zstd_level <= 22:
-        raise BadInput(f"--zstd-level must be in -7..22, got {args.zstd_level}")
+    try:
+        limits.check_zstd_level(args.zstd_level)
+    except ValueError as exc:
+        raise BadInput(f"--zstd-level: {exc}") from None
     if args.checkpoint_every < 1:
         raise BadInput(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
     tokens = Tokens.load(args.token_file) if args.token_file else None

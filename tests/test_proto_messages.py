@@ -186,3 +186,34 @@ def test_limits_just_over_are_refused():
     with pytest.raises(SceneError, match="over the limit of 256"):
         parse_scene("[grid]\nsize = [4, 4, 4]\n" + many)
     parse_scene("[grid]\nsize = [4, 4, 4]\n" + "\n".join(many.split("\n")[3:]))     # exactly 256 is fine
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_worst_case_frames_fit_the_max_frame_formula(bits):
+    """Incompressible keyframes and deltas listing every tile (the tile list itself takes ~2 bytes a tile) fit."""
+    from flatcloud.client.session import max_frame_for
+    from flatcloud.proto.delta import Compressor, atlas_bytes, atlas_hash
+
+    layout = AtlasLayout(2, 2, limits.MAX_GRID_SIDE, bits)
+    rng = np.random.default_rng(5)
+    dtype = np.uint8 if bits == 8 else np.uint16
+    base = np.zeros(layout.shape, dtype)
+    new = rng.integers(0, np.iinfo(dtype).max, layout.shape, dtype=dtype, endpoint=True)
+    z = Compressor(1)
+    tiles, diffs = z.delta(base, new, layout)
+    assert len(tiles) == layout.nz
+    h = atlas_hash(new)
+    frames = [m.encode(m.Keyframe(2**63, z.keyframe(new), h, 2**63)), m.encode(m.Delta(2**62, 2**63, tiles, diffs, h, 2**63))]
+    bound = limits.max_frame_bytes(atlas_bytes(layout))
+    assert max_frame_for(layout) == bound and max(map(len, frames)) <= bound
+    assert limits.MAX_FRAME_BYTES == limits.max_frame_bytes(limits.MAX_ATLAS_BYTES)
+
+
+def test_zstd_level_range_is_checked_in_one_place():
+    from flatcloud.proto.delta import Compressor
+
+    for level in (limits.MIN_ZSTD_LEVEL, limits.MAX_ZSTD_LEVEL):
+        assert Compressor(level).level == level
+    for level in (limits.MIN_ZSTD_LEVEL - 1, limits.MAX_ZSTD_LEVEL + 1):
+        with pytest.raises(ValueError, match=f"zstd level must be in {limits.MIN_ZSTD_LEVEL}..{limits.MAX_ZSTD_LEVEL}"):
+            Compressor(level)
