@@ -1,5 +1,5 @@
 """Light and view settings, and the geometry of Algorithm 1 (Domanski 2006) shared by the GL
-renderer (``kernels/light_pass.glsl``) and its NumPy twin (``client/reference.py``).
+renderer (``kernels/light_gather.glsl``, ``kernels/light_draw_slice.glsl``) and its NumPy twin (``client/reference.py``).
 
 Conventions
 -----------
@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flatcloud.proto.messages import DEFAULT_ALBEDO, DEFAULT_EXTINCTION, DEFAULT_LIGHT_DIRECTION
+
 MODES = ("unlit", "shadows", "forward", "single")
 NORMALISATIONS = ("normalised", "paper")
 #: ProjectPixel adds this many texels before taking the floor, so that projections
@@ -69,10 +71,14 @@ def major_axis(v) -> int:
 
 @dataclass(frozen=True)
 class LightSettings:
-    direction: tuple[float, float, float] = (0.3, 0.2, 0.93)
+    """How a viewer lights the cloud.  Direction, albedo and extinction default to the weather's
+    default light (``flatcloud.proto.messages.DEFAULT_*``, also what the server announces in
+    ``Welcome.scene.light`` unless its operator sets another); the CLI flags default to these fields."""
+
+    direction: tuple[float, float, float] = DEFAULT_LIGHT_DIRECTION
     color: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    albedo: float = 0.9           # a, scattering coefficient
-    extinction: float = 8.0       # e, per unit density per voxel length
+    albedo: float = DEFAULT_ALBEDO           # a, scattering coefficient
+    extinction: float = DEFAULT_EXTINCTION   # e, per unit density per voxel length
     radius: int = 1               # r, gather half-width in light-buffer texels
     normalisation: str = "normalised"
     mode: str = "forward"

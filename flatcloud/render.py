@@ -41,15 +41,18 @@ def _size(text: str) -> tuple[int, int]:
 
 def add_light_arguments(p) -> None:
     """Lighting and view flags shared by ``render``, ``view`` and the benchmarks."""
-    p.add_argument("--light", default="0.4,0.3,0.87", help="direction toward the light, X,Y,Z (default 0.4,0.3,0.87)")
-    p.add_argument("--mode", default="forward", choices=("unlit", "shadows", "forward", "single"),
-                   help="lighting: unlit (no light pass), shadows, forward (Algorithm 1, default), single (+ phase toward the eye)")
-    p.add_argument("--normalisation", default="normalised", choices=("normalised", "paper"),
-                   help="gather normalisation: normalised (default) or the paper's a*e/(4 pi^2 r^2)")
-    p.add_argument("--radius", type=int, default=1, help="gather radius r in light-buffer texels (default 1)")
-    p.add_argument("--albedo", type=float, default=0.9, help="scattering coefficient a (default 0.9)")
-    p.add_argument("--extinction", type=float, default=4.0, help="extinction e per unit density per voxel (default 4)")
-    p.add_argument("--light-scale", type=float, default=1.0, help="light-buffer texels per voxel (default 1)")
+    from flatcloud.client.lighting import MODES, NORMALISATIONS, LightSettings as L   # the defaults' one home
+
+    light = ",".join(f"{x:g}" for x in L.direction)
+    p.add_argument("--light", default=light, help=f"direction toward the light, X,Y,Z (default {light})")
+    p.add_argument("--mode", default=L.mode, choices=MODES,
+                   help=f"lighting: unlit (no light pass), shadows, forward (Algorithm 1), single (+ phase toward the eye); default {L.mode}")
+    p.add_argument("--normalisation", default=L.normalisation, choices=NORMALISATIONS,
+                   help=f"gather normalisation: normalised or the paper's a*e/(4 pi^2 r^2) (default {L.normalisation})")
+    p.add_argument("--radius", type=int, default=L.radius, help=f"gather radius r in light-buffer texels (default {L.radius})")
+    p.add_argument("--albedo", type=float, default=L.albedo, help=f"scattering coefficient a (default {L.albedo:g})")
+    p.add_argument("--extinction", type=float, default=L.extinction, help=f"extinction e per unit density per voxel (default {L.extinction:g})")
+    p.add_argument("--light-scale", type=float, default=L.light_scale, help=f"light-buffer texels per voxel (default {L.light_scale:g})")
     p.add_argument("--slices", type=int, help="view slices (default: one per voxel layer of the stack drawn)")
     p.add_argument("--camera", default="orbit:-60,20", help="orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV] (default orbit:-60,20)")
     p.add_argument("--size", default="512x512", help="image size WxH (default 512x512)")

@@ -11,6 +11,7 @@ checked first).
 from __future__ import annotations
 
 import enum
+import math
 import struct
 from dataclasses import dataclass, field
 
@@ -45,13 +46,31 @@ class ProtocolError(Exception):
         self.message = message
 
 
+#: The light a weather has unless its operator sets another (``WeatherService(light=...)``), and
+#: the default of every viewer's lighting (``client/lighting.py``'s ``LightSettings``, the
+#: ``--light``/``--albedo``/``--extinction`` flags): toward the light (normalised where used),
+#: scattering albedo a, extinction e per unit density per cell.
+DEFAULT_LIGHT_DIRECTION = (0.4, 0.3, 0.87)
+DEFAULT_ALBEDO = 0.9
+DEFAULT_EXTINCTION = 4.0
+
+
+def _unit(v) -> tuple[float, float, float]:
+    n = math.sqrt(sum(x * x for x in v))
+    return tuple(x / n for x in v)
+
+
 @dataclass(frozen=True)
 class Light:
-    """Lighting defaults; stored as the float32 values the wire carries, so a round trip is exact."""
+    """The weather's light as the wire carries it; stored as float32 values, so a round trip is exact.
 
-    direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    albedo: float = 0.9
-    extinction: float = 80.0
+    The defaults are :data:`DEFAULT_LIGHT_DIRECTION` (made unit length, as the schema asks),
+    :data:`DEFAULT_ALBEDO` and :data:`DEFAULT_EXTINCTION`.
+    """
+
+    direction: tuple[float, float, float] = field(default_factory=lambda: _unit(DEFAULT_LIGHT_DIRECTION))
+    albedo: float = DEFAULT_ALBEDO
+    extinction: float = DEFAULT_EXTINCTION
 
     def __post_init__(self) -> None:
         f32 = lambda x: float(struct.unpack("<f", struct.pack("<f", x))[0])  # noqa: E731

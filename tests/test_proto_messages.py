@@ -217,3 +217,19 @@ def test_zstd_level_range_is_checked_in_one_place():
     for level in (limits.MIN_ZSTD_LEVEL - 1, limits.MAX_ZSTD_LEVEL + 1):
         with pytest.raises(ValueError, match=f"zstd level must be in {limits.MIN_ZSTD_LEVEL}..{limits.MAX_ZSTD_LEVEL}"):
             Compressor(level)
+
+
+def test_the_weather_light_and_every_viewer_default_are_one_light():
+    """The server's Welcome light, LightSettings() and the render/view flags' defaults come from one place."""
+    import argparse
+
+    from flatcloud.client.lighting import LightSettings
+    from flatcloud.render import add_light_arguments, settings_from
+
+    wire, viewer = m.Light(), LightSettings()
+    assert np.allclose(wire.direction, viewer.direction, rtol=0, atol=1e-7) and abs(np.linalg.norm(wire.direction) - 1) < 1e-7
+    assert (wire.albedo, wire.extinction) == (np.float32(viewer.albedo), np.float32(viewer.extinction))
+    assert m.decode(m.encode(m.Welcome(m.SceneSummary(AtlasLayout(4, 2, 3), 1.0)))).scene.light == wire
+    p = argparse.ArgumentParser()
+    add_light_arguments(p)
+    assert settings_from(p.parse_args([])) == viewer
