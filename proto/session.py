@@ -5,32 +5,47 @@ Theory of operation
 A session is one WebSocket connection; each binary message is one frame
 (:mod:`flatcloud.proto.messages`).  Both ends feed whole received messages to
 ``receive(data)`` and get a list of events back; whatever they must send
-(answers, errors) is queued and collected with ``data_to_send()``.  No
-sockets, clocks or threads here: the asyncio layers in ``flatcloud.server``
-and ``flatcloud.client`` only move bytes.
+(the viewer's Hello, from the start; answers; errors) is queued and collected
+with ``data_to_send()``.  No sockets, clocks or threads here: the asyncio
+layers in ``flatcloud.server`` and ``flatcloud.client`` only move bytes.
+Each side has one table below, and the code follows its rows; a
+message a table does not list for the current state closes the session with
+``UNEXPECTED_MESSAGE``.  "Open" is any state but CLOSED; once CLOSED,
+``receive`` ignores everything.
 
-Viewer side (``ViewerSession``), one table::
+Viewer side (``ViewerSession``; constructing it queues the Hello)::
 
-    state            message in                    -> state            effect
+    state            input                          -> state            effect
     AWAIT_WELCOME    Welcome (our version)          -> AWAIT_KEYFRAME   event
+    AWAIT_WELCOME    Welcome (another version)      -> CLOSED           Error{UNSUPPORTED_VERSION} queued, Violation event
     AWAIT_KEYFRAME   Keyframe                       -> STREAMING        event
     AWAIT_KEYFRAME   Delta                          -> AWAIT_KEYFRAME   dropped (no baseline yet)
     STREAMING        Keyframe | Delta               -> STREAMING        event
-    any open         SceneUpdate | Pong | ChangeResult -> same          event
+    AWAIT_KEYFRAME | STREAMING
+                     SceneUpdate | Pong | ChangeResult -> same          event
     any open         Ping                           -> same             Pong queued
-    any open         Error                          -> CLOSED           event
+    any open         Error                          -> CLOSED           Closed event
     any open         anything else / malformed      -> CLOSED           Error queued, Violation event
-    STREAMING        request_keyframe()             -> AWAIT_KEYFRAME   KeyframeRequest queued
+    AWAIT_KEYFRAME | STREAMING
+                     request_keyframe()             -> AWAIT_KEYFRAME   KeyframeRequest queued
+                     change_weather()               -> same             WeatherChange queued
+    any open         ping()                         -> same             Ping queued
 
 Server side (``ServerSession``)::
 
-    AWAIT_HELLO      Hello                          -> AWAIT_HELLO      event; the server calls accept() or reject()
-    AWAIT_HELLO      accept(welcome)                -> STREAMING        Welcome queued
-    AWAIT_HELLO      reject(code, why)              -> CLOSED           Error queued
+    AWAIT_HELLO      Hello (the first, our version) -> AWAIT_HELLO      event; the server calls accept() or reject()
+    AWAIT_HELLO      Hello (another version)        -> CLOSED           Error{UNSUPPORTED_VERSION} queued, Violation event
+    AWAIT_HELLO      accept(welcome), after a Hello -> STREAMING        Welcome queued (RuntimeError otherwise)
+    any open         reject(code, why)              -> CLOSED           Error queued
     STREAMING        KeyframeRequest | Pong | WeatherChange -> STREAMING event (the server checks the admin token)
+    STREAMING        send(msg) | send_encoded(data) -> STREAMING        frame queued (RuntimeError in other states)
     any open         Ping                           -> same             Pong queued
-    any open         Error                          -> CLOSED           event
+    any open         Error                          -> CLOSED           Closed event
     any open         anything else / malformed      -> CLOSED           Error queued, Violation event
+
+Frames over ``max_frame`` bytes (the server's default: ``MAX_CLIENT_FRAME_BYTES``; the
+viewer's: ``MAX_FRAME_BYTES`` until it knows the atlas, then ``max_frame_bytes`` of it,
+see :mod:`flatcloud.proto.limits`) count as malformed, with the code ``TOO_LARGE``.
 """
 
 from __future__ import annotations

@@ -100,3 +100,30 @@ def test_split_inputs_give_the_same_events():
         s = ServerSession()
         events = s.receive(data[:cut])
         assert len(events) == 1 and isinstance(events[0], Violation) and s.hello is None
+
+
+@pytest.mark.parametrize("msg", [m.SceneUpdate(1, WELCOME.scene), m.Pong(1, 2), m.ChangeResult(1, True)], ids=lambda x: type(x).__name__)
+def test_viewer_takes_updates_only_once_welcomed(msg):
+    """The table's row: AWAIT_KEYFRAME | STREAMING, not AWAIT_WELCOME (which the old docstring's "any open" claimed)."""
+    early = ViewerSession()
+    (event,) = early.receive(m.encode(msg))
+    assert isinstance(event, Violation) and event.code is m.ErrorCode.UNEXPECTED_MESSAGE and early.closed
+    v = ViewerSession()
+    v.receive(m.encode(WELCOME))
+    assert v.receive(m.encode(msg)) == [msg] and v.state is State.AWAIT_KEYFRAME
+    v.receive(m.encode(KEY))
+    assert v.receive(m.encode(msg)) == [msg] and v.state is State.STREAMING
+
+
+def test_viewer_asks_again_while_awaiting_a_keyframe():
+    v = ViewerSession()
+    v.receive(m.encode(WELCOME))
+    v.data_to_send()
+    v.request_keyframe("again")
+    v.change_weather("admin", 3, "{}")
+    assert decoded(v) == [m.KeyframeRequest("again"), m.WeatherChange("admin", 3, "{}")] and v.state is State.AWAIT_KEYFRAME
+    early = ViewerSession()
+    early.data_to_send()
+    early.request_keyframe("too soon")
+    early.change_weather("admin", 4, "{}")
+    assert decoded(early) == [] and early.state is State.AWAIT_WELCOME
