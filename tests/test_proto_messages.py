@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import zstandard
 
+from flatcloud.proto import flatcloud_pb2 as pb
+from flatcloud.proto import generate as gen
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.atlas import AtlasLayout
@@ -16,29 +18,42 @@ from flatcloud.proto.atlas import AtlasLayout
 VECTORS = json.loads(resources.files("flatcloud.proto").joinpath("vectors/frames.json").read_text())
 
 
-def build(kind: str, fields: dict):
-    def value(name, v):
-        if isinstance(v, dict) and set(v) == {"hex"}:
-            return bytes.fromhex(v["hex"])
-        if name == "layout":
-            return AtlasLayout(**v)
-        if name == "light":
-            return m.Light(tuple(v["direction"]), v["albedo"], v["extinction"])
-        if name == "scene":
-            return m.SceneSummary(**{k: value(k, x) for k, x in v.items()})
-        if name == "code":
-            return m.ErrorCode[v]
-        if isinstance(v, list):
-            return tuple(v)
-        return v
-    return getattr(m, kind)(**{k: value(k, v) for k, v in fields.items()})
+@pytest.mark.parametrize("vector", VECTORS["frames"], ids=lambda v: v["name"])
+def test_vectors_both_ways_by_the_schema_alone(vector):
+    """Fields (schema names) -> bytes and bytes -> fields, with nothing but flatcloud.proto's descriptors."""
+    frame = pb.Frame()
+    getattr(frame, vector["body"]).CopyFrom(gen.from_fields(getattr(pb, vector["type"]), vector["message"]))
+    assert frame.SerializeToString(deterministic=True).hex() == vector["hex"]
+    parsed = pb.Frame.FromString(bytes.fromhex(vector["hex"]))
+    assert parsed.WhichOneof("body") == vector["body"]
+    assert gen.fields(getattr(parsed, vector["body"])) == vector["message"]
 
 
 @pytest.mark.parametrize("vector", VECTORS["frames"], ids=lambda v: v["name"])
 def test_vectors_both_ways(vector):
-    msg = build(vector["type"], vector["message"])
+    """The codec: the vector's bytes decode to the message generate.py encoded, and encode back to the same bytes."""
+    msg = dict(gen.vector_messages()[0])[vector["name"]]
     assert m.encode(msg).hex() == vector["hex"]
     assert m.decode(bytes.fromhex(vector["hex"])) == msg
+
+
+def test_vectors_file_is_what_generate_writes():
+    assert gen.vectors() == VECTORS, "run: python proto/generate.py vectors"
+
+
+def test_vector_names_are_the_schemas():
+    """Every field a vector names is the schema's (an unknown name would raise KeyError in from_fields), enums by name."""
+    def names(cls, values):
+        for name, v in values.items():
+            fd = cls.DESCRIPTOR.fields_by_name[name]
+            if fd.message_type is not None:
+                names(getattr(pb, fd.message_type.name), v)
+            if fd.enum_type is not None:
+                assert v in fd.enum_type.values_by_name, (name, v)
+    for vector in VECTORS["frames"]:
+        names(getattr(pb, vector["type"]), vector["message"])
+        assert pb.Frame.DESCRIPTOR.fields_by_name[vector["body"]].message_type.name == vector["type"]
+    assert set(VECTORS["atlas"]["layout"]) == set(pb.AtlasLayout.DESCRIPTOR.fields_by_name)
 
 
 def test_vectors_cover_every_message_type():
@@ -164,7 +179,8 @@ def test_delta_and_keyframe_vectors_rebuild_the_documented_atlas():
     from flatcloud.proto.delta import apply_delta, atlas_hash, decode_keyframe
 
     a = VECTORS["atlas"]
-    layout = AtlasLayout(**a["layout"])
+    layout = AtlasLayout(*(a["layout"][k] for k in ("nx", "ny", "nz", "bits")))
+    assert (layout.cols, layout.rows) == (a["layout"]["cols"], a["layout"]["rows"])
     base = np.frombuffer(bytes.fromhex(a["base_hex"]), np.uint8).reshape(layout.shape).copy()
     new = np.frombuffer(bytes.fromhex(a["new_hex"]), np.uint8).reshape(layout.shape)
     frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
