@@ -18,6 +18,8 @@ MAX_SMOOTHING_RADIUS = 8
 MAX_SMOOTHING_FRAMES = 16
 #: Most ticks one snapshot's smoothing may be spread over.
 MAX_SMOOTHING_SPREAD = 16
+#: Smoothing weights (window total times spread) stay below this: the sums are 32-bit.
+MAX_SMOOTHING_WEIGHT = 2**32
 #: Fastest tick rate a scene may ask for.
 MAX_TICK_HZ = 1000.0
 

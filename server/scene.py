@@ -349,7 +349,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         v.fail("[smoothing].kernel", f"unknown kernel {kernel_name!r} (known: box, gaussian)")
     spread = v.integer(sm, "smoothing", "spread", default=1, minimum=1, maximum=limits.MAX_SMOOTHING_SPREAD)
     smoothing = Smoothing(radius, frames, kernel, spread)
-    if smoothing.total_weight() * spread >= 2**32:
+    if smoothing.total_weight() * spread >= limits.MAX_SMOOTHING_WEIGHT:
         v.fail("[smoothing]", f"a {kernel.value} window of radius {radius} over {frames} frames (spread {spread}) sums weights to "
                               f"{smoothing.total_weight() * spread}, over the 32-bit limit; use a smaller radius, fewer frames or less spread")
 
