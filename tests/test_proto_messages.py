@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import zstandard
 
+from flatcloud.proto import flatcloud_pb2 as pb
+from flatcloud.proto import generate as gen
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.atlas import AtlasLayout
@@ -16,29 +18,42 @@ from flatcloud.proto.atlas import AtlasLayout
 VECTORS = json.loads(resources.files("flatcloud.proto").joinpath("vectors/frames.json").read_text())
 
 
-def build(kind: str, fields: dict):
-    def value(name, v):
-        if isinstance(v, dict) and set(v) == {"hex"}:
-            return bytes.fromhex(v["hex"])
-        if name == "layout":
-            return AtlasLayout(**v)
-        if name == "light":
-            return m.Light(tuple(v["direction"]), v["albedo"], v["extinction"])
-        if name == "scene":
-            return m.SceneSummary(**{k: value(k, x) for k, x in v.items()})
-        if name == "code":
-            return m.ErrorCode[v]
-        if isinstance(v, list):
-            return tuple(v)
-        return v
-    return getattr(m, kind)(**{k: value(k, v) for k, v in fields.items()})
+@pytest.mark.parametrize("vector", VECTORS["frames"], ids=lambda v: v["name"])
+def test_vectors_both_ways_by_the_schema_alone(vector):
+    """Fields (schema names) -> bytes and bytes -> fields, with nothing but flatcloud.proto's descriptors."""
+    frame = pb.Frame()
+    getattr(frame, vector["body"]).CopyFrom(gen.from_fields(getattr(pb, vector["type"]), vector["message"]))
+    assert frame.SerializeToString(deterministic=True).hex() == vector["hex"]
+    parsed = pb.Frame.FromString(bytes.fromhex(vector["hex"]))
+    assert parsed.WhichOneof("body") == vector["body"]
+    assert gen.fields(getattr(parsed, vector["body"])) == vector["message"]
 
 
 @pytest.mark.parametrize("vector", VECTORS["frames"], ids=lambda v: v["name"])
 def test_vectors_both_ways(vector):
-    msg = build(vector["type"], vector["message"])
+    """The codec: the vector's bytes decode to the message generate.py encoded, and encode back to the same bytes."""
+    msg = dict(gen.vector_messages()[0])[vector["name"]]
     assert m.encode(msg).hex() == vector["hex"]
     assert m.decode(bytes.fromhex(vector["hex"])) == msg
+
+
+def test_vectors_file_is_what_generate_writes():
+    assert gen.vectors() == VECTORS, "run: python proto/generate.py vectors"
+
+
+def test_vector_names_are_the_schemas():
+    """Every field a vector names is the schema's (an unknown name would raise KeyError in from_fields), enums by name."""
+    def names(cls, values):
+        for name, v in values.items():
+            fd = cls.DESCRIPTOR.fields_by_name[name]
+            if fd.message_type is not None:
+                names(getattr(pb, fd.message_type.name), v)
+            if fd.enum_type is not None:
+                assert v in fd.enum_type.values_by_name, (name, v)
+    for vector in VECTORS["frames"]:
+        names(getattr(pb, vector["type"]), vector["message"])
+        assert pb.Frame.DESCRIPTOR.fields_by_name[vector["body"]].message_type.name == vector["type"]
+    assert set(VECTORS["atlas"]["layout"]) == set(pb.AtlasLayout.DESCRIPTOR.fields_by_name)
 
 
 def test_vectors_cover_every_message_type():
@@ -164,7 +179,8 @@ def test_delta_and_keyframe_vectors_rebuild_the_documented_atlas():
     from flatcloud.proto.delta import apply_delta, atlas_hash, decode_keyframe
 
     a = VECTORS["atlas"]
-    layout = AtlasLayout(**a["layout"])
+    layout = AtlasLayout(*(a["layout"][k] for k in ("nx", "ny", "nz", "bits")))
+    assert (layout.cols, layout.rows) == (a["layout"]["cols"], a["layout"]["rows"])
     base = np.frombuffer(bytes.fromhex(a["base_hex"]), np.uint8).reshape(layout.shape).copy()
     new = np.frombuffer(bytes.fromhex(a["new_hex"]), np.uint8).reshape(layout.shape)
     frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
@@ -186,3 +202,50 @@ def test_limits_just_over_are_refused():
     with pytest.raises(SceneError, match="over the limit of 256"):
         parse_scene("[grid]\nsize = [4, 4, 4]\n" + many)
     parse_scene("[grid]\nsize = [4, 4, 4]\n" + "\n".join(many.split("\n")[3:]))     # exactly 256 is fine
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_worst_case_frames_fit_the_max_frame_formula(bits):
+    """Incompressible keyframes and deltas listing every tile (the tile list itself takes ~2 bytes a tile) fit."""
+    from flatcloud.client.session import max_frame_for
+    from flatcloud.proto.delta import Compressor, atlas_bytes, atlas_hash
+
+    layout = AtlasLayout(2, 2, limits.MAX_GRID_SIDE, bits)
+    rng = np.random.default_rng(5)
+    dtype = np.uint8 if bits == 8 else np.uint16
+    base = np.zeros(layout.shape, dtype)
+    new = rng.integers(0, np.iinfo(dtype).max, layout.shape, dtype=dtype, endpoint=True)
+    z = Compressor(1)
+    tiles, diffs = z.delta(base, new, layout)
+    assert len(tiles) == layout.nz
+    h = atlas_hash(new)
+    frames = [m.encode(m.Keyframe(2**63, z.keyframe(new), h, 2**63)), m.encode(m.Delta(2**62, 2**63, tiles, diffs, h, 2**63))]
+    bound = limits.max_frame_bytes(atlas_bytes(layout))
+    assert max_frame_for(layout) == bound and max(map(len, frames)) <= bound
+    assert limits.MAX_FRAME_BYTES == limits.max_frame_bytes(limits.MAX_ATLAS_BYTES)
+
+
+def test_zstd_level_range_is_checked_in_one_place():
+    from flatcloud.proto.delta import Compressor
+
+    for level in (limits.MIN_ZSTD_LEVEL, limits.MAX_ZSTD_LEVEL):
+        assert Compressor(level).level == level
+    for level in (limits.MIN_ZSTD_LEVEL - 1, limits.MAX_ZSTD_LEVEL + 1):
+        with pytest.raises(ValueError, match=f"zstd level must be in {limits.MIN_ZSTD_LEVEL}..{limits.MAX_ZSTD_LEVEL}"):
+            Compressor(level)
+
+
+def test_the_weather_light_and_every_viewer_default_are_one_light():
+    """The server's Welcome light, LightSettings() and the render/view flags' defaults come from one place."""
+    import argparse
+
+    from flatcloud.client.lighting import LightSettings
+    from flatcloud.render import add_light_arguments, settings_from
+
+    wire, viewer = m.Light(), LightSettings()
+    assert np.allclose(wire.direction, viewer.direction, rtol=0, atol=1e-7) and abs(np.linalg.norm(wire.direction) - 1) < 1e-7
+    assert (wire.albedo, wire.extinction) == (np.float32(viewer.albedo), np.float32(viewer.extinction))
+    assert m.decode(m.encode(m.Welcome(m.SceneSummary(AtlasLayout(4, 2, 3), 1.0)))).scene.light == wire
+    p = argparse.ArgumentParser()
+    add_light_arguments(p)
+    assert settings_from(p.parse_args([])) == viewer
