@@ -12,6 +12,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, field, replace
 from fractions import Fraction
@@ -30,6 +31,20 @@ THRESHOLD_BITS = 24
 THRESHOLD_ONE = 1 << THRESHOLD_BITS
 #: Wind speeds are read as the nearest fraction with at most this denominator.
 WIND_DENOMINATOR = 10**6
+
+# Bounds the scene's own values need beyond proto/limits.py; every one is checked where a value enters a
+# Scene (a file, a dictionary, a change at run time), so nothing downstream sees a value outside them.
+#: Longest scene name in UTF-8 bytes: what a SceneSummary may carry (proto/messages.py refuses longer,
+#: and a viewer that cannot read Welcome cannot watch).  Longer names are cut, see :func:`scene_name`.
+MAX_SCENE_NAME_BYTES = 256
+#: Deepest nesting of tables and arrays in a scene document (the schema needs 4: [[ellipsoids]] -> center).
+MAX_SCENE_NESTING = 8
+#: Slowest tick rate: one tick every 1000 s (a tick period must be a finite number of seconds).
+MIN_TICK_HZ = 1e-3
+#: Ellipsoid radii in cells: below the minimum the falloff overflows float64; above the maximum the
+#: ellipsoid covers any grid uniformly anyway.
+MIN_RADIUS = 1e-3
+MAX_RADIUS = 1e6
 
 
 class SceneError(ValueError):
@@ -121,7 +136,14 @@ class Scene:
     wind: tuple[float, ...] = (0.0,)
     smoothing: Smoothing = field(default_factory=Smoothing)
     atlas_bits: int = 8
+    #: The scene's name (its file, usually): bounded, and never grown by changes (see :func:`scene_name`).
     source: str = "<built-in>"
+    #: Changes applied at run time since the scene was loaded (:func:`revalidated` counts them); the
+    #: weather they made is in the other fields, so two scenes that differ only here are equal.
+    changes: int = field(default=0, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "source", scene_name(self.source))
 
     # -- shapes ---------------------------------------------------------------
     @property
@@ -215,9 +237,36 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     }
 
 
-def revalidated(scene: Scene, source: str) -> Scene:
-    """Run a scene built in code (e.g. a change at run time) through the file validator."""
-    return scene_from_dict(scene_to_dict(scene), source)
+def revalidated(scene: Scene, change: str = "change") -> Scene:
+    """Run a scene built in code by a change at run time through the file validator.
+
+    A refusal names ``change`` where a file's would name the file ("change (wind): [wind].speed: ...").
+    The result keeps ``scene``'s name as it is and counts the change in :attr:`Scene.changes`: a name
+    that grew with every change would soon be too long for Welcome and lock every viewer out.
+    """
+    checked = scene_from_dict(scene_to_dict(scene), change)
+    return replace(checked, source=scene.source, changes=scene.changes + 1)
+
+
+#: What names saved by earlier versions (in checkpoints) appended for each change at run time.
+_RUNTIME_SUFFIX = " (changed at run time: "
+
+
+def scene_name(source: str) -> str:
+    """``source`` as a scene name: valid UTF-8 of at most :data:`MAX_SCENE_NAME_BYTES` bytes.
+
+    A longer name (a deep path) keeps its end, where the file name is, behind "…", cut on a character
+    boundary.  Undecodable path bytes are shown escaped.  The " (changed at run time: …)" tails that
+    earlier versions appended to the name, once per change, are dropped, so their checkpoints resume
+    under the name of the scene they started from.
+    """
+    name = str(source).split(_RUNTIME_SUFFIX, 1)[0]
+    data = name.encode("utf-8", "backslashreplace")
+    if len(data) <= MAX_SCENE_NAME_BYTES:
+        return data.decode("utf-8")
+    mark = "…"
+    tail = data[len(data) - (MAX_SCENE_NAME_BYTES - len(mark.encode("utf-8"))):]
+    return mark + tail.decode("utf-8", "ignore")     # "ignore" drops only a character cut at the front
 
 
 # -- loading -------------------------------------------------------------------
@@ -265,14 +314,42 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:      # tomllib recurses per level of [ and {: thousands deep exhaust the stack
+        raise SceneError(f"{source}: {_TOO_DEEP}") from None
+    except ValueError:          # tomllib's int() of a literal over sys.get_int_max_str_digits() digits
+        raise SceneError(f"{source}: not valid TOML: an integer has more than {sys.get_int_max_str_digits()} digits") from None
     return scene_from_dict(doc, source)
+
+
+_TOO_DEEP = f"tables and arrays nested more than {MAX_SCENE_NESTING} deep (a scene needs 4)"
+
+
+def _too_deep(doc: Any) -> bool:
+    """Whether ``doc`` nests dicts and lists deeper than :data:`MAX_SCENE_NESTING` (iteratively: no recursion)."""
+    stack = [(doc, 1)]
+    while stack:
+        x, depth = stack.pop()
+        if isinstance(x, (dict, list, tuple)):
+            if depth > MAX_SCENE_NESTING:
+                return True
+            stack.extend((y, depth + 1) for y in (x.values() if isinstance(x, dict) else x))
+    return False
+
+
+#: The one home of every default a scene file may leave out: the fields of Scene (and of its Smoothing).
+_DEFAULT = Scene()
 
 
 def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
     v = _Validator(source)
+    if _too_deep(doc):
+        raise SceneError(f"{source}: {_TOO_DEEP}")
+    if not isinstance(doc, dict):
+        raise SceneError(f"{source}: a scene is a table of tables, got {_show(doc)}")
+    d = _DEFAULT
     for key, value in doc.items():
         if key not in _KNOWN:
-            v.fail(f"[{key}]", f"unknown table (known: {', '.join(sorted(_KNOWN))})")
+            v.fail(f"[{_clip(str(key))}]", f"unknown table (known: {', '.join(sorted(_KNOWN))})")
         tables = value if key == "ellipsoids" else [value]
         if key == "ellipsoids" and not isinstance(value, list):
             v.fail("[[ellipsoids]]", "must be an array of tables ([[ellipsoids]])")
@@ -282,33 +359,35 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
                 v.fail(where, "must be a table")
             for sub in table:
                 if sub not in _KNOWN[key]:
-                    v.fail(f"{where}.{sub}", f"unknown key (known: {', '.join(sorted(_KNOWN[key]))})")
+                    v.fail(f"{where}.{_clip(str(sub))}", f"unknown key (known: {', '.join(sorted(_KNOWN[key]))})")
 
     grid = doc.get("grid", {})
-    size = v.int_list(grid, "grid", "size", 3, minimum=1, default=[64, 64, 32])
+    size = v.int_list(grid, "grid", "size", 3, minimum=1, default=list(d.size))
     if max(size) > limits.MAX_GRID_SIDE:
-        v.fail("[grid].size", f"{size} has a side over the limit of {limits.MAX_GRID_SIDE} cells")
+        v.fail("[grid].size", f"{_show(size)} has a side over the limit of {limits.MAX_GRID_SIDE} cells")
     if math.prod(size) > limits.MAX_GRID_CELLS:
         v.fail("[grid].size", f"{size} is {math.prod(size)} cells, over the limit of {limits.MAX_GRID_CELLS}")
 
     sim = doc.get("sim", {})
-    seed = v.integer(sim, "sim", "seed", default=7, minimum=0, maximum=2**64 - 1)
-    tick_hz = v.number(sim, "sim", "tick_hz", default=20.0, minimum=0.0, exclusive_min=True, maximum=limits.MAX_TICK_HZ)
-    effect_names = sim.get("effects", [e.value for e in Effect])
+    seed = v.integer(sim, "sim", "seed", default=d.seed, minimum=0, maximum=2**64 - 1)
+    tick_hz = v.number(sim, "sim", "tick_hz", default=d.tick_hz, minimum=0.0, exclusive_min=True, maximum=limits.MAX_TICK_HZ)
+    if tick_hz < MIN_TICK_HZ:
+        v.fail("[sim].tick_hz", f"must be >= {MIN_TICK_HZ} (one tick every {1 / MIN_TICK_HZ:.0f} s), got {_show(tick_hz)}")
+    effect_names = sim.get("effects", sorted(e.value for e in d.effects))
     if not isinstance(effect_names, list) or not all(isinstance(e, str) for e in effect_names):
-        v.fail("[sim].effects", f"must be a list of effect names, got {effect_names!r}")
+        v.fail("[sim].effects", f"must be a list of effect names, got {_show(effect_names)}")
     effects = set()
     for name in effect_names:
         try:
             effect = Effect(name)
         except ValueError:
-            v.fail("[sim].effects", f"unknown effect {name!r} (known: {', '.join(e.value for e in Effect)})")
+            v.fail("[sim].effects", f"unknown effect {_show(name)} (known: {', '.join(e.value for e in Effect)})")
         if effect in effects:
             v.fail("[sim].effects", f"effect {name!r} is listed twice")
         effects.add(effect)
 
     probs = doc.get("probabilities", {})
-    bg = {p: v.probability(probs, "probabilities", p, default=d) for p, d in (("p_ext", 0.1), ("p_hum", 0.001), ("p_act", 0.0))}
+    bg = {p: v.probability(probs, "probabilities", p, default=getattr(d, p)) for p in ("p_ext", "p_hum", "p_act")}
 
     ellipsoids = []
     raw = doc.get("ellipsoids", [])
@@ -318,9 +397,11 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         where = f"ellipsoids #{n + 1}"
         center = v.num_list(table, where, "center", 3)
         radii = v.num_list(table, where, "radii", 3, minimum=0.0, exclusive_min=True)
+        if not all(MIN_RADIUS <= r <= MAX_RADIUS for r in radii):
+            v.fail(f"[[ellipsoids]] #{n + 1}.radii", f"{_show(radii)}: every radius must be in {MIN_RADIUS}..{MAX_RADIUS:.0f} cells")
         for axis, (c, extent) in enumerate(zip(center, size)):
             if not 0 <= c <= extent - 1:
-                v.fail(f"[[ellipsoids]] #{n + 1}.center", f"{center} lies outside the grid {size} (axis {'xyz'[axis]} must be in 0..{extent - 1})")
+                v.fail(f"[[ellipsoids]] #{n + 1}.center", f"{_show(center)} lies outside the grid {size} (axis {'xyz'[axis]} must be in 0..{extent - 1})")
         p = {name: v.probability(table, where, name, default=bg[name]) for name in ("p_ext", "p_hum", "p_act")}
         if p["p_ext"] > bg["p_ext"]:
             v.fail(f"[[ellipsoids]] #{n + 1}.p_ext", f"{p['p_ext']} is above the background {bg['p_ext']}: an ellipsoid lowers extinction toward its centre")
@@ -330,7 +411,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         ellipsoids.append(Ellipsoid(tuple(center), tuple(radii), **p))
 
     wind_t = doc.get("wind", {})
-    speed = wind_t.get("speed", [0.0])
+    speed = wind_t.get("speed", list(d.wind))
     if isinstance(speed, (int, float)) and not isinstance(speed, bool):
         speed = [speed]
     wind = v.num_list({"speed": speed}, "wind", "speed", None)
@@ -338,24 +419,31 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         v.fail("[wind].speed", "needs at least one value")
     if len(wind) > size[2]:
         v.fail("[wind].speed", f"has {len(wind)} layers but the grid has only {size[2]}")
+    for x in wind:      # faster would carry every cell out of the grid in one tick (and overflow the shifts)
+        if abs(x) > size[0]:
+            v.fail("[wind].speed", f"{_show(x)} is faster than the grid is wide: |speed| must be <= nx = {size[0]} cells per tick")
 
     sm = doc.get("smoothing", {})
-    radius = v.integer(sm, "smoothing", "radius", default=1, minimum=0, maximum=limits.MAX_SMOOTHING_RADIUS)
-    frames = v.integer(sm, "smoothing", "frames", default=2, minimum=1, maximum=limits.MAX_SMOOTHING_FRAMES)
-    kernel_name = sm.get("kernel", "box")
+    radius = v.integer(sm, "smoothing", "radius", default=d.smoothing.radius, minimum=0, maximum=limits.MAX_SMOOTHING_RADIUS)
+    frames = v.integer(sm, "smoothing", "frames", default=d.smoothing.frames, minimum=1, maximum=limits.MAX_SMOOTHING_FRAMES)
+    kernel_name = sm.get("kernel", d.smoothing.kernel.value)
     try:
         kernel = SmoothingKernel(kernel_name)
     except ValueError:
-        v.fail("[smoothing].kernel", f"unknown kernel {kernel_name!r} (known: box, gaussian)")
-    spread = v.integer(sm, "smoothing", "spread", default=1, minimum=1, maximum=limits.MAX_SMOOTHING_SPREAD)
+        v.fail("[smoothing].kernel", f"unknown kernel {_show(kernel_name)} (known: {', '.join(k.value for k in SmoothingKernel)})")
+    spread = v.integer(sm, "smoothing", "spread", default=d.smoothing.spread, minimum=1, maximum=limits.MAX_SMOOTHING_SPREAD)
     smoothing = Smoothing(radius, frames, kernel, spread)
     if smoothing.total_weight() * spread >= 2**32:
         v.fail("[smoothing]", f"a {kernel.value} window of radius {radius} over {frames} frames (spread {spread}) sums weights to "
                               f"{smoothing.total_weight() * spread}, over the 32-bit limit; use a smaller radius, fewer frames or less spread")
 
-    bits = v.integer(doc.get("atlas", {}), "atlas", "bits", default=8)
+    bits = v.integer(doc.get("atlas", {}), "atlas", "bits", default=d.atlas_bits)
     if bits not in (8, 16):
-        v.fail("[atlas].bits", f"must be 8 or 16, got {bits}")
+        v.fail("[atlas].bits", f"must be 8 or 16, got {_show(bits)}")
+    layout = AtlasLayout(*size, bits)
+    atlas_bytes = layout.shape[0] * layout.shape[1] * layout.dtype.itemsize
+    if atlas_bytes > limits.MAX_ATLAS_BYTES:     # what every viewer accepts in one keyframe
+        v.fail("[grid].size", f"{size} at {bits} bits makes a {atlas_bytes}-byte atlas, over the limit of {limits.MAX_ATLAS_BYTES}")
 
     return Scene(
         size=tuple(size), seed=seed, tick_hz=float(tick_hz), effects=frozenset(effects),
@@ -386,13 +474,14 @@ class _Validator:
 
     def _check_number(self, x, where, minimum=None, maximum=None, exclusive_min=False):
         if isinstance(x, bool) or not isinstance(x, (int, float)):
-            self.fail(where, f"must be a number, got {x!r}")
-        if not math.isfinite(x):
+            self.fail(where, f"must be a number, got {_show(x)}")
+        # Integers are exact and may be hundreds of digits long: compared as they are, never made floats.
+        if isinstance(x, float) and not math.isfinite(x):
             self.fail(where, f"must be finite, got {x!r}")
         if minimum is not None and (x <= minimum if exclusive_min else x < minimum):
-            self.fail(where, f"must be {'>' if exclusive_min else '>='} {minimum}, got {x!r}")
+            self.fail(where, f"must be {'>' if exclusive_min else '>='} {minimum}, got {_show(x)}")
         if maximum is not None and x > maximum:
-            self.fail(where, f"must be <= {maximum}, got {x!r}")
+            self.fail(where, f"must be <= {maximum}, got {_show(x)}")
         return x
 
     def integer(self, t, table, key, default=None, minimum=None, maximum=None):
@@ -401,7 +490,7 @@ class _Validator:
         if x is None:
             self.fail(where, "is required")
         if isinstance(x, bool) or not isinstance(x, int):
-            self.fail(where, f"must be an integer, got {x!r}")
+            self.fail(where, f"must be an integer, got {_show(x)}")
         return self._check_number(x, where, minimum, maximum)
 
     def probability(self, t, table, key, default):
@@ -413,15 +502,30 @@ class _Validator:
             self.fail(where, "is required")
         xs = t[key]
         if not isinstance(xs, list) or (length is not None and len(xs) != length):
-            self.fail(where, f"must be a list of {length if length else 'some'} numbers, got {xs!r}")
+            self.fail(where, f"must be a list of {length if length else 'some'} numbers, got {_show(xs)}")
         return [self._check_number(x, where, minimum, None, exclusive_min) for x in xs]
 
     def int_list(self, t, table, key, length, minimum=None, default=None):
         where = self._name(table, key)
         xs = t.get(key, default)
         if not isinstance(xs, list) or len(xs) != length or any(isinstance(x, bool) or not isinstance(x, int) for x in xs):
-            self.fail(where, f"must be a list of {length} integers, got {xs!r}")
+            self.fail(where, f"must be a list of {length} integers, got {_show(xs)}")
         for x in xs:
             if minimum is not None and x < minimum:
-                self.fail(where, f"{xs}: every entry must be >= {minimum}")
+                self.fail(where, f"{_show(xs)}: every entry must be >= {minimum}")
         return xs
+
+
+def _clip(text: str, limit: int = 80) -> str:
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _show(x: Any) -> str:
+    """A value for an error message, bounded: an integer too long to print is given by its size."""
+    if isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 64:
+        return f"an integer of {x.bit_length()} bits"
+    if isinstance(x, (list, tuple)):
+        return _clip(f"[{', '.join(_show(y) for y in x[:16])}{', ...' if len(x) > 16 else ''}]")
+    if isinstance(x, dict):
+        return _clip("{" + ", ".join(f"{_show(k)}: {_show(y)}" for k, y in list(x.items())[:16]) + "}")
+    return _clip(repr(x))

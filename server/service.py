@@ -421,7 +421,7 @@ class WeatherService:
         with self._pending_lock:
             base = self._pending_scene or self.scene
             scene = replace(base, **fields)
-            self._pending_scene = revalidated(scene, f"{base.source} (changed at run time: {source})")
+            self._pending_scene = revalidated(scene, f"change ({source})")   # keeps the name; counts the change
 
     def set_wind(self, speeds) -> None:
         """Wind speeds per layer (cells per tick along +x), from the next tick."""
