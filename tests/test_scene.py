@@ -103,6 +103,12 @@ BAD = [
     ("[weather]\nrain = true", "[weather]", "unknown table"),
     ("[grid]\nsize = [8, 8, 8]\nsizes = 3", "[grid].sizes", "unknown key"),
     ("[grid\nsize = [8, 8, 8]", "not valid TOML", ""),
+    ("[wind]\nspeed = [3e9]", "[wind].speed", "|speed| must be <= nx = 64"),
+    ("[grid]\nsize = [8, 8, 8]\n[wind]\nspeed = [0, -9]", "[wind].speed", "|speed| must be <= nx = 8"),
+    ("[sim]\nseed = " + "9" * 300, "[sim].seed", "an integer of 997 bits"),
+    ("[sim]\ntick_hz = 1e-300", "[sim].tick_hz", ">= 0.001"),
+    ("[[ellipsoids]]\ncenter = [5, 5, 5]\nradii = [3, 1e-200, 3]", "[[ellipsoids]] #1.radii", "every radius must be in"),
+    ("[grid]\nsize = " + "[" * 3000 + "]" * 3000, "nested more than", "deep"),
 ]
 
 
@@ -138,6 +144,19 @@ def test_cli_refuses_bad_scene_before_anything_starts(tmp_path, capsys, text):
     assert code == 2
     assert str(scene) in err and "error" in err
     assert not out.exists() and not atlas.exists() and list(tmp_path.iterdir()) == [scene]
+
+
+HOSTILE = ["[sim]\nseed = " + "9" * 5000, "a = " + "[" * 5000 + "]" * 5000, "[wind]\nspeed = [3e9]", "[sim]\ntick_hz = " + "9" * 400]
+
+
+@pytest.mark.parametrize("text", HOSTILE, ids=["5000 digits", "nested 5000 deep", "wind 3e9", "tick_hz 400 digits"])
+def test_cli_refuses_hostile_scene_with_exit_2_and_no_traceback(tmp_path, capsys, text):
+    scene = tmp_path / "hostile.toml"
+    scene.write_text(text)
+    code = main(["sim", str(scene), "--ticks", "3", "--out", str(tmp_path / "state.npz")])
+    err = capsys.readouterr().err
+    assert code == 2 and str(scene) in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == [scene]
 
 
 def test_ellipsoid_falloff_blends_from_centre_value_to_background():
