@@ -58,7 +58,7 @@ class Change(NamedTuple):
 
 
 def _changed(scene: Scene, what: str, **fields) -> Scene:
-    return revalidated(replace(scene, **fields), f"{scene.source} (changed at run time: {what})")
+    return revalidated(replace(scene, **fields), f"change ({what})")   # keeps the name; counts the change
 
 
 def _with_ellipsoids(scene: Scene, by_id: dict[int, Ellipsoid], new_id: int = -1) -> Change:

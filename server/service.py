@@ -49,7 +49,7 @@ from flatcloud.server.connection import Viewer, ViewerConnection
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.sampling import trilinear
-from flatcloud.server.scene import Scene, SceneError
+from flatcloud.server.scene import Scene
 from flatcloud.server.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.server")

@@ -22,7 +22,7 @@ def test_each_kind_gives_the_new_scene_and_keeps_ids():
     scene, _ = changes.apply("effects", scene, ids, ["growth", "wind"])
     scene, _ = changes.apply("probabilities", scene, ids, {"p_hum": 0.01, "p_act": None})
     assert scene.wind == (0.0, 2.0) and scene.effects == {Effect.GROWTH, Effect.WIND} and scene.p_hum == 0.01
-    assert scene.p_act == small_scene().p_act and "changed at run time: probabilities" in scene.source
+    assert scene.p_act == small_scene().p_act and scene.source == small_scene().source and scene.changes == 6   # the name never grows
 
 
 @pytest.mark.parametrize("kind, arg, error, why", [
