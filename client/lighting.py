@@ -1,5 +1,6 @@
 """Light and view settings, and the geometry of Algorithm 1 (Domanski 2006) shared by the GL
-renderer (``kernels/light_pass.glsl``) and its NumPy twin (``client/reference.py``).
+renderer (``kernels/light_gather.glsl``, ``kernels/light_draw_slice.glsl``) and its NumPy twin
+(``client/render_twin.py``).
 
 Conventions
 -----------

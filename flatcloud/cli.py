@@ -136,7 +136,7 @@ def cmd_sim(args) -> int:
             sim.restore(resumed.snapshot)
             print(f"resumed from {resumed.path} at tick {resumed.tick}")
     else:
-        from flatcloud.server.reference import ReferenceSimulation
+        from flatcloud.server.sim_twin import ReferenceSimulation
 
         sim = ReferenceSimulation(scene, state)
     from tqdm import tqdm

@@ -164,7 +164,7 @@ def _stream_frames(url: str, frames: int, token: str):
 
 def run(args) -> int:
     from flatcloud.client.camera import Camera
-    from flatcloud.client.reference import opacity
+    from flatcloud.client.render_twin import opacity
     from flatcloud.client.renderer import Renderer
 
     from flatcloud.client.renderer import check_view

@@ -2,7 +2,7 @@
  * on bit-planes, 32 cells per work-item.  One tick enqueues, in this order and
  * only for the effects a scene asks for: growth, extinction, supply, wind.
  * Every kernel keeps the padding bits of a row (past NX) at 0.
- * NumPy twin: server/reference.py (growth, extinction, supply, wind).
+ * NumPy twin: server/sim_twin.py (growth, extinction, supply, wind).
  */
 #include "flatcloud.h"
 

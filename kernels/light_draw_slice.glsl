@@ -1,6 +1,6 @@
 // Algorithm 1, line 11, DrawSlice(b, s): the slice, seen along the light, attenuates
 // the light buffer by hardware blending (ZERO, ONE_MINUS_SRC_ALPHA): T *= 1 - alpha.
-// NumPy twin: client/reference.py light_pass.
+// NumPy twin: client/render_twin.py light_pass.
 #if defined VERTEX_SHADER
 in vec2 in_corner;                  // full-buffer quad, -1..1
 void main() { gl_Position = vec4(in_corner, 0.0, 1.0); }

@@ -1,6 +1,6 @@
 // Algorithm 1, lines 4-10, for one slice: ProjectPixel, the (2r+1)^2 gather of
 // the light buffer's transmittance, the scale, SetPixelColor into the lit atlas.
-// NumPy twin: client/reference.py light_pass.  Geometry: client/lighting.py.
+// NumPy twin: client/render_twin.py light_pass.  Geometry: client/lighting.py.
 #if defined COMPUTE_SHADER
 layout(local_size_x = 8, local_size_y = 8) in;
 #define PROJECT_BIAS (1.0 / 1024.0)     // client/lighting.py PROJECT_BIAS

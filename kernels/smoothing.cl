@@ -1,7 +1,7 @@
 /* Continuous density from the cld bits: an integer-weighted space-time average
  * (separable: temporal, then x, y and z), quantised into the flat 3D
- * texture atlas.  NumPy twin: server/reference.py (smoothing_sums, quantise,
- * density_from_sums).
+ * texture atlas.  NumPy twin: proto/smoothing.py (smoothing_sums, quantise,
+ * density_from_sums, SmoothingHistory), shared with the viewers.
  *
  * Host defines, besides the grid (flatcloud.h):
  *   RADIUS, FRAMES        window: 2*RADIUS+1 cells per axis, FRAMES ticks

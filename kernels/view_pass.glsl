@@ -2,7 +2,7 @@
 // (ONE, ONE_MINUS_SRC_ALPHA) with premultiplied colour.  Opacity is corrected for
 // the slice spacing along each view ray: alpha' = 1 - (1 - alpha)^(spacing / |r_m|).
 // The near plane clips slices, so the camera may sit inside the volume.
-// NumPy twin: client/reference.py view_pass.
+// NumPy twin: client/render_twin.py view_pass.
 #if defined VERTEX_SHADER
 uniform mat4 u_view_projection;
 in vec3 in_position;                // volume coordinates

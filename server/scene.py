@@ -3,8 +3,9 @@
 A scene is parsed and validated before anything starts; every mistake raises
 :class:`SceneError` whose message names the file, the field and what is wrong.
 The derived quantities every implementation shares (probability thresholds,
-wind shifts, smoothing weights) are computed here once, in integers where the
-device and the NumPy reference must agree bit for bit.
+wind shifts) are computed here once, in integers where the device and the
+NumPy twin must agree bit for bit; the smoothing window and its weights live in
+:mod:`flatcloud.proto.smoothing`, which viewers share.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 
 from flatcloud.proto import limits
 from flatcloud.proto.atlas import AtlasLayout
+from flatcloud.proto.smoothing import Smoothing, SmoothingKernel
 
 #: Random draws are 24-bit: an event of probability p happens when
 #: ``(hash >> 8) < round(p * 2**24)``.  p = 1 is exactly 2**24 and always fires.
@@ -46,11 +48,6 @@ class Effect(str, enum.Enum):
     SMOOTHING = "smoothing"    # space-time average of cld into a continuous density
 
 
-class SmoothingKernel(str, enum.Enum):
-    BOX = "box"
-    GAUSSIAN = "gaussian"      # binomial weights: the integer Gaussian, sigma = sqrt(n)/2 for n+1 taps
-
-
 @dataclass(frozen=True)
 class Ellipsoid:
     """A region of vapour supply and activation.
@@ -68,44 +65,6 @@ class Ellipsoid:
     p_ext: float
     p_hum: float
     p_act: float
-
-
-@dataclass(frozen=True)
-class Smoothing:
-    """Space-time window of the density.
-
-    ``spread`` > 1 spreads the smoothing of one automaton snapshot over that
-    many ticks (a slab of layers per tick, as the seed paper does) and
-    interpolates the atlas between the last two finished snapshots: each tick
-    pays 1/spread of the smoothing, and the density lags the automaton by
-    spread - 1 to 2·spread - 2 ticks more.
-    """
-
-    radius: int = 1
-    frames: int = 2
-    kernel: SmoothingKernel = SmoothingKernel.BOX
-    spread: int = 1
-
-    @property
-    def history(self) -> int:
-        """Ticks of cld the smoothing must keep: the window, plus the ticks a spread job lasts."""
-        return self.frames + self.spread - 1
-
-    def spatial_weights(self) -> np.ndarray:
-        return _weights(self.kernel, 2 * self.radius + 1)
-
-    def temporal_weights(self) -> np.ndarray:
-        """Weights of the last ``frames`` ticks, newest first."""
-        return _weights(self.kernel, self.frames)
-
-    def total_weight(self) -> int:
-        return int(self.temporal_weights().sum()) * int(self.spatial_weights().sum()) ** 3
-
-
-def _weights(kernel: SmoothingKernel, taps: int) -> np.ndarray:
-    if kernel is SmoothingKernel.BOX:
-        return np.ones(taps, dtype=np.uint32)
-    return np.array([math.comb(taps - 1, t) for t in range(taps)], dtype=np.uint32)
 
 
 @dataclass(frozen=True)

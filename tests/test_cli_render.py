@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from flatcloud.cli import main
-from flatcloud.client import reference as ref
+from flatcloud.client import render_twin as ref
 from flatcloud.client.lighting import LightSettings
 from flatcloud.files import read_image
 from flatcloud.proto.atlas import AtlasLayout

@@ -11,7 +11,7 @@ import pytest
 
 from conftest import make_scene, random_state
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.reference import ReferenceSimulation
+from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.scene import Effect, Ellipsoid
 
 DENSITY_TOLERANCE = 1e-6

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import make_scene, random_state
 from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
-from flatcloud.server.reference import ReferenceSimulation
+from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.scene import Effect
 from flatcloud.server.state import CloudState
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flatcloud.client import reference as ref
+from flatcloud.client import render_twin as ref
 from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import LightGeometry, LightSettings, SettingsError, major_axis
 from flatcloud.client.renderer import Renderer

@@ -29,7 +29,7 @@ import pyopencl as cl
 from flatcloud.files import atomic_write
 from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.reference import ReferenceSimulation
+from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.scene import Effect, Scene, load_scene
 
 

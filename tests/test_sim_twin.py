@@ -1,14 +1,16 @@
-"""The NumPy reference states the rules; these tests check it against hand-worked cases."""
+"""The NumPy twins state the rules (server/sim_twin.py: the automaton; proto/smoothing.py: the
+smoothing and the atlas); these tests check them against hand-worked cases."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from flatcloud.proto import smoothing as smooth
 from flatcloud.proto.atlas import AtlasLayout
-from flatcloud.server import reference as ref
+from flatcloud.proto.smoothing import Smoothing, SmoothingKernel
+from flatcloud.server import sim_twin as ref
 from flatcloud.server.rng import Purpose, cell_random, lowbias32, tick_keys
-from flatcloud.server.scene import Smoothing, SmoothingKernel
 
 
 def one_hot(shape, at):
@@ -102,20 +104,20 @@ def test_extinction_and_supply_fire_with_their_probability(p):
 def test_smoothing_preserves_mass_and_spreads_a_point(kernel):
     sm = Smoothing(radius=2, frames=3, kernel=SmoothingKernel(kernel))
     cld = one_hot((9, 9, 9), (4, 4, 4))
-    sums = ref.smoothing_sums([cld, cld, np.zeros_like(cld)], sm)
+    sums = smooth.smoothing_sums([cld, cld, np.zeros_like(cld)], sm)
     wt, ws = sm.temporal_weights(), sm.spatial_weights()
     assert sums.sum() == (wt[0] + wt[1]) * ws.sum() ** 3
     assert sums[4, 4, 4] == (wt[0] + wt[1]) * ws[2] ** 3
     assert sums[4, 4, 6] == (wt[0] + wt[1]) * ws[2] ** 2 * ws[0]
     assert sums[4, 4, 7] == 0
-    density = ref.density_from_sums(sums, sm.total_weight())
+    density = smooth.density_from_sums(sums, sm.total_weight())
     assert density.dtype == np.float32 and 0 <= density.min() and density.max() <= 1
 
 
 def test_full_cloud_is_density_one_inside_and_fades_at_the_border():
     sm = Smoothing(radius=1, frames=2)
     cld = np.ones((5, 6, 7), dtype=bool)
-    d = ref.density_from_sums(ref.smoothing_sums([cld, cld], sm), sm.total_weight())
+    d = smooth.density_from_sums(smooth.smoothing_sums([cld, cld], sm), sm.total_weight())
     assert d[2, 3, 3] == 1.0
     assert d[0, 0, 0] == pytest.approx(8 / 27)
 
@@ -123,7 +125,7 @@ def test_full_cloud_is_density_one_inside_and_fades_at_the_border():
 @pytest.mark.parametrize("bits", [8, 16])
 def test_quantise_rounds_to_nearest_in_integers(bits):
     layout = AtlasLayout(3, 1, 1, bits)
-    q = ref.quantise(np.array([0, 27, 54, 13, 14], dtype=np.uint32), 54, layout)
+    q = smooth.quantise(np.array([0, 27, 54, 13, 14], dtype=np.uint32), 54, layout)
     m = layout.max_value
     assert q.dtype == layout.dtype
     assert q.tolist() == [0, round(m / 2 + 1e-9), m, int(13 * m / 54 + 0.5), int(14 * m / 54 + 0.5)]
@@ -157,22 +159,22 @@ def test_atlas_layout_refuses_bad_input():
 
 def test_spread_smoothing_blends_the_last_two_snapshots():
     from conftest import make_scene, random_state
-    from flatcloud.server.reference import ReferenceSimulation
+    from flatcloud.server.sim_twin import ReferenceSimulation
 
     n = 3
     plain = make_scene((30, 6, 4), effects=["wind", "smoothing"], wind=(1.0,), frames=2)
     spread = make_scene((30, 6, 4), effects=["wind", "smoothing"], wind=(1.0,), frames=2, spread=n)
     start = random_state(plain.shape, seed=4)
     a, b = ReferenceSimulation(plain, start), ReferenceSimulation(spread, start)
-    sums = {0: a._sums()[0]}
+    sums = {0: a.smoothing.sums()[0]}
     total = plain.smoothing.total_weight()
     for t in range(1, 13):
         a.step()
         b.step()
-        sums[t] = a._sums()[0]
+        sums[t] = a.smoothing.sums()[0]
         finished = [s for s in range(n, t - n + 2) if s % n == 0]       # snapshots done by tick t
         newer = finished[-1] if finished else 0
         older = finished[-2] if len(finished) > 1 else 0
         m = t - (newer + n - 1) if finished else n - 1
-        want = ref.quantise(sums[older] * (n - 1 - m) + sums[newer] * (m + 1), total * n, plain.layout)
+        want = smooth.quantise(sums[older] * (n - 1 - m) + sums[newer] * (m + 1), total * n, plain.layout)
         assert np.array_equal(b.atlas(), plain.layout.pack(want)), t

@@ -1,5 +1,6 @@
-"""CPU reference renderer (NumPy, float64): the light pass and the view pass in the
-vocabulary of ``kernels/light_pass.glsl`` and ``kernels/view_pass.glsl``.
+"""CPU twin of the GL renderer (NumPy, float64): the light pass and the view pass in the
+vocabulary of ``kernels/light_gather.glsl``, ``kernels/light_draw_slice.glsl`` and
+``kernels/view_pass.glsl``.
 
 The tests hold the GL renderer to these functions; the geometry is defined
 once in :mod:`flatcloud.client.lighting` and :mod:`flatcloud.client.camera`.

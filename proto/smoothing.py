@@ -1,0 +1,199 @@
+"""The integer smoothing: cld bit-planes to the density and the atlas, bit for bit.
+
+Part of the contract: the server's ``kernels/smoothing.cl`` must match this
+exactly (tests/test_kernels.py), and a viewer that rebuilds the atlas from
+cloud cells runs this very code, so both sides agree on every texel.
+
+Theory of operation
+-------------------
+The density is a space-time weighted average of the cloud bit-plane ``cld``
+(Dobashi et al. 2000 smooth the automaton's binary field the same way): the
+last ``frames`` planes weighted in time, then a (2·radius + 1)-tap window along
+x, y and z, all with integer weights (box: ones; gaussian: binomial
+coefficients, the integer Gaussian), zero outside the grid.  The integer sums
+are quantised into the atlas as ``(sums · max + total/2) // total``, and the
+float density is ``float(sums) · float32(1/total)``.
+
+With ``spread = N > 1`` the sums of the automaton snapshot of each tick s that
+is a multiple of N are finished at tick s + N − 1, and the atlas blends the last
+two finished snapshots as ``older · (N − 1 − m) + newer · (m + 1)`` out of
+``total · N``, with m ticks since the newer one finished.
+
+:class:`SmoothingHistory` holds what the next atlas depends on: the ring of the
+last ``history`` cld planes and, when spread, the two finished snapshots.
+
+Pure NumPy, no I/O: both ``flatcloud.server`` and ``flatcloud.client`` import it.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from flatcloud.proto.atlas import AtlasLayout
+
+
+class SmoothingKernel(str, enum.Enum):
+    BOX = "box"
+    GAUSSIAN = "gaussian"      # binomial weights: the integer Gaussian, sigma = sqrt(n)/2 for n+1 taps
+
+
+@dataclass(frozen=True)
+class Smoothing:
+    """Space-time window of the density.
+
+    ``spread`` > 1 spreads the smoothing of one automaton snapshot over that
+    many ticks (a slab of layers per tick, as the seed paper does) and
+    interpolates the atlas between the last two finished snapshots: each tick
+    pays 1/spread of the smoothing, and the density lags the automaton by
+    spread - 1 to 2·spread - 2 ticks more.
+    """
+
+    radius: int = 1
+    frames: int = 2
+    kernel: SmoothingKernel = SmoothingKernel.BOX
+    spread: int = 1
+
+    @property
+    def history(self) -> int:
+        """Ticks of cld the smoothing must keep: the window, plus the ticks a spread job lasts."""
+        return self.frames + self.spread - 1
+
+    def spatial_weights(self) -> np.ndarray:
+        return _weights(self.kernel, 2 * self.radius + 1)
+
+    def temporal_weights(self) -> np.ndarray:
+        """Weights of the last ``frames`` ticks, newest first."""
+        return _weights(self.kernel, self.frames)
+
+    def total_weight(self) -> int:
+        return int(self.temporal_weights().sum()) * int(self.spatial_weights().sum()) ** 3
+
+
+def _weights(kernel: SmoothingKernel, taps: int) -> np.ndarray:
+    if kernel is SmoothingKernel.BOX:
+        return np.ones(taps, dtype=np.uint32)
+    return np.array([math.comb(taps - 1, t) for t in range(taps)], dtype=np.uint32)
+
+
+def shifted(a: np.ndarray, axis: int, offset: int) -> np.ndarray:
+    """``out[..., x, ...] = a[..., x - offset, ...]``; cells entering from outside are 0."""
+    out = np.zeros_like(a)
+    n = a.shape[axis]
+    if abs(offset) >= n:
+        return out
+    src = [slice(None)] * a.ndim
+    dst = [slice(None)] * a.ndim
+    if offset >= 0:
+        src[axis], dst[axis] = slice(0, n - offset), slice(offset, n)
+    else:
+        src[axis], dst[axis] = slice(-offset, n), slice(0, n + offset)
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
+# axis numbers of (nz, ny, nx) arrays
+_X, _Y, _Z = 2, 1, 0
+
+
+def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
+    """Integer space-time weighted sum of cld; ``history`` is newest first, ``frames`` long.
+
+    Separable: the temporal sum, then x, y and z passes, each with zero outside
+    the grid (``smooth_t``, ``smooth_x``, ``smooth_y``, ``smooth_z_*`` in
+    ``kernels/smoothing.cl``).  Weights are integers so the device matches exactly.
+    """
+    wt, ws, r = smoothing.temporal_weights(), smoothing.spatial_weights(), smoothing.radius
+    s = np.zeros(history[0].shape, dtype=np.uint32)
+    for w, cld in zip(wt, history):
+        s += np.uint32(w) * cld.astype(np.uint32)
+    for axis in (_X, _Y, _Z):
+        acc = np.zeros_like(s)
+        for o in range(-r, r + 1):
+            acc += np.uint32(ws[o + r]) * shifted(s, axis, -o)   # s at index + o
+        s = acc
+    return s
+
+
+def quantise(sums: np.ndarray, total_weight: int, layout: AtlasLayout) -> np.ndarray:
+    """Round-to-nearest ``sums / total * max`` in integers: (sums·max + total/2) // total."""
+    q = (sums.astype(np.uint64) * np.uint64(layout.max_value) + np.uint64(total_weight // 2)) // np.uint64(total_weight)
+    return q.astype(layout.dtype)
+
+
+def density_from_sums(sums: np.ndarray, total_weight: int) -> np.ndarray:
+    """Continuous density in [0, 1] as float32: float(sums) · float32(1/total)."""
+    return sums.astype(np.float32) * np.float32(1.0 / total_weight)
+
+
+class SmoothingHistory:
+    """What the smoothed atlas of the current tick depends on, and the atlas computed from it.
+
+    ``smoothing`` None means the scene does not smooth: the atlas is the cld
+    bit-plane itself (0 or max).  Feed it the cld plane of every tick with
+    :meth:`push`; a smoothing change restarts it (:meth:`restart`), on the
+    server and on a viewer at the same tick.
+    """
+
+    def __init__(self, smoothing: Smoothing | None, cld: np.ndarray, tick: int) -> None:
+        self.smoothing = smoothing
+        self.history: deque[np.ndarray] = deque()     # cld planes, newest first
+        self.snapshots: list[np.ndarray] | None = None   # spread only: [older, newer] finished sums
+        self.tick = tick               # the tick of history[0]
+        self.published_tick = tick     # tick at which the newer snapshot was finished
+        self.restart_tick = tick       # spread jobs count from the first multiple of spread after it
+        self.restart(cld, tick)
+
+    @property
+    def spread(self) -> int:
+        return 1 if self.smoothing is None else self.smoothing.spread
+
+    def restart(self, cld: np.ndarray, tick: int) -> None:
+        """Start over as if ``cld`` had been the cloud plane at every past tick."""
+        keep = 1 if self.smoothing is None else self.smoothing.history
+        self.history = deque([cld.copy()] * keep, maxlen=keep)
+        self.tick = self.restart_tick = self.published_tick = tick
+        self.snapshots = None
+        if self.spread > 1:
+            first = smoothing_sums(list(self.history)[: self.smoothing.frames], self.smoothing)
+            self.snapshots = [first, first]          # older, newer
+
+    def push(self, cld: np.ndarray, tick: int) -> None:
+        """The cld plane of ``tick`` (the tick just reached); finishes a spread snapshot when one is due."""
+        self.history.appendleft(cld)
+        self.tick = tick
+        if self.spread == 1:
+            return
+        # the snapshot of tick s (a multiple of spread, after the restart) is finished
+        # spread - 1 ticks later; the whole-volume sums equal the device's slab-wise ones
+        sm, start = self.smoothing, tick - (self.spread - 1)
+        if start > self.restart_tick and start % sm.spread == 0:
+            history = list(self.history)[sm.spread - 1: sm.spread - 1 + sm.frames]
+            self.snapshots = [self.snapshots[1], smoothing_sums(history, sm)]
+            self.published_tick = tick
+
+    def sums(self) -> tuple[np.ndarray, int]:
+        """Integer sums of the current tick's density and the total they are out of."""
+        sm = self.smoothing
+        if sm is None:
+            return self.history[0].astype(np.uint32), 1
+        if sm.spread > 1:
+            # m + 1 parts of spread toward the newer snapshot
+            m = min(self.tick - self.published_tick, sm.spread - 1)
+            older, newer = self.snapshots
+            blended = older * np.uint32(sm.spread - 1 - m) + newer * np.uint32(m + 1)
+            return blended, sm.total_weight() * sm.spread
+        return smoothing_sums(list(self.history)[: sm.frames], sm), sm.total_weight()
+
+    def atlas(self, layout: AtlasLayout) -> np.ndarray:
+        """The flat 3D texture of the current tick, exactly as the server's kernels write it."""
+        sums, total = self.sums()
+        return layout.pack(quantise(sums, total, layout))
+
+    def density(self) -> np.ndarray:
+        """Continuous density of the current tick in [0, 1], float32 (nz, ny, nx)."""
+        return density_from_sums(*self.sums())
