@@ -11,8 +11,8 @@ import pytest
 
 from conftest import make_scene, random_state
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.scene import Effect, Ellipsoid
+from flatcloud.server.sim_twin import ReferenceSimulation
 
 DENSITY_TOLERANCE = 1e-6
 

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import make_scene, random_state
+from flatcloud.bench.sim import tick_traffic
 from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
-from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.scene import Effect
+from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.state import CloudState
 
 TICKS = 4
@@ -38,7 +39,8 @@ def test_an_effect_that_is_off_builds_and_enqueues_nothing(off):
     p, counts = launches_after(scene)
     stage = {"smoothing": "smoothing"}.get(off.value, off.value)
     assert counts.get(stage, 0) == 0
-    assert getattr(p, {"smoothing": "smoothing"}.get(off.value, off.value)) in (None, False)
+    built = p.smoothing.enabled if off is Effect.SMOOTHING else getattr(p.automaton, off.value)
+    assert built in (None, False)
     for other in set(Effect) - {off}:
         if other is not Effect.SMOOTHING:
             assert counts.get(other.value, 0) > 0, other
@@ -48,7 +50,7 @@ def test_an_effect_that_is_off_builds_and_enqueues_nothing(off):
 def test_wind_with_zero_speed_and_supply_with_zero_probability_build_nothing():
     scene = make_scene(wind=(0.0,), p_hum=0.0, p_act=0.0, ellipsoids=())
     p, counts = launches_after(scene)
-    assert p.wind is None and p.supply is None
+    assert p.automaton.wind is None and p.automaton.supply is None
     assert "wind" not in counts and "supply" not in counts
 
 
@@ -118,7 +120,7 @@ def test_starting_tick_selects_the_draws():
 def test_pending_events_stay_bounded():
     p = Pipeline(make_scene((8, 8, 4)))
     p.step(MAX_PENDING_EVENTS)
-    assert len(p._pending) <= MAX_PENDING_EVENTS + 16
+    assert len(p.log.pending) <= MAX_PENDING_EVENTS + 16
 
 
 def test_reset_refuses_a_state_of_another_grid():
@@ -129,9 +131,9 @@ def test_reset_refuses_a_state_of_another_grid():
 
 def test_traffic_model_counts_only_built_stages():
     p = Pipeline(make_scene(effects=["growth", "smoothing"]))
-    traffic = p.tick_traffic(cloud_cells=0)
+    traffic = tick_traffic(p, cloud_cells=0)
     assert set(traffic) == {"growth", "smoothing", "atlas"}
-    assert traffic["growth"] == 6 * p.plane_bytes
+    assert traffic["growth"] == 6 * p.automaton.plane_bytes
 
 
 def test_spread_smoothing_does_a_slab_per_tick():

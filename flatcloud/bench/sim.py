@@ -8,7 +8,8 @@ until clouds exist, then measures in one run, side by side:
 * the same tick in the NumPy reference, from the same state;
 * the tick with each effect switched off in turn (what that effect costs);
 * the device's buffer-copy bandwidth, and the floor it puts under a tick:
-  the bytes the tick's kernels must read and write once, divided by it.
+  the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
+  a model of the pipeline's stages), divided by it.
 
 Medians everywhere (the machine is shared and noisy).  Prints a table and
 writes JSON.
@@ -29,8 +30,8 @@ import pyopencl as cl
 from flatcloud.files import atomic_write
 from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.scene import Effect, Scene, load_scene
+from flatcloud.server.sim_twin import ReferenceSimulation
 
 
 def add_arguments(p) -> None:
@@ -65,6 +66,36 @@ def copy_bandwidth(nbytes: int = 128 << 20, repeats: int = 7) -> float:
         ev.wait()
         times.append((ev.profile.end - ev.profile.start) * 1e-9)
     return 2 * nbytes / statistics.median(times)
+
+
+def tick_traffic(pipe: Pipeline, cloud_cells: int) -> dict[str, int]:
+    """Bytes a full tick (step + atlas) of ``pipe`` must move, per built stage: each buffer
+    its kernels read or write, counted once.  Dividing by copy bandwidth gives the floor."""
+    sc, auto, sm = pipe.scene, pipe.automaton, pipe.smoothing
+    P = auto.plane_bytes
+    traffic = {}
+    if auto.growth is not None and auto.growth_active:
+        traffic["growth"] = 6 * P                       # read hum, act, cld; write all three
+    if auto.extinction is not None:
+        traffic["extinction"] = 2 * P + 4 * cloud_cells  # cld in place; thresholds where clouds are
+    if auto.supplies:
+        traffic["supply"] = sum(6 * int(np.prod(cells)) + 8 * int(np.prod(words))
+                                for _, _, _, (_, cells), (_, words) in auto.supplies)
+    if auto.wind is not None:
+        traffic["wind"] = 6 * P
+    atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
+    if sm.enabled:
+        s = sc.cells * (2 if sm.total_weight < 1 << 16 else 4)
+        passes = sc.smoothing.frames * P + 5 * s + s   # t, x, y and z passes
+        if sm.spread > 1:   # a 1/spread share of the passes, z into integer sums, then the blend
+            traffic["smoothing"] = 2 * P + (passes + sm.snap_size * sc.cells) // sm.spread
+            traffic["atlas"] = 2 * sm.snap_size * sc.cells + atlas_bytes
+        else:
+            traffic["smoothing"] = 2 * P + passes - s
+            traffic["atlas"] = s + atlas_bytes
+    else:
+        traffic["atlas"] = P + atlas_bytes
+    return traffic
 
 
 def _timed_ticks(sim, ticks: int) -> tuple[list[float], list[dict[str, float]]]:
@@ -114,7 +145,7 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
                   "smoothing_plus_atlas_device_ms": statistics.median(t["smoothing"] + t["atlas"] for t in spread_stages) * 1e3,
                   "lag_ticks": [args.spread - 1, 2 * args.spread - 2]}
 
-    traffic = pipe.tick_traffic(cloud_cells=int(warm.cld.sum()))
+    traffic = tick_traffic(pipe, cloud_cells=int(warm.cld.sum()))
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),

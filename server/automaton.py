@@ -1,0 +1,185 @@
+"""The cloud automaton on the device: growth, extinction, supply and wind (``kernels/automaton.cl``).
+
+Theory of operation
+-------------------
+The state is three bit-planes, ``hum``, ``act`` and ``cld``, packed 32 cells to
+a uint32 word along x.  One tick runs Dobashi et al. 2000's transition in
+order: growth, then extinction, then supply, then wind.  Each effect the scene
+asks for builds its kernel and thresholds once (:meth:`Automaton.build`); an
+effect that is off, or can do nothing (supply with every probability 0, wind
+with every speed 0), builds nothing and enqueues nothing.  Growth and wind are
+double-buffered (``planes`` at t, ``spare`` for t + 1); extinction and supply
+work in place.
+
+Growth stops paying once the automaton reaches its fixed point: with no act
+bit left and no act supply possible, growth is the identity (hum' = hum,
+cld' = cld, act' = 0), so the kernel flags whether any act' bit was produced
+and the host drops growth from later ticks until the state is loaded again.
+
+NumPy twin: :mod:`flatcloud.server.sim_twin` (``growth``, ``extinction``,
+``supply``, ``wind``), tested bit for bit in tests/test_kernels.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+
+from flatcloud.server import bitplanes
+from flatcloud.server.launches import LaunchLog
+from flatcloud.server.opencl import Runtime
+from flatcloud.server.rng import Purpose, tick_keys
+from flatcloud.server.scene import Effect, Scene
+from flatcloud.server.state import CloudState
+
+
+def _nonzero_box(thr: np.ndarray):
+    """Launch ranges covering every cell with a non-zero threshold, or None.
+
+    Returns ((offset, size) in cells, (offset, size) in words), both as (x, y, z);
+    the x range is widened to whole words so supply_apply reads only bytes that
+    supply_draw wrote this tick.
+    """
+    nz_idx = [np.flatnonzero(thr.any(axis=tuple(a for a in range(3) if a != axis))) for axis in range(3)]
+    if any(len(ix) == 0 for ix in nz_idx):
+        return None
+    (k0, k1), (j0, j1), (i0, i1) = ((ix[0], ix[-1] + 1) for ix in nz_idx)
+    w0, w1 = i0 // 32, -(-i1 // 32)
+    i0, i1 = 32 * w0, min(thr.shape[2], 32 * w1)
+    return ((i0, j0, k0), (i1 - i0, j1 - j0, k1 - k0)), ((w0, j0, k0), (w1 - w0, j1 - j0, k1 - k0))
+
+
+class Automaton:
+    """The bit-planes of one grid and the automaton kernels its scene asks for."""
+
+    def __init__(self, scene: Scene, runtime: Runtime, log: LaunchLog) -> None:
+        self.rt, self.log, self.queue = runtime, log, runtime.queue
+        nxw = bitplanes.words_per_row(scene.nx)
+        self.nx = scene.nx
+        #: the grid's defines, shared by every program on these planes
+        self.grid = dict(NX=scene.nx, NY=scene.ny, NZ=scene.nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(scene.nx):#x}u")
+        self.word_shape = (scene.nz, scene.ny, nxw)
+        self.plane_bytes = scene.nz * scene.ny * nxw * 4
+        self.planes = [runtime.buffer(self.plane_bytes) for _ in range(3)]   # hum, act, cld at the current tick
+        self.spare: list[cl.Buffer] | None = None                            # tick + 1 of growth and wind
+        self.scene = scene
+        self.growth = self.extinction = self.supply = self.wind = None
+        self.act_any: cl.Buffer | None = None          # growth: set to the tick's tag when act' has a bit
+        self._act_any_host = np.zeros(1, np.int32)
+        self._act_any_read: tuple[cl.Event, int] | None = None
+        self.thr_ext: cl.Buffer | None = None
+        self.supplies: list = []   # (plane index, thresholds, purpose, draw range, word range) per supplied variable
+        self.hits: cl.Buffer | None = None
+        self.shifts: cl.Buffer | None = None
+        self.growth_active = False
+        self.build(scene)
+
+    @property
+    def cld(self) -> cl.Buffer:
+        """The cloud plane of the current tick (what the smoothing reads)."""
+        return self.planes[2]
+
+    def build(self, scene: Scene) -> None:
+        """Kernels and per-cell thresholds of the automaton effects ``scene`` asks for (same grid)."""
+        rt = self.rt
+        self.scene = scene
+        thr_ext, thr_hum, thr_act = scene.thresholds()
+        self.growth = self.extinction = self.supply = self.wind = None
+        self.act_any = self.thr_ext = self.hits = self.shifts = None
+        if (scene.wants(Effect.GROWTH) or scene.wind_moves()) and self.spare is None:
+            self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
+        automaton = None
+        if scene.wants(Effect.GROWTH) or scene.wants(Effect.EXTINCTION) or scene.wants(Effect.SUPPLY) or scene.wind_moves():
+            automaton = rt.kernels("automaton.cl", self.grid)
+        if scene.wants(Effect.GROWTH):
+            self.growth = automaton["growth"]
+            self.act_any = rt.upload(np.zeros(1, np.int32))
+        if scene.wants(Effect.EXTINCTION) and thr_ext.any():
+            self.extinction = automaton["extinction"]
+            self.thr_ext = rt.upload(thr_ext)
+        self.supplies = []
+        if scene.wants(Effect.SUPPLY):
+            for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
+                box = _nonzero_box(thr)
+                if box is not None:
+                    self.supplies.append((plane, rt.upload(thr), purpose, *box))
+            if self.supplies:
+                self.supply = automaton
+                self.hits = rt.upload(np.zeros(scene.cells, np.uint8))
+        if scene.wind_moves():
+            self.wind = automaton["wind"]
+            self.shifts = rt.buffer(4 * scene.nz)
+        for name, built in (("growth", self.growth), ("extinction", self.extinction), ("supply", self.supply), ("wind", self.wind)):
+            if built is not None:
+                self.log.stage(name)
+        self.growth_active = self.growth is not None
+        self._act_any_read = None
+
+    # -- state ----------------------------------------------------------------
+    def load(self, state: CloudState) -> None:
+        """Upload ``state``'s planes (enqueued); growth runs again until it finds the fixed point."""
+        for buf, field in zip(self.planes, (state.hum, state.act, state.cld)):
+            cl.enqueue_copy(self.queue, buf, bitplanes.pack(field))
+        self.resume(growth_active=True)
+
+    def resume(self, growth_active: bool) -> None:
+        """After loading planes: whether growth still runs (False once the fixed point was found)."""
+        self.growth_active = growth_active and self.growth is not None
+        self._act_any_read = None
+
+    def buffers(self) -> dict[str, cl.Buffer]:
+        return {"hum": self.planes[0], "act": self.planes[1], "cld": self.planes[2]}
+
+    def state(self, tick: int) -> CloudState:
+        """The planes as bool fields; the caller has synchronised the queue."""
+        fields = []
+        for buf in self.planes:
+            words = np.empty(self.word_shape, np.uint32)
+            cl.enqueue_copy(self.queue, words, buf)
+            fields.append(bitplanes.unpack(words, self.nx))
+        return CloudState(*fields, tick=tick)
+
+    # -- the tick -------------------------------------------------------------
+    def _swap(self) -> None:
+        self.planes, self.spare = self.spare, self.planes
+
+    def _check_fixed_point(self) -> None:
+        if self._act_any_read is None:
+            return
+        event, tag = self._act_any_read
+        event.wait()
+        self._act_any_read = None
+        if self._act_any_host[0] != tag:
+            self.growth_active = False   # no act anywhere and none can be supplied: growth is the identity
+
+    def step(self, t: int) -> None:
+        """Enqueue the transition from tick ``t`` to ``t + 1``: growth, extinction, supply, wind."""
+        sc, launch = self.scene, self.log.launch
+        words = self.word_shape[::-1]   # global size (nxw, ny, nz)
+        self._check_fixed_point()
+        if self.growth is not None:
+            if self.growth_active:
+                tag = t % ((1 << 31) - 1) + 1   # never 0, the flag's initial value
+                launch("growth", self.growth, words, *self.planes, *self.spare, self.act_any, np.int32(tag))
+                self._swap()
+                if not sc.act_supply_possible():
+                    ev = cl.enqueue_copy(self.queue, self._act_any_host, self.act_any, is_blocking=False)
+                    self._act_any_read = (ev, tag)
+            else:
+                self.log.stats["growth"].skipped += 1
+        if self.extinction is not None:
+            launch("extinction", self.extinction, words, self.planes[2], self.thr_ext,
+                   *map(np.uint32, tick_keys(sc.seed, t, Purpose.EXTINCTION)))
+        for plane, thr, purpose, (cell_offset, cell_size), (word_offset, word_size) in self.supplies:
+            launch("supply", self.supply["supply_draw"], cell_size, thr, self.hits,
+                   *map(np.uint32, tick_keys(sc.seed, t, purpose)), offset=cell_offset)
+            launch("supply", self.supply["supply_apply"], word_size, self.planes[plane], self.hits, offset=word_offset)
+        if self.wind is not None:
+            shifts = sc.wind_shifts(t)
+            if shifts.any():
+                self.log.keep.append(shifts)
+                self.log.copy("wind", self.shifts, shifts, is_blocking=False)
+                launch("wind", self.wind, words, *self.planes, *self.spare, self.shifts)
+                self._swap()
+            else:
+                self.log.stats["wind"].skipped += 1
