@@ -178,3 +178,21 @@ def test_spread_smoothing_blends_the_last_two_snapshots():
         m = t - (newer + n - 1) if finished else n - 1
         want = smooth.quantise(sums[older] * (n - 1 - m) + sums[newer] * (m + 1), total * n, plain.layout)
         assert np.array_equal(b.atlas(), plain.layout.pack(want)), t
+
+
+@pytest.mark.parametrize("spread", [1, 3])
+def test_smoothing_history_needs_only_the_cld_planes(spread):
+    """What a viewer will run: proto's SmoothingHistory fed nothing but each tick's cld
+    reproduces the server twin's atlas, from a start off a multiple of spread."""
+    from conftest import make_scene, random_state
+    from flatcloud.server.sim_twin import ReferenceSimulation
+
+    scene = make_scene((21, 9, 6), radius=1, frames=2, kernel="gaussian", spread=spread)
+    start = random_state(scene.shape, seed=11, tick=4)
+    sim = ReferenceSimulation(scene, start)
+    viewer = smooth.SmoothingHistory(scene.smoothing, start.cld, start.tick)
+    for _ in range(3 * spread + 2):
+        sim.step()
+        viewer.push(sim.state().cld, sim.tick)
+        assert np.array_equal(viewer.atlas(scene.layout), sim.atlas()), sim.tick
+        assert np.array_equal(viewer.density(), sim.density()), sim.tick
