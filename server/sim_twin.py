@@ -72,7 +72,9 @@ class ReferenceSimulation:
     """The whole tick in NumPy: growth, extinction and supply, wind, then smoothing and the atlas.
 
     Mirrors :class:`flatcloud.server.pipeline.Pipeline`: ``step`` advances the
-    automaton, ``atlas``/``density`` smooth the current history on demand.
+    automaton and pushes each cld plane into :attr:`smoothing`, a
+    :class:`flatcloud.proto.smoothing.SmoothingHistory` (the code a viewer runs);
+    ``atlas``/``density`` smooth the current history on demand.
     """
 
     def __init__(self, scene: Scene, state: CloudState | None = None) -> None:
