@@ -11,7 +11,7 @@ import zstandard
 from flatcloud.proto import bitplanes, cells
 from flatcloud.proto.cells import CellCodecError, CellCompressor, Method, SpreadState
 from flatcloud.proto.messages import ErrorCode, ProtocolError
-from flatcloud.server.reference import ReferenceSimulation, wind
+from flatcloud.server.sim_twin import ReferenceSimulation, wind
 from flatcloud.server.scene import default_scene
 
 SHAPES = [(5, 19, 37), (1, 1, 1), (3, 4, 32), (2, 3, 33), (4, 8, 64)]   # (nz, ny, nx)
