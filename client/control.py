@@ -4,7 +4,7 @@
         await weather.change({"wind": [0, 1, 2]})
         storm = (await weather.change({"add_ellipsoid": {...}})).ellipsoid_id
 
-``flatcloud control URL CHANGE_JSON --token-file FILE`` does one change from a shell.
+``flatcloud control URL CHANGE_JSON --token-file FILE`` (flatcloud.commands.control) does one change from a shell.
 """
 
 from __future__ import annotations
@@ -15,12 +15,13 @@ import json
 
 from websockets.asyncio.client import connect
 
+from flatcloud.errors import Refused
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.session import Closed, ViewerSession, Violation
 
 
-class ChangeRefused(RuntimeError):
+class ChangeRefused(Refused):
     """The server did not apply a change; the message says why."""
 
 
@@ -80,40 +81,3 @@ class WeatherControl:
             raise ChangeRefused(result.message)
         return result
 
-
-def add_arguments(p) -> None:
-    p.add_argument("url", help="server address")
-    p.add_argument("change", help='one change as JSON, e.g. \'{"wind": [0, 1, 2]}\' (see proto/flatcloud.proto, WeatherChange)')
-    p.add_argument("--token-file", required=True, help="file holding the admin token (its first line)")
-    p.set_defaults(run=run)
-
-
-def run(args) -> int:
-    import sys
-    from pathlib import Path
-
-    try:
-        token = Path(args.token_file).read_text().splitlines()[0].strip()
-        change = json.loads(args.change)
-    except (OSError, IndexError) as exc:
-        print(f"flatcloud: error: {args.token_file}: cannot read the admin token ({exc})", file=sys.stderr)
-        return 2
-    except json.JSONDecodeError as exc:
-        print(f"flatcloud: error: the change is not JSON: {exc}", file=sys.stderr)
-        return 2
-
-    async def go():
-        async with WeatherControl(args.url, token) as control:
-            return await control.change(change)
-
-    try:
-        result = asyncio.run(go())
-    except ChangeRefused as exc:
-        print(f"flatcloud: error: change refused: {exc}", file=sys.stderr)
-        return 1
-    except OSError as exc:
-        print(f"flatcloud: error: cannot reach {args.url}: {exc}", file=sys.stderr)
-        return 3
-    extra = f", new ellipsoid id {result.ellipsoid_id}" if result.ellipsoid_id >= 0 else ""
-    print(f"applied from tick {result.tick}{extra}")
-    return 0

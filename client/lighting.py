@@ -46,6 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flatcloud.errors import BadInput
+
 MODES = ("unlit", "shadows", "forward", "single")
 NORMALISATIONS = ("normalised", "paper")
 #: ProjectPixel adds this many texels before taking the floor, so that projections
@@ -56,7 +58,7 @@ PROJECT_BIAS = 1.0 / 1024.0
 AXIS_PREFERENCE = (2, 1, 0)
 
 
-class SettingsError(ValueError):
+class SettingsError(BadInput):
     """A light or view setting is out of range; the message names it."""
 
 

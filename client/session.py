@@ -19,6 +19,7 @@ import websockets
 from websockets.asyncio.client import connect
 
 from flatcloud.client.replica import AtlasReplica
+from flatcloud.errors import Refused
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.delta import atlas_bytes
@@ -52,7 +53,7 @@ class Update:
         return self.raw_bytes / max(1, self.wire_bytes)
 
 
-class ServerRefused(RuntimeError):
+class ServerRefused(Refused):
     """The server answered with an Error the viewer cannot fix by reconnecting (token, version, full)."""
 
     def __init__(self, code: m.ErrorCode, message: str) -> None:

@@ -1,33 +1,24 @@
-"""``flatcloud watch URL``: a headless viewer without graphics, for operators and tests.
+"""A headless viewer's library parts: the errors that mean "could not reach the server", and writing the replica.
 
-Prints one line per frame applied (tick, kind, bytes, compression ratio,
-latency from the server's tick to applied here, hash status) and can write the
-replica as a state file.  Tick counting: ``--ticks N`` watches N ticks from the
-first one received, ``--until T`` stops at the first replica tick >= T.
+:mod:`flatcloud.commands.watch` (``flatcloud watch URL``) prints the stream
+and exits; this module raises.
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
-import math
-import statistics
-import sys
-
 import numpy as np
+import websockets
 
-from flatcloud.client.session import ServerRefused, StreamViewer
+from flatcloud.client.session import StreamViewer
+from flatcloud.errors import Unreachable
+
+#: What a dropped or refused connection raises (a closed port, a failed handshake, a timeout).
+CONNECTION_ERRORS = (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed, TimeoutError)
 
 
-def add_arguments(p) -> None:
-    p.add_argument("url", help="server address, e.g. ws://127.0.0.1:8765")
-    p.add_argument("--ticks", type=int, help="stop after watching this many ticks")
-    p.add_argument("--until", type=int, metavar="TICK", help="stop once the replica reaches this tick")
-    p.add_argument("--out", metavar="STATE.npz", help="write the replica at the end (atlas, tick, seed, density)")
-    p.add_argument("--name", default="watch", help="viewer name in the server's logs")
-    p.add_argument("--token", default="", help="access token, if the server asks for one")
-    p.add_argument("--quiet", action="store_true", help="no per-tick lines, only the summary")
-    p.add_argument("--no-reconnect", action="store_true", help="exit when the connection drops instead of reconnecting")
+def unreachable(url: str, exc: BaseException) -> Unreachable:
+    """The :class:`Unreachable` error for ``exc`` raised while talking to ``url``."""
+    return Unreachable(f"cannot reach {url}: {exc or type(exc).__name__}")
 
 
 def save_replica(path: str, viewer: StreamViewer) -> None:
@@ -41,48 +32,3 @@ def save_replica(path: str, viewer: StreamViewer) -> None:
             np.savez_compressed(f, atlas=replica.atlas, tick=np.int64(replica.tick), seed=np.uint64(viewer.scene.seed), density=density)
 
     atomic_write(path, write)
-
-
-async def watch(args) -> int:
-    if args.out and not args.out.endswith(".npz"):
-        print(f"flatcloud: error: {args.out}: state files are .npz", file=sys.stderr)
-        return 2
-    viewer = StreamViewer(args.url, args.name, args.token, reconnect=not args.no_reconnect)
-    first = None
-    updates = []
-    try:
-        async with contextlib.aclosing(viewer.updates()) as stream:
-            async for u in stream:
-                first = u.tick if first is None else first
-                updates.append(u)
-                if not args.quiet:
-                    lat = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
-                    print(f"tick {u.tick:6d} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{lat}  "
-                          f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
-                if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
-                    break
-    except ServerRefused as exc:
-        print(f"flatcloud: error: {exc}", file=sys.stderr)
-        return 3
-    except OSError as exc:
-        print(f"flatcloud: error: cannot reach {args.url}: {exc}", file=sys.stderr)
-        return 3
-    if not updates:
-        print("flatcloud: error: the server closed the stream before sending any frame", file=sys.stderr)
-        return 1
-    wire = sum(u.wire_bytes for u in updates)
-    raw = sum(u.raw_bytes for u in updates)
-    lat = [u.latency_s for u in updates if not math.isnan(u.latency_s)]
-    bad = sum(not u.hash_ok for u in updates)
-    print(f"watched ticks {first}..{updates[-1].tick}: {len(updates)} frames, {wire} B for {raw} B of atlas "
-          f"(ratio {raw / max(1, wire):.1f}x), median latency {statistics.median(lat) * 1e3 if lat else float('nan'):.2f} ms, "
-          f"{bad} hash mismatches, {viewer.resyncs} resyncs, {viewer.reconnects} reconnects; replica at tick {viewer.replica.tick} "
-          f"{'valid' if viewer.replica.valid else 'INVALID'}")
-    if args.out:
-        save_replica(args.out, viewer)
-        print(f"  replica: {args.out}")
-    return 0 if viewer.replica.valid else 1
-
-
-def cmd_watch(args) -> int:
-    return asyncio.run(watch(args))

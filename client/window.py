@@ -1,4 +1,4 @@
-"""``flatcloud view URL``: an interactive window on a server's weather (GLFW + moderngl).
+"""The window behind ``flatcloud view URL``: an interactive window on a server's weather (GLFW + moderngl).
 
 Controls: left-drag orbits, scroll zooms, W/A/S/D/Q/E fly, arrow keys turn
 the light, +/- change the slice count, M cycles the lighting mode, Esc quits.
@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import os
 import threading
 import time
 from dataclasses import replace
@@ -24,6 +25,14 @@ import numpy as np
 from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import MODES, LightSettings
 from flatcloud.client.session import StreamViewer
+from flatcloud.errors import FlatcloudError, Unreachable
+
+#: How long the window waits for the first frame before giving up.
+STREAM_WAIT_S = 30.0
+
+
+class NoDisplay(FlatcloudError):
+    """No window can be opened here (no display, or no OpenGL 4.3 on it)."""
 
 
 class LatestAtlas:
@@ -83,21 +92,28 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
 
     from flatcloud.client.renderer import GL_REQUIRE, Renderer
 
+    glfw.ERROR_REPORTING = "ignore"         # failures are reported below, as errors with a message
+    if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        raise NoDisplay("flatcloud view needs a display (DISPLAY or WAYLAND_DISPLAY is not set); "
+                        "use flatcloud render for headless frames")
+    if not glfw.init():
+        raise NoDisplay(f"GLFW could not open the display {os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY')}; "
+                        "use flatcloud render for headless frames")
     mailbox, stop = LatestAtlas(), threading.Event()
     net = threading.Thread(target=follow, args=(url, token, mailbox, stop), daemon=True, name="flatcloud-net")
-    net.start()
-    if not mailbox.ready.wait(30) or mailbox.error is not None:
-        raise RuntimeError(f"no weather from {url}: {mailbox.error or 'timed out'}")
-    if not glfw.init():
-        raise RuntimeError("GLFW could not initialise (no display?)")
     try:
+        net.start()
+        if not mailbox.ready.wait(STREAM_WAIT_S) or mailbox.error is not None:
+            if isinstance(mailbox.error, FlatcloudError):
+                raise mailbox.error
+            raise Unreachable(f"no weather from {url}: {mailbox.error or f'nothing within {STREAM_WAIT_S:g} s'}")
         glfw.window_hint(glfw.CONTEXT_VERSION_MAJOR, 4)
         glfw.window_hint(glfw.CONTEXT_VERSION_MINOR, 3)
         glfw.window_hint(glfw.OPENGL_PROFILE, glfw.OPENGL_CORE_PROFILE)
         glfw.window_hint(glfw.OPENGL_FORWARD_COMPAT, True)
         window = glfw.create_window(size[0], size[1], "flatcloud", None, None)
         if not window:
-            raise RuntimeError("GLFW could not open an OpenGL 4.3 window")
+            raise NoDisplay("GLFW could not open an OpenGL 4.3 window on this display")
         glfw.make_context_current(window)
         glfw.swap_interval(0)
         ctx = moderngl.create_context(require=GL_REQUIRE)
@@ -172,7 +188,7 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
             ctx.screen.clear(*background, 1.0)
             renderer.draw_view(camera(), (w, h), state["slices"], state["settings"])
             if screenshot and exit_after is not None and frames + 1 == exit_after:
-                from flatcloud.render import save_frame
+                from flatcloud.client.images import save_frame
 
                 pixels = np.frombuffer(ctx.screen.read(components=3, dtype="f4"), "f4").reshape(h, w, 3)[::-1]
                 save_frame(Path(screenshot), np.concatenate([pixels, np.ones((h, w, 1), "f4")], -1))
@@ -187,7 +203,9 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
             if exit_after is not None and frames >= exit_after:
                 break
             if mailbox.error is not None:
-                raise RuntimeError(f"lost the stream: {mailbox.error}")
+                if isinstance(mailbox.error, FlatcloudError):
+                    raise mailbox.error
+                raise Unreachable(f"lost the stream from {url}: {mailbox.error}")
         return 0
     finally:
         stop.set()

@@ -1,3 +1,3 @@
-from flatcloud.cli import main
+from flatcloud.commands import main
 
 raise SystemExit(main())

@@ -1,4 +1,4 @@
-"""``flatcloud demo`` (``make demo``): one server, viewers over localhost, one offline run.
+"""The run behind ``flatcloud demo`` (``make demo``; flags in flatcloud.commands.demo): one server, viewers over localhost, one offline run.
 
 Starts ``flatcloud serve`` on the built-in scene for N ticks; two ``flatcloud
 watch`` processes follow it until tick N and two ``flatcloud render``
@@ -19,11 +19,6 @@ import numpy as np
 START_TIMEOUT_S = 60.0
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--ticks", type=int, default=100, help="ticks to stream (default 100)")
-    p.add_argument("--out", default="out/demo", help="folder for the files (default out/demo)")
-
-
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "flatcloud", *args]
 
@@ -37,6 +32,8 @@ def run(args) -> int:
     with open(out / "server.log", "w") as server_log:
         server = subprocess.Popen(_cli("serve", "--port", "0", "--port-file", str(port_file), "--ticks", str(n)),
                                   stdout=server_log, stderr=subprocess.STDOUT)
+        watchers: dict[str, subprocess.Popen] = {}
+        renders: dict[str, subprocess.Popen] = {}
         try:
             deadline = time.monotonic() + START_TIMEOUT_S
             while not port_file.exists():
@@ -59,9 +56,16 @@ def run(args) -> int:
             rendered = {name: (r.communicate(timeout=START_TIMEOUT_S + n)[0], r.returncode) for name, r in renders.items()}
             server.wait(timeout=START_TIMEOUT_S)
         finally:
-            if server.poll() is None:
-                server.terminate()
-                server.wait()
+            # No child outlives the demo, whatever ended it (a failure, a timeout, Ctrl-C).
+            for proc in (*watchers.values(), *renders.values(), server):
+                if proc.poll() is None:
+                    proc.terminate()
+            for proc in (*watchers.values(), *renders.values(), server):
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
     if sim.returncode != 0:
         print(sim.stderr, file=sys.stderr)
         return 1

@@ -12,12 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.errors import BadInput
+
 #: Image formats the tools write, by extension: integer formats keep the atlas
 #: values as they are, float formats get linear values in [0, 1].
 IMAGE_FORMATS = {".png": "int", ".tif": "int", ".tiff": "int", ".exr": "float"}
 
 
-class OutputError(ValueError):
+class OutputError(BadInput):
     """An output path cannot be written; the message names it and why."""
 
 

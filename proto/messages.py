@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from google.protobuf.message import DecodeError
 
+from flatcloud.errors import FlatcloudError
 from flatcloud.proto import flatcloud_pb2 as pb
 from flatcloud.proto import limits
 from flatcloud.proto.atlas import AtlasLayout
@@ -36,7 +37,7 @@ class ErrorCode(enum.IntEnum):
     INTERNAL = pb.INTERNAL
 
 
-class ProtocolError(Exception):
+class ProtocolError(FlatcloudError):
     """Input that breaks the protocol; ``code`` goes into the Error frame sent before closing."""
 
     def __init__(self, code: ErrorCode, message: str) -> None:

@@ -16,10 +16,11 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from flatcloud.errors import BadInput
 from flatcloud.proto import limits
 
 
-class AccessError(ValueError):
+class AccessError(BadInput):
     """A token file is unusable; the message names the file and the problem."""
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.errors import BadInput
 from flatcloud.files import atomic_write
 from flatcloud.server.scene import Scene, SceneError, scene_from_dict, scene_to_dict
 
@@ -38,7 +39,7 @@ KEEP = 3
 _NAME = re.compile(r"^ckpt-(\d{12})\.fcp$")
 
 
-class CheckpointError(ValueError):
+class CheckpointError(BadInput):
     """A checkpoint file is damaged or does not fit; the message says which and why."""
 
 

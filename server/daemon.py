@@ -1,4 +1,11 @@
-"""``flatcloud serve``: the headless weather daemon."""
+"""The headless weather daemon behind ``flatcloud serve``: a service, its operations endpoints, and a clean stop.
+
+:func:`run_daemon` starts a :class:`WeatherService` (and optionally the
+/healthz and /metrics server), writes the port file, runs until ``max_ticks``
+or SIGINT/SIGTERM, and stops.  It raises :class:`CannotListen` when an address
+cannot be bound; the flags, messages and exit codes live in
+:mod:`flatcloud.commands.serve`.
+"""
 
 from __future__ import annotations
 
@@ -7,80 +14,68 @@ import logging
 import signal
 import ssl
 
-from flatcloud.errors import BadInput
-from flatcloud.proto import limits
+from flatcloud.errors import BadInput, CannotListen
 from flatcloud.server.access import Tokens
-from flatcloud.server.scene import load_scene
+from flatcloud.server.scene import Scene
 from flatcloud.server.service import WeatherService
 
 log = logging.getLogger("flatcloud.server")
 
 
-def add_arguments(p) -> None:
-    p.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
-    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one and logs it)")
-    p.add_argument("--zstd-level", type=int, default=1, help="zstd level of keyframes and deltas, -7..22 (default 1)")
-    p.add_argument("--ticks", type=int, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
-    p.add_argument("--max-viewers", type=int, default=limits.MAX_VIEWERS, help=f"viewers served at once (default {limits.MAX_VIEWERS})")
-    p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
-    p.add_argument("--checkpoint-every", type=int, default=100, help="ticks between checkpoints (default 100; one more on shutdown)")
-    p.add_argument("--token-file", help="TOML file with viewer = [...] and admin = [...] tokens; without it anyone may watch")
-    p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
-    p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
-    p.add_argument("--max-per-ip", type=int, default=limits.MAX_PER_IP, help=f"connections at once from one address (default {limits.MAX_PER_IP})")
-    p.add_argument("--ops-port", type=int, help="serve /healthz and Prometheus /metrics on this port (off by default; 0 picks one)")
-    p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
-    p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
-    p.add_argument("--port-file", help="once serving, write the WebSocket port (and on a second line the ops port) to this file")
+def tls_context(cert: str, key: str) -> ssl.SSLContext:
+    """A server TLS context from a PEM chain and key; BadInput when they cannot be loaded."""
+    context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    try:
+        context.load_cert_chain(cert, key)
+    except (OSError, ssl.SSLError) as exc:
+        raise BadInput(f"cannot load TLS certificate {cert} / key {key}: {exc}") from None
+    return context
 
 
-async def serve(args) -> int:
-    scene = load_scene(args.scene)
-    if not -7 <= args.zstd_level <= 22:
-        raise BadInput(f"--zstd-level must be in -7..22, got {args.zstd_level}")
-    if args.checkpoint_every < 1:
-        raise BadInput(f"--checkpoint-every must be >= 1, got {args.checkpoint_every}")
-    tokens = Tokens.load(args.token_file) if args.token_file else None
-    if bool(args.tls_cert) != bool(args.tls_key):
-        raise BadInput("--tls-cert and --tls-key go together")
-    context = None
-    if args.tls_cert:
-        context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
-        try:
-            context.load_cert_chain(args.tls_cert, args.tls_key)
-        except (OSError, ssl.SSLError) as exc:
-            raise BadInput(f"cannot load TLS certificate {args.tls_cert} / key {args.tls_key}: {exc}") from None
-    service = WeatherService(scene, args.host, args.port, zstd_level=args.zstd_level, max_ticks=args.ticks,
-                             max_viewers=args.max_viewers, max_per_ip=args.max_per_ip, tokens=tokens, ssl=context,
-                             checkpoint_dir=args.checkpoint, checkpoint_every=args.checkpoint_every)
-    await service.start()
+async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max_ticks: int | None, max_viewers: int,
+                     max_per_ip: int, tokens: Tokens | None, ssl_context: ssl.SSLContext | None, checkpoint_dir: str | None,
+                     checkpoint_every: int, ops_host: str, ops_port: int | None, port_file: str | None) -> int:
+    service = WeatherService(scene, host, port, zstd_level=zstd_level, max_ticks=max_ticks, max_viewers=max_viewers,
+                             max_per_ip=max_per_ip, tokens=tokens, ssl=ssl_context, checkpoint_dir=checkpoint_dir,
+                             checkpoint_every=checkpoint_every)
+    try:
+        await service.start()
+    except OSError as exc:          # e.g. the port is taken
+        await service.stop()
+        raise CannotListen(f"cannot serve on {host}:{port}: {exc}") from None
     ops = None
-    if args.ops_port is not None:
-        from flatcloud.server.ops import OpsServer
+    try:
+        if ops_port is not None:
+            from flatcloud.server.ops import OpsServer
 
-        ops = OpsServer(service, args.ops_host, args.ops_port)
-        await ops.start()
-    if args.port_file:
-        from pathlib import Path
+            ops = OpsServer(service, ops_host, ops_port)
+            try:
+                await ops.start()
+            except OSError as exc:
+                ops = None
+                raise CannotListen(f"cannot serve the operations endpoints on {ops_host}:{ops_port}: {exc}") from None
+        if port_file:
+            from pathlib import Path
 
-        from flatcloud.files import atomic_write
+            from flatcloud.files import atomic_write
 
-        ports = f"{service.port}\n" + (f"{ops.port}\n" if ops else "")
-        atomic_write(args.port_file, lambda tmp: Path(tmp).write_text(ports))
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    waiters = [asyncio.create_task(stop.wait()), asyncio.create_task(service.finished.wait())]
-    await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
-    for w in waiters:
-        w.cancel()
-    if stop.is_set():
-        log.info("signal received: shutting down")
-    await service.stop()
-    if ops is not None:
-        await ops.stop()
+            ports = f"{service.port}\n" + (f"{ops.port}\n" if ops else "")
+            atomic_write(port_file, lambda tmp: Path(tmp).write_text(ports))
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        waiters = [asyncio.create_task(stop.wait()), asyncio.create_task(service.finished.wait())]
+        await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        for w in waiters:
+            w.cancel()
+        await asyncio.gather(*waiters, return_exceptions=True)
+        if stop.is_set():
+            log.info("signal received: shutting down")
+    finally:
+        await service.stop()
+        if ops is not None:
+            await ops.stop()
     s = service.stats
     ticks = sorted(s.tick_s)
     if ticks:
@@ -102,16 +97,11 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(entry)
 
 
-def cmd_serve(args) -> int:
-    if args.log_format == "json":
-        import time as _time
+def use_json_logs() -> None:
+    """Switch every root handler to :class:`JsonFormatter` (UTC times)."""
+    import time
 
-        formatter = JsonFormatter()
-        formatter.converter = _time.gmtime
-        for handler in logging.getLogger().handlers:
-            handler.setFormatter(formatter)
-    try:
-        return asyncio.run(serve(args))
-    except OSError as exc:          # e.g. the port is taken
-        log.error("cannot serve on %s:%s: %s", args.host, args.port, exc)
-        return 4
+    formatter = JsonFormatter()
+    formatter.converter = time.gmtime
+    for handler in logging.getLogger().handlers:
+        handler.setFormatter(formatter)

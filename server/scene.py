@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from flatcloud.errors import BadInput
 from flatcloud.proto import limits
 from flatcloud.proto.atlas import AtlasLayout
 
@@ -32,7 +33,7 @@ THRESHOLD_ONE = 1 << THRESHOLD_BITS
 WIND_DENOMINATOR = 10**6
 
 
-class SceneError(ValueError):
+class SceneError(BadInput):
     """A scene file (or dictionary) is malformed; the message says where and why."""
 
 

@@ -14,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.errors import BadInput
 from flatcloud.files import atomic_write
 from flatcloud.server.scene import Scene
 
 STATE_KEYS = ("hum", "act", "cld", "density", "atlas", "tick", "seed")
 
 
-class StateError(ValueError):
+class StateError(BadInput):
     """A state file cannot be used; the message names the file and the problem."""
 
 

@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from flatcloud.bench.render import timed_gl
+from flatcloud.bench.frame_time import timed_gl
 from flatcloud.bench.sim import scaled
+from flatcloud.errors import require_extra
 from flatcloud.files import atomic_write
 
 BACKGROUND = (0.35, 0.55, 0.85)
@@ -55,6 +56,7 @@ def settings_grid(n_slices: int, resolution: int):
 
 
 def run(args) -> int:
+    require_extra("bench", "matplotlib")          # pareto.png: checked before the long run, not after
     from tqdm import tqdm
 
     from flatcloud.client import truth

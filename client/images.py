@@ -1,0 +1,30 @@
+"""A viewer's output files: frames (sRGB 8-bit PNG/TIFF or linear float EXR) and the lit volume (.npz)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from flatcloud.files import atomic_write, write_image
+
+
+def to_srgb8(linear: np.ndarray) -> np.ndarray:
+    c = np.clip(linear, 0.0, 1.0)
+    s = np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+    return (s * 255 + 0.5).astype(np.uint8)
+
+
+def save_frame(path: Path, image: np.ndarray) -> None:
+    if path.suffix.lower() == ".exr":
+        write_image(path, image.astype(np.float32))
+    else:
+        write_image(path, to_srgb8(image[..., :3]))
+
+
+def save_lit(path: str, lit: np.ndarray, tick: int | None) -> None:
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, lit=lit.astype(np.float32), tick=np.int64(-1 if tick is None else tick))
+
+    atomic_write(path, write)

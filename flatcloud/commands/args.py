@@ -1,0 +1,84 @@
+"""Argument types shared by the commands: every number is range-checked where it enters (argparse: exit 2)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+#: The most ticks one run may ask for: 2^31 keeps tick counters far from int64 overflow
+#: and is over three years at 20 Hz.
+MAX_TICKS = 1 << 31
+
+
+def integer(lo: int | None = None, hi: int | None = None):
+    """An argparse type: an integer in [lo, hi] (either end open when None)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            span = f"{lo if lo is not None else '-inf'}..{hi if hi is not None else 'inf'}"
+            raise argparse.ArgumentTypeError(f"expected an integer in {span}, got {text if len(text) <= 40 else text[:40] + '...'}")
+        return value
+
+    return parse
+
+
+def real(lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+    """An argparse type: a finite float in [lo, hi] (``lo_open``: lo itself refused)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if (lo is not None and (value < lo or (lo_open and value == lo))) or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected a number {'>' if lo_open else '>='} {lo}"
+                                             + (f" and <= {hi}" if hi is not None else "") + f", got {text!r}")
+        return value
+
+    return parse
+
+
+ticks = integer(0, MAX_TICKS)
+port = integer(0, 65535)
+
+
+def writable(path: str | None, what: str) -> None:
+    """Refuse an output path that cannot be written, before any work starts (BadInput names it and why)."""
+    import os
+    from pathlib import Path
+
+    from flatcloud.errors import BadInput
+
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise BadInput(f"{path}: {what} is a directory; give a file name")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise BadInput(f"{path}: {what} cannot be created: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise BadInput(f"{path}: {what} is not writable here")
+
+
+def directory(path: str | None, what: str) -> None:
+    """Refuse a path that should be (or become) a directory but is a file."""
+    from pathlib import Path
+
+    from flatcloud.errors import BadInput
+
+    if path is None:
+        return
+    p = Path(path)
+    while not p.exists():
+        p = p.parent
+    if not p.is_dir():
+        raise BadInput(f"{path}: {what} must be a directory, but {p} is a file")

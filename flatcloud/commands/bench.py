@@ -1,0 +1,24 @@
+"""``flatcloud bench NAME``: the benchmarks, each a module of flatcloud.bench (its flags and run)."""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+#: (CLI name, module in flatcloud.bench, help)
+BENCHMARKS = (
+    ("sim", "sim", "per-stage tick time, OpenCL against NumPy, effect savings"),
+    ("stream", "stream", "bytes per tick, codec throughput, server CPU against viewer count"),
+    ("render", "frame_time", "light pass and view pass ms per frame"),
+    ("accuracy", "accuracy", "accuracy against time: slicing and ray marching against ground truth"),
+    ("soak", "soak", "a long run with viewers: tick percentiles, skipped frames, RSS over time"),
+)
+
+
+def add_arguments(p) -> None:
+    sub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    for name, module, help_text in BENCHMARKS:
+        import_module(f"flatcloud.bench.{module}").add_arguments(sub.add_parser(name, help=help_text))
+
+
+def run(args) -> int:          # never called: each benchmark's parser sets its own run
+    raise AssertionError("a benchmark sets its own run")

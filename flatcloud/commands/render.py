@@ -1,0 +1,154 @@
+"""``flatcloud render SOURCE --out FILE``: headless frames of a cloud, through EGL.
+
+SOURCE is a server URL (``ws://``: frames follow the stream; after a delta
+only the changed tiles are uploaded), a scene file (``.toml``: simulated here
+for ``--ticks`` ticks, then one tick per further frame) or a state file
+(``.npz`` from ``sim``/``watch``: its atlas).  PNG/TIFF frames are sRGB
+8-bit; EXR frames are linear float RGBA (alpha = cloud coverage).  The
+sources are in :mod:`flatcloud.frames`, the renderer in
+:mod:`flatcloud.client.renderer`.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from flatcloud.commands import args as a
+from flatcloud.errors import BadInput
+
+DEFAULT_BACKGROUND = (0.35, 0.55, 0.85)
+#: The most frames one run renders (each is a file).
+MAX_FRAMES = 100_000
+#: Extinction per unit density per voxel above this makes every non-empty voxel opaque
+#: (exp(-1e4 * 2^-16) < 0.9): larger values add nothing but overflow.
+MAX_EXTINCTION = 1e4
+
+
+def _floats(text: str, n: int, what: str, lo: float | None = None) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != n or not all(math.isfinite(v) and (lo is None or v >= lo) for v in vals):
+        bound = f" >= {lo}" if lo is not None else ""
+        raise BadInput(f"{what} must be {n} comma-separated finite numbers{bound}, got {text!r}")
+    return vals
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise BadInput(f"--size must look like 512x512, got {text!r}") from None
+    return w, h
+
+
+def add_light_arguments(p) -> None:
+    """Lighting and view flags shared by ``render`` and ``view``."""
+    p.add_argument("--light", default="0.4,0.3,0.87", help="direction toward the light, X,Y,Z (default 0.4,0.3,0.87)")
+    p.add_argument("--mode", default="forward", choices=("unlit", "shadows", "forward", "single"),
+                   help="lighting: unlit (no light pass), shadows, forward (Algorithm 1, default), single (+ phase toward the eye)")
+    p.add_argument("--normalisation", default="normalised", choices=("normalised", "paper"),
+                   help="gather normalisation: normalised (default) or the paper's a*e/(4 pi^2 r^2)")
+    p.add_argument("--radius", type=a.integer(0, 64), default=1, help="gather radius r in light-buffer texels, 0..64 (default 1)")
+    p.add_argument("--albedo", type=a.real(0), default=0.9, help="scattering coefficient a (default 0.9)")
+    p.add_argument("--extinction", type=a.real(0, MAX_EXTINCTION), default=4.0,
+                   help=f"extinction e per unit density per voxel, 0..{MAX_EXTINCTION:g} (default 4)")
+    p.add_argument("--light-scale", type=a.real(0.125, 8), default=1.0, help="light-buffer texels per voxel, 0.125..8 (default 1)")
+    p.add_argument("--slices", type=a.integer(1), help="view slices, >= 1 (default: one per voxel layer of the stack drawn)")
+    p.add_argument("--camera", default="orbit:-60,20", help="orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV] (default orbit:-60,20)")
+    p.add_argument("--size", default="512x512", help="image size WxH (default 512x512)")
+    p.add_argument("--background", default=",".join(map(str, DEFAULT_BACKGROUND)), help="sky colour R,G,B, linear")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("source", help="ws://host:port, a scene .toml or a state .npz")
+    p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
+    p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
+    p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame (default 0)")
+    p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4)")
+    p.add_argument("--token", default="", help="access token for a server source")
+    p.add_argument("--no-reconnect", action="store_true", help="server source: exit (code 3) when the connection fails instead of retrying")
+    add_light_arguments(p)
+
+
+def settings_from(args):
+    from flatcloud.client.lighting import LightSettings
+
+    return LightSettings(direction=_floats(args.light, 3, "--light"), albedo=args.albedo, extinction=args.extinction,
+                         radius=args.radius, normalisation=args.normalisation, mode=args.mode, light_scale=args.light_scale)
+
+
+def background_from(args) -> tuple[float, ...]:
+    return _floats(args.background, 3, "--background", lo=0.0)
+
+
+def frame_paths(out: str, frames: int) -> list[Path]:
+    from flatcloud.files import check_image_path
+
+    path = check_image_path(out)
+    paths = [path] if frames == 1 else [path.with_name(f"{path.stem}_{i:04d}{path.suffix}") for i in range(frames)]
+    for p in paths:
+        a.writable(str(p), "--out")
+    return paths
+
+
+def run(args) -> int:
+    from flatcloud import frames as sources
+    from flatcloud.client.camera import Camera
+    from flatcloud.client.images import save_frame, save_lit
+    from flatcloud.client.lighting import major_axis
+    from flatcloud.client.reference import opacity
+    from flatcloud.client.renderer import Renderer, check_view
+
+    settings = settings_from(args)
+    size = _size(args.size)
+    check_view(size, args.slices or 1)
+    background = background_from(args)
+    paths = frame_paths(args.out, args.frames)
+    if args.lit_out and not args.lit_out.endswith(".npz"):
+        raise BadInput(f"{args.lit_out}: the lit volume is written as .npz")
+    a.writable(args.lit_out, "--lit-out")
+    src = args.source
+    if src.startswith(("ws://", "wss://")):
+        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect)
+    elif src.endswith(".toml"):
+        frames = sources.scene_frames(src, args.frames, args.ticks)
+    elif src.endswith(".npz"):
+        frames = sources.state_frames(src, args.frames)
+    else:
+        raise BadInput(f"{src}: SOURCE must be a ws:// URL, a .toml scene or a .npz state file")
+    try:
+        layout = next(frames)
+        camera = Camera.parse(args.camera, (layout.nx, layout.ny, layout.nz))
+        renderer = Renderer(layout)
+        slices = args.slices or (layout.nx, layout.ny, layout.nz)[major_axis(camera.forward)]
+        check_view(size, slices)
+        tick = None
+        for path, (tick, atlas, tiles) in zip(paths, frames):
+            if tiles is None:
+                renderer.upload_atlas(atlas)
+            else:
+                renderer.update_tiles(atlas, tiles)
+            image = renderer.view_pass(camera, size, slices, settings, background)
+            save_frame(path, image)
+            print(f"tick {tick}: {path}", flush=True)
+    finally:
+        frames.close()          # a stream source ends its connection and event loop here
+    if args.lit_out:
+        if settings.lit:
+            lit = renderer.lit_volume()
+        else:
+            d = layout.unpack(np.frombuffer(renderer.density.read(), "f4").reshape(layout.shape))
+            lit = np.concatenate([np.ones(d.shape + (3,)), opacity(d, settings.extinction)[..., None]], axis=-1)
+        save_lit(args.lit_out, lit, tick)
+        print(f"lit volume: {args.lit_out}")
+    err = renderer.ctx.error
+    if err != "GL_NO_ERROR":
+        print(f"flatcloud: error: OpenGL reported {err}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,52 @@
+"""``flatcloud serve``: the headless weather daemon (flags and checks; the daemon is flatcloud.server.daemon)."""
+
+from __future__ import annotations
+
+import asyncio
+
+from flatcloud.commands import args as a
+from flatcloud.errors import BadInput
+from flatcloud.proto import limits
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=a.port, default=8765, help="port (default 8765; 0 picks a free one and logs it)")
+    p.add_argument("--zstd-level", type=a.integer(-7, 22), default=1, help="zstd level of keyframes and deltas, -7..22 (default 1)")
+    p.add_argument("--ticks", type=a.ticks, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--max-viewers", type=a.integer(0, 1 << 20), default=limits.MAX_VIEWERS,
+                   help=f"viewers served at once (default {limits.MAX_VIEWERS})")
+    p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
+    p.add_argument("--checkpoint-every", type=a.integer(1, a.MAX_TICKS), default=100,
+                   help="ticks between checkpoints (default 100; one more on shutdown)")
+    p.add_argument("--token-file", help="TOML file with viewer = [...] and admin = [...] tokens; without it anyone may watch")
+    p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
+    p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
+    p.add_argument("--max-per-ip", type=a.integer(1, 1 << 20), default=limits.MAX_PER_IP,
+                   help=f"connections at once from one address (default {limits.MAX_PER_IP})")
+    p.add_argument("--ops-port", type=a.port, help="serve /healthz and Prometheus /metrics on this port (off by default; 0 picks one)")
+    p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
+    p.add_argument("--port-file", help="once serving, write the WebSocket port (and on a second line the ops port) to this file")
+
+
+def run(args) -> int:
+    from flatcloud.server import daemon
+    from flatcloud.server.access import Tokens
+    from flatcloud.server.scene import load_scene
+
+    if args.log_format == "json":
+        daemon.use_json_logs()
+    # Everything the user gave is checked before anything starts (exit 2); only binding gives exit 4.
+    scene = load_scene(args.scene)
+    a.writable(args.port_file, "--port-file")
+    a.directory(args.checkpoint, "--checkpoint")
+    tokens = Tokens.load(args.token_file) if args.token_file else None
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise BadInput("--tls-cert and --tls-key go together")
+    context = daemon.tls_context(args.tls_cert, args.tls_key) if args.tls_cert else None
+    return asyncio.run(daemon.run_daemon(
+        scene, host=args.host, port=args.port, zstd_level=args.zstd_level, max_ticks=args.ticks, max_viewers=args.max_viewers,
+        max_per_ip=args.max_per_ip, tokens=tokens, ssl_context=context, checkpoint_dir=args.checkpoint,
+        checkpoint_every=args.checkpoint_every, ops_host=args.ops_host, ops_port=args.ops_port, port_file=args.port_file))

@@ -1,0 +1,99 @@
+"""``flatcloud sim``: the simulation offline, from the built-in scene, a scene file, a state file or a checkpoint."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from flatcloud.commands import args as a
+from flatcloud.errors import EXIT_OK, BadInput
+
+#: Runs at least this long show a progress bar (on a terminal).
+PROGRESS_MIN_TICKS = 50
+
+
+def add_arguments(p) -> None:
+    p.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
+    p.add_argument("--ticks", type=a.ticks, required=True, help="ticks to simulate")
+    p.add_argument("--init", metavar="STATE.npz", help="start from this state file (its tick and bits)")
+    p.add_argument("--out", metavar="STATE.npz", help="write the final state file")
+    p.add_argument("--atlas-out", metavar="FILE", help="write the final atlas image (.png/.tif keep the integers, .exr is linear float)")
+    p.add_argument("--backend", choices=("opencl", "numpy"), default="opencl", help="opencl (default) or the NumPy reference")
+    p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints into DIR (every --checkpoint-every ticks and at the end)")
+    p.add_argument("--checkpoint-every", type=a.integer(1, a.MAX_TICKS), default=50, help="ticks between checkpoints (default 50)")
+    p.add_argument("--resume", metavar="DIR", help="continue from the newest valid checkpoint in DIR for --ticks more ticks")
+
+
+def resume_from(directory: str, scene_path: str | None, scene):
+    """The newest valid checkpoint in ``directory`` to continue from; BadInput when none fits ``scene``."""
+    from flatcloud.server.checkpoint import newest_valid
+    from flatcloud.server.scene import scene_to_dict
+
+    resumed = newest_valid(directory)
+    if resumed is None:
+        raise BadInput(f"{directory}: no valid checkpoint to resume from")
+    if scene_path is not None and scene_to_dict(scene) != scene_to_dict(resumed.scene):
+        raise BadInput(f"{resumed.path}: the checkpoint was written for another scene than {scene_path}")
+    return resumed
+
+
+def run(args) -> int:
+    from flatcloud.files import check_image_path, write_image
+    from flatcloud.server.scene import load_scene
+    from flatcloud.server.state import load_state, save_state
+
+    # Everything the user gave is checked before the simulation starts.
+    if args.init and args.resume:
+        raise BadInput("--init and --resume both give a starting state; use one")
+    if (args.resume or args.checkpoint) and args.backend != "opencl":
+        raise BadInput(f"{'--resume' if args.resume else '--checkpoint'} needs the opencl backend")
+    if args.out and Path(args.out).suffix != ".npz":
+        raise BadInput(f"{args.out}: state files are .npz")
+    a.writable(args.out, "--out")
+    if args.atlas_out:
+        check_image_path(args.atlas_out)
+    a.writable(args.atlas_out, "--atlas-out")
+    a.directory(args.checkpoint, "--checkpoint")
+    scene = load_scene(args.scene)
+    resumed = None
+    if args.resume:
+        resumed = resume_from(args.resume, args.scene, scene)
+        scene = resumed.scene
+    state = load_state(args.init, scene) if args.init else None
+
+    if args.backend == "opencl":
+        from flatcloud.server.pipeline import Pipeline
+
+        sim = Pipeline(scene, state)
+        if resumed is not None:
+            sim.restore(resumed.snapshot)
+            print(f"resumed from {resumed.path} at tick {resumed.tick}")
+    else:
+        from flatcloud.server.reference import ReferenceSimulation
+
+        sim = ReferenceSimulation(scene, state)
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    if args.checkpoint:
+        from flatcloud.server.checkpoint import write_checkpoint
+    for _ in tqdm(range(args.ticks), unit="tick", disable=None if args.ticks >= PROGRESS_MIN_TICKS else True, file=sys.stderr):
+        sim.step()
+        if args.checkpoint and sim.tick % args.checkpoint_every == 0:
+            write_checkpoint(args.checkpoint, sim)
+    final_checkpoint = write_checkpoint(args.checkpoint, sim) if args.checkpoint else None
+    atlas = sim.atlas()
+    elapsed = time.perf_counter() - start
+    final = sim.state()
+    if args.out:
+        save_state(args.out, final, sim.density(), atlas, scene.seed)
+    if args.atlas_out:
+        write_image(args.atlas_out, atlas, scene.layout.max_value)
+    per_tick = f", {elapsed / args.ticks * 1e3:.2f} ms/tick" if args.ticks else ""
+    print(f"{scene.source}: tick {final.tick} ({args.ticks} simulated in {elapsed:.2f} s{per_tick}, {args.backend}); "
+          f"{int(final.cld.sum())} cloud cells of {scene.cells}")
+    for label, path in (("state", args.out), ("atlas", args.atlas_out), ("checkpoint", final_checkpoint)):
+        if path:
+            print(f"  {label}: {path}")
+    return EXIT_OK

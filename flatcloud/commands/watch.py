@@ -1,0 +1,75 @@
+"""``flatcloud watch URL``: a headless viewer without graphics, for operators and tests.
+
+Prints one line per frame applied (tick, kind, bytes, compression ratio,
+latency from the server's tick to applied here, hash status) and can write the
+replica as a state file.  Tick counting: ``--ticks N`` watches N ticks from the
+first one received, ``--until T`` stops at the first replica tick >= T.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import statistics
+import sys
+
+from flatcloud.commands import args as a
+from flatcloud.errors import BadInput, Failure
+
+
+def add_arguments(p) -> None:
+    p.add_argument("url", help="server address, e.g. ws://127.0.0.1:8765")
+    p.add_argument("--ticks", type=a.ticks, help="stop after watching this many ticks")
+    p.add_argument("--until", type=a.ticks, metavar="TICK", help="stop once the replica reaches this tick")
+    p.add_argument("--out", metavar="STATE.npz", help="write the replica at the end (atlas, tick, seed, density)")
+    p.add_argument("--name", default="watch", help="viewer name in the server's logs")
+    p.add_argument("--token", default="", help="access token, if the server asks for one")
+    p.add_argument("--quiet", action="store_true", help="no per-tick lines, only the summary")
+    p.add_argument("--no-reconnect", action="store_true", help="exit when the connection drops instead of reconnecting")
+
+
+async def watch(args) -> int:
+    from flatcloud.client.session import StreamViewer
+    from flatcloud.client.watch import CONNECTION_ERRORS, save_replica, unreachable
+
+    if args.out and not args.out.endswith(".npz"):
+        raise BadInput(f"{args.out}: state files are .npz")
+    a.writable(args.out, "--out")
+    viewer = StreamViewer(args.url, args.name, args.token, reconnect=not args.no_reconnect)
+    first = None
+    updates = []
+    try:
+        async with contextlib.aclosing(viewer.updates()) as stream:
+            async for u in stream:
+                first = u.tick if first is None else first
+                updates.append(u)
+                if not args.quiet:
+                    lat = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
+                    print(f"tick {u.tick:6d} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{lat}  "
+                          f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
+                if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
+                    break
+    except CONNECTION_ERRORS as exc:
+        raise unreachable(args.url, exc) from None
+    if not updates:
+        raise Failure("the server closed the stream before sending any frame")
+    wire = sum(u.wire_bytes for u in updates)
+    raw = sum(u.raw_bytes for u in updates)
+    lat = [u.latency_s for u in updates if not math.isnan(u.latency_s)]
+    bad = sum(not u.hash_ok for u in updates)
+    print(f"watched ticks {first}..{updates[-1].tick}: {len(updates)} frames, {wire} B for {raw} B of atlas "
+          f"(ratio {raw / max(1, wire):.1f}x), median latency {statistics.median(lat) * 1e3 if lat else float('nan'):.2f} ms, "
+          f"{bad} hash mismatches, {viewer.resyncs} resyncs, {viewer.reconnects} reconnects; replica at tick {viewer.replica.tick} "
+          f"{'valid' if viewer.replica.valid else 'INVALID'}")
+    if args.out:
+        save_replica(args.out, viewer)
+        print(f"  replica: {args.out}")
+    if not viewer.replica.valid:
+        print("flatcloud: error: the replica ended invalid", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run(args) -> int:
+    return asyncio.run(watch(args))
