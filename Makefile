@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test typecheck bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -17,8 +17,20 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(BIN)/flatcloud demo --out out/demo
 
-test: $(STAMP)
+test: typecheck
 	$(BIN)/python -m pytest
+
+# mypy cannot follow setuptools' editable finder (flatcloud.server lives in server/, ...),
+# so the package-dir mapping of pyproject.toml is linked into build/typecheck/flatcloud,
+# afresh on every run (new and removed modules need no reinstall), and checked there.
+TYPES := build/typecheck
+typecheck: $(STAMP)
+	rm -rf $(TYPES) && mkdir -p $(TYPES)/flatcloud
+	$(BIN)/python -c 'import os, tomllib; dirs = tomllib.load(open("pyproject.toml", "rb"))["tool"]["setuptools"]["package-dir"]; \
+	  links = {f"flatcloud/{n}": f"flatcloud/{n}" for n in os.listdir("flatcloud") if n != "__pycache__"}; \
+	  links.update({k.replace(".", "/"): v for k, v in dirs.items() if "." in k}); \
+	  [os.symlink(os.path.abspath(src), os.path.join("$(TYPES)", dst)) for dst, src in links.items()]'
+	cd $(TYPES) && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml --cache-dir $(CURDIR)/build/mypy_cache -p flatcloud
 
 bench: $(STAMP)
 	$(BIN)/flatcloud bench sim --out out/bench/sim.json

@@ -24,11 +24,14 @@ def unreachable(url: str, exc: BaseException) -> Unreachable:
 def save_replica(path: str, viewer: StreamViewer) -> None:
     from flatcloud.files import atomic_write
 
-    replica, layout = viewer.replica, viewer.replica.layout
+    replica, scene = viewer.replica, viewer.scene
+    if replica is None or scene is None or replica.tick is None:
+        raise ValueError("no frame was received: there is no replica to save")
+    layout, tick = replica.layout, replica.tick
     density = layout.unpack(replica.atlas).astype(np.float32) / np.float32(layout.max_value)
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, atlas=replica.atlas, tick=np.int64(replica.tick), seed=np.uint64(viewer.scene.seed), density=density)
+            np.savez_compressed(f, atlas=replica.atlas, tick=np.int64(tick), seed=np.uint64(scene.seed), density=density)
 
     atomic_write(path, write)

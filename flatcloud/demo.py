@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.errors import Failure
+
 START_TIMEOUT_S = 60.0
 
 
@@ -55,6 +57,9 @@ def run(args) -> int:
             results = {name: (w.communicate(timeout=START_TIMEOUT_S + n)[0], w.returncode) for name, w in watchers.items()}
             rendered = {name: (r.communicate(timeout=START_TIMEOUT_S + n)[0], r.returncode) for name, r in renders.items()}
             server.wait(timeout=START_TIMEOUT_S)
+        except subprocess.TimeoutExpired as exc:
+            raise Failure(f"demo: `flatcloud {' '.join(exc.cmd[3:5])} ...` did not finish within {exc.timeout:g} s; "
+                          f"see {out / 'server.log'}") from None
         finally:
             # No child outlives the demo, whatever ended it (a failure, a timeout, Ctrl-C).
             for proc in (*watchers.values(), *renders.values(), server):

@@ -11,6 +11,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import zipfile
+from collections.abc import AsyncGenerator
+from typing import cast
 
 import numpy as np
 
@@ -62,12 +64,12 @@ def scene_frames(path: str, frames: int, ticks: int):
 
 def stream_frames(url: str, frames: int, token: str, reconnect: bool = True):
     """Frames as the server streams them; blocks the calling thread (runs its own event loop)."""
-    from flatcloud.client.session import StreamViewer
+    from flatcloud.client.session import StreamViewer, Update
     from flatcloud.client.watch import CONNECTION_ERRORS, unreachable
 
     viewer = StreamViewer(url, "render", token, reconnect=reconnect)
     loop = asyncio.new_event_loop()
-    stream = viewer.updates()
+    stream = cast(AsyncGenerator[Update, None], viewer.updates())
     try:
         def next_update():
             while True:
@@ -77,14 +79,14 @@ def stream_frames(url: str, frames: int, token: str, reconnect: bool = True):
                     raise unreachable(url, ConnectionError("the server closed the stream")) from None
                 except CONNECTION_ERRORS as exc:
                     raise unreachable(url, exc) from None
-                if u.hash_ok:
-                    return u
-        first = next_update()
-        yield viewer.replica.layout
-        yield first.tick, viewer.replica.atlas, None
+                if u.hash_ok and viewer.replica is not None:
+                    return u, viewer.replica
+        first, replica = next_update()
+        yield replica.layout
+        yield first.tick, replica.atlas, None
         for _ in range(frames - 1):
-            u = next_update()
-            yield u.tick, viewer.replica.atlas, (None if u.kind == "keyframe" else u.tiles)
+            u, replica = next_update()
+            yield u.tick, replica.atlas, (None if u.kind == "keyframe" else u.tiles)
     finally:
         with contextlib.suppress(Exception):
             loop.run_until_complete(stream.aclose())

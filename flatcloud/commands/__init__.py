@@ -15,7 +15,7 @@ import logging
 import sys
 from importlib import import_module
 
-from flatcloud.errors import EXIT_INTERRUPTED, FlatcloudError
+from flatcloud.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, FlatcloudError
 
 #: (command, help) in the order ``flatcloud --help`` lists them; each is a module here.
 COMMANDS = (
@@ -43,7 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:           # usage errors (2, already printed) and --help (0) return like any command
+        return exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from flatcloud.commands import args as a
 from flatcloud.errors import EXIT_OK, BadInput
@@ -62,6 +63,7 @@ def run(args) -> int:
         scene = resumed.scene
     state = load_state(args.init, scene) if args.init else None
 
+    sim: Any            # a Pipeline or the ReferenceSimulation: the same step/atlas/state/density
     if args.backend == "opencl":
         from flatcloud.server.pipeline import Pipeline
 

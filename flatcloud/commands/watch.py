@@ -13,6 +13,8 @@ import contextlib
 import math
 import statistics
 import sys
+from collections.abc import AsyncGenerator
+from typing import cast
 
 from flatcloud.commands import args as a
 from flatcloud.errors import BadInput, Failure
@@ -30,7 +32,7 @@ def add_arguments(p) -> None:
 
 
 async def watch(args) -> int:
-    from flatcloud.client.session import StreamViewer
+    from flatcloud.client.session import StreamViewer, Update
     from flatcloud.client.watch import CONNECTION_ERRORS, save_replica, unreachable
 
     if args.out and not args.out.endswith(".npz"):
@@ -40,19 +42,20 @@ async def watch(args) -> int:
     first = None
     updates = []
     try:
-        async with contextlib.aclosing(viewer.updates()) as stream:
+        async with contextlib.aclosing(cast(AsyncGenerator[Update, None], viewer.updates())) as stream:
             async for u in stream:
                 first = u.tick if first is None else first
                 updates.append(u)
                 if not args.quiet:
-                    lat = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
-                    print(f"tick {u.tick:6d} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{lat}  "
+                    latency = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
+                    print(f"tick {u.tick:6d} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{latency}  "
                           f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
                 if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
                     break
     except CONNECTION_ERRORS as exc:
         raise unreachable(args.url, exc) from None
-    if not updates:
+    replica = viewer.replica
+    if not updates or replica is None:
         raise Failure("the server closed the stream before sending any frame")
     wire = sum(u.wire_bytes for u in updates)
     raw = sum(u.raw_bytes for u in updates)
@@ -60,12 +63,12 @@ async def watch(args) -> int:
     bad = sum(not u.hash_ok for u in updates)
     print(f"watched ticks {first}..{updates[-1].tick}: {len(updates)} frames, {wire} B for {raw} B of atlas "
           f"(ratio {raw / max(1, wire):.1f}x), median latency {statistics.median(lat) * 1e3 if lat else float('nan'):.2f} ms, "
-          f"{bad} hash mismatches, {viewer.resyncs} resyncs, {viewer.reconnects} reconnects; replica at tick {viewer.replica.tick} "
-          f"{'valid' if viewer.replica.valid else 'INVALID'}")
+          f"{bad} hash mismatches, {viewer.resyncs} resyncs, {viewer.reconnects} reconnects; replica at tick {replica.tick} "
+          f"{'valid' if replica.valid else 'INVALID'}")
     if args.out:
         save_replica(args.out, viewer)
         print(f"  replica: {args.out}")
-    if not viewer.replica.valid:
+    if not replica.valid:
         print("flatcloud: error: the replica ended invalid", file=sys.stderr)
         return 1
     return 0
