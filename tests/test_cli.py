@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.files import read_image
 from flatcloud.server.scene import default_scene
 
@@ -129,10 +129,9 @@ def test_bad_output_paths_are_refused_before_running(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_usage_errors_exit_2():
-    with pytest.raises(SystemExit) as info:
-        main(["sim", "--ticks", "-3"])
-    assert info.value.code == 2
+def test_usage_errors_exit_2(capsys):
+    assert main(["sim", "--ticks", "-3"]) == 2          # main returns the code, like every other error
+    assert "--ticks" in capsys.readouterr().err
 
 
 def test_console_entry_point_runs_the_default_scene(tmp_path):

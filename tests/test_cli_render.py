@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.client import reference as ref
 from flatcloud.client.lighting import LightSettings
 from flatcloud.files import read_image

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from flatcloud.cli import main
+from flatcloud.commands import main
 from streaming import start_daemon
 
 SCENE = """
@@ -79,7 +79,9 @@ def test_serve_refuses_a_bad_scene_before_listening(tmp_path, capsys):
 
 
 def test_demo_shows_two_viewers_in_sync(tmp_path, capsys):
-    assert main(["demo", "--ticks", "30", "--out", str(tmp_path)]) == 0
+    # 60 ticks (3 s at 20 Hz): the viewers must join before the server's last tick, and five
+    # processes starting at once on a loaded 2-core machine took over the 1.5 s that 30 ticks left.
+    assert main(["demo", "--ticks", "60", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "byte-identical" in out and out.count("replica at tick 30 valid") == 2
+    assert "byte-identical" in out and out.count("replica at tick 60 valid") == 2
     assert (tmp_path / "atlas.png").exists()
