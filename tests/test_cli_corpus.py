@@ -67,6 +67,12 @@ def refused(capsys, argv, code, what=None):
     (["render", "x.toml", "--out", "x.png", "--light-scale", "inf"], "--light-scale"),
     (["view", "ws://127.0.0.1:1", "--exit-after", "0"], "--exit-after"),
     (["demo", "--ticks", "0"], "--ticks"),
+    (["bench", "sim", "--sizes", "64,big"], "--sizes"),
+    (["bench", "sim", "--ticks", "0"], "--ticks"),
+    (["bench", "render", "--repeats", "0"], "--repeats"),
+    (["bench", "stream", "--levels", "1,99"], "--levels"),
+    (["bench", "soak", "--minutes", "nan"], "--minutes"),
+    (["bench", "accuracy", "--repeats", "-1"], "--repeats"),
 ])
 def test_out_of_range_flags_are_usage_errors(capsys, argv, what):
     refused(capsys, argv, 2, what)

@@ -35,9 +35,11 @@ BACKGROUND = (0.35, 0.55, 0.85)
 
 
 def add_arguments(p) -> None:
+    from flatcloud.commands import args as a
+
     p.add_argument("--quick", action="store_true", help="small volume and image, fewer repeats (under 2 minutes here)")
     p.add_argument("--out", default="out/bench/accuracy", help="folder for results.csv, pareto.png, REPORT.md")
-    p.add_argument("--repeats", type=int, help="timed runs per setting (default 5, --quick 3)")
+    p.add_argument("--repeats", type=a.integer(1, 1000), help="timed runs per setting (default 5, --quick 3)")
     p.set_defaults(run=run)
 
 

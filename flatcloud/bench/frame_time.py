@@ -17,10 +17,12 @@ from flatcloud.files import atomic_write
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--sizes", default="64,128", help="volume sides, slices = side (default 64,128)")
-    p.add_argument("--resolutions", default="256,512", help="square image sides (default 256,512)")
-    p.add_argument("--repeats", type=int, default=5, help="timed runs per setting (default 5)")
-    p.add_argument("--ticks", type=int, default=40, help="simulation ticks before rendering (default 40)")
+    from flatcloud.commands import args as a
+
+    p.add_argument("--sizes", type=a.integers(2, 4096), default="64,128", help="volume sides, slices = side (default 64,128)")
+    p.add_argument("--resolutions", type=a.integers(1, 16384), default="256,512", help="square image sides (default 256,512)")
+    p.add_argument("--repeats", type=a.integer(1, 1000), default=5, help="timed runs per setting (default 5)")
+    p.add_argument("--ticks", type=a.ticks, default=40, help="simulation ticks before rendering (default 40)")
     p.add_argument("--out", default="out/bench/render.json", help="JSON output (default out/bench/render.json)")
     p.set_defaults(run=run)
 

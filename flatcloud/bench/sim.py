@@ -34,12 +34,15 @@ from flatcloud.server.scene import Effect, Scene, load_scene
 
 
 def add_arguments(p) -> None:
+    from flatcloud.commands import args as a
+    from flatcloud.proto import limits
+
     p.add_argument("scene", nargs="?", help="scene to scale to each size (default: the built-in scene)")
-    p.add_argument("--sizes", default="64,128,256", help="cube sides to measure, comma-separated (default 64,128,256)")
-    p.add_argument("--ticks", type=int, default=30, help="measured OpenCL ticks per setting (default 30)")
-    p.add_argument("--warmup", type=int, default=40, help="ticks run first so clouds exist (default 40)")
-    p.add_argument("--reference-ticks", type=int, default=3, help="measured NumPy ticks per size (default 3)")
-    p.add_argument("--spread", type=int, default=4, help="also measure the tick with smoothing spread over this many ticks (default 4; 1: skip)")
+    p.add_argument("--sizes", type=a.integers(2, 4096), default="64,128,256", help="cube sides to measure, comma-separated (default 64,128,256)")
+    p.add_argument("--ticks", type=a.integer(1, a.MAX_TICKS), default=30, help="measured OpenCL ticks per setting (default 30)")
+    p.add_argument("--warmup", type=a.ticks, default=40, help="ticks run first so clouds exist (default 40)")
+    p.add_argument("--reference-ticks", type=a.integer(1, a.MAX_TICKS), default=3, help="measured NumPy ticks per size (default 3)")
+    p.add_argument("--spread", type=a.integer(1, limits.MAX_SMOOTHING_SPREAD), default=4, help="also measure the tick with smoothing spread over this many ticks (default 4; 1: skip)")
     p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
     p.set_defaults(run=run)
 

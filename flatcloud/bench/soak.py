@@ -25,9 +25,11 @@ import numpy as np
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--minutes", type=float, default=10.0, help="length of the run (default 10)")
-    p.add_argument("--viewers", type=int, default=16, help="viewers connected throughout (default 16)")
-    p.add_argument("--every", type=float, default=10.0, help="seconds between samples (default 10)")
+    from flatcloud.commands import args as a
+
+    p.add_argument("--minutes", type=a.real(0, 1e6, lo_open=True), default=10.0, help="length of the run (default 10)")
+    p.add_argument("--viewers", type=a.integer(1, 4096), default=16, help="viewers connected throughout (default 16)")
+    p.add_argument("--every", type=a.real(0, 1e6, lo_open=True), default=10.0, help="seconds between samples (default 10)")
     p.add_argument("--out", default="out/bench/soak", help="folder for soak.csv and soak.json (default out/bench/soak)")
     p.set_defaults(run=run)
 

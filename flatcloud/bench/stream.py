@@ -28,12 +28,14 @@ from flatcloud.files import atomic_write
 
 
 def add_arguments(p) -> None:
+    from flatcloud.commands import args as a
+
     p.add_argument("scene", nargs="?", help="scene (default: the built-in scene)")
-    p.add_argument("--viewers", default="1,8,32,64", help="viewer counts to measure (default 1,8,32,64)")
-    p.add_argument("--levels", default="1,3,9", help="zstd levels for the codec table (default 1,3,9)")
-    p.add_argument("--warmup", type=int, default=60, help="ticks before measuring (default 60)")
-    p.add_argument("--ticks", type=int, default=100, help="ticks measured in the codec table (default 100)")
-    p.add_argument("--seconds", type=float, default=4.0, help="seconds measured per viewer count (default 4)")
+    p.add_argument("--viewers", type=a.integers(1, 4096), default="1,8,32,64", help="viewer counts to measure (default 1,8,32,64)")
+    p.add_argument("--levels", type=a.integers(-7, 22), default="1,3,9", help="zstd levels for the codec table (default 1,3,9)")
+    p.add_argument("--warmup", type=a.ticks, default=60, help="ticks before measuring (default 60)")
+    p.add_argument("--ticks", type=a.integer(1, a.MAX_TICKS), default=100, help="ticks measured in the codec table (default 100)")
+    p.add_argument("--seconds", type=a.real(0, 1e6, lo_open=True), default=4.0, help="seconds measured per viewer count (default 4)")
     p.add_argument("--out", default="out/bench/stream.json", help="JSON output (default out/bench/stream.json)")
     p.add_argument("--sink", nargs=3, metavar=("URL", "N", "SECONDS"), help=argparse_hidden())
     p.set_defaults(run=run)

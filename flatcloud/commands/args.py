@@ -82,3 +82,18 @@ def directory(path: str | None, what: str) -> None:
         p = p.parent
     if not p.is_dir():
         raise BadInput(f"{path}: {what} must be a directory, but {p} is a file")
+
+
+def integers(lo: int, hi: int):
+    """An argparse type: comma-separated integers in [lo, hi], returned as the text (the benchmarks split it)."""
+
+    one = integer(lo, hi)
+
+    def parse(text: str) -> str:
+        if not text.strip():
+            raise argparse.ArgumentTypeError("expected comma-separated integers, got nothing")
+        for part in text.split(","):
+            one(part.strip())
+        return text
+
+    return parse
