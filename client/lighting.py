@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flatcloud.errors import BadInput
 from flatcloud.proto.messages import DEFAULT_ALBEDO, DEFAULT_EXTINCTION, DEFAULT_LIGHT_DIRECTION
 
 MODES = ("unlit", "shadows", "forward", "single")
@@ -59,7 +60,7 @@ PROJECT_BIAS = 1.0 / 1024.0
 AXIS_PREFERENCE = (2, 1, 0)
 
 
-class SettingsError(ValueError):
+class SettingsError(BadInput):
     """A light or view setting is out of range; the message names it."""
 
 

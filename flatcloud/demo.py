@@ -1,4 +1,4 @@
-"""``flatcloud demo`` (``make demo``): one server, viewers over localhost, one offline run.
+"""The run behind ``flatcloud demo`` (``make demo``; flags in flatcloud.commands.demo): one server, viewers over localhost, one offline run.
 
 Starts ``flatcloud serve`` on the built-in scene for N ticks; two ``flatcloud
 watch`` processes follow it until tick N and two ``flatcloud render``
@@ -15,14 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.errors import Failure
 from flatcloud.ports import ServerDidNotStart, wait_for_port_file
 
 START_TIMEOUT_S = 60.0
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--ticks", type=int, default=100, help="ticks to stream (default 100)")
-    p.add_argument("--out", default="out/demo", help="folder for the files (default out/demo)")
 
 
 def _cli(*args: str) -> list[str]:
@@ -38,6 +34,8 @@ def run(args) -> int:
     with open(out / "server.log", "w") as server_log:
         server = subprocess.Popen(_cli("serve", "--port", "0", "--port-file", str(port_file), "--ticks", str(n)),
                                   stdout=server_log, stderr=subprocess.STDOUT)
+        watchers: dict[str, subprocess.Popen] = {}
+        renders: dict[str, subprocess.Popen] = {}
         try:
             try:
                 port, = wait_for_port_file(port_file, server, START_TIMEOUT_S)
@@ -58,10 +56,20 @@ def run(args) -> int:
             results = {name: (w.communicate(timeout=START_TIMEOUT_S + n)[0], w.returncode) for name, w in watchers.items()}
             rendered = {name: (r.communicate(timeout=START_TIMEOUT_S + n)[0], r.returncode) for name, r in renders.items()}
             server.wait(timeout=START_TIMEOUT_S)
+        except subprocess.TimeoutExpired as exc:
+            raise Failure(f"demo: `flatcloud {' '.join(exc.cmd[3:5])} ...` did not finish within {exc.timeout:g} s; "
+                          f"see {out / 'server.log'}") from None
         finally:
-            if server.poll() is None:
-                server.terminate()
-                server.wait()
+            # No child outlives the demo, whatever ended it (a failure, a timeout, Ctrl-C).
+            for proc in (*watchers.values(), *renders.values(), server):
+                if proc.poll() is None:
+                    proc.terminate()
+            for proc in (*watchers.values(), *renders.values(), server):
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
     if sim.returncode != 0:
         print(sim.stderr, file=sys.stderr)
         return 1

@@ -60,6 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.errors import BadInput
 from flatcloud.files import atomic_write
 from flatcloud.proto import limits
 from flatcloud.server import bitplanes
@@ -86,7 +87,7 @@ KEY_MIN_BYTES, KEY_MAX_BYTES = 16, 4096
 _KIND = "a checkpoint holds hum, act, cld, the smoothing buffers, meta, scene, source and epoch"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(BadInput):
     """A checkpoint file is damaged or does not fit; the message says which and why."""
 
 

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from flatcloud.errors import BadInput
 from flatcloud.proto import limits, wind
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.smoothing import Smoothing, SmoothingKernel
@@ -49,7 +50,7 @@ MIN_RADIUS = 1e-3
 MAX_RADIUS = 1e6
 
 
-class SceneError(ValueError):
+class SceneError(BadInput):
     """A scene file (or dictionary) is malformed; the message says where and why."""
 
 

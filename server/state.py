@@ -19,10 +19,12 @@ import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 from numpy.lib import format as npy_format
 
+from flatcloud.errors import BadInput
 from flatcloud.files import atomic_write
 from flatcloud.proto import limits
 from flatcloud.server.scene import Scene
@@ -41,7 +43,7 @@ BIT_DTYPES = tuple(np.dtype(t) for t in ("?", "u1", "i1", "<u2", "<i2", "<u4", "
 INT_SCALAR_DTYPES = tuple(np.dtype(t) for t in ("u1", "i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8"))
 
 
-class StateError(ValueError):
+class StateError(BadInput):
     """A state file cannot be used; the message names the file and the problem."""
 
 
@@ -151,7 +153,7 @@ class NpzReader:
             self.members[key] = info
         self._headers: dict[str, tuple[Header, int]] = {}
 
-    def fail(self, member: str | None, problem: str):
+    def fail(self, member: str | None, problem: str) -> NoReturn:
         where = f"{self.name}: {member}" if member is not None else self.name
         raise self.error(f"{where}: {problem}")
 

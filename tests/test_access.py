@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.client.control import ChangeRefused, WeatherControl
 from flatcloud.server.access import AccessError, Tokens
 from flatcloud.server.service import WeatherService

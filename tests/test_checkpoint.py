@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from helpers import make_scene, random_state
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.server.checkpoint import CheckpointError, list_checkpoints, newest_valid, read_checkpoint, write_checkpoint
 from flatcloud.server.pipeline import Pipeline
 

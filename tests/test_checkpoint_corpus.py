@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from helpers import make_scene
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.server.checkpoint import (MAGIC, CheckpointError, CheckpointWriter, expected_buffers, list_checkpoints, load_key,
                                          newest_valid, read_checkpoint, resume_point, write_checkpoint)
 from flatcloud.server.pipeline import Pipeline

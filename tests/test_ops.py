@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flatcloud.cli import build_parser
+from flatcloud.commands import build_parser
 from helpers import start_daemon
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -240,7 +240,7 @@ def test_the_weather_light_and_every_viewer_default_are_one_light():
     import argparse
 
     from flatcloud.client.lighting import LightSettings
-    from flatcloud.render import add_light_arguments, settings_from
+    from flatcloud.commands.render import add_light_arguments, settings_from
 
     wire, viewer = m.Light(), LightSettings()
     assert np.allclose(wire.direction, viewer.direction, rtol=0, atol=1e-7) and abs(np.linalg.norm(wire.direction) - 1) < 1e-7

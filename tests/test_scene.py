@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.proto import limits
 from flatcloud.server.scene import THRESHOLD_ONE, Effect, SceneError, default_scene, load_scene, parse_scene
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from helpers import make_scene
-from flatcloud.cli import main
+from flatcloud.commands import main
 from flatcloud.server.state import MAX_TICK, CloudState, StateError, load_state, load_state_atlas, save_state
 
 SCENE = make_scene((33, 17, 6))

@@ -26,17 +26,20 @@ from pathlib import Path
 
 import numpy as np
 
-from flatcloud.bench.render import timed_gl
+from flatcloud.bench.frame_time import timed_gl
 from flatcloud.bench.sim import scaled
+from flatcloud.errors import require_extra
 from flatcloud.files import atomic_write
 
 BACKGROUND = (0.35, 0.55, 0.85)
 
 
 def add_arguments(p) -> None:
+    from flatcloud.commands import args as a
+
     p.add_argument("--quick", action="store_true", help="small volume and image, fewer repeats (under 2 minutes here)")
     p.add_argument("--out", default="out/bench/accuracy", help="folder for results.csv, pareto.png, REPORT.md")
-    p.add_argument("--repeats", type=int, help="timed runs per setting (default 5, --quick 3)")
+    p.add_argument("--repeats", type=a.integer(1, 1000), help="timed runs per setting (default 5, --quick 3)")
     p.set_defaults(run=run)
 
 
@@ -55,6 +58,7 @@ def settings_grid(n_slices: int, resolution: int):
 
 
 def run(args) -> int:
+    require_extra("bench", "matplotlib")          # pareto.png: checked before the long run, not after
     from tqdm import tqdm
 
     from flatcloud.client import truth
