@@ -10,7 +10,8 @@ missed (gaps in the ticks it applied), how many messages the flooder got
 through and how the server ended it.  ``none`` is the same run without a
 flooder, the baseline.
 
-Kinds: ``ping`` (protocol Pings), ``keyframe`` (KeyframeRequests),
+Kinds: ``ping`` (protocol Pings), ``ws_ping`` (WebSocket ping control frames,
+which the WebSocket layer answers by itself), ``keyframe`` (KeyframeRequests),
 ``refused_change`` (WeatherChanges with a wrong admin token), ``change``
 (valid admin changes), ``bad_change`` (admin changes that fail validation).
 """
@@ -29,7 +30,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-KINDS = ("none", "ping", "keyframe", "refused_change", "change", "bad_change")
+KINDS = ("none", "ping", "ws_ping", "keyframe", "refused_change", "change", "bad_change")
 VIEWER_TOKEN = "bench-viewer-token-0123456789"
 ADMIN_TOKEN = "bench-admin-token-0123456789"
 
@@ -55,7 +56,7 @@ def _scrape(ops_port: int) -> tuple[float, float]:
 def _message(kind: str, n: int) -> bytes:
     from flatcloud.proto import messages as m
 
-    if kind == "ping":
+    if kind in ("ping", "ws_ping"):
         return m.encode(m.Ping(n, 0))
     if kind == "keyframe":
         return m.encode(m.KeyframeRequest("bench flood"))
@@ -95,7 +96,10 @@ async def _flood(url: str, kind: str, seconds: float) -> dict:
         reading = asyncio.create_task(reader())
         try:
             while time.monotonic() - t0 < seconds:
-                await ws.send(_message(kind, sent))
+                if kind == "ws_ping":
+                    await ws.ping()             # the pong is not awaited: as fast as the socket takes them
+                else:
+                    await ws.send(_message(kind, sent))
                 sent += 1
                 if sent % 64 == 0:
                     await asyncio.sleep(0)      # let the reader run
