@@ -74,3 +74,25 @@ CLOSE_TIMEOUT_S = 2.0
 MAX_PER_IP = 16
 #: Seconds stop() gives senders to deliver the shutdown notice.
 SHUTDOWN_GRACE_S = 1.0
+
+# -- what one connection may cost (server/connection.py enforces them) -------------
+# A viewer sends a Hello, now and then a KeyframeRequest or a Ping; an admin tool a
+# few WeatherChanges.  Past a budget the connection is told why (RATE_LIMITED) and
+# closed: nothing is queued, so one client cannot take the tick away from the others.
+#: Messages per second a connection may send, sustained, and at once.
+VIEWER_MESSAGES_PER_S = 20.0
+VIEWER_MESSAGE_BURST = 50
+#: Bytes per second a connection may send, sustained, and at once.
+VIEWER_BYTES_PER_S = 16 << 10
+VIEWER_BYTE_BURST = 64 << 10
+#: KeyframeRequests per second (each one costs a keyframe's bytes), sustained, and at once.
+KEYFRAME_REQUESTS_PER_S = 1.0
+KEYFRAME_REQUEST_BURST = 10
+#: WeatherChanges per second one connection may send, sustained, and at once.
+CHANGES_PER_S = 2.0
+CHANGE_BURST = 20
+#: Deepest nesting of arrays and objects in a WeatherChange's JSON.
+MAX_CHANGE_DEPTH = 4
+#: Log lines one connection may cause per kind of event, per window.
+LOG_LINES_PER_WINDOW = 5
+LOG_WINDOW_S = 10.0

@@ -36,6 +36,7 @@ class ErrorCode(enum.IntEnum):
     SERVER_FULL = pb.SERVER_FULL
     SHUTTING_DOWN = pb.SHUTTING_DOWN
     INTERNAL = pb.INTERNAL
+    RATE_LIMITED = pb.RATE_LIMITED
 
 
 class ProtocolError(FlatcloudError):

@@ -28,10 +28,12 @@ from typing import Any, Callable, Iterable, NamedTuple
 
 import numpy as np
 
+from flatcloud.proto.limits import MAX_CHANGE_DEPTH
 from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
 
 # What a refused change raises; the protocol answers ok=false with the message.
-CHANGE_ERRORS = (ValueError, TypeError, KeyError, SceneError)
+# (OverflowError: an integer too large for a float, e.g. a centre of 1e400 written as digits.)
+CHANGE_ERRORS = (ValueError, TypeError, KeyError, OverflowError, SceneError)
 
 
 class EllipsoidIds:
@@ -133,9 +135,50 @@ def apply(kind: str, scene: Scene, ids: EllipsoidIds, arg) -> tuple[Scene, int]:
     return change.scene, change.new_id
 
 
+def _finite(text: str) -> float:
+    value = float(text)
+    if not np.isfinite(value):
+        raise ValueError(f"number {text[:40]} is out of range")
+    return value
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number a change may hold")
+
+
+def nesting_depth(text: str) -> int:
+    """Deepest nesting of JSON arrays and objects in ``text``, brackets inside strings not counted."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for c in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif c == "\\":
+                escaped = True
+            elif c == '"':
+                in_string = False
+        elif c == '"':
+            in_string = True
+        elif c in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif c in "]}":
+            depth -= 1
+    return deepest
+
+
 def parse(text: str | bytes) -> tuple[str, Any]:
-    """A WeatherChange's JSON, ``{"kind": arg}``, as (kind, arg)."""
-    change = json.loads(text)
+    """A WeatherChange's JSON, ``{"kind": arg}``, as (kind, arg).
+
+    Refused before parsing when nested deeper than ``MAX_CHANGE_DEPTH``; numbers
+    must be finite (no NaN, Infinity or 1e999).
+    """
+    if isinstance(text, bytes):
+        text = text.decode("utf-8")
+    if nesting_depth(text) > MAX_CHANGE_DEPTH:
+        raise ValueError(f"a change may nest arrays and objects at most {MAX_CHANGE_DEPTH} deep")
+    change = json.loads(text, parse_float=_finite, parse_constant=_no_constant)
     if not isinstance(change, dict) or len(change) != 1:
         raise ValueError("a change is a JSON object with exactly one key")
     (kind, arg), = change.items()

@@ -36,14 +36,21 @@ from websockets.asyncio.server import ServerConnection
 
 import flatcloud
 from flatcloud.proto import messages as m
-from flatcloud.proto.limits import HANDSHAKE_TIMEOUT_S, SHUTDOWN_GRACE_S
+from flatcloud.proto.limits import (
+    CHANGE_BURST, CHANGES_PER_S, HANDSHAKE_TIMEOUT_S, KEYFRAME_REQUEST_BURST, KEYFRAME_REQUESTS_PER_S, LOG_LINES_PER_WINDOW,
+    LOG_WINDOW_S, SHUTDOWN_GRACE_S, VIEWER_BYTE_BURST, VIEWER_BYTES_PER_S, VIEWER_MESSAGE_BURST, VIEWER_MESSAGES_PER_S,
+)
 from flatcloud.proto.session import Closed, ServerSession, Violation
 from flatcloud.server import changes
+from flatcloud.server.budget import LogBudget, TokenBucket, printable
 
 if TYPE_CHECKING:
     from flatcloud.server.service import WeatherService
 
 log = logging.getLogger("flatcloud.server")
+
+# WebSocket close codes for refusals (RFC 6455 §7.4.1); anything else is a protocol error (1002).
+_CLOSE_CODES = {m.ErrorCode.UNAUTHORIZED: 1008, m.ErrorCode.SERVER_FULL: 1013}   # 1013: try again later
 
 
 @dataclass(eq=False)
@@ -72,6 +79,20 @@ class ViewerConnection:
         self.peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
         self.session = ServerSession()
         self.viewer: Viewer | None = None
+        # What this connection may cost; over any of them it is told why and closed.
+        self.message_budget = TokenBucket(VIEWER_MESSAGES_PER_S, VIEWER_MESSAGE_BURST)
+        self.byte_budget = TokenBucket(VIEWER_BYTES_PER_S, VIEWER_BYTE_BURST)
+        self.keyframe_budget = TokenBucket(KEYFRAME_REQUESTS_PER_S, KEYFRAME_REQUEST_BURST)
+        self.change_budget = TokenBucket(CHANGES_PER_S, CHANGE_BURST)
+        self.logs = LogBudget(log, LOG_LINES_PER_WINDOW, LOG_WINDOW_S)
+
+    def _over_budget(self, data: bytes | str) -> str | None:
+        """Why one more message ``data`` is over this connection's budget, or None."""
+        if not self.message_budget.take():
+            return f"more than {VIEWER_MESSAGES_PER_S:g} messages per second"
+        if not self.byte_budget.take(len(data)):
+            return f"more than {VIEWER_BYTES_PER_S} bytes per second"
+        return None
 
     async def serve(self) -> None:
         """Run the connection until it closes; the viewer is in ``service.viewers`` while it is welcomed."""
@@ -108,17 +129,28 @@ class ViewerConnection:
         reason = "connection closed by the viewer"
         try:
             async for data in ws:
-                for event in _feed(session, data):
+                over = self._over_budget(data)
+                for event in () if over else _feed(session, data):
                     if isinstance(event, m.KeyframeRequest):
-                        log.info("viewer %r asked for a keyframe (%s)", viewer.name, event.reason)
+                        if not self.keyframe_budget.take():
+                            over = f"more than {KEYFRAME_REQUESTS_PER_S:g} keyframe requests per second"
+                            break
+                        self.logs.info("keyframe", "viewer %r asked for a keyframe (%s)", viewer.name, printable(event.reason))
                         viewer.baseline = None
                         svc.stats.resyncs += 1
                     elif isinstance(event, m.WeatherChange):
+                        if not self.change_budget.take():
+                            over = f"more than {CHANGES_PER_S:g} weather changes per second"
+                            break
                         session.send(self._weather_change(event))
                     elif isinstance(event, Violation):
                         reason = f"protocol violation: {event.message}"
                     elif isinstance(event, Closed):
-                        reason = f"viewer sent error {event.code.name}: {event.message}"
+                        reason = f"viewer sent error {event.code.name}: {printable(event.message)}"
+                if over:
+                    session.close_with(m.ErrorCode.RATE_LIMITED, f"over budget: {over}")
+                    svc.stats.reject("rate_limited")
+                    reason = f"over budget: {over}"
                 viewer.wake.set()
                 if session.closed:
                     break
@@ -136,6 +168,7 @@ class ViewerConnection:
             svc.stats.bytes_sent += viewer.bytes_sent
             svc.stats.skipped += viewer.skipped
             svc.stats.keyframes += viewer.keyframes_sent
+            self.logs.flush()
             log.info("viewer %r from %s closed: %s (sent %d frames, %d keyframes, skipped %d)", viewer.name, peer, reason,
                      viewer.frames_sent, viewer.keyframes_sent, viewer.skipped)
 
@@ -149,7 +182,7 @@ class ViewerConnection:
         try:
             for data in session.data_to_send():
                 await ws.send(data)
-            await ws.close(1008 if code is m.ErrorCode.UNAUTHORIZED else 1002, why[:120])
+            await ws.close(_CLOSE_CODES.get(code, 1002), why[:120])
         except websockets.ConnectionClosed:
             pass
 
@@ -189,7 +222,7 @@ class ViewerConnection:
         svc, viewer = self.service, self.viewer
 
         def refuse(why: str) -> m.ChangeResult:
-            log.info("weather change %d from %r refused: %s", req.request_id, viewer.name, why)
+            self.logs.info("change refused", "weather change %d from %r refused: %s", req.request_id, viewer.name, printable(why))
             return m.ChangeResult(req.request_id, False, why)
         if svc.tokens is None or not svc.tokens.admin:
             svc.stats.reject("change_disabled")
@@ -202,7 +235,7 @@ class ViewerConnection:
             new_id = svc._queue_change(kind, arg)
         except changes.CHANGE_ERRORS as exc:
             return refuse(str(exc).strip("'\""))
-        log.info("weather change %d from %r: %s", req.request_id, viewer.name, kind)
+        self.logs.info("change", "weather change %d from %r: %s", req.request_id, viewer.name, printable(str(kind)))
         return m.ChangeResult(req.request_id, True, "", new_id, svc.tick + 1)
 
 

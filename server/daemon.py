@@ -82,6 +82,9 @@ async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max
     if ticks:
         log.info("ran %d ticks (median %.2f ms, max %.2f ms, %d overruns), %d connections, %d refused", s.ticks,
                  ticks[len(ticks) // 2] * 1e3, ticks[-1] * 1e3, s.overruns, s.connects, s.rejections)
+    if service.failure is not None:
+        log.error("stopped because %s", service.failure)
+        return 1
     return 0
 
 

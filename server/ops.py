@@ -52,6 +52,8 @@ class ServiceCollector:
         yield CounterMetricFamily("flatcloud_frames_skipped", "Ticks viewers skipped (latest-only mailbox)",
                                   value=st.skipped + sum(v.skipped for v in svc.viewers))
         yield CounterMetricFamily("flatcloud_keyframes_sent", "Keyframes sent", value=st.keyframes + sum(v.keyframes_sent for v in svc.viewers))
+        yield CounterMetricFamily("flatcloud_checkpoint_failures", "Checkpoint writes that failed (each retried at the next)",
+                                  value=st.checkpoint_failures)
         yield CounterMetricFamily("flatcloud_resyncs", "Keyframes viewers asked for (hash mismatch or reconnect)", value=st.resyncs)
         rej = CounterMetricFamily("flatcloud_rejections", "Connections or requests refused", labels=["reason"])
         for reason, n in sorted(st.rejected.items()):
@@ -80,11 +82,17 @@ class OpsServer:
             await self._server.wait_closed()
 
     def healthy(self) -> tuple[bool, str]:
+        """(serving, one line): "failed …" when the tick loop stopped, "stalled …" when it is late,
+        "degraded …" (still 200) while checkpoints fail, else "ok …"."""
         svc = self.service
+        if svc.failure is not None:
+            return False, f"failed: {svc.failure}"
         age = time.monotonic() - svc.stats.last_tick_at
         limit = STALL_PERIODS / svc.scene.tick_hz
         if svc.stats.ticks and age > limit:
             return False, f"tick loop stalled: last tick {age:.1f} s ago (limit {limit:.1f} s)"
+        if svc.checkpoint_error is not None:
+            return True, f"degraded tick {svc.tick} viewers {len(svc.viewers)}: {svc.checkpoint_error}"
         return True, f"ok tick {svc.tick} viewers {len(svc.viewers)}"
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

@@ -44,7 +44,7 @@ from flatcloud.proto.limits import (
 )
 from flatcloud.server import changes
 from flatcloud.server.access import Tokens
-from flatcloud.server.checkpoint import CheckpointWriter
+from flatcloud.server.checkpoint import CheckpointError, CheckpointWriter
 from flatcloud.server.connection import Viewer, ViewerConnection
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
@@ -68,6 +68,8 @@ class WeatherService:
         self.checkpoint_key = checkpoint_key
         self.scene_was_given = scene_was_given   # False: the built-in default; a checkpoint's scene wins
         self._checkpoints: CheckpointWriter | None = None
+        self.failure: str | None = None            # why the tick loop stopped, if it failed (the daemon exits 1)
+        self.checkpoint_error: str | None = None   # the last checkpoint failure, until one is written again
         self.checkpoint_every = checkpoint_every
         self.host, self.port = host, port
         self.tokens = tokens if tokens is not None else (Tokens.of(viewer=[token]) if token is not None else None)
@@ -143,17 +145,29 @@ class WeatherService:
             self._server.close()
             await self._server.wait_closed()
             self._server = None
-            if self.checkpoint_dir:
-                path = await asyncio.to_thread(self._checkpoint)
-                log.info("checkpoint on shutdown: %s", path)
+            if self.checkpoint_dir and self.failure is None:
+                path = await asyncio.to_thread(self._try_checkpoint)
+                if path is not None:
+                    log.info("checkpoint on shutdown: %s", path)
             log.info("stopped at tick %d", self.tick)
         if self._checkpoints is not None:
             self._checkpoints.close()
         self.finished.set()
 
-    def _checkpoint(self):
-        with self._lock:
-            return self._checkpoints.write(self.pipeline, self.epoch)
+    def _try_checkpoint(self):
+        """Write a checkpoint; a failure is logged, counted and shown on /healthz, and the next one tries again."""
+        try:
+            with self._lock:
+                path = self._checkpoints.write(self.pipeline, self.epoch)
+        except (CheckpointError, OSError) as exc:
+            self.stats.checkpoint_failures += 1
+            self.checkpoint_error = f"checkpoint at tick {self.tick} failed: {exc}"
+            log.error("%s; the weather goes on, the next checkpoint tries again", self.checkpoint_error)
+            return None
+        if self.checkpoint_error is not None:
+            log.info("checkpoint written again (%s) after %d failed", path, self.stats.checkpoint_failures)
+            self.checkpoint_error = None
+        return path
 
     async def __aenter__(self) -> "WeatherService":
         await self.start()
@@ -177,7 +191,12 @@ class WeatherService:
         deadline = loop.time()
         while self.max_ticks is None or self.stats.ticks < self.max_ticks:
             deadline += period
-            changed = await asyncio.to_thread(self._advance)
+            try:
+                changed = await asyncio.to_thread(self._advance)
+            except Exception as exc:        # never die silently: say why, stop serving, let the daemon exit 1
+                self.failure = f"tick {self.tick + 1} failed: {type(exc).__name__}: {exc}"
+                log.exception("%s; the service stops", self.failure)
+                break
             for v in list(self.viewers):
                 if changed is not None and not v.session.closed and v.baseline is not None:
                     v.session.send(m.SceneUpdate(self.tick, self.summary(changed)))
@@ -205,7 +224,7 @@ class WeatherService:
             tick = self.pipeline.tick
         self.encoder.push(tick, atlas)
         if self.checkpoint_dir and tick % self.checkpoint_every == 0:
-            self._checkpoint()
+            self._try_checkpoint()
         self.stats.record_tick(time.perf_counter() - t0)
         return changed
 

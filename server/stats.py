@@ -23,6 +23,7 @@ class ServiceStats:
     connects: int = 0
     rejected: dict[str, int] = field(default_factory=dict)   # by reason
     resyncs: int = 0
+    checkpoint_failures: int = 0
     # totals of viewers that have left (connected viewers keep their own)
     bytes_sent: int = 0
     skipped: int = 0
