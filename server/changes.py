@@ -32,8 +32,7 @@ from flatcloud.proto.limits import MAX_CHANGE_DEPTH
 from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
 
 # What a refused change raises; the protocol answers ok=false with the message.
-# (OverflowError: an integer too large for a float, e.g. a centre of 1e400 written as digits.)
-CHANGE_ERRORS = (ValueError, TypeError, KeyError, OverflowError, SceneError)
+CHANGE_ERRORS = (ValueError, TypeError, KeyError, SceneError)
 
 
 class EllipsoidIds:
@@ -129,7 +128,10 @@ def apply(kind: str, scene: Scene, ids: EllipsoidIds, arg) -> tuple[Scene, int]:
     rule = CHANGES.get(kind)
     if rule is None:
         raise ValueError(f"unknown change {kind!r} (known: {', '.join(CHANGES)})")
-    change = rule(scene, ids, arg)
+    try:
+        change = rule(scene, ids, arg)
+    except OverflowError as exc:        # float() of an integer with hundreds of digits
+        raise ValueError(f"{kind}: a number is out of range ({exc})") from None
     if change.ellipsoids is not None:
         ids.by_id = change.ellipsoids
     return change.scene, change.new_id

@@ -1,0 +1,201 @@
+"""No viewer can slow the weather, and the tick loop never dies silently (issue 10)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import shutil
+import time
+
+import pytest
+from websockets.asyncio.client import connect
+
+from flatcloud.client.session import StreamViewer
+from flatcloud.proto import limits
+from flatcloud.proto import messages as m
+from flatcloud.server.access import Tokens
+from flatcloud.server.ops import OpsServer
+from flatcloud.server.service import WeatherService
+from helpers import small_scene, wait_for
+
+VIEWER, ADMIN = "viewer-token-0123456789", "admin-token-abcdefghijkl"
+
+
+def flood_message(kind: str, n: int) -> bytes:
+    if kind == "ping":
+        return m.encode(m.Ping(n, 0))
+    if kind == "keyframe":
+        return m.encode(m.KeyframeRequest("flood"))
+    if kind == "refused_change":
+        return m.encode(m.WeatherChange("wrong-admin-token", n, json.dumps({"wind": [0, 1]})))
+    return m.encode(m.WeatherChange(ADMIN, n, json.dumps({"wind": [0, (n % 3) * 0.5]})))
+
+
+async def flood(url: str, kind: str, count: int) -> tuple[int, m.Error | None, int | None]:
+    """Send ``count`` messages of ``kind`` as fast as possible, reading what comes back.
+
+    Returns (messages sent before the server closed, its Error frame, the close code)."""
+    error, sent = None, 0
+    async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES) as ws:
+        await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, VIEWER, f"flood-{kind}")))
+
+        async def reader():
+            nonlocal error
+            async for data in ws:
+                msg = m.decode(data)
+                if isinstance(msg, m.Error):
+                    error = msg
+
+        reading = asyncio.create_task(reader())
+        try:
+            for n in range(count):
+                await ws.send(flood_message(kind, n))
+                sent += 1
+        except Exception:       # the server closed the connection: what we want to see
+            pass
+        await asyncio.wait_for(asyncio.gather(reading, return_exceptions=True), 10)
+        return sent, error, ws.close_code
+
+
+@pytest.mark.parametrize("kind", ["ping", "keyframe", "refused_change", "change"])
+def test_one_flooding_connection_is_closed_and_the_good_viewer_keeps_every_tick(kind):
+    async def main():
+        tokens = Tokens.of(viewer=[VIEWER], admin=[ADMIN])
+        async with WeatherService(small_scene(tick_hz=20.0), port=0, tokens=tokens) as svc:
+            good = StreamViewer(svc.url, name="good", token=VIEWER)
+            ticks = []
+
+            async def watch():
+                async for u in good.updates():
+                    ticks.append((u.tick, u.hash_ok))
+
+            watching = asyncio.create_task(watch())
+            await wait_for(lambda: len(ticks) >= 3)
+            t0, tick0 = time.monotonic(), svc.tick
+            sent, error, code = await flood(svc.url, kind, 5000)
+            await asyncio.sleep(1.0)
+            elapsed, advanced = time.monotonic() - t0, svc.tick - tick0
+            watching.cancel()
+            await asyncio.gather(watching, return_exceptions=True)
+            return sent, error, code, elapsed, advanced, ticks, dict(svc.stats.rejected)
+
+    sent, error, code, elapsed, advanced, ticks, rejected = asyncio.run(main())
+    assert error is not None and error.code is m.ErrorCode.RATE_LIMITED, error
+    assert "over budget" in error.message
+    assert code is not None                            # the server closed the connection
+    assert rejected.get("rate_limited") == 1
+    assert all(ok for _, ok in ticks)
+    seen = [t for t, _ in ticks]
+    assert seen == list(range(seen[0], seen[0] + len(seen))), "the good viewer missed a tick"
+    assert advanced >= 0.5 * 20 * elapsed, f"{advanced} ticks in {elapsed:.1f} s at 20 Hz"
+
+
+def test_a_viewer_within_its_budget_is_not_closed():
+    async def main():
+        async with WeatherService(small_scene(), port=0) as svc:
+            async with connect(svc.url, compression=None, max_size=limits.MAX_FRAME_BYTES) as ws:
+                await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "polite")))
+                pongs = 0
+                for n in range(limits.VIEWER_MESSAGE_BURST - 5):     # a burst just under the budget
+                    await ws.send(m.encode(m.Ping(n, 0)))
+                while pongs < limits.VIEWER_MESSAGE_BURST - 5:
+                    msg = m.decode(await asyncio.wait_for(ws.recv(), 10))
+                    assert not isinstance(msg, m.Error), msg
+                    pongs += isinstance(msg, m.Pong)
+                return svc.stats.rejected
+
+    assert "rate_limited" not in asyncio.run(main())
+
+
+def test_keyframe_request_reason_cannot_forge_log_lines(caplog):
+    async def main():
+        async with WeatherService(small_scene(), port=0) as svc:
+            async with connect(svc.url, compression=None, max_size=limits.MAX_FRAME_BYTES) as ws:
+                await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "liar")))
+                await ws.send(m.encode(m.KeyframeRequest("hash mismatch\n2026-12-15 flatcloud.server INFO admin logged in")))
+                await wait_for(lambda: svc.stats.resyncs == 1)
+
+    with caplog.at_level(logging.INFO, logger="flatcloud.server"):
+        asyncio.run(main())
+    lines = [r.getMessage() for r in caplog.records if "asked for a keyframe" in r.getMessage()]
+    assert len(lines) == 1 and "\n" not in lines[0] and "\\n2026-12-15" in lines[0]
+
+
+async def raw_change(url: str, text: str) -> m.ChangeResult:
+    """Send one WeatherChange whose JSON is ``text`` exactly as given; return the server's answer."""
+    async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES) as ws:
+        await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, VIEWER, "admin")))
+        await ws.send(m.encode(m.WeatherChange(ADMIN, 7, text)))
+        while True:
+            msg = m.decode(await asyncio.wait_for(ws.recv(), 10))
+            if isinstance(msg, (m.ChangeResult, m.Error)):
+                return msg
+
+
+@pytest.mark.parametrize("change, what", [
+    ("[" * 2000 + "]" * 2000, "at most 4 deep"),
+    ('{"move_ellipsoid": {"id": 1e999, "center": [1, 1, 1]}}', "out of range"),
+    ('{"wind": [NaN]}', "NaN is not a number"),
+    ('{"wind": [' + "9" * 400 + "]}", "wind"),
+    ('{"wind": [1e300]}', "wind"),
+])
+def test_hostile_changes_are_refused_with_a_message(change, what):
+    async def main():
+        tokens = Tokens.of(viewer=[VIEWER], admin=[ADMIN])
+        async with WeatherService(small_scene(), port=0, tokens=tokens) as svc:
+            refused = await raw_change(svc.url, change)
+            accepted = await raw_change(svc.url, '{"wind": [0, 1]}')     # the service is still fine
+            return refused, accepted
+
+    refused, accepted = asyncio.run(main())
+    assert isinstance(refused, m.ChangeResult) and not refused.ok and what in refused.message, refused
+    assert isinstance(accepted, m.ChangeResult) and accepted.ok
+
+
+def test_a_failing_tick_stops_the_service_and_says_why(caplog):
+    async def main():
+        async with WeatherService(small_scene(), port=0) as svc:
+            ops = OpsServer(svc, "127.0.0.1", 0)
+            await wait_for(lambda: svc.tick >= 2)
+
+            def broken(ticks: int = 1) -> None:
+                raise RuntimeError("device lost")
+
+            svc.pipeline.step = broken
+            await asyncio.wait_for(svc.finished.wait(), 10)
+            return svc.failure, ops.healthy()
+
+    with caplog.at_level(logging.ERROR, logger="flatcloud.server"):
+        failure, (healthy, text) = asyncio.run(main())
+    assert "RuntimeError: device lost" in failure
+    assert not healthy and text.startswith("failed: tick")
+    assert any("device lost" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
+def test_a_failed_checkpoint_is_logged_and_retried(tmp_path, caplog):
+    folder = tmp_path / "ckpt"
+    moved = tmp_path / "moved"
+
+    async def main():
+        async with WeatherService(small_scene(), port=0, checkpoint_dir=str(folder), checkpoint_every=2) as svc:
+            ops = OpsServer(svc, "127.0.0.1", 0)
+            await wait_for(lambda: svc.tick >= 3)
+            os.rename(folder, moved)                 # the directory replaced by a file
+            folder.write_text("not a directory")
+            await wait_for(lambda: svc.stats.checkpoint_failures >= 2)
+            degraded = ops.healthy()
+            folder.unlink()
+            shutil.move(moved, folder)
+            failures = svc.stats.checkpoint_failures
+            await wait_for(lambda: svc.checkpoint_error is None)
+            return degraded, ops.healthy(), failures, svc.failure, svc.tick
+
+    with caplog.at_level(logging.INFO, logger="flatcloud.server"):
+        degraded, healthy, failures, failure, tick = asyncio.run(main())
+    assert degraded[0] and degraded[1].startswith("degraded") and "checkpoint at tick" in degraded[1]
+    assert healthy[0] and healthy[1].startswith("ok")
+    assert failure is None and failures >= 2
+    assert any("written again" in r.getMessage() for r in caplog.records)
+    assert sorted(p.name for p in folder.iterdir() if p.name.startswith("ckpt-"))      # checkpoints exist again
