@@ -29,7 +29,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import websockets
 from websockets.asyncio.server import ServerConnection
@@ -69,6 +69,33 @@ class Viewer:
     skipped: int = 0
 
 
+class BudgetedConnection(ServerConnection):
+    """A server WebSocket that counts every byte its peer sends, control frames included, against a budget.
+
+    WebSocket pings are answered inside the WebSocket layer, below any message
+    handler, so only the transport sees all that a peer sends.  Over the budget
+    the connection stops reading, drops what still comes, and calls
+    :attr:`on_over_budget` (the viewer's connection then says why and closes;
+    it checks :attr:`over_budget` itself when the Hello came in the same breath).
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.byte_budget = TokenBucket(VIEWER_BYTES_PER_S, VIEWER_BYTE_BURST)
+        self.over_budget: str | None = None
+        self.on_over_budget: Callable[[str], None] | None = None
+
+    def data_received(self, data: bytes) -> None:
+        if self.over_budget is not None:
+            return                                  # past the budget nothing is parsed (the connection is closing)
+        super().data_received(data)                 # at most one read past the budget
+        if not self.byte_budget.take(len(data)):
+            self.over_budget = f"more than {VIEWER_BYTES_PER_S} bytes per second"
+            self.transport.pause_reading()
+            if self.on_over_budget is not None:
+                self.on_over_budget(self.over_budget)
+
+
 class ViewerConnection:
     """Serve one WebSocket ``ws`` from ``ip`` for ``service``: handshake, receive loop, sender task."""
 
@@ -80,19 +107,26 @@ class ViewerConnection:
         self.session = ServerSession()
         self.viewer: Viewer | None = None
         # What this connection may cost; over any of them it is told why and closed.
-        self.message_budget = TokenBucket(VIEWER_MESSAGES_PER_S, VIEWER_MESSAGE_BURST)
-        self.byte_budget = TokenBucket(VIEWER_BYTES_PER_S, VIEWER_BYTE_BURST)
+        self.message_budget = TokenBucket(VIEWER_MESSAGES_PER_S, VIEWER_MESSAGE_BURST)   # bytes: BudgetedConnection
         self.keyframe_budget = TokenBucket(KEYFRAME_REQUESTS_PER_S, KEYFRAME_REQUEST_BURST)
         self.change_budget = TokenBucket(CHANGES_PER_S, CHANGE_BURST)
         self.logs = LogBudget(log, LOG_LINES_PER_WINDOW, LOG_WINDOW_S)
+        self.closed_because: str | None = None      # set when this side ends the connection for a budget
 
     def _over_budget(self, data: bytes | str) -> str | None:
         """Why one more message ``data`` is over this connection's budget, or None."""
         if not self.message_budget.take():
             return f"more than {VIEWER_MESSAGES_PER_S:g} messages per second"
-        if not self.byte_budget.take(len(data)):
-            return f"more than {VIEWER_BYTES_PER_S} bytes per second"
         return None
+
+    def _close_over_budget(self, why: str) -> None:
+        """Tell the viewer why and close (its sender task sends the Error frame, then closes)."""
+        if not self.session.closed:
+            self.session.close_with(m.ErrorCode.RATE_LIMITED, f"over budget: {why}")
+            self.service.stats.reject("rate_limited")
+            self.closed_because = f"over budget: {why}"
+        if self.viewer is not None:
+            self.viewer.wake.set()
 
     async def serve(self) -> None:
         """Run the connection until it closes; the viewer is in ``service.viewers`` while it is welcomed."""
@@ -127,6 +161,10 @@ class ViewerConnection:
         viewer.wake.set()
         sender = asyncio.create_task(self._send_loop(), name=f"flatcloud-send-{viewer.name}")
         reason = "connection closed by the viewer"
+        if isinstance(ws, BudgetedConnection):
+            ws.on_over_budget = self._close_over_budget
+            if ws.over_budget is not None:          # the flood came with the Hello
+                self._close_over_budget(ws.over_budget)
         try:
             async for data in ws:
                 over = self._over_budget(data)
@@ -148,9 +186,7 @@ class ViewerConnection:
                     elif isinstance(event, Closed):
                         reason = f"viewer sent error {event.code.name}: {printable(event.message)}"
                 if over:
-                    session.close_with(m.ErrorCode.RATE_LIMITED, f"over budget: {over}")
-                    svc.stats.reject("rate_limited")
-                    reason = f"over budget: {over}"
+                    self._close_over_budget(over)
                 viewer.wake.set()
                 if session.closed:
                     break
@@ -169,6 +205,7 @@ class ViewerConnection:
             svc.stats.skipped += viewer.skipped
             svc.stats.keyframes += viewer.keyframes_sent
             self.logs.flush()
+            reason = self.closed_because or reason
             log.info("viewer %r from %s closed: %s (sent %d frames, %d keyframes, skipped %d)", viewer.name, peer, reason,
                      viewer.frames_sent, viewer.keyframes_sent, viewer.skipped)
 

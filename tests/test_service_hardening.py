@@ -51,15 +51,20 @@ async def flood(url: str, kind: str, count: int) -> tuple[int, m.Error | None, i
         reading = asyncio.create_task(reader())
         try:
             for n in range(count):
-                await ws.send(flood_message(kind, n))
+                if kind == "ws_ping":
+                    await ws.ping()             # answered inside the WebSocket layer; the pong is not awaited
+                else:
+                    await ws.send(flood_message(kind, n))
                 sent += 1
+                if sent % 32 == 0:
+                    await asyncio.sleep(0)      # the flooder shares this event loop with the server: let it run
         except Exception:       # the server closed the connection: what we want to see
             pass
         await asyncio.wait_for(asyncio.gather(reading, return_exceptions=True), 10)
         return sent, error, ws.close_code
 
 
-@pytest.mark.parametrize("kind", ["ping", "keyframe", "refused_change", "change"])
+@pytest.mark.parametrize("kind", ["ping", "ws_ping", "keyframe", "refused_change", "change"])
 def test_one_flooding_connection_is_closed_and_the_good_viewer_keeps_every_tick(kind):
     async def main():
         tokens = Tokens.of(viewer=[VIEWER], admin=[ADMIN])
@@ -74,7 +79,7 @@ def test_one_flooding_connection_is_closed_and_the_good_viewer_keeps_every_tick(
             watching = asyncio.create_task(watch())
             await wait_for(lambda: len(ticks) >= 3)
             t0, tick0 = time.monotonic(), svc.tick
-            sent, error, code = await flood(svc.url, kind, 5000)
+            sent, error, code = await flood(svc.url, kind, 50_000 if kind == "ws_ping" else 5000)
             await asyncio.sleep(1.0)
             elapsed, advanced = time.monotonic() - t0, svc.tick - tick0
             watching.cancel()
