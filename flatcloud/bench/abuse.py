@@ -36,8 +36,10 @@ ADMIN_TOKEN = "bench-admin-token-0123456789"
 
 
 def add_arguments(p) -> None:
+    from flatcloud.commands import args as a
+
     p.add_argument("--kinds", default=",".join(KINDS), help=f"flood kinds, comma-separated (default: {','.join(KINDS)})")
-    p.add_argument("--seconds", type=float, default=5.0, help="length of each flood (default 5)")
+    p.add_argument("--seconds", type=a.real(0.5, 600), default=5.0, help="length of each flood, 0.5..600 (default 5)")
     p.add_argument("--out", default="out/bench/abuse.json", help="JSON results (default out/bench/abuse.json)")
     p.set_defaults(run=run)
 

@@ -11,6 +11,7 @@ BENCHMARKS = (
     ("render", "frame_time", "light pass and view pass ms per frame"),
     ("accuracy", "accuracy", "accuracy against time: slicing and ray marching against ground truth"),
     ("soak", "soak", "a long run with viewers: tick percentiles, skipped frames, RSS over time"),
+    ("abuse", "abuse", "one flooding connection per kind: the tick rate and a good viewer's missed ticks"),
 )
 
 
