@@ -29,21 +29,28 @@ from __future__ import annotations
 import asyncio
 import logging
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import websockets
 from websockets.asyncio.server import ServerConnection
 
 import flatcloud
 from flatcloud.proto import messages as m
-from flatcloud.proto.limits import HANDSHAKE_TIMEOUT_S, SHUTDOWN_GRACE_S
+from flatcloud.proto.limits import (
+    CHANGE_BURST, CHANGES_PER_S, HANDSHAKE_TIMEOUT_S, KEYFRAME_REQUEST_BURST, KEYFRAME_REQUESTS_PER_S, LOG_LINES_PER_WINDOW,
+    LOG_WINDOW_S, SHUTDOWN_GRACE_S, VIEWER_BYTE_BURST, VIEWER_BYTES_PER_S, VIEWER_MESSAGE_BURST, VIEWER_MESSAGES_PER_S,
+)
 from flatcloud.proto.session import Closed, ServerSession, Violation
 from flatcloud.server import changes
+from flatcloud.server.budget import LogBudget, TokenBucket, printable
 
 if TYPE_CHECKING:
     from flatcloud.server.service import WeatherService
 
 log = logging.getLogger("flatcloud.server")
+
+# WebSocket close codes for refusals (RFC 6455 §7.4.1); anything else is a protocol error (1002).
+_CLOSE_CODES = {m.ErrorCode.UNAUTHORIZED: 1008, m.ErrorCode.SERVER_FULL: 1013}   # 1013: try again later
 
 
 @dataclass(eq=False)
@@ -62,6 +69,33 @@ class Viewer:
     skipped: int = 0
 
 
+class BudgetedConnection(ServerConnection):
+    """A server WebSocket that counts every byte its peer sends, control frames included, against a budget.
+
+    WebSocket pings are answered inside the WebSocket layer, below any message
+    handler, so only the transport sees all that a peer sends.  Over the budget
+    the connection stops reading, drops what still comes, and calls
+    :attr:`on_over_budget` (the viewer's connection then says why and closes;
+    it checks :attr:`over_budget` itself when the Hello came in the same breath).
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.byte_budget = TokenBucket(VIEWER_BYTES_PER_S, VIEWER_BYTE_BURST)
+        self.over_budget: str | None = None
+        self.on_over_budget: Callable[[str], None] | None = None
+
+    def data_received(self, data: bytes) -> None:
+        if self.over_budget is not None:
+            return                                  # past the budget nothing is parsed (the connection is closing)
+        super().data_received(data)                 # at most one read past the budget
+        if not self.byte_budget.take(len(data)):
+            self.over_budget = f"more than {VIEWER_BYTES_PER_S} bytes per second"
+            self.transport.pause_reading()
+            if self.on_over_budget is not None:
+                self.on_over_budget(self.over_budget)
+
+
 class ViewerConnection:
     """Serve one WebSocket ``ws`` from ``ip`` for ``service``: handshake, receive loop, sender task."""
 
@@ -72,6 +106,27 @@ class ViewerConnection:
         self.peer = "%s:%s" % ws.remote_address[:2] if ws.remote_address else "?"
         self.session = ServerSession()
         self.viewer: Viewer | None = None
+        # What this connection may cost; over any of them it is told why and closed.
+        self.message_budget = TokenBucket(VIEWER_MESSAGES_PER_S, VIEWER_MESSAGE_BURST)   # bytes: BudgetedConnection
+        self.keyframe_budget = TokenBucket(KEYFRAME_REQUESTS_PER_S, KEYFRAME_REQUEST_BURST)
+        self.change_budget = TokenBucket(CHANGES_PER_S, CHANGE_BURST)
+        self.logs = LogBudget(log, LOG_LINES_PER_WINDOW, LOG_WINDOW_S)
+        self.closed_because: str | None = None      # set when this side ends the connection for a budget
+
+    def _over_budget(self, data: bytes | str) -> str | None:
+        """Why one more message ``data`` is over this connection's budget, or None."""
+        if not self.message_budget.take():
+            return f"more than {VIEWER_MESSAGES_PER_S:g} messages per second"
+        return None
+
+    def _close_over_budget(self, why: str) -> None:
+        """Tell the viewer why and close (its sender task sends the Error frame, then closes)."""
+        if not self.session.closed:
+            self.session.close_with(m.ErrorCode.RATE_LIMITED, f"over budget: {why}")
+            self.service.stats.reject("rate_limited")
+            self.closed_because = f"over budget: {why}"
+        if self.viewer is not None:
+            self.viewer.wake.set()
 
     async def serve(self) -> None:
         """Run the connection until it closes; the viewer is in ``service.viewers`` while it is welcomed."""
@@ -106,19 +161,32 @@ class ViewerConnection:
         viewer.wake.set()
         sender = asyncio.create_task(self._send_loop(), name=f"flatcloud-send-{viewer.name}")
         reason = "connection closed by the viewer"
+        if isinstance(ws, BudgetedConnection):
+            ws.on_over_budget = self._close_over_budget
+            if ws.over_budget is not None:          # the flood came with the Hello
+                self._close_over_budget(ws.over_budget)
         try:
             async for data in ws:
-                for event in _feed(session, data):
+                over = self._over_budget(data)
+                for event in () if over else _feed(session, data):
                     if isinstance(event, m.KeyframeRequest):
-                        log.info("viewer %r asked for a keyframe (%s)", viewer.name, event.reason)
+                        if not self.keyframe_budget.take():
+                            over = f"more than {KEYFRAME_REQUESTS_PER_S:g} keyframe requests per second"
+                            break
+                        self.logs.info("keyframe", "viewer %r asked for a keyframe (%s)", viewer.name, printable(event.reason))
                         viewer.baseline = None
                         svc.stats.resyncs += 1
                     elif isinstance(event, m.WeatherChange):
+                        if not self.change_budget.take():
+                            over = f"more than {CHANGES_PER_S:g} weather changes per second"
+                            break
                         session.send(self._weather_change(event))
                     elif isinstance(event, Violation):
                         reason = f"protocol violation: {event.message}"
                     elif isinstance(event, Closed):
-                        reason = f"viewer sent error {event.code.name}: {event.message}"
+                        reason = f"viewer sent error {event.code.name}: {printable(event.message)}"
+                if over:
+                    self._close_over_budget(over)
                 viewer.wake.set()
                 if session.closed:
                     break
@@ -136,6 +204,8 @@ class ViewerConnection:
             svc.stats.bytes_sent += viewer.bytes_sent
             svc.stats.skipped += viewer.skipped
             svc.stats.keyframes += viewer.keyframes_sent
+            self.logs.flush()
+            reason = self.closed_because or reason
             log.info("viewer %r from %s closed: %s (sent %d frames, %d keyframes, skipped %d)", viewer.name, peer, reason,
                      viewer.frames_sent, viewer.keyframes_sent, viewer.skipped)
 
@@ -149,7 +219,7 @@ class ViewerConnection:
         try:
             for data in session.data_to_send():
                 await ws.send(data)
-            await ws.close(1008 if code is m.ErrorCode.UNAUTHORIZED else 1002, why[:120])
+            await ws.close(_CLOSE_CODES.get(code, 1002), why[:120])
         except websockets.ConnectionClosed:
             pass
 
@@ -189,7 +259,7 @@ class ViewerConnection:
         svc, viewer = self.service, self.viewer
 
         def refuse(why: str) -> m.ChangeResult:
-            log.info("weather change %d from %r refused: %s", req.request_id, viewer.name, why)
+            self.logs.info("change refused", "weather change %d from %r refused: %s", req.request_id, viewer.name, printable(why))
             return m.ChangeResult(req.request_id, False, why)
         if svc.tokens is None or not svc.tokens.admin:
             svc.stats.reject("change_disabled")
@@ -202,7 +272,7 @@ class ViewerConnection:
             new_id = svc._queue_change(kind, arg)
         except changes.CHANGE_ERRORS as exc:
             return refuse(str(exc).strip("'\""))
-        log.info("weather change %d from %r: %s", req.request_id, viewer.name, kind)
+        self.logs.info("change", "weather change %d from %r: %s", req.request_id, viewer.name, printable(str(kind)))
         return m.ChangeResult(req.request_id, True, "", new_id, svc.tick + 1)
 
 
