@@ -257,3 +257,32 @@ class GLSmoothing:
         if everything:
             return tuple(range(self.layout.nz))
         return tuple(int(z) for z in np.flatnonzero(flags))
+
+
+def gl_quantise(ctx, sums, totals, bits: int) -> np.ndarray:
+    """``quantise()`` of kernels/smoothing.glsl over pairs (sums[n], totals[n]), on the GPU: its exactness tests.
+
+    Each sum must be at most its total, and 1 <= total < 2^32 (as in the atlas passes).
+    """
+    s, t = (np.asarray(a, dtype=np.uint64).ravel() for a in (sums, totals))
+    if s.shape != t.shape or not s.size:
+        raise BadInput(f"sums and totals must be non-empty and of one length, got {s.size} and {t.size}")
+    if (t < 1).any() or (t >= MAX_TOTAL_WEIGHT).any() or (s > t).any():
+        raise BadInput("every total must be in 1..2^32-1 and every sum at most its total")
+    lay = AtlasLayout(1, 1, 1, bits)
+    prog = ctx.compute_shader(shaders.source("smoothing.glsl", "COMPUTE", dict(
+        NX=1, NY=1, NZ=1, NXW=1, COLS=1, ATLAS_MAX=f"{lay.max_value}u", PASS_QUANTISE=1)))
+    pairs = ctx.buffer(np.stack([s, t], axis=1).astype("<u4").tobytes())
+    out = ctx.buffer(reserve=4 * s.size)
+    try:
+        gx = min(-(-s.size // (_GROUP[0] * _GROUP[1])), 1024)
+        rows = -(-s.size // (gx * _GROUP[0]))
+        pairs.bind_to_storage_buffer(0)
+        out.bind_to_storage_buffer(1)
+        prog["u_count"].value = s.size
+        prog.run(gx, -(-rows // _GROUP[1]), 1)
+        ctx.memory_barrier()
+        return np.frombuffer(out.read(), np.uint32).copy()
+    finally:
+        for obj in (prog, pairs, out):
+            obj.release()
