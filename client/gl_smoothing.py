@@ -187,12 +187,13 @@ class GLSmoothing:
         self._head = (self._head + 1) % self.ring_len
         self._ring.write(words.tobytes(), offset=self._head * self.plane_bytes)
         self.tick = tick
-        if self.spread > 1:
-            sm, start = self.smoothing, tick - (self.spread - 1)
-            if start > self.restart_tick and start % sm.spread == 0:
-                # the snapshot of tick `start` (spread - 1 planes back) becomes the newer one
+        n = self.spread
+        if n > 1:
+            start = tick - (n - 1)
+            if start > self.restart_tick and start % n == 0:
+                # the snapshot of tick `start` (n - 1 planes back) becomes the newer one
                 older = self._snapshots[0]
-                self._smooth(sm.spread - 1, into=older)
+                self._smooth(n - 1, into=older)
                 self._snapshots = [self._snapshots[1], older]
                 self.published_tick = tick
         self._update(force=False)
