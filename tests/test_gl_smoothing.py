@@ -263,3 +263,20 @@ def test_bad_input_is_refused_and_changes_nothing(gl):
     ref.push(plane, 8)
     assert np.array_equal(gls.atlas(), ref.atlas(layout))
     gls.release()
+
+
+def test_bench_gl_smoothing_runs_exact_on_a_small_scene(tmp_path, capsys):
+    import json
+    import re
+
+    from flatcloud.commands import main
+    from flatcloud.server.scene import default_scene_text
+
+    scene = tmp_path / "small.toml"
+    scene.write_text(re.sub(r"(?m)^size = \[64, 64, 32\]", "size = [40, 40, 12]", default_scene_text()))
+    out = tmp_path / "gl.json"
+    assert main(["bench", "gl-smoothing", str(scene), "--warmup", "3", "--ticks", "3", "--repeats", "1", "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["results"]
+    assert row["size"] == [40, 40, 12] and row["exact"] is True
+    assert row["gl_ms"] > 0 and row["numpy_ms"] > 0 and row["light_pass_ms"] > 0
+    assert "small.toml" in capsys.readouterr().out
