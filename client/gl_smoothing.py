@@ -26,7 +26,9 @@ atlas (for the hash and the tests), :meth:`changed_tiles` the flags.
 
 To draw with it, hand it the renderer's own density texture
 (``GLSmoothing(ctx, layout, smoothing, density=renderer.density)``) and set
-``renderer.lit_valid = False`` when :meth:`changed_tiles` is not empty.
+``renderer.lit_valid = False`` when :meth:`changed_tiles` is not empty; do
+not upload atlases into that texture meanwhile (texels are written only where
+the integer atlas changed, so the two would no longer agree until a restart).
 
 Not thread-safe: use it from the thread that owns the context.
 """
@@ -37,12 +39,12 @@ import numpy as np
 
 from flatcloud.client import shaders
 from flatcloud.errors import BadInput
-from flatcloud.proto import bitplanes
+from flatcloud.proto import bitplanes, limits
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.smoothing import Smoothing
 
-#: Largest weight sum (times spread) the 32-bit sums hold; the scene format refuses more.
-MAX_TOTAL_WEIGHT = 1 << 32
+#: Weight sums (times spread) must stay below this: the 32-bit sums hold no more (the scene format's limit).
+MAX_TOTAL_WEIGHT = limits.MAX_SMOOTHING_WEIGHT
 _GROUP = (8, 8)          # local size of kernels/smoothing.glsl
 
 
