@@ -66,24 +66,42 @@ __kernel void extinction(__global uint *cld, __global const uint *thr_ext, uint 
 
 /* Supply, one variable at a time: v' = v | (rnd < p), v being hum or act with
  * its own stream.  supply_draw runs per cell (vectorises well on CPUs) and
- * writes a 0/1 byte per cell; supply_apply ORs 32 of them into a word.  The
- * host launches both only over the bounding box of cells whose p > 0.
+ * writes a byte per cell; supply_apply ORs 32 of them into a word.  The host
+ * launches both only over the bounding box of cells whose p > 0.
+ *
+ * The draw reads its threshold compactly, 2 bytes a cell: thr_hi =
+ * min(thr >> 8, 0xffff).  The 16 high bits of the draw decide unless they
+ * equal thr_hi (once in 65536 draws): then the byte says "tie" and
+ * supply_apply draws that cell again against the full threshold, so the
+ * outcome is exactly rnd < thr, the same draw as ever.
  */
-__kernel void supply_draw(__global const uint *thr, __global uchar *hits, uint k1, uint k2)
+#define SUPPLY_HIT 1u
+#define SUPPLY_TIE 2u
+
+__kernel void supply_draw(__global const ushort *thr_hi, __global uchar *hits, uint k1, uint k2)
 {
     const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     const uint c = CELL_INDEX(i, j, k);
-    hits[c] = cell_draw(k1, k2, c) < thr[c];
+    const uint dh = cell_draw(k1, k2, c) >> 8, hi = thr_hi[c];
+    hits[c] = (uchar)((dh < hi ? SUPPLY_HIT : 0u) | (dh == hi ? SUPPLY_TIE : 0u));
 }
 
-__kernel void supply_apply(__global uint *plane, __global const uchar *hits)
+__kernel void supply_apply(__global uint *plane, __global const uchar *hits, __global const uint *thr, uint k1, uint k2)
 {
     const int w = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
-    __global const uchar *h = hits + CELL_INDEX(32 * w, j, k);
+    const uint base = CELL_INDEX(32 * w, j, k);
+    __global const uchar *h = hits + base;
     const int n = min(32, NX - 32 * w);
-    uint bits = 0;
-    for (int b = 0; b < n; ++b)
-        bits |= (uint)h[b] << b;
+    uint bits = 0, ties = 0;
+    for (int b = 0; b < n; ++b) {
+        bits |= (h[b] & SUPPLY_HIT) << b;
+        ties |= (uint)(h[b] >> 1) << b;
+    }
+    for (; ties; ties &= ties - 1) {
+        const uint b = lowest_bit(ties);
+        if (cell_draw(k1, k2, base + b) < thr[base + b])
+            bits |= 1u << b;
+    }
     plane[WORD_INDEX(w, j, k)] |= bits;
 }
 

@@ -9,7 +9,8 @@
  *   SPREAD                ticks one snapshot's smoothing is spread over (1: not spread)
  *   WS_INIT, WT_INIT      integer weights, spatial and temporal (newest first)
  *   TOTAL_WEIGHT          product of the weight sums, < 2^32
- *   SUM_T                 ushort when TOTAL_WEIGHT fits 16 bits, else uint
+ *   SUM_T                 the narrowest of uchar (unspread only), ushort, uint that holds TOTAL_WEIGHT
+ *   QUANT_T               uint when TOTAL_WEIGHT * ATLAS_MAX fits 32 bits, else ulong
  *   SNAP_T                the same for TOTAL_WEIGHT * SPREAD: a finished snapshot
  *   ATLAS_T, ATLAS_MAX    uchar/255 or ushort/65535
  *   COLS                  atlas tile columns: slice k at column k % COLS, row k / COLS
@@ -83,8 +84,8 @@ inline uint z_sum(__global const SUM_T *sy, int i, int j, int k)
 __kernel void smooth_z_atlas(__global const SUM_T *sy, __global ATLAS_T *atlas)
 {
     const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
-    const ulong s = z_sum(sy, i, j, k);
-    atlas[ATLAS_INDEX(i, j, k)] = (ATLAS_T)((s * ATLAS_MAX + TOTAL_WEIGHT / 2) / TOTAL_WEIGHT);
+    const QUANT_T s = z_sum(sy, i, j, k);
+    atlas[ATLAS_INDEX(i, j, k)] = (ATLAS_T)((s * ATLAS_MAX + (QUANT_T)(TOTAL_WEIGHT / 2)) / (QUANT_T)TOTAL_WEIGHT);
 }
 
 /* z pass kept as integer sums: a finished snapshot when the smoothing is spread. */

@@ -49,6 +49,16 @@ def _nonzero_box(thr: np.ndarray):
     return ((i0, j0, k0), (i1 - i0, j1 - j0, k1 - k0)), ((w0, j0, k0), (w1 - w0, j1 - j0, k1 - k0))
 
 
+def compact_thresholds(thr: np.ndarray) -> np.ndarray:
+    """The 16 high bits of 24-bit thresholds in [0, 2**24], saturated: what ``supply_draw`` reads per cell.
+
+    A draw whose 16 high bits differ from these is decided by them alone; on a
+    tie (one draw in 65536) ``supply_apply`` compares it with the full
+    threshold, so the outcome is exactly draw < thr.
+    """
+    return np.minimum(thr >> np.uint32(8), np.uint32(0xFFFF)).astype(np.uint16)
+
+
 class Automaton:
     """The bit-planes of one grid and the automaton kernels its scene asks for."""
 
@@ -68,7 +78,7 @@ class Automaton:
         self._act_any_host = np.zeros(1, np.int32)
         self._act_any_read: tuple[cl.Event, int] | None = None
         self.thr_ext: cl.Buffer | None = None
-        self.supplies: list = []   # (plane index, thresholds, purpose, draw range, word range) per supplied variable
+        self.supplies: list = []   # (plane index, (compact, full) thresholds, purpose, draw range, word range) per supplied variable
         self.hits: cl.Buffer | None = None
         self.shifts: cl.Buffer | None = None
         self.growth_active = False
@@ -102,7 +112,7 @@ class Automaton:
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
                 box = _nonzero_box(thr)
                 if box is not None:
-                    self.supplies.append((plane, rt.upload(thr), purpose, *box))
+                    self.supplies.append((plane, (rt.upload(compact_thresholds(thr)), rt.upload(thr)), purpose, *box))
             if self.supplies:
                 self.supply = automaton
                 self.hits = rt.upload(np.zeros(scene.cells, np.uint8))
@@ -171,9 +181,9 @@ class Automaton:
             launch("extinction", self.extinction, words, self.planes[2], self.thr_ext,
                    *map(np.uint32, tick_keys(sc.seed, t, Purpose.EXTINCTION)))
         for plane, thr, purpose, (cell_offset, cell_size), (word_offset, word_size) in self.supplies:
-            launch("supply", self.supply["supply_draw"], cell_size, thr, self.hits,
-                   *map(np.uint32, tick_keys(sc.seed, t, purpose)), offset=cell_offset)
-            launch("supply", self.supply["supply_apply"], word_size, self.planes[plane], self.hits, offset=word_offset)
+            keys = tuple(map(np.uint32, tick_keys(sc.seed, t, purpose)))
+            launch("supply", self.supply["supply_draw"], cell_size, thr[0], self.hits, *keys, offset=cell_offset)
+            launch("supply", self.supply["supply_apply"], word_size, self.planes[plane], self.hits, thr[1], *keys, offset=word_offset)
         if self.wind is not None:
             shifts = sc.wind_shifts(t)
             if shifts.any():

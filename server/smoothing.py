@@ -55,6 +55,7 @@ class DeviceSmoothing:
         self.total_weight = 1
         self.ring_len = self.spread = 1
         self.snap_size = 0                              # bytes per cell of a finished spread snapshot
+        self.sum_size = 0                               # bytes per cell of the sums between passes
         self.ring: cl.Buffer | None = None
         self.sums: tuple[cl.Buffer, cl.Buffer] | None = None
         self.snapshots: list[cl.Buffer] | None = None   # spread: older, newer, in progress
@@ -73,18 +74,21 @@ class DeviceSmoothing:
         rt, layout = self.rt, self.layout
         atlas_defines = dict(self.grid, COLS=layout.cols, ATLAS_T="uchar" if layout.bits == 8 else "ushort", ATLAS_MAX=f"{layout.max_value}u")
         self.window = scene.smoothing if scene.wants(Effect.SMOOTHING) else None
-        self.total_weight, self.ring_len, self.spread, self.snap_size = 1, 1, 1, 0
+        self.total_weight, self.ring_len, self.spread, self.snap_size, self.sum_size = 1, 1, 1, 0, 0
         self.ring = self.sums = self.snapshots = None
         self.job = None
         if self.window is not None:
             sm = self.window
             total = sm.total_weight()
             self.total_weight = total
-            sum_t, sum_size = ("ushort", 2) if total < 1 << 16 else ("uint", 4)
+            # the sums between passes: the narrowest type that holds the total (memory traffic is
+            # most of the smoothing's cost); a spread job's sums are checkpointed, so they keep 16 bits
+            sum_t, sum_size = ("uchar", 1) if total < 1 << 8 and sm.spread == 1 else ("ushort", 2) if total < 1 << 16 else ("uint", 4)
             snap_t, self.snap_size = ("ushort", 2) if total * sm.spread < 1 << 16 else ("uint", 4)
             self.kernels = rt.kernels("smoothing.cl", dict(
                 atlas_defines, RADIUS=sm.radius, FRAMES=sm.frames, RING=sm.history, SPREAD=sm.spread,
                 SUM_T=sum_t, SNAP_T=snap_t, TOTAL_WEIGHT=f"{total}UL",
+                QUANT_T="uint" if total * layout.max_value + total // 2 < 1 << 32 else "ulong",
                 WS_INIT="{" + ",".join(map(str, sm.spatial_weights())) + "}",
                 WT_INIT="{" + ",".join(map(str, sm.temporal_weights())) + "}",
             ))
@@ -92,6 +96,7 @@ class DeviceSmoothing:
             self.ring = rt.buffer(self.plane_bytes * self.ring_len)
             if self.spread > 1:
                 self.snapshots = [rt.buffer(self.snap_size * self.cells) for _ in range(3)]   # older, newer, in progress
+            self.sum_size = sum_size
             self.sums = (rt.buffer(self.cells * sum_size), rt.buffer(self.cells * sum_size))
             self.log.stage("smoothing")
         else:

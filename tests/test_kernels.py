@@ -7,6 +7,7 @@ compute float(sum) * float32(1/total), so on IEEE devices it is exact.
 from __future__ import annotations
 
 import numpy as np
+import pyopencl as cl
 import pytest
 
 from helpers import make_scene, random_state
@@ -98,3 +99,66 @@ def test_spread_smoothing_matches_reference_every_tick(runtime, size, radius, fr
 def test_spread_smoothing_from_a_state_not_on_a_multiple(runtime):
     scene = make_scene((21, 11, 6), spread=4)
     run_both(scene, random_state(scene.shape, seed=9, tick=5), ticks=12, runtime=runtime)
+
+
+# -- every window shape, both kernels, both atlas depths, each width of the sums between passes --------
+
+_WINDOWS = [(0, 1, "box"), (1, 2, "box"), (2, 4, "box"), (3, 7, "box"), (8, 16, "box"), (5, 1, "box"),
+            (0, 3, "gaussian"), (1, 2, "gaussian"), (2, 9, "gaussian"), (4, 8, "gaussian"), (5, 2, "gaussian")]
+
+
+@pytest.mark.parametrize("radius, frames, kernel", _WINDOWS, ids=lambda v: str(v))
+@pytest.mark.parametrize("bits", [8, 16])
+def test_smoothing_of_every_window_matches_reference(runtime, radius, frames, kernel, bits):
+    # odd sizes: rows of one word and a few cells past it, fewer layers than taps
+    size = (35, 11, 3) if radius % 2 else (66, 5, 9)
+    scene = make_scene(size, effects=["growth", "extinction", "supply", "smoothing"], radius=radius, frames=frames, kernel=kernel, bits=bits)
+    dev, _ = run_both(scene, random_state(scene.shape, seed=radius * 17 + frames), ticks=frames + 1, runtime=runtime,
+                      check_every_tick=False)
+    total = scene.smoothing.total_weight()
+    assert dev.smoothing.sum_size == (1 if total < 1 << 8 else 2 if total < 1 << 16 else 4)
+
+
+@pytest.mark.parametrize("size", [(1, 1, 1), (33, 1, 17), (31, 23, 1), (97, 3, 2)], ids=lambda s: "x".join(map(str, s)))
+def test_smoothing_on_degenerate_grids(runtime, size):
+    scene = make_scene(size, radius=3, frames=3, kernel="gaussian")
+    run_both(scene, random_state(scene.shape, seed=7), ticks=4, runtime=runtime)
+
+
+@pytest.mark.parametrize("radius, frames, kernel, spread", [(8, 16, "box", 2), (0, 1, "gaussian", 3), (2, 9, "gaussian", 4), (1, 2, "box", 7)])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_spread_smoothing_of_every_window_matches_reference(runtime, radius, frames, kernel, spread, bits):
+    scene = make_scene((37, 7, 13), radius=radius, frames=frames, kernel=kernel, spread=spread, bits=bits)
+    run_both(scene, random_state(scene.shape, seed=spread), ticks=2 * spread + 2, runtime=runtime)
+
+
+def test_supply_draw_decides_ties_of_the_compact_thresholds_exactly(runtime):
+    """Thresholds whose 16 high bits equal the draw's: supply_apply settles them against the full threshold."""
+    from flatcloud.server import bitplanes
+    from flatcloud.server.automaton import compact_thresholds
+    from flatcloud.server.rng import Purpose, tick_keys
+    from flatcloud.server.scene import THRESHOLD_ONE
+    from flatcloud.server.sim_twin import draws
+
+    shape = (3, 5, 70)                                      # (nz, ny, nx): a partial last word
+    keys = tick_keys(123, 9, Purpose.SUPPLY_HUM)
+    d = draws(123, 9, Purpose.SUPPLY_HUM, shape)
+    rng = np.random.default_rng(4)
+    # ties on the high bits, both ways (d < thr and d >= thr), plus 0, the top of the range and plain random ones
+    thr = np.select([rng.random(shape) < 0.3, rng.random(shape) < 0.5, rng.random(shape) < 0.1, rng.random(shape) < 0.1],
+                    [d + 1, (d & ~np.uint32(0xFF)) + rng.integers(0, 256, shape, dtype=np.uint32), np.uint32(0), np.uint32(THRESHOLD_ONE)],
+                    rng.integers(0, THRESHOLD_ONE + 1, shape, dtype=np.uint32)).astype(np.uint32)
+    thr = np.minimum(thr, np.uint32(THRESHOLD_ONE))
+    ties = (d >> 8) == compact_thresholds(thr)
+    assert ties.mean() > 0.5 and (ties & (d < thr)).any() and (ties & (d >= thr)).any()
+    nz, ny, nx = shape
+    nxw = bitplanes.words_per_row(nx)
+    k = runtime.kernels("automaton.cl", dict(NX=nx, NY=ny, NZ=nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(nx):#x}u"))
+    start = rng.random(shape) < 0.2
+    plane, hits = runtime.upload(bitplanes.pack(start)), runtime.upload(np.zeros(nx * ny * nz, np.uint8))
+    k1, k2 = (np.uint32(v) for v in keys)
+    k["supply_draw"](runtime.queue, (nx, ny, nz), None, runtime.upload(compact_thresholds(thr)), hits, k1, k2)
+    k["supply_apply"](runtime.queue, (nxw, ny, nz), None, plane, hits, runtime.upload(thr), k1, k2)
+    words = np.empty((nz, ny, nxw), np.uint32)
+    cl.enqueue_copy(runtime.queue, words, plane)
+    assert np.array_equal(bitplanes.unpack(words, nx), start | (d < thr))
