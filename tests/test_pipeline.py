@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from helpers import make_scene, random_state
-from flatcloud.bench.sim import tick_traffic
+from flatcloud.bench.sim import minimal_traffic, tick_traffic
 from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
 from flatcloud.server.scene import Effect
 from flatcloud.server.sim_twin import ReferenceSimulation
@@ -134,6 +134,17 @@ def test_traffic_model_counts_only_built_stages():
     traffic = tick_traffic(p, cloud_cells=0)
     assert set(traffic) == {"growth", "smoothing", "atlas"}
     assert traffic["growth"] == 6 * p.automaton.plane_bytes
+
+
+def test_minimal_traffic_is_the_planes_the_window_and_the_atlas():
+    scene = make_scene(frames=3)
+    p = Pipeline(scene)
+    minimal, traffic = minimal_traffic(p), tick_traffic(p, cloud_cells=0)
+    P, atlas = p.automaton.plane_bytes, p.smoothing.atlas_buf.size
+    assert minimal == {"automaton": 6 * P, "smoothing": 3 * P, "atlas": atlas}
+    assert sum(minimal.values()) < sum(traffic.values())
+    plain = Pipeline(make_scene(effects=["growth"]))
+    assert minimal_traffic(plain) == {"automaton": 6 * P, "smoothing": P, "atlas": atlas}
 
 
 def test_spread_smoothing_does_a_slab_per_tick():

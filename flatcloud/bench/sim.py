@@ -7,9 +7,11 @@ until clouds exist, then measures in one run, side by side:
   on OpenCL, and its per-stage device time from profiling events;
 * the same tick in the NumPy reference, from the same state;
 * the tick with each effect switched off in turn (what that effect costs);
-* the device's buffer-copy bandwidth, and the floor it puts under a tick:
+* the device's buffer-copy bandwidth, and two floors it puts under a tick:
   the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
-  a model of the pipeline's stages), divided by it.
+  a model of the pipeline's stages as built), and the fewest bytes any tick
+  must move (:func:`minimal_traffic`: the automaton's planes in and out, the
+  smoothing window's planes in, the atlas out), each divided by it.
 
 Medians everywhere (the machine is shared and noisy).  Prints a table and
 writes JSON.
@@ -81,14 +83,14 @@ def tick_traffic(pipe: Pipeline, cloud_cells: int) -> dict[str, int]:
         traffic["growth"] = 6 * P                       # read hum, act, cld; write all three
     if auto.extinction is not None:
         traffic["extinction"] = 2 * P + 4 * cloud_cells  # cld in place; thresholds where clouds are
-    if auto.supplies:
-        traffic["supply"] = sum(6 * int(np.prod(cells)) + 8 * int(np.prod(words))
+    if auto.supplies:   # per cell of the box: compact threshold (2 B), hit byte written and read back; the plane's words
+        traffic["supply"] = sum(4 * int(np.prod(cells)) + 8 * int(np.prod(words))
                                 for _, _, _, (_, cells), (_, words) in auto.supplies)
     if auto.wind is not None:
         traffic["wind"] = 6 * P
     atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
     if sm.enabled:
-        s = sc.cells * (2 if sm.total_weight < 1 << 16 else 4)
+        s = sc.cells * sm.sum_size
         passes = sc.smoothing.frames * P + 5 * s + s   # t, x, y and z passes
         if sm.spread > 1:   # a 1/spread share of the passes, z into integer sums, then the blend
             traffic["smoothing"] = 2 * P + (passes + sm.snap_size * sc.cells) // sm.spread
@@ -99,6 +101,18 @@ def tick_traffic(pipe: Pipeline, cloud_cells: int) -> dict[str, int]:
     else:
         traffic["atlas"] = P + atlas_bytes
     return traffic
+
+
+def minimal_traffic(pipe: Pipeline) -> dict[str, int]:
+    """The fewest bytes any implementation of the tick must move: the automaton's planes in
+    and out once, the smoothing window's cld planes in once, the atlas out once."""
+    sc, auto, sm = pipe.scene, pipe.automaton, pipe.smoothing
+    P = auto.plane_bytes
+    atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
+    automaton_built = any(x is not None for x in (auto.growth, auto.extinction, auto.supply, auto.wind))
+    return {"automaton": 6 * P if automaton_built else 0,
+            "smoothing": sc.smoothing.frames * P if sm.enabled else P,
+            "atlas": atlas_bytes}
 
 
 def _timed_ticks(sim, ticks: int) -> tuple[list[float], list[dict[str, float]]]:
@@ -150,12 +164,15 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
 
     traffic = tick_traffic(pipe, cloud_cells=int(warm.cld.sum()))
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
+    minimal = minimal_traffic(pipe)
+    minimal_ms = sum(minimal.values()) / bandwidth * 1e3
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
         "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
         "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
         "effects_off": effects_off, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
         "times_floor": full_ms / floor_ms,
+        "minimal_bytes": minimal, "minimal_floor_ms": minimal_ms, "times_minimal_floor": full_ms / minimal_ms,
     }
 
 
@@ -172,9 +189,10 @@ def run(args) -> int:
         results.append(measure_size(scene, args, bandwidth))
 
     stage_names = sorted({k for r in results for k in r["stage_device_ms"]}, key=lambda k: ["growth", "extinction", "supply", "wind", "smoothing", "atlas"].index(k))
-    header = ["size", "OpenCL ms", "NumPy ms", "speedup", "floor ms", "x floor", *[f"{s} ms" for s in stage_names]]
+    header = ["size", "OpenCL ms", "NumPy ms", "speedup", "floor ms", "x floor", "min floor ms", "x min floor", *[f"{s} ms" for s in stage_names]]
     rows = [[f"{r['size'][0]}³", f"{r['opencl_tick_ms']:.2f}", f"{r['numpy_tick_ms']:.1f}", f"{r['speedup']:.0f}x",
-             f"{r['bandwidth_floor_ms']:.2f}", f"{r['times_floor']:.1f}", *[f"{r['stage_device_ms'].get(s, 0):.3f}" for s in stage_names]]
+             f"{r['bandwidth_floor_ms']:.2f}", f"{r['times_floor']:.1f}", f"{r['minimal_floor_ms']:.2f}", f"{r['times_minimal_floor']:.1f}",
+             *[f"{r['stage_device_ms'].get(s, 0):.3f}" for s in stage_names]]
             for r in results]
     _print_table(header, rows)
     print("\nmedian tick (ms) with one effect switched off, and what that saves against the full tick:")
