@@ -64,45 +64,66 @@ __kernel void extinction(__global uint *cld, __global const uint *thr_ext, uint 
     cld[idx] = c;
 }
 
-/* Supply, one variable at a time: v' = v | (rnd < p), v being hum or act with
- * its own stream.  supply_draw runs per cell (vectorises well on CPUs) and
- * writes a byte per cell; supply_apply ORs 32 of them into a word.  The host
- * launches both only over the bounding box of cells whose p > 0.
- *
- * The draw reads its threshold compactly, 2 bytes a cell: thr_hi =
- * min(thr >> 8, 0xffff).  The 16 high bits of the draw decide unless they
- * equal thr_hi (once in 65536 draws): then the byte says "tie" and
- * supply_apply draws that cell again against the full threshold, so the
- * outcome is exactly rnd < thr, the same draw as ever.
+/* Supply, one variable at a time: v' = v | hit, each cell hit with its
+ * probability p, v being hum or act with its own stream.  Skip-sampled a word
+ * (32 cells) at a time: the word's own draw (keys wk1, wk2, counter = word
+ * index) fires with q = 1 - prod(1 - p) over its cells (thr_word); only a
+ * fired word draws its cells in order (keys k1, k2, counter = cell index),
+ * each against thr_first (the chance given that some cell from it on fires)
+ * until the first hit, then against thr: all 32 draws at once as vectors,
+ * the order resolved on bit masks.  Where p is small almost every word
+ * costs one draw.  The host launches it only over the bounding box of words
+ * whose p > 0.  Tables: supply_tables in server/sim_twin.py.
  */
-#define SUPPLY_HIT 1u
-#define SUPPLY_TIE 2u
-
-__kernel void supply_draw(__global const ushort *thr_hi, __global uchar *hits, uint k1, uint k2)
+/* The 16 draws of cells c (one uint16 vector), and the bit mask of those below thr. */
+inline uint16 draws16(uint16 c, uint k1, uint k2)
 {
-    const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
-    const uint c = CELL_INDEX(i, j, k);
-    const uint dh = cell_draw(k1, k2, c) >> 8, hi = thr_hi[c];
-    hits[c] = (uchar)((dh < hi ? SUPPLY_HIT : 0u) | (dh == hi ? SUPPLY_TIE : 0u));
+    uint16 x = c ^ k1;
+    x ^= x >> 16; x *= 0x7feb352dU; x ^= x >> 15; x *= 0x846ca68bU; x ^= x >> 16;
+    x ^= k2;
+    x ^= x >> 16; x *= 0x7feb352dU; x ^= x >> 15; x *= 0x846ca68bU; x ^= x >> 16;
+    return x >> DRAW_SHIFT;
 }
 
-__kernel void supply_apply(__global uint *plane, __global const uchar *hits, __global const uint *thr, uint k1, uint k2)
+inline uint mask16(uint16 d, __global const uint *thr)
+{
+    const uint16 lane = (uint16)(1u, 2u, 4u, 8u, 16u, 32u, 64u, 128u, 256u, 512u, 1024u, 2048u, 4096u, 8192u, 16384u, 32768u);
+    const uint16 m = select((uint16)0u, lane, d < vload16(0, thr));
+    const uint8 m8 = m.lo | m.hi;
+    const uint4 m4 = m8.lo | m8.hi;
+    const uint2 m2 = m4.lo | m4.hi;
+    return m2.lo | m2.hi;
+}
+
+__kernel void supply(__global uint *plane, __global const uint *thr_word, __global const uint *thr_first, __global const uint *thr,
+                     uint k1, uint k2, uint wk1, uint wk2)
 {
     const int w = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    const size_t idx = WORD_INDEX(w, j, k);
+    if (cell_draw(wk1, wk2, (uint)idx) >= thr_word[idx])
+        return;
     const uint base = CELL_INDEX(32 * w, j, k);
-    __global const uchar *h = hits + base;
     const int n = min(32, NX - 32 * w);
-    uint bits = 0, ties = 0;
-    for (int b = 0; b < n; ++b) {
-        bits |= (h[b] & SUPPLY_HIT) << b;
-        ties |= (uint)(h[b] >> 1) << b;
+    uint first, later;                 /* cells below their first-hit and their plain threshold */
+    if (n == 32) {
+        const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
+        const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
+        first = mask16(d0, thr_first + base) | mask16(d1, thr_first + base + 16) << 16;
+        later = mask16(d0, thr + base) | mask16(d1, thr + base + 16) << 16;
+    } else {
+        first = later = 0;
+        for (int b = 0; b < n; ++b) {
+            const uint d = cell_draw(k1, k2, base + b);
+            first |= (uint)(d < thr_first[base + b]) << b;
+            later |= (uint)(d < thr[base + b]) << b;
+        }
     }
-    for (; ties; ties &= ties - 1) {
-        const uint b = lowest_bit(ties);
-        if (cell_draw(k1, k2, base + b) < thr[base + b])
-            bits |= 1u << b;
+    /* in order: cells miss until the first one below its first-hit threshold, then each fires below its own */
+    if (first) {
+        const uint f = lowest_bit(first);
+        const uint after = f == 31 ? 0u : ~0u << (f + 1);
+        plane[idx] |= (1u << f) | (later & after);
     }
-    plane[WORD_INDEX(w, j, k)] |= bits;
 }
 
 /* Bit-plane shifted by s cells toward +x (s may be negative); 0 enters from outside. */

@@ -30,6 +30,7 @@ from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime
 from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
+from flatcloud.server.sim_twin import supply_tables, word_keys
 from flatcloud.server.state import CloudState
 
 
@@ -37,8 +38,7 @@ def _nonzero_box(thr: np.ndarray):
     """Launch ranges covering every cell with a non-zero threshold, or None.
 
     Returns ((offset, size) in cells, (offset, size) in words), both as (x, y, z);
-    the x range is widened to whole words so supply_apply reads only bytes that
-    supply_draw wrote this tick.
+    the x range is widened to whole words (supply works a word at a time).
     """
     nz_idx = [np.flatnonzero(thr.any(axis=tuple(a for a in range(3) if a != axis))) for axis in range(3)]
     if any(len(ix) == 0 for ix in nz_idx):
@@ -47,16 +47,6 @@ def _nonzero_box(thr: np.ndarray):
     w0, w1 = i0 // 32, -(-i1 // 32)
     i0, i1 = 32 * w0, min(thr.shape[2], 32 * w1)
     return ((i0, j0, k0), (i1 - i0, j1 - j0, k1 - k0)), ((w0, j0, k0), (w1 - w0, j1 - j0, k1 - k0))
-
-
-def compact_thresholds(thr: np.ndarray) -> np.ndarray:
-    """The 16 high bits of 24-bit thresholds in [0, 2**24], saturated: what ``supply_draw`` reads per cell.
-
-    A draw whose 16 high bits differ from these is decided by them alone; on a
-    tie (one draw in 65536) ``supply_apply`` compares it with the full
-    threshold, so the outcome is exactly draw < thr.
-    """
-    return np.minimum(thr >> np.uint32(8), np.uint32(0xFFFF)).astype(np.uint16)
 
 
 class Automaton:
@@ -78,8 +68,8 @@ class Automaton:
         self._act_any_host = np.zeros(1, np.int32)
         self._act_any_read: tuple[cl.Event, int] | None = None
         self.thr_ext: cl.Buffer | None = None
-        self.supplies: list = []   # (plane index, (compact, full) thresholds, purpose, draw range, word range) per supplied variable
-        self.hits: cl.Buffer | None = None
+        self.fired_words: list[float] = []
+        self.supplies: list = []   # (plane index, (word, first, cell) thresholds, purpose, cell range, word range) per supplied variable
         self.shifts: cl.Buffer | None = None
         self.growth_active = False
         self.build(scene)
@@ -95,7 +85,7 @@ class Automaton:
         self.scene = scene
         thr_ext, thr_hum, thr_act = scene.thresholds()
         self.growth = self.extinction = self.supply = self.wind = None
-        self.act_any = self.thr_ext = self.hits = self.shifts = None
+        self.act_any = self.thr_ext = self.shifts = None
         if (scene.wants(Effect.GROWTH) or scene.wind_moves()) and self.spare is None:
             self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
         automaton = None
@@ -108,14 +98,16 @@ class Automaton:
             self.extinction = automaton["extinction"]
             self.thr_ext = rt.upload(thr_ext)
         self.supplies = []
+        self.fired_words = []      # per supplied variable: words expected to draw their cells each tick
         if scene.wants(Effect.SUPPLY):
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
                 box = _nonzero_box(thr)
                 if box is not None:
-                    self.supplies.append((plane, (rt.upload(compact_thresholds(thr)), rt.upload(thr)), purpose, *box))
+                    word_thr, first_thr = supply_tables(thr)
+                    self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
+                    self.fired_words.append(float(word_thr.sum(dtype=np.float64)) / (1 << 24))
             if self.supplies:
-                self.supply = automaton
-                self.hits = rt.upload(np.zeros(scene.cells, np.uint8))
+                self.supply = automaton["supply"]
         if scene.wind_moves():
             self.wind = automaton["wind"]
             self.shifts = rt.buffer(4 * scene.nz)
@@ -181,9 +173,9 @@ class Automaton:
             launch("extinction", self.extinction, words, self.planes[2], self.thr_ext,
                    *map(np.uint32, tick_keys(sc.seed, t, Purpose.EXTINCTION)))
         for plane, thr, purpose, (cell_offset, cell_size), (word_offset, word_size) in self.supplies:
-            keys = tuple(map(np.uint32, tick_keys(sc.seed, t, purpose)))
-            launch("supply", self.supply["supply_draw"], cell_size, thr[0], self.hits, *keys, offset=cell_offset)
-            launch("supply", self.supply["supply_apply"], word_size, self.planes[plane], self.hits, thr[1], *keys, offset=word_offset)
+            keys = tick_keys(sc.seed, t, purpose)
+            launch("supply", self.supply, word_size, self.planes[plane], *thr,
+                   *map(np.uint32, (*keys, *word_keys(keys))), offset=word_offset)
         if self.wind is not None:
             shifts = sc.wind_shifts(t)
             if shifts.any():

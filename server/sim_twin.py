@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from flatcloud.proto.smoothing import SmoothingHistory, shifted
-from flatcloud.server.rng import Purpose, cell_random, tick_keys
-from flatcloud.server.scene import THRESHOLD_BITS, Effect, Scene
+from flatcloud.server.rng import Purpose, cell_random, lowbias32, tick_keys
+from flatcloud.server.scene import THRESHOLD_BITS, THRESHOLD_ONE, Effect, Scene
 from flatcloud.server.state import CloudState
 
 _DRAW_SHIFT = np.uint32(32 - THRESHOLD_BITS)
@@ -54,10 +54,64 @@ def extinction(cld, thr_ext, seed: int, tick: int):
     return cld & ~(draws(seed, tick, Purpose.EXTINCTION, cld.shape) < thr_ext)
 
 
-def supply(hum, act, thr_hum, thr_act, seed: int, tick: int):
-    """hum' = hum ∨ (rnd < p_hum), act' = act ∨ (rnd < p_act), independent draws per cell."""
-    return (hum | (draws(seed, tick, Purpose.SUPPLY_HUM, hum.shape) < thr_hum),
-            act | (draws(seed, tick, Purpose.SUPPLY_ACT, act.shape) < thr_act))
+def word_keys(keys: tuple[int, int]) -> tuple[int, int]:
+    """Keys of the per-word stream of a supply draw, independent of its per-cell stream."""
+    k1, k2 = keys
+    return lowbias32(k1 ^ 0x9E3779B9), lowbias32(k2 ^ 0x7F4A7C15)
+
+
+def supply_tables(thr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(per word, per cell first-hit) thresholds of supply's skip-sampling, from per-cell ones.
+
+    The cells of a bit-plane word (32 along x) fire independently with p_c =
+    thr_c / 2^24.  The word's own draw first decides whether any of them fires,
+    with q = 1 − Π(1 − p_c); only then are its cells drawn, in order: until
+    the first hit, cell b fires with p_b / (1 − Π_{c ≥ b}(1 − p_c)) (the chance
+    given that some cell from b on fires), after it with p_b.  Same law, one
+    draw per word where nothing happens.  Computed once in float64 and rounded
+    to 24-bit integers, which the kernel and this twin both read.
+    """
+    nz, ny, nx = thr.shape
+    nxw = -(-nx // 32)
+    padded = np.zeros((nz, ny, nxw * 32), np.float64)
+    padded[:, :, :nx] = thr / float(THRESHOLD_ONE)
+    p = padded.reshape(nz, ny, nxw, 32)
+    miss_from = np.cumprod((1.0 - p)[..., ::-1], axis=-1)[..., ::-1]       # Π_{c ≥ b} (1 − p_c)
+    any_from = 1.0 - miss_from
+    with np.errstate(divide="ignore", invalid="ignore"):
+        first = np.where(p > 0, np.minimum(p / np.where(any_from > 0, any_from, 1.0), 1.0), 0.0)
+    word = np.rint(any_from[..., 0] * THRESHOLD_ONE).astype(np.uint32)
+    first = np.rint(first * THRESHOLD_ONE).astype(np.uint32).reshape(nz, ny, nxw * 32)[:, :, :nx]
+    return word, np.ascontiguousarray(first)
+
+
+def supply_variable(v: np.ndarray, thr: np.ndarray, seed: int, tick: int, purpose: Purpose, tables=None) -> np.ndarray:
+    """v' = v ∨ hit, each cell hit with its probability, skip-sampled a word at a time (:func:`supply_tables`)."""
+    word_thr, first_thr = tables if tables is not None else supply_tables(thr)
+    nz, ny, nx = v.shape
+    keys = tick_keys(seed, tick, purpose)
+    fired = (cell_random(word_keys(keys), cell_indices(word_thr.shape)) >> _DRAW_SHIFT) < word_thr
+    k, j, w = np.nonzero(fired)
+    hits = np.zeros_like(v)
+    need = np.ones(len(w), bool)                       # no hit yet in the word
+    for b in range(32):
+        i = 32 * w + b
+        inside = i < nx
+        kk, jj, ii = k[inside], j[inside], i[inside]
+        d = cell_random(keys, (ii + nx * (jj + ny * kk)).astype(np.uint32)) >> _DRAW_SHIFT
+        n = need[inside]
+        hit = np.where(n, d < first_thr[kk, jj, ii], d < thr[kk, jj, ii])
+        hits[kk, jj, ii] = hit
+        need[np.flatnonzero(inside)[hit]] = False
+    return v | hits
+
+
+def supply(hum, act, thr_hum, thr_act, seed: int, tick: int, tables=(None, None)):
+    """hum' = hum ∨ (hit with p_hum), act' = act ∨ (hit with p_act), independent per cell and stream.
+
+    Skip-sampled per word (:func:`supply_tables`); ``tables`` caches the tables of (hum, act)."""
+    return (supply_variable(hum, thr_hum, seed, tick, Purpose.SUPPLY_HUM, tables[0]),
+            supply_variable(act, thr_act, seed, tick, Purpose.SUPPLY_ACT, tables[1]))
 
 
 def wind(field: np.ndarray, shifts: np.ndarray) -> np.ndarray:
@@ -80,6 +134,7 @@ class ReferenceSimulation:
     def __init__(self, scene: Scene, state: CloudState | None = None) -> None:
         self.scene = scene
         self.thr_ext, self.thr_hum, self.thr_act = scene.thresholds()
+        self._supply_tables = (supply_tables(self.thr_hum), supply_tables(self.thr_act))
         self._state = (state or CloudState.empty(scene.shape)).copy()
         self.smoothing = self._smoothing_history()
 
@@ -99,6 +154,7 @@ class ReferenceSimulation:
         smoothing_changed = (scene.wants(Effect.SMOOTHING), scene.smoothing) != (self.scene.wants(Effect.SMOOTHING), self.scene.smoothing)
         self.scene = scene
         self.thr_ext, self.thr_hum, self.thr_act = scene.thresholds()
+        self._supply_tables = (supply_tables(self.thr_hum), supply_tables(self.thr_act))
         if smoothing_changed:
             self.smoothing = self._smoothing_history()
 
@@ -122,7 +178,7 @@ class ReferenceSimulation:
             if sc.wants(Effect.EXTINCTION):
                 cld = extinction(cld, self.thr_ext, sc.seed, t)
             if sc.wants(Effect.SUPPLY):
-                hum, act = supply(hum, act, self.thr_hum, self.thr_act, sc.seed, t)
+                hum, act = supply(hum, act, self.thr_hum, self.thr_act, sc.seed, t, self._supply_tables)
             if sc.wants(Effect.WIND):
                 shifts = sc.wind_shifts(t)
                 hum, act, cld = wind(hum, shifts), wind(act, shifts), wind(cld, shifts)

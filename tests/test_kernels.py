@@ -132,33 +132,30 @@ def test_spread_smoothing_of_every_window_matches_reference(runtime, radius, fra
     run_both(scene, random_state(scene.shape, seed=spread), ticks=2 * spread + 2, runtime=runtime)
 
 
-def test_supply_draw_decides_ties_of_the_compact_thresholds_exactly(runtime):
-    """Thresholds whose 16 high bits equal the draw's: supply_apply settles them against the full threshold."""
+@pytest.mark.parametrize("nx", [70, 32, 5])
+def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx):
+    """Words whose cells mix p = 0, small, large and 1 (a partial last word too): the device fires the same cells."""
     from flatcloud.server import bitplanes
-    from flatcloud.server.automaton import compact_thresholds
     from flatcloud.server.rng import Purpose, tick_keys
     from flatcloud.server.scene import THRESHOLD_ONE
-    from flatcloud.server.sim_twin import draws
+    from flatcloud.server.sim_twin import supply_tables, supply_variable, word_keys
 
-    shape = (3, 5, 70)                                      # (nz, ny, nx): a partial last word
-    keys = tick_keys(123, 9, Purpose.SUPPLY_HUM)
-    d = draws(123, 9, Purpose.SUPPLY_HUM, shape)
-    rng = np.random.default_rng(4)
-    # ties on the high bits, both ways (d < thr and d >= thr), plus 0, the top of the range and plain random ones
-    thr = np.select([rng.random(shape) < 0.3, rng.random(shape) < 0.5, rng.random(shape) < 0.1, rng.random(shape) < 0.1],
-                    [d + 1, (d & ~np.uint32(0xFF)) + rng.integers(0, 256, shape, dtype=np.uint32), np.uint32(0), np.uint32(THRESHOLD_ONE)],
-                    rng.integers(0, THRESHOLD_ONE + 1, shape, dtype=np.uint32)).astype(np.uint32)
-    thr = np.minimum(thr, np.uint32(THRESHOLD_ONE))
-    ties = (d >> 8) == compact_thresholds(thr)
-    assert ties.mean() > 0.5 and (ties & (d < thr)).any() and (ties & (d >= thr)).any()
-    nz, ny, nx = shape
+    shape = (3, 6, nx)
+    rng = np.random.default_rng(nx)
+    p = rng.choice([0.0, 0.001, 0.05, 0.4, 0.97, 1.0], size=shape, p=[0.3, 0.2, 0.2, 0.15, 0.1, 0.05])
+    p[0] = 0.0                                            # a layer that never fires
+    thr = np.rint(p * THRESHOLD_ONE).astype(np.uint32)
+    nz, ny, _ = shape
     nxw = bitplanes.words_per_row(nx)
     k = runtime.kernels("automaton.cl", dict(NX=nx, NY=ny, NZ=nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(nx):#x}u"))
-    start = rng.random(shape) < 0.2
-    plane, hits = runtime.upload(bitplanes.pack(start)), runtime.upload(np.zeros(nx * ny * nz, np.uint8))
-    k1, k2 = (np.uint32(v) for v in keys)
-    k["supply_draw"](runtime.queue, (nx, ny, nz), None, runtime.upload(compact_thresholds(thr)), hits, k1, k2)
-    k["supply_apply"](runtime.queue, (nxw, ny, nz), None, plane, hits, runtime.upload(thr), k1, k2)
-    words = np.empty((nz, ny, nxw), np.uint32)
-    cl.enqueue_copy(runtime.queue, words, plane)
-    assert np.array_equal(bitplanes.unpack(words, nx), start | (d < thr))
+    for tick in range(4):
+        start = rng.random(shape) < 0.2
+        plane = runtime.upload(bitplanes.pack(start))
+        keys = tick_keys(99, tick, Purpose.SUPPLY_ACT)
+        tables = [runtime.upload(t) for t in (*supply_tables(thr), thr)]
+        k["supply"](runtime.queue, (nxw, ny, nz), None, plane, *tables, *(np.uint32(v) for v in (*keys, *word_keys(keys))))
+        words = np.empty((nz, ny, nxw), np.uint32)
+        cl.enqueue_copy(runtime.queue, words, plane)
+        got, want = bitplanes.unpack(words, nx), supply_variable(start, thr, 99, tick, Purpose.SUPPLY_ACT)
+        assert np.array_equal(got, want), f"tick {tick}: {np.count_nonzero(got != want)} cells differ"
+        assert not (want[0] & ~start[0]).any() and (want | ~(p == 1.0)).all()

@@ -28,7 +28,7 @@ def launches_after(scene, ticks=TICKS, state=None, atlas_every_tick=True):
 def test_all_effects_each_launch_every_tick():
     _, counts = launches_after(make_scene())
     assert counts["growth"] == TICKS and counts["extinction"] == TICKS and counts["atlas"] == TICKS
-    assert counts["supply"] == 4 * TICKS          # draw + apply, for hum and for act
+    assert counts["supply"] == 2 * TICKS          # one skip-sampling launch for hum, one for act
     assert counts["smoothing"] == 4 * TICKS       # ring copy + t, x, y passes
     assert counts["wind"] > 0
 

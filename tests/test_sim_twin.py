@@ -100,6 +100,30 @@ def test_extinction_and_supply_fire_with_their_probability(p):
         assert not np.array_equal(hum, act)   # independent streams
 
 
+def test_skip_sampled_supply_fires_each_cell_with_its_own_probability():
+    """Within a word the cells have different p: each position fires with its p, independently of its neighbours."""
+    p_row = np.array([0.0, 0.002, 0.5, 0.02, 1.0, 0.2, 0.0, 0.7] * 4 + [0.1, 0.3, 0.05])   # 35 cells: a partial word
+    shape = (16, 256, p_row.size)
+    thr = np.broadcast_to(np.rint(p_row * 2**24).astype(np.uint32), shape).copy()
+    fired = np.stack([ref.supply_variable(np.zeros(shape, bool), thr, 5, t, Purpose.SUPPLY_HUM) for t in range(6)])
+    rate = fired.reshape(-1, p_row.size).mean(axis=0)
+    n = fired.size / p_row.size
+    assert np.all(np.abs(rate - p_row) <= 5 * np.sqrt(p_row * (1 - p_row) / n) + 1e-9), (rate, p_row)
+    a, b = fired[..., 2].ravel(), fired[..., 3].ravel()      # neighbours in a word: independent
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.03
+    assert abs(np.corrcoef(fired[..., 2].ravel(), fired[..., 7].ravel())[0, 1]) < 0.03
+
+
+def test_supply_tables_word_and_first_hit_thresholds():
+    thr = np.zeros((1, 1, 40), np.uint32)
+    thr[0, 0, 3] = 1 << 23                                   # p = 1/2 in word 0, nothing else
+    thr[0, 0, 33] = 1 << 24                                  # p = 1 in word 1
+    word, first = ref.supply_tables(thr)
+    assert word.tolist() == [[[1 << 23, 1 << 24]]]
+    assert first[0, 0, 3] == 1 << 24 and first[0, 0, 33] == 1 << 24     # given a hit in the word, it is this cell
+    assert first.sum() == 2 << 24
+
+
 @pytest.mark.parametrize("kernel", ["box", "gaussian"])
 def test_smoothing_preserves_mass_and_spreads_a_point(kernel):
     sm = Smoothing(radius=2, frames=3, kernel=SmoothingKernel(kernel))

@@ -83,9 +83,9 @@ def tick_traffic(pipe: Pipeline, cloud_cells: int) -> dict[str, int]:
         traffic["growth"] = 6 * P                       # read hum, act, cld; write all three
     if auto.extinction is not None:
         traffic["extinction"] = 2 * P + 4 * cloud_cells  # cld in place; thresholds where clouds are
-    if auto.supplies:   # per cell of the box: compact threshold (2 B), hit byte written and read back; the plane's words
-        traffic["supply"] = sum(4 * int(np.prod(cells)) + 8 * int(np.prod(words))
-                                for _, _, _, (_, cells), (_, words) in auto.supplies)
+    if auto.supplies:   # per word of the box: its threshold and the plane word in and out; per cell of a fired word: two thresholds
+        traffic["supply"] = int(sum(12 * int(np.prod(words)) + 8 * 32 * fired
+                                    for (_, _, _, _, (_, words)), fired in zip(auto.supplies, auto.fired_words)))
     if auto.wind is not None:
         traffic["wind"] = 6 * P
     atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
