@@ -7,6 +7,7 @@ compute float(sum) * float32(1/total), so on IEEE devices it is exact.
 from __future__ import annotations
 
 import numpy as np
+import pyopencl as cl
 import pytest
 
 from helpers import make_scene, random_state
@@ -98,3 +99,63 @@ def test_spread_smoothing_matches_reference_every_tick(runtime, size, radius, fr
 def test_spread_smoothing_from_a_state_not_on_a_multiple(runtime):
     scene = make_scene((21, 11, 6), spread=4)
     run_both(scene, random_state(scene.shape, seed=9, tick=5), ticks=12, runtime=runtime)
+
+
+# -- every window shape, both kernels, both atlas depths, each width of the sums between passes --------
+
+_WINDOWS = [(0, 1, "box"), (1, 2, "box"), (2, 4, "box"), (3, 7, "box"), (8, 16, "box"), (5, 1, "box"),
+            (0, 3, "gaussian"), (1, 2, "gaussian"), (2, 9, "gaussian"), (4, 8, "gaussian"), (5, 2, "gaussian")]
+
+
+@pytest.mark.parametrize("radius, frames, kernel", _WINDOWS, ids=lambda v: str(v))
+@pytest.mark.parametrize("bits", [8, 16])
+def test_smoothing_of_every_window_matches_reference(runtime, radius, frames, kernel, bits):
+    # odd sizes: rows of one word and a few cells past it, fewer layers than taps
+    size = (35, 11, 3) if radius % 2 else (66, 5, 9)
+    scene = make_scene(size, effects=["growth", "extinction", "supply", "smoothing"], radius=radius, frames=frames, kernel=kernel, bits=bits)
+    dev, _ = run_both(scene, random_state(scene.shape, seed=radius * 17 + frames), ticks=frames + 1, runtime=runtime,
+                      check_every_tick=False)
+    total = scene.smoothing.total_weight()
+    assert dev.smoothing.sum_size == (1 if total < 1 << 8 else 2 if total < 1 << 16 else 4)
+
+
+@pytest.mark.parametrize("size", [(1, 1, 1), (33, 1, 17), (31, 23, 1), (97, 3, 2)], ids=lambda s: "x".join(map(str, s)))
+def test_smoothing_on_degenerate_grids(runtime, size):
+    scene = make_scene(size, radius=3, frames=3, kernel="gaussian")
+    run_both(scene, random_state(scene.shape, seed=7), ticks=4, runtime=runtime)
+
+
+@pytest.mark.parametrize("radius, frames, kernel, spread", [(8, 16, "box", 2), (0, 1, "gaussian", 3), (2, 9, "gaussian", 4), (1, 2, "box", 7)])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_spread_smoothing_of_every_window_matches_reference(runtime, radius, frames, kernel, spread, bits):
+    scene = make_scene((37, 7, 13), radius=radius, frames=frames, kernel=kernel, spread=spread, bits=bits)
+    run_both(scene, random_state(scene.shape, seed=spread), ticks=2 * spread + 2, runtime=runtime)
+
+
+@pytest.mark.parametrize("nx", [70, 32, 5])
+def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx):
+    """Words whose cells mix p = 0, small, large and 1 (a partial last word too): the device fires the same cells."""
+    from flatcloud.server import bitplanes
+    from flatcloud.server.rng import Purpose, tick_keys
+    from flatcloud.server.scene import THRESHOLD_ONE
+    from flatcloud.server.sim_twin import supply_tables, supply_variable, word_keys
+
+    shape = (3, 6, nx)
+    rng = np.random.default_rng(nx)
+    p = rng.choice([0.0, 0.001, 0.05, 0.4, 0.97, 1.0], size=shape, p=[0.3, 0.2, 0.2, 0.15, 0.1, 0.05])
+    p[0] = 0.0                                            # a layer that never fires
+    thr = np.rint(p * THRESHOLD_ONE).astype(np.uint32)
+    nz, ny, _ = shape
+    nxw = bitplanes.words_per_row(nx)
+    k = runtime.kernels("automaton.cl", dict(NX=nx, NY=ny, NZ=nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(nx):#x}u"))
+    for tick in range(4):
+        start = rng.random(shape) < 0.2
+        plane = runtime.upload(bitplanes.pack(start))
+        keys = tick_keys(99, tick, Purpose.SUPPLY_ACT)
+        tables = [runtime.upload(t) for t in (*supply_tables(thr), thr)]
+        k["supply"](runtime.queue, (nxw, ny, nz), None, plane, *tables, *(np.uint32(v) for v in (*keys, *word_keys(keys))))
+        words = np.empty((nz, ny, nxw), np.uint32)
+        cl.enqueue_copy(runtime.queue, words, plane)
+        got, want = bitplanes.unpack(words, nx), supply_variable(start, thr, 99, tick, Purpose.SUPPLY_ACT)
+        assert np.array_equal(got, want), f"tick {tick}: {np.count_nonzero(got != want)} cells differ"
+        assert not (want[0] & ~start[0]).any() and (want | ~(p == 1.0)).all()
