@@ -1,7 +1,10 @@
 """A viewer's connection to a flatcloud server: the asyncio driver of the sans-I/O session.
 
 ``StreamViewer(url).updates()`` yields one :class:`Update` per frame applied
-to the atlas replica.  It verifies every frame's hash, asks for a keyframe by
+to the atlas replica: an :class:`~flatcloud.client.replica.AtlasReplica` for
+the atlas codec, a :class:`~flatcloud.client.cell_replica.CellReplica` for the
+cell codec (the viewer offers ``codecs``, both by default, cells preferred;
+the server's Welcome says which it picked).  It verifies every frame's hash, asks for a keyframe by
 itself when one fails, and reconnects with backoff when the connection drops
 (a new connection always starts from a keyframe, so a stale baseline is never
 applied).
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 import websockets
 from websockets.asyncio.client import connect
 
+from flatcloud.client.cell_replica import CellReplica
 from flatcloud.client.replica import AtlasReplica
 from flatcloud.errors import Refused
 from flatcloud.proto import limits
@@ -47,6 +51,7 @@ class Update:
     latency_s: float       # server wall clock at the tick to applied here (same-host clocks)
     hash_ok: bool
     tiles: tuple[int, ...]
+    codec: str = "atlas"   # "atlas" or "cells"
 
     @property
     def ratio(self) -> float:
@@ -63,12 +68,19 @@ class ServerRefused(Refused):
 
 FATAL = {m.ErrorCode.UNAUTHORIZED, m.ErrorCode.UNSUPPORTED_VERSION}
 
+#: What a viewer offers unless told otherwise: both codecs, the cell codec preferred.
+DEFAULT_CODECS = (m.Codec.CELLS, m.Codec.ATLAS)
+#: ``--codec`` names.
+CODEC_NAMES = {"atlas": (m.Codec.ATLAS,), "cells": (m.Codec.CELLS,), "auto": DEFAULT_CODECS}
+
 
 class StreamViewer:
-    def __init__(self, url: str, name: str = "viewer", token: str = "", reconnect: bool = True) -> None:
+    def __init__(self, url: str, name: str = "viewer", token: str = "", reconnect: bool = True,
+                 codecs: tuple[m.Codec, ...] = DEFAULT_CODECS) -> None:
         self.url, self.name, self.token, self.reconnect = url, name, token, reconnect
+        self.codecs = tuple(codecs)
         self.welcome: m.Welcome | None = None
-        self.replica: AtlasReplica | None = None
+        self.replica: AtlasReplica | CellReplica | None = None
         self.scene: m.SceneSummary | None = None
         self.resyncs = 0
         self.reconnects = 0
@@ -93,7 +105,7 @@ class StreamViewer:
             self.reconnects += 1
 
     async def _one_connection(self) -> AsyncIterator[Update]:
-        session = ViewerSession(self.token, self.name)
+        session = ViewerSession(self.token, self.name, codecs=self.codecs)
         # The Welcome and the first keyframe can arrive in one read, before the
         # limit can be tightened, so the connection starts at the protocol-wide
         # bound and narrows to this atlas's worst-case keyframe once welcomed.
@@ -113,7 +125,12 @@ class StreamViewer:
                         self._welcomed(event, ws, session)
                     elif isinstance(event, m.SceneUpdate):
                         self.scene = event.scene
-                    elif isinstance(event, (m.Keyframe, m.Delta)):
+                        if isinstance(self.replica, CellReplica):
+                            try:
+                                self.replica.scene_update(event.tick, event.scene)
+                            except m.ProtocolError as exc:
+                                session.close_with(exc.code, exc.message)
+                    elif isinstance(event, (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)):
                         update = self._apply(event, len(data), received_at, session)
                         if update is not None:
                             yield update
@@ -129,9 +146,16 @@ class StreamViewer:
                     await ws.close()
                     return
 
+    @property
+    def codec(self) -> str:
+        """The codec of the current connection: "cells" or "atlas"."""
+        return "cells" if isinstance(self.replica, CellReplica) else "atlas"
+
     def _welcomed(self, welcome: m.Welcome, ws, session: ViewerSession) -> None:
         layout = welcome.scene.layout
-        if self.replica is None or self.replica.layout != layout:
+        if welcome.codec is m.Codec.CELLS:
+            self.replica = CellReplica(layout, welcome.scene)     # a new connection: a new weather timeline
+        elif self.replica is None or self.replica.layout != layout or isinstance(self.replica, CellReplica):
             self.replica = AtlasReplica(layout)
         else:
             self.replica.valid = False          # a new connection: wait for its keyframe
@@ -155,4 +179,4 @@ class StreamViewer:
             self.resyncs += 1
             session.request_keyframe("hash mismatch")
         latency = received_at - frame.sent_at_us * 1e-6 if frame.sent_at_us else float("nan")
-        return Update(applied.tick, applied.kind, wire_bytes, replica.raw_bytes, latency, applied.hash_ok, applied.tiles)
+        return Update(applied.tick, applied.kind, wire_bytes, replica.raw_bytes, latency, applied.hash_ok, applied.tiles, self.codec)

@@ -51,6 +51,8 @@ def fields(msg) -> dict:
 
     out = {}
     for fd in msg.DESCRIPTOR.fields:
+        if fd.type == F.TYPE_MESSAGE and not fd.is_repeated and not msg.HasField(fd.name):
+            continue            # an absent sub-message (a SceneSummary's cells for atlas viewers) is left out
         v = getattr(msg, fd.name)
         out[fd.name] = [value(fd, x) for x in v] if fd.is_repeated else value(fd, v)
     return out
@@ -107,7 +109,73 @@ def vector_messages():
         ("weather_change", m.WeatherChange("admin-secret", 7, '{"wind": [0, 1, 2]}')),
         ("change_result", m.ChangeResult(7, True, "", -1, 120)),
     ]
-    return messages, layout, base, new
+    return messages + cell_vector_messages(), layout, base, new
+
+
+def cell_vector_messages():
+    """The cell codec's vectors (README.md, "Cell codec stream"): a viewer's Hello listing codecs, the Welcome that
+    picks the cell codec, keyframes and deltas of several ticks on an 8-bit and a 16-bit grid (several tiles, wind,
+    spread smoothing on the 16-bit one), a CellDelta carrying two steps, and a SceneUpdate changing the wind."""
+    from dataclasses import replace
+
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.cell_stream import StepRule
+    from flatcloud.proto.cells import CellCompressor
+    from flatcloud.proto.delta import atlas_hash
+
+    out = [("hello_codecs", m.Hello(1, "", "viewer-c", (m.Codec.CELLS, m.Codec.ATLAS)))]
+    for bits, smoothing, spread in ((8, ("box", 1, 2), 1), (16, ("gaussian", 1, 2), 2)):
+        run = cell_run(bits, smoothing, spread)
+        name = f"{bits}bit"
+        summary = run["summary"]
+        out.append((f"welcome_cells_{name}", m.Welcome(summary, 43, "flatcloud 0.1.0", 1, m.Codec.CELLS)))
+        z = CellCompressor(1)
+        t0, planes = run["keyframe_tick"], run["planes"]
+        out.append((f"cell_keyframe_{name}", m.CellKeyframe(t0, z.keyframe(*run["window"], summary.layout.nx, run["spread_state"]),
+                                                           atlas_hash(run["atlases"][t0]), 1700000000000000)))
+        rule = StepRule.of(summary.cells, summary.effects, summary.layout.nz)
+        from flatcloud.proto.cells import shift_plane
+        steps = {t: z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1), summary.layout.nx), planes[t], summary.layout.nx)
+                 for t in range(t0 + 1, t0 + 4)}
+        out.append((f"cell_delta_{name}", m.CellDelta(t0, t0 + 1, (steps[t0 + 1],), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
+        out.append((f"cell_delta_{name}_two_steps", m.CellDelta(t0 + 1, t0 + 3, (steps[t0 + 2], steps[t0 + 3]),
+                                                                atlas_hash(run["atlases"][t0 + 3]), 1700000000150000)))
+    out.append(("scene_update_cells", m.SceneUpdate(12, replace(summary, cells=replace(summary.cells, wind=(1.0, -0.5))))))
+    return out
+
+
+def cell_run(bits: int, smoothing: tuple[str, int, int], spread: int) -> dict:
+    """A tiny deterministic cell stream (pure NumPy, the protocol's own rules): 8x3x5 cells, 5 tiles of 8x3, wind
+    [0, 1, 0.5], the cld plane of each tick t a fixed pseudo-random pattern moved by the wind, smoothed as stated;
+    the atlases are what a viewer must compute (its hash in each frame)."""
+    import numpy as np
+
+    from flatcloud.proto import bitplanes
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.atlas import AtlasLayout
+    from flatcloud.proto.cell_stream import StepRule, keyframe_window
+    from flatcloud.proto.cells import shift_plane
+    from flatcloud.proto.smoothing import SmoothingHistory
+
+    layout = AtlasLayout(8, 3, 5, bits)
+    kernel, radius, frames = smoothing
+    cells = m.CellSettings(radius, frames, kernel, spread, (0.0, 1.0, 0.5))
+    summary = m.SceneSummary(layout, 20.0, ("growth", "smoothing", "wind"), m.Light((0.0, 0.6, 0.8), 0.9, 80.0), 7, "tiny", cells)
+    rule = StepRule.of(cells, summary.effects, layout.nz)
+    rng = np.random.default_rng(bits)
+    planes = [bitplanes.pack(rng.random((5, 3, 8)) < 0.3)]
+    for t in range(1, 12):
+        flips = bitplanes.pack(rng.random((5, 3, 8)) < 0.1)
+        planes.append(shift_plane(planes[-1], rule.shifts(t - 1), layout.nx) ^ flips)
+    history = SmoothingHistory(rule.smoothing, bitplanes.unpack(planes[0], 8), 0)
+    atlases = {0: history.atlas(layout)}
+    for t in range(1, 12):
+        history.push(bitplanes.unpack(planes[t], 8), t)
+        atlases[t] = history.atlas(layout)
+    t0 = 7
+    ticks, state = keyframe_window(rule, 0, t0)
+    window = ([planes[t] for t in ticks], [rule.shifts(a - 1) if a != b else np.zeros(5, np.int32) for a, b in zip(ticks, ticks[1:])])
+    return {"summary": summary, "planes": planes, "atlases": atlases, "keyframe_tick": t0, "window": window, "spread_state": state}
 
 
 def vectors() -> dict:
@@ -127,10 +195,19 @@ def vectors() -> dict:
     return {
         "description": "flatcloud wire protocol v1 test vectors: each frame's bytes (hex) and the message they carry, by the "
                        "schema's field and enum names (see README.md, Test vectors). The atlas for keyframe/delta is 4x2x3, "
-                       "8-bit (cols 3, rows 1); base all zeros, new has tile 1 = [[1,2,3,4],[5,6,7,255]].",
+                       "8-bit (cols 3, rows 1); base all zeros, new has tile 1 = [[1,2,3,4],[5,6,7,255]]. The cell_* vectors "
+                       "are a tiny 8x3x5 cell stream (generate.py cell_run; 'cells' below: each tick's cld plane and atlas).",
         "atlas": {"layout": layout_fields, "base_hex": base.tobytes().hex(), "new_hex": new.tobytes().hex()},
         "frames": frames,
+        "cells": {f"{bits}bit": cell_fields(bits, smoothing, spread) for bits, smoothing, spread in ((8, ("box", 1, 2), 1), (16, ("gaussian", 1, 2), 2))},
     }
+
+
+def cell_fields(bits, smoothing, spread) -> dict:
+    """Each tick's packed cld plane and raw atlas (hex) of :func:`cell_run`: what a viewer's replica must hold."""
+    run = cell_run(bits, smoothing, spread)
+    return {"planes_hex": [p.astype("<u4").tobytes().hex() for p in run["planes"]],
+            "atlases_hex": [run["atlases"][t].tobytes().hex() for t in sorted(run["atlases"])]}
 
 
 def write_vectors(path: Path = VECTORS) -> Path:

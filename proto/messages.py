@@ -39,6 +39,21 @@ class ErrorCode(enum.IntEnum):
     RATE_LIMITED = pb.RATE_LIMITED
 
 
+class Codec(enum.IntEnum):
+    """How the server brings a viewer's atlas up to date (proto/README.md, "Codecs")."""
+
+    UNSPECIFIED = pb.CODEC_UNSPECIFIED      # in a Welcome: the Hello listed none, the atlas codec (protocol v1 viewers)
+    ATLAS = pb.CODEC_ATLAS
+    CELLS = pb.CODEC_CELLS
+
+
+#: Most codecs a Hello may list; most steps one CellDelta may carry (the server's ring is shorter).
+MAX_HELLO_CODECS = 8
+MAX_CELL_STEPS = 64
+
+_KERNELS = {"box": pb.KERNEL_BOX, "gaussian": pb.KERNEL_GAUSSIAN}
+
+
 class ProtocolError(FlatcloudError):
     """Input that breaks the protocol; ``code`` goes into the Error frame sent before closing."""
 
@@ -82,6 +97,17 @@ class Light:
 
 
 @dataclass(frozen=True)
+class CellSettings:
+    """The smoothing and the wind of a scene, as a cell-codec viewer needs them (kernel: "box" or "gaussian")."""
+
+    radius: int = 1
+    frames: int = 2
+    kernel: str = "box"
+    spread: int = 1
+    wind: tuple[float, ...] = (0.0,)
+
+
+@dataclass(frozen=True)
 class SceneSummary:
     layout: AtlasLayout
     tick_hz: float
@@ -89,6 +115,7 @@ class SceneSummary:
     light: Light = field(default_factory=Light)
     seed: int = 0
     name: str = ""
+    cells: CellSettings | None = None    # only in what cell-codec viewers are sent
 
 
 @dataclass(frozen=True)
@@ -96,6 +123,7 @@ class Hello:
     protocol_version: int = PROTOCOL_VERSION
     token: str = ""
     viewer_name: str = ""
+    codecs: tuple[Codec, ...] = ()       # preferred first; () : the atlas codec, as protocol v1 viewers
 
 
 @dataclass(frozen=True)
@@ -104,6 +132,7 @@ class Welcome:
     epoch: int = 0
     server: str = ""
     protocol_version: int = PROTOCOL_VERSION
+    codec: Codec = Codec.UNSPECIFIED
 
 
 @dataclass(frozen=True)
@@ -120,6 +149,23 @@ class Delta:
     tick: int
     tiles: tuple[int, ...]
     diffs: bytes          # zstd frame of the concatenated per-tile differences
+    atlas_hash: bytes
+    sent_at_us: int = 0
+
+
+@dataclass(frozen=True)
+class CellKeyframe:
+    tick: int
+    payload: bytes        # proto/cells.py keyframe payload
+    atlas_hash: bytes
+    sent_at_us: int = 0
+
+
+@dataclass(frozen=True)
+class CellDelta:
+    base_tick: int
+    tick: int
+    steps: tuple[bytes, ...]   # one cell delta per step, base_tick -> base_tick + 1 first
     atlas_hash: bytes
     sent_at_us: int = 0
 
@@ -169,7 +215,8 @@ class ChangeResult:
     tick: int = 0
 
 
-Message = Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate | WeatherChange | ChangeResult
+Message = (Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate | WeatherChange | ChangeResult
+           | CellKeyframe | CellDelta)
 
 
 # -- encoding -------------------------------------------------------------------
@@ -180,8 +227,12 @@ def _layout_pb(layout: AtlasLayout) -> pb.AtlasLayout:
 
 def _scene_pb(s: SceneSummary) -> pb.SceneSummary:
     d = s.light.direction
-    return pb.SceneSummary(atlas=_layout_pb(s.layout), tick_hz=s.tick_hz, effects=list(s.effects), seed=s.seed, name=s.name,
-                           light=pb.Light(dir_x=d[0], dir_y=d[1], dir_z=d[2], albedo=s.light.albedo, extinction=s.light.extinction))
+    out = pb.SceneSummary(atlas=_layout_pb(s.layout), tick_hz=s.tick_hz, effects=list(s.effects), seed=s.seed, name=s.name,
+                          light=pb.Light(dir_x=d[0], dir_y=d[1], dir_z=d[2], albedo=s.light.albedo, extinction=s.light.extinction))
+    if s.cells is not None:
+        c = s.cells
+        out.cells.CopyFrom(pb.CellSettings(radius=c.radius, frames=c.frames, kernel=_KERNELS[c.kernel], spread=c.spread, wind=list(c.wind)))
+    return out
 
 
 def encode(msg: Message) -> bytes:
@@ -189,9 +240,16 @@ def encode(msg: Message) -> bytes:
     f = pb.Frame()
     match msg:
         case Hello():
-            f.hello.CopyFrom(pb.Hello(protocol_version=msg.protocol_version, token=msg.token, viewer_name=msg.viewer_name))
+            f.hello.CopyFrom(pb.Hello(protocol_version=msg.protocol_version, token=msg.token, viewer_name=msg.viewer_name,
+                                      codecs=[int(c) for c in msg.codecs]))
         case Welcome():
-            f.welcome.CopyFrom(pb.Welcome(protocol_version=msg.protocol_version, scene=_scene_pb(msg.scene), epoch=msg.epoch, server=msg.server))
+            f.welcome.CopyFrom(pb.Welcome(protocol_version=msg.protocol_version, scene=_scene_pb(msg.scene), epoch=msg.epoch, server=msg.server,
+                                          codec=int(msg.codec)))
+        case CellKeyframe():
+            f.cell_keyframe.CopyFrom(pb.CellKeyframe(tick=msg.tick, payload=msg.payload, atlas_hash=msg.atlas_hash, sent_at_us=msg.sent_at_us))
+        case CellDelta():
+            f.cell_delta.CopyFrom(pb.CellDelta(base_tick=msg.base_tick, tick=msg.tick, steps=list(msg.steps), atlas_hash=msg.atlas_hash,
+                                               sent_at_us=msg.sent_at_us))
         case Keyframe():
             f.keyframe.CopyFrom(pb.Keyframe(tick=msg.tick, atlas=msg.atlas, atlas_hash=msg.atlas_hash, sent_at_us=msg.sent_at_us))
         case Delta():
@@ -254,8 +312,29 @@ def _scene(p: pb.SceneSummary) -> SceneSummary:
     if len(p.effects) > 32:
         raise _bad("more than 32 effects")
     light = Light((p.light.dir_x, p.light.dir_y, p.light.dir_z), p.light.albedo, p.light.extinction) if p.HasField("light") else Light()
-    return SceneSummary(_layout(p.atlas), p.tick_hz, tuple(_text(e, "effect", 64) for e in p.effects), light, p.seed,
-                        _text(p.name, "scene name", 256))
+    layout = _layout(p.atlas)
+    cells = _cell_settings(p.cells, layout) if p.HasField("cells") else None
+    return SceneSummary(layout, p.tick_hz, tuple(_text(e, "effect", 64) for e in p.effects), light, p.seed,
+                        _text(p.name, "scene name", 256), cells)
+
+
+def _cell_settings(p: pb.CellSettings, layout: AtlasLayout) -> CellSettings:
+    """The scene format's own bounds (server/scene.py): a viewer never smooths what a scene could not ask for."""
+    kernel = {v: k for k, v in _KERNELS.items()}.get(p.kernel)
+    if kernel is None:
+        raise _bad(f"unknown smoothing kernel {p.kernel}")
+    if p.radius > limits.MAX_SMOOTHING_RADIUS or not 1 <= p.frames <= limits.MAX_SMOOTHING_FRAMES \
+            or not 1 <= p.spread <= limits.MAX_SMOOTHING_SPREAD:
+        raise _bad(f"smoothing radius {p.radius} / frames {p.frames} / spread {p.spread} outside the scene limits")
+    taps = 2 * p.radius + 1
+    space = taps if kernel == "box" else 2 ** (taps - 1)
+    time_w = p.frames if kernel == "box" else 2 ** (p.frames - 1)
+    if space ** 3 * time_w * p.spread >= limits.MAX_SMOOTHING_WEIGHT:
+        raise _bad("smoothing weights sum over the 32-bit limit")
+    wind = tuple(p.wind)
+    if not 1 <= len(wind) <= layout.nz or not all(math.isfinite(v) and abs(v) <= layout.nx for v in wind):
+        raise _bad(f"wind of {len(wind)} speeds: needs 1..{layout.nz} finite speeds of at most {layout.nx} cells per tick")
+    return CellSettings(p.radius, p.frames, kernel, p.spread, wind)
 
 
 def _tiles(values) -> tuple[int, ...]:
@@ -284,11 +363,31 @@ def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
     m = getattr(f, kind)
     match kind:
         case "hello":
-            return Hello(m.protocol_version, _text(m.token, "token", limits.MAX_TOKEN_BYTES), _text(m.viewer_name, "viewer name", limits.MAX_VIEWER_NAME_BYTES))
+            if len(m.codecs) > MAX_HELLO_CODECS:
+                raise _bad(f"hello lists {len(m.codecs)} codecs, at most {MAX_HELLO_CODECS}")
+            codecs = tuple(Codec(c) for c in m.codecs if c in (Codec.ATLAS, Codec.CELLS))   # unknown (newer) codecs are ignored
+            return Hello(m.protocol_version, _text(m.token, "token", limits.MAX_TOKEN_BYTES), _text(m.viewer_name, "viewer name", limits.MAX_VIEWER_NAME_BYTES),
+                         codecs)
         case "welcome":
             if not m.HasField("scene"):
                 raise _bad("welcome without a scene summary")
-            return Welcome(_scene(m.scene), m.epoch, _text(m.server, "server", 256), m.protocol_version)
+            if m.codec not in Codec._value2member_map_:
+                raise _bad(f"welcome picks unknown codec {m.codec}")
+            codec = Codec(m.codec)
+            scene = _scene(m.scene)
+            if (codec is Codec.CELLS) != (scene.cells is not None):
+                raise _bad("a welcome picks the cell codec exactly when its scene carries cell settings")
+            return Welcome(scene, m.epoch, _text(m.server, "server", 256), m.protocol_version, codec)
+        case "cell_keyframe":
+            return CellKeyframe(m.tick, bytes(m.payload), _hash(m.atlas_hash, "atlas hash"), m.sent_at_us)
+        case "cell_delta":
+            if m.base_tick >= m.tick:
+                raise _bad(f"cell delta from tick {m.base_tick} to tick {m.tick} does not go forward")
+            if m.tick - m.base_tick > MAX_CELL_STEPS:
+                raise _bad(f"cell delta spans {m.tick - m.base_tick} ticks, at most {MAX_CELL_STEPS}")
+            if len(m.steps) != m.tick - m.base_tick:
+                raise _bad(f"cell delta from tick {m.base_tick} to {m.tick} carries {len(m.steps)} steps, it needs {m.tick - m.base_tick}")
+            return CellDelta(m.base_tick, m.tick, tuple(bytes(x) for x in m.steps), _hash(m.atlas_hash, "atlas hash"), m.sent_at_us)
         case "keyframe":
             return Keyframe(m.tick, bytes(m.atlas), _hash(m.atlas_hash, "atlas hash"), m.sent_at_us)
         case "delta":

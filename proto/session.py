@@ -18,9 +18,10 @@ Viewer side (``ViewerSession``; constructing it queues the Hello)::
     state            input                          -> state            effect
     AWAIT_WELCOME    Welcome (our version)          -> AWAIT_KEYFRAME   event
     AWAIT_WELCOME    Welcome (another version)      -> CLOSED           Error{UNSUPPORTED_VERSION} queued, Violation event
-    AWAIT_KEYFRAME   Keyframe                       -> STREAMING        event
-    AWAIT_KEYFRAME   Delta                          -> AWAIT_KEYFRAME   dropped (no baseline yet)
-    STREAMING        Keyframe | Delta               -> STREAMING        event
+    AWAIT_KEYFRAME   Keyframe | CellKeyframe        -> STREAMING        event
+    AWAIT_KEYFRAME   Delta | CellDelta              -> AWAIT_KEYFRAME   dropped (no baseline yet)
+    STREAMING        Keyframe | Delta | CellKeyframe | CellDelta -> STREAMING event
+    (a frame of the codec the Welcome did not pick closes the session as unexpected)
     AWAIT_KEYFRAME | STREAMING
                      SceneUpdate | Pong | ChangeResult -> same          event
     any open         Ping                           -> same             Pong queued
@@ -39,6 +40,7 @@ Server side (``ServerSession``)::
     any open         reject(code, why)              -> CLOSED           Error queued
     STREAMING        KeyframeRequest | Pong | WeatherChange -> STREAMING event (the server checks the admin token)
     STREAMING        send(msg) | send_encoded(data) -> STREAMING        frame queued (RuntimeError in other states)
+    (the server picks the codec before accept(): ``pick_codec(hello.codecs, offered)``)
     any open         Ping                           -> same             Pong queued
     any open         Error                          -> CLOSED           Closed event
     any open         anything else / malformed      -> CLOSED           Error queued, Violation event
@@ -55,9 +57,25 @@ from dataclasses import dataclass
 
 from flatcloud.proto import limits
 from flatcloud.proto.messages import (
-    PROTOCOL_VERSION, ChangeResult, Delta, Error, ErrorCode, Hello, Keyframe, KeyframeRequest, Message, Ping, Pong,
-    ProtocolError, SceneUpdate, WeatherChange, Welcome, decode, encode,
+    PROTOCOL_VERSION, CellDelta, CellKeyframe, ChangeResult, Codec, Delta, Error, ErrorCode, Hello, Keyframe, KeyframeRequest,
+    Message, Ping, Pong, ProtocolError, SceneUpdate, WeatherChange, Welcome, decode, encode,
 )
+
+
+def pick_codec(accepted: tuple[Codec, ...], offered: tuple[Codec, ...]) -> Codec:
+    """The codec the server uses for a viewer that listed ``accepted`` (preferred first), of those it ``offered``.
+
+    A viewer that lists none (protocol v1) gets the atlas codec and a Welcome without a codec
+    (``UNSPECIFIED``), byte for byte what it always got.  Otherwise: the cell codec when both sides
+    have it, else the atlas codec when both have it, else the viewer's first (the server then
+    refuses it: no common codec).
+    """
+    if not accepted:
+        return Codec.UNSPECIFIED
+    for codec in (Codec.CELLS, Codec.ATLAS):
+        if codec in accepted and codec in offered:
+            return codec
+    return accepted[0]
 
 
 class State(enum.Enum):
@@ -136,10 +154,17 @@ class _Session:
 class ViewerSession(_Session):
     """The viewer's end.  Call :meth:`hello` once, send its bytes, then feed received frames."""
 
-    def __init__(self, token: str = "", viewer_name: str = "", max_frame: int = limits.MAX_FRAME_BYTES) -> None:
+    def __init__(self, token: str = "", viewer_name: str = "", max_frame: int = limits.MAX_FRAME_BYTES,
+                 codecs: tuple[Codec, ...] = ()) -> None:
         super().__init__(State.AWAIT_WELCOME, max_frame)
-        self._queue(Hello(PROTOCOL_VERSION, token, viewer_name))
+        self._queue(Hello(PROTOCOL_VERSION, token, viewer_name, tuple(codecs)))
+        self.codecs = tuple(codecs)
         self.welcome: Welcome | None = None
+
+    @property
+    def cells(self) -> bool:
+        """True when the Welcome picked the cell codec."""
+        return self.welcome is not None and self.welcome.codec is Codec.CELLS
 
     def request_keyframe(self, reason: str) -> None:
         if self.state in (State.STREAMING, State.AWAIT_KEYFRAME):
@@ -159,15 +184,24 @@ class ViewerSession(_Session):
             case State.AWAIT_WELCOME, Welcome():
                 if msg.protocol_version != PROTOCOL_VERSION:
                     return [self.close_with(ErrorCode.UNSUPPORTED_VERSION, f"server speaks version {msg.protocol_version}, this viewer {PROTOCOL_VERSION}")]
+                picked = Codec.ATLAS if msg.codec is Codec.UNSPECIFIED else msg.codec
+                if self.codecs and picked not in self.codecs or not self.codecs and msg.codec is not Codec.UNSPECIFIED:
+                    return [self.close_with(ErrorCode.BAD_FRAME, f"server picked codec {picked.name}, this viewer asked for "
+                                                                 f"{', '.join(c.name for c in self.codecs) or 'none'}")]
                 self.welcome = msg
                 self.state = State.AWAIT_KEYFRAME
                 return [msg]
-            case State.AWAIT_KEYFRAME | State.STREAMING, Keyframe():
+            case State.AWAIT_KEYFRAME | State.STREAMING, Keyframe() if not self.cells:
                 self.state = State.STREAMING
                 return [msg]
-            case State.AWAIT_KEYFRAME, Delta():
+            case State.AWAIT_KEYFRAME | State.STREAMING, CellKeyframe() if self.cells:
+                self.state = State.STREAMING
+                return [msg]
+            case State.AWAIT_KEYFRAME, Delta() | CellDelta():
                 return []            # sent before our keyframe request arrived: no baseline to apply it to
-            case State.STREAMING, Delta():
+            case State.STREAMING, Delta() if not self.cells:
+                return [msg]
+            case State.STREAMING, CellDelta() if self.cells:
                 return [msg]
             case State.AWAIT_KEYFRAME | State.STREAMING, SceneUpdate() | Pong() | ChangeResult():
                 return [msg]
@@ -190,7 +224,7 @@ class ServerSession(_Session):
     def reject(self, code: ErrorCode, message: str) -> None:
         self.close_with(code, message)
 
-    def send(self, msg: Keyframe | Delta | SceneUpdate | Ping | ChangeResult) -> None:
+    def send(self, msg: Keyframe | Delta | CellKeyframe | CellDelta | SceneUpdate | Ping | ChangeResult) -> None:
         if self.state is not State.STREAMING:
             raise RuntimeError(f"cannot send {type(msg).__name__} while {self.state.value}")
         self._queue(msg)

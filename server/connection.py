@@ -15,7 +15,12 @@ two tasks until either side closes:
 * the *sender task* owns all writes to the socket.  Its viewer has a
   *latest-only mailbox*: the tick loop only sets :attr:`Viewer.wake`; the
   sender wakes, asks the encoder for the frame from the viewer's baseline to
-  the newest tick, sends it and moves the baseline.  Ticks that passed while
+  the newest tick (from the encoder of the viewer's codec: the atlas
+  :class:`~flatcloud.server.encoder.DeltaEncoder` or the
+  :class:`~flatcloud.server.cell_encoder.CellEncoder`), sends first the
+  SceneUpdates of every weather change up to that tick it has not been told
+  (so a cell-codec viewer always knows the wind of each step before the
+  step), then the frame, and moves the baseline.  Ticks that passed while
   a send was blocked are skipped, never queued, so a slow or stalled viewer
   costs the tick loop nothing and holds at most one frame (plus the socket's
   write buffer) on the server.
@@ -40,7 +45,7 @@ from flatcloud.proto.limits import (
     CHANGE_BURST, CHANGES_PER_S, HANDSHAKE_TIMEOUT_S, KEYFRAME_REQUEST_BURST, KEYFRAME_REQUESTS_PER_S, LOG_LINES_PER_WINDOW,
     LOG_WINDOW_S, SHUTDOWN_GRACE_S, VIEWER_BYTE_BURST, VIEWER_BYTES_PER_S, VIEWER_MESSAGE_BURST, VIEWER_MESSAGES_PER_S,
 )
-from flatcloud.proto.session import Closed, ServerSession, Violation
+from flatcloud.proto.session import Closed, ServerSession, Violation, pick_codec
 from flatcloud.server import changes
 from flatcloud.server.budget import LogBudget, TokenBucket, printable
 
@@ -63,6 +68,8 @@ class Viewer:
     ws: ServerConnection | None = None
     wake: asyncio.Event = field(default_factory=asyncio.Event)
     baseline: int | None = None
+    codec: m.Codec = m.Codec.ATLAS
+    scene_tick: int = 0             # first tick of the newest weather this viewer was told of
     frames_sent: int = 0
     keyframes_sent: int = 0
     bytes_sent: int = 0
@@ -153,8 +160,16 @@ class ViewerConnection:
         if len(svc.viewers) >= svc.max_viewers:
             await self._refuse(m.ErrorCode.SERVER_FULL, f"server is full ({svc.max_viewers} viewers)")
             return
-        session.accept(m.Welcome(svc.summary(), svc.epoch, f"flatcloud {flatcloud.__version__}"))
-        viewer = self.viewer = Viewer(hello.viewer_name or "anonymous", peer, session, ws)
+        codec = pick_codec(hello.codecs, svc.codecs)
+        if codec is not m.Codec.UNSPECIFIED and codec not in svc.codecs:
+            await self._refuse(m.ErrorCode.UNSUPPORTED_VERSION, f"no common codec: the viewer accepts "
+                               f"{', '.join(c.name for c in hello.codecs)}, this server offers {', '.join(c.name for c in svc.codecs)}")
+            return
+        cells = codec is m.Codec.CELLS
+        scene_tick, scene = svc.scene_at(svc.newest_for(m.Codec.CELLS if cells else m.Codec.ATLAS))
+        session.accept(m.Welcome(svc.summary(scene, cells), svc.epoch, f"flatcloud {flatcloud.__version__}", m.PROTOCOL_VERSION, codec))
+        viewer = self.viewer = Viewer(hello.viewer_name or "anonymous", peer, session, ws, codec=m.Codec.ATLAS if not cells else codec,
+                                      scene_tick=scene_tick)
         svc.viewers.add(viewer)
         svc.stats.connects += 1
         log.info("viewer %r connected from %s (%d viewers)", viewer.name, peer, len(svc.viewers))
@@ -225,7 +240,9 @@ class ViewerConnection:
 
     async def _send_loop(self) -> None:
         """The sender task: the only writer to the socket once the viewer is welcomed."""
-        ws, viewer, encoder = self.ws, self.viewer, self.service.encoder
+        svc, ws, viewer = self.service, self.ws, self.viewer
+        cells = viewer.codec is m.Codec.CELLS
+        encoder = svc.cells if cells else svc.encoder
         session = viewer.session
         try:
             while True:
@@ -239,6 +256,15 @@ class ViewerConnection:
                 enc = encoder.frame_for(viewer.baseline)
                 if enc is None:
                     continue
+                updates, forgotten = svc.scene_updates(viewer.scene_tick, enc.tick)
+                if forgotten and cells and enc.base_tick is not None:
+                    enc = encoder.frame_for(None)        # changes it was not told are lost: start over from a keyframe
+                    if enc is None:
+                        continue
+                    updates = [svc.scene_at(enc.tick)]
+                for first, scene in updates:
+                    session.send(m.SceneUpdate(first, svc.summary(scene, cells)))
+                    viewer.scene_tick = first
                 if viewer.baseline is not None:
                     viewer.skipped += enc.tick - viewer.baseline - 1    # ticks it never saw one by one
                 if enc.base_tick is None:

@@ -67,6 +67,12 @@ class DeltaEncoder:
             entry = self._ring.get(tick)
             return None if entry is None else entry[0]
 
+    def digest(self, tick: int) -> bytes | None:
+        """The atlas hash of ``tick`` (None: not held)."""
+        with self._lock:
+            entry = self._ring.get(tick)
+            return None if entry is None else entry[1]
+
     def push(self, tick: int, atlas: np.ndarray, sent_at_us: int | None = None) -> Encoded | None:
         """Add the atlas of a new tick; encodes the delta from the previous tick (if held)."""
         sent = int(time.time() * 1e6) if sent_at_us is None else sent_at_us

@@ -160,6 +160,13 @@ class Pipeline:
         self.sync()
         return out
 
+    def cld_plane(self) -> np.ndarray:
+        """The packed cloud bit-plane of the current tick, (nz, ny, nxw) uint32 (proto/bitplanes.py layout)."""
+        out = np.empty(self.automaton.word_shape, np.uint32)
+        cl.enqueue_copy(self.queue, out, self.automaton.cld)
+        self.sync()
+        return out
+
     def density(self) -> np.ndarray:
         """Continuous density of the current tick in [0, 1], float32 (nz, ny, nx)."""
         out = np.empty(self.scene.shape, np.float32)

@@ -32,27 +32,59 @@ import asyncio
 import logging
 import threading
 import time
+from collections import deque
 
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
+from flatcloud.proto.cell_stream import StepRule, settings_of
 from flatcloud.proto.limits import (
     CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S,
     SHUTDOWN_GRACE_S, WRITE_LIMIT_BYTES,
 )
 from flatcloud.server import changes
 from flatcloud.server.access import Tokens
+from flatcloud.server.cell_encoder import CellEncoder
 from flatcloud.server.checkpoint import CheckpointError, CheckpointWriter
 from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.sampling import trilinear
-from flatcloud.server.scene import Scene
+from flatcloud.server.scene import Effect, Scene
 from flatcloud.server.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.server")
+
+#: Codecs a service offers unless told otherwise (``serve --codecs``).
+CODECS = (m.Codec.CELLS, m.Codec.ATLAS)
+#: Weather changes remembered for the viewers that have not been told yet (one at most per tick).
+SCENE_TIMELINE = 256
+
+
+def cells_refusal(scene: Scene) -> str | None:
+    """Why the cell codec cannot serve ``scene`` exactly, or None.
+
+    The viewer runs the same integer smoothing (proto/smoothing.py) on 32-bit sums; every setting
+    the scene format accepts keeps them below 2³² (server/scene.py), so a loaded scene always
+    passes.  A scene built in code past those bounds is served with the atlas codec only.
+    """
+    sm = scene.smoothing
+    if not (0 <= sm.radius <= limits.MAX_SMOOTHING_RADIUS and 1 <= sm.frames <= limits.MAX_SMOOTHING_FRAMES
+            and 1 <= sm.spread <= limits.MAX_SMOOTHING_SPREAD):
+        return f"smoothing {sm} outside the scene format's bounds"
+    if sm.total_weight() * sm.spread >= limits.MAX_SMOOTHING_WEIGHT:
+        return f"smoothing {sm} sums weights over the 32-bit limit"
+    if not 1 <= len(scene.wind) <= scene.nz or any(abs(v) > scene.nx for v in scene.wind):
+        return f"wind {list(scene.wind)} outside the scene format's bounds"
+    return None
+
+
+def step_rule(scene: Scene) -> StepRule:
+    """What a cell-codec viewer follows of ``scene`` (the same object its SceneSummary describes)."""
+    return StepRule(scene.smoothing if scene.wants(Effect.SMOOTHING) else None,
+                    tuple(scene.wind) if scene.wants(Effect.WIND) else None, scene.nz)
 
 
 class WeatherService:
@@ -62,8 +94,16 @@ class WeatherService:
                  token: str | None = None, tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS,
                  max_per_ip: int = MAX_PER_IP, ssl=None, light: m.Light | None = None,
                  max_ticks: int | None = None, runtime=None, checkpoint_dir: str | None = None,
-                 checkpoint_every: int = 100, checkpoint_key: bytes | None = None, scene_was_given: bool = True) -> None:
+                 checkpoint_every: int = 100, checkpoint_key: bytes | None = None, scene_was_given: bool = True,
+                 codecs=CODECS, wait_viewers: int = 0, wait_timeout_s: float = 30.0) -> None:
         self.scene = scene
+        self.codecs = tuple(m.Codec(c) for c in codecs)   # offered; the cell codec only for scenes it serves exactly
+        if not self.codecs or not set(self.codecs) <= {m.Codec.CELLS, m.Codec.ATLAS}:
+            raise ValueError(f"codecs must be a non-empty list of {m.Codec.CELLS.name}, {m.Codec.ATLAS.name}")
+        self.wait_viewers, self.wait_timeout_s = wait_viewers, wait_timeout_s   # start ticking once that many are welcomed
+        self.cells: CellEncoder | None = None
+        self._scenes: deque[tuple[int, Scene]] = deque(maxlen=SCENE_TIMELINE)   # (first tick, scene) of each weather
+        self._restart_tick: int | None = None          # last smoothing-history restart (None: unknown, after a resume)
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_key = checkpoint_key
         self.scene_was_given = scene_was_given   # False: the built-in default; a checkpoint's scene wins
@@ -118,6 +158,16 @@ class WeatherService:
         self.encoder = DeltaEncoder(self.scene.layout, self.zstd_level)
         atlas = await asyncio.to_thread(self.pipeline.atlas)
         self.encoder.push(self.pipeline.tick, atlas)
+        self._scenes.append((self.pipeline.tick, self.scene))
+        self._restart_tick = None if resumed is not None else self.pipeline.tick
+        refusal = cells_refusal(self.scene)
+        if m.Codec.CELLS in self.codecs and refusal is not None:
+            log.info("cell codec off for this scene (%s): every viewer gets the atlas codec", refusal)
+            self.codecs = tuple(c for c in self.codecs if c is not m.Codec.CELLS) or (m.Codec.ATLAS,)
+        if m.Codec.CELLS in self.codecs:
+            sm = self.scene.smoothing
+            self.cells = CellEncoder(self.scene.shape, atlas.nbytes, self.zstd_level,
+                                     window=3 * limits.MAX_SMOOTHING_SPREAD - 2 + limits.MAX_SMOOTHING_FRAMES if sm else 1)
         self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
                                    open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
@@ -134,7 +184,7 @@ class WeatherService:
             await asyncio.gather(self._tick_task, return_exceptions=True)
             self._tick_task = None
         deadline = time.monotonic() + SHUTDOWN_GRACE_S
-        while any(v.baseline != self.tick for v in self.viewers) and time.monotonic() < deadline:
+        while any(v.baseline != self.newest_for(v.codec) for v in self.viewers) and time.monotonic() < deadline:
             await asyncio.sleep(0.01)          # let viewers receive the last tick first
         for v in list(self.viewers):
             v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "server is shutting down")
@@ -186,21 +236,33 @@ class WeatherService:
         return self.encoder.newest
 
     # -- the tick -------------------------------------------------------------
+    async def _wait_for_viewers(self) -> None:
+        """Hold the first tick until ``wait_viewers`` viewers are streaming (or the timeout passes)."""
+        deadline = time.monotonic() + self.wait_timeout_s
+        while sum(v.baseline is not None for v in self.viewers) < self.wait_viewers:
+            if time.monotonic() > deadline:
+                log.info("waited %.3g s for %d viewers, %d came: ticking anyway", self.wait_timeout_s, self.wait_viewers,
+                         sum(v.baseline is not None for v in self.viewers))
+                return
+            await asyncio.sleep(0.02)
+        log.info("%d viewers streaming: ticking", self.wait_viewers)
+
     async def _tick_loop(self) -> None:
         loop = asyncio.get_running_loop()
+        if self.wait_viewers:
+            log.info("waiting for %d viewers before the first tick (at most %.3g s)", self.wait_viewers, self.wait_timeout_s)
+            await self._wait_for_viewers()
         period = 1.0 / self.scene.tick_hz
         deadline = loop.time()
         while self.max_ticks is None or self.stats.ticks < self.max_ticks:
             deadline += period
             try:
-                changed = await asyncio.to_thread(self._advance)
+                await asyncio.to_thread(self._advance)
             except Exception as exc:        # never die silently: say why, stop serving, let the daemon exit 1
                 self.failure = f"tick {self.tick + 1} failed: {type(exc).__name__}: {exc}"
                 log.exception("%s; the service stops", self.failure)
                 break
-            for v in list(self.viewers):
-                if changed is not None and not v.session.closed and v.baseline is not None:
-                    v.session.send(m.SceneUpdate(self.tick, self.summary(changed)))
+            for v in list(self.viewers):    # each sender sends the weather's SceneUpdates before its next frame
                 v.wake.set()
             delay = deadline - loop.time()
             if delay < 0:
@@ -215,25 +277,64 @@ class WeatherService:
         t0 = time.perf_counter()
         with self._pending_lock:
             changed, self._pending_scene = self._pending_scene, None
+        cells = self.cells is not None and any(v.codec is m.Codec.CELLS for v in list(self.viewers))
         with self._lock:
             if changed is not None:
+                old = self.scene
                 self.pipeline.set_scene(changed)
+                if (old.wants(Effect.SMOOTHING), old.smoothing) != (changed.wants(Effect.SMOOTHING), changed.smoothing):
+                    self._restart_tick = self.pipeline.tick        # Pipeline.set_scene restarted the history here
                 self.scene = changed
                 log.info("weather changed at tick %d", self.pipeline.tick)
             self.pipeline.step()
             atlas = self.pipeline.atlas()
             tick = self.pipeline.tick
-        self.encoder.push(tick, atlas)
+            plane = self.pipeline.cld_plane() if cells else None
+        if changed is not None:
+            with self._pending_lock:
+                self._scenes.append((tick, changed))       # the step tick - 1 -> tick used it: before any frame of tick
+        sent = int(time.time() * 1e6)
+        self.encoder.push(tick, atlas, sent)
+        if self.cells is not None:
+            if plane is not None:
+                self.cells.push(tick, plane, self.scene.wind_shifts(tick - 1) if self.scene.wants(Effect.WIND) else
+                                np.zeros(self.scene.nz, np.int32), step_rule(self.scene), self._restart_tick,
+                                self.encoder.digest(tick), sent)
+            elif self.cells.newest is not None:
+                self.cells.clear()
         if self.checkpoint_dir and tick % self.checkpoint_every == 0:
             self._try_checkpoint()
         self.stats.record_tick(time.perf_counter() - t0)
         return changed
 
     # -- viewers --------------------------------------------------------------
-    def summary(self, scene: Scene | None = None) -> m.SceneSummary:
+    def summary(self, scene: Scene | None = None, cells: bool = False) -> m.SceneSummary:
+        """The scene as the wire describes it; ``cells``: with what a cell-codec viewer needs (else v1's bytes)."""
         scene = scene or self.scene
         return m.SceneSummary(scene.layout, scene.tick_hz, tuple(sorted(e.value for e in scene.effects)), self.light,
-                              scene.seed, scene.source)
+                              scene.seed, scene.source, settings_of(scene.smoothing, scene.wind) if cells else None)
+
+    def newest_for(self, codec: m.Codec) -> int | None:
+        """The newest tick a viewer of ``codec`` can be brought to."""
+        if codec is m.Codec.CELLS and self.cells is not None:
+            return self.cells.newest
+        return self.encoder.newest
+
+    def scene_at(self, tick: int | None) -> tuple[int, Scene]:
+        """(first tick, scene) of the weather in force at ``tick`` (the oldest remembered if None or older)."""
+        with self._pending_lock:
+            entries = list(self._scenes)
+        if tick is None:
+            return entries[0]
+        held = [e for e in entries if e[0] <= tick]
+        return held[-1] if held else entries[0]
+
+    def scene_updates(self, after: int, upto: int) -> tuple[list[tuple[int, Scene]], bool]:
+        """Weather changes with first tick in (after, upto], oldest first, and whether some were forgotten."""
+        with self._pending_lock:
+            entries = list(self._scenes)
+        forgotten = len(entries) == self._scenes.maxlen and entries[0][0] > after
+        return [e for e in entries if after < e[0] <= upto], forgotten
 
     async def _handler(self, ws: ServerConnection) -> None:
         """One WebSocket: counted against its IP address while its :class:`ViewerConnection` serves it."""

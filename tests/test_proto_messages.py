@@ -49,7 +49,7 @@ def test_vector_names_are_the_schemas():
             if fd.message_type is not None:
                 names(getattr(pb, fd.message_type.name), v)
             if fd.enum_type is not None:
-                assert v in fd.enum_type.values_by_name, (name, v)
+                assert all(x in fd.enum_type.values_by_name for x in (v if fd.is_repeated else [v])), (name, v)
     for vector in VECTORS["frames"]:
         names(getattr(pb, vector["type"]), vector["message"])
         assert pb.Frame.DESCRIPTOR.fields_by_name[vector["body"]].message_type.name == vector["type"]
@@ -58,7 +58,93 @@ def test_vector_names_are_the_schemas():
 
 def test_vectors_cover_every_message_type():
     assert {v["type"] for v in VECTORS["frames"]} == {"Hello", "Welcome", "Keyframe", "Delta", "Error", "Ping", "Pong",
-                                                       "KeyframeRequest", "SceneUpdate", "WeatherChange", "ChangeResult"}
+                                                       "KeyframeRequest", "SceneUpdate", "WeatherChange", "ChangeResult",
+                                                       "CellKeyframe", "CellDelta"}
+
+
+V1_VECTORS = json.loads(resources.files("flatcloud.proto").joinpath("vectors/frames_v1.json").read_text())
+
+
+@pytest.mark.parametrize("vector", V1_VECTORS["frames"], ids=lambda v: v["name"])
+def test_protocol_v1_vectors_keep_their_bytes(vector):
+    """The vectors as protocol v1 shipped them (frozen, never regenerated): the same messages still encode to the
+    same bytes, and the schema reads every field added since as its default (what a v1 peer neither sends nor reads)."""
+    msg = dict(gen.vector_messages()[0])[vector["name"]]
+    assert m.encode(msg).hex() == vector["hex"]
+    parsed = gen.fields(getattr(pb.Frame.FromString(bytes.fromhex(vector["hex"])), vector["body"]))
+    assert {k: parsed[k] for k in vector["message"]} == vector["message"]
+    assert parsed.get("codecs", []) == [] and parsed.get("codec", "CODEC_UNSPECIFIED") == "CODEC_UNSPECIFIED"
+
+
+def test_cell_vectors_rebuild_the_documented_atlases():
+    """Welcome, CellKeyframe, CellDelta and a two-step CellDelta of each grid, applied by a viewer's replica, give
+    the planes and atlases the vectors file lists (8-bit box, 16-bit gaussian with spread 2)."""
+    from flatcloud.client.cell_replica import CellReplica
+
+    frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
+    for name, run in VECTORS["cells"].items():
+        welcome = frames[f"welcome_cells_{name}"]
+        layout = welcome.scene.layout
+        assert welcome.codec is m.Codec.CELLS and layout.bits == int(name.removesuffix("bit"))
+        atlases = [np.frombuffer(bytes.fromhex(h), layout.dtype).reshape(layout.shape) for h in run["atlases_hex"]]
+        planes = [bytes.fromhex(h) for h in run["planes_hex"]]
+        rep = CellReplica(layout, welcome.scene)
+        for key in (f"cell_keyframe_{name}", f"cell_delta_{name}", f"cell_delta_{name}_two_steps"):
+            applied = rep.apply(frames[key])
+            assert applied.hash_ok and rep.valid
+            assert np.array_equal(rep.atlas, atlases[rep.tick]), key
+            assert rep.plane.astype("<u4").tobytes() == planes[rep.tick]
+        assert rep.tick == 10 and layout.nz > layout.cols        # several tiles, several rows of them
+    update = frames["scene_update_cells"]
+    assert update.scene.cells.wind == (1.0, -0.5) and update.tick == 12
+
+
+CELL_BAD = [
+    (m.encode(m.CellDelta(5, 5, (), b"h" * 16)), "does not go forward"),
+    (m.encode(m.CellDelta(1, 3, (b"\x01",), b"h" * 16)), "carries 1 steps, it needs 2"),
+    (m.encode(m.CellDelta(1, 2 + m.MAX_CELL_STEPS, (b"",) * (1 + m.MAX_CELL_STEPS), b"h" * 16)), "spans 65 ticks"),
+    (m.encode(m.CellDelta(1, 2, (b"",), b"short")), "atlas hash must be 16 bytes"),
+    (m.encode(m.CellKeyframe(1, b"", b"")), "atlas hash must be 16 bytes"),
+    (m.encode(m.Hello(1, "", "", (m.Codec.CELLS,) * 9)), "lists 9 codecs"),
+]
+
+
+@pytest.mark.parametrize("data, what", CELL_BAD, ids=[b[1] for b in CELL_BAD])
+def test_bad_cell_frames_are_refused_with_a_reason(data, what):
+    with pytest.raises(m.ProtocolError) as info:
+        m.decode(data)
+    assert what in info.value.message and info.value.code is m.ErrorCode.BAD_FRAME
+
+
+def test_cell_settings_are_checked_against_the_scene_limits():
+    layout = AtlasLayout(8, 3, 5)
+
+    def welcome(cells, codec=m.Codec.CELLS):
+        return m.encode(m.Welcome(m.SceneSummary(layout, 20.0, cells=cells), codec=codec))
+
+    assert m.decode(welcome(m.CellSettings(8, 16, "box", 16, (8.0, -8.0)))).scene.cells.radius == 8
+    for bad, what in [(m.CellSettings(9, 2), "outside the scene limits"), (m.CellSettings(1, 0), "outside the scene limits"),
+                      (m.CellSettings(1, 2, "box", 17), "outside the scene limits"),
+                      (m.CellSettings(8, 16, "gaussian", 1), "32-bit limit"), (m.CellSettings(wind=()), "wind of 0 speeds"),
+                      (m.CellSettings(wind=(9.0,)), "at most 8 cells"), (m.CellSettings(wind=(float("nan"),)), "finite"),
+                      (m.CellSettings(wind=(0.0,) * 6), "wind of 6 speeds")]:
+        with pytest.raises(m.ProtocolError, match=what):
+            m.decode(welcome(bad))
+    with pytest.raises(m.ProtocolError, match="exactly when"):
+        m.decode(welcome(None))
+    with pytest.raises(m.ProtocolError, match="exactly when"):
+        m.decode(welcome(m.CellSettings(), m.Codec.ATLAS))
+    frame = pb.Frame.FromString(welcome(m.CellSettings()))
+    frame.welcome.scene.cells.kernel = 9
+    with pytest.raises(m.ProtocolError, match="unknown smoothing kernel"):
+        m.decode(frame.SerializeToString())
+
+
+def test_unknown_codecs_in_a_hello_are_ignored():
+    f = pb.Frame()
+    f.hello.protocol_version = 1
+    f.hello.codecs.extend([7, pb.CODEC_CELLS, 0])
+    assert m.decode(f.SerializeToString()).codecs == (m.Codec.CELLS,)
 
 
 def test_hello_vector_decoded_by_hand():
