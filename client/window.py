@@ -24,7 +24,7 @@ import numpy as np
 
 from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import MODES, LightSettings
-from flatcloud.client.session import StreamViewer
+from flatcloud.client.session import DEFAULT_CODECS, StreamViewer
 from flatcloud.errors import FlatcloudError, Unreachable
 
 #: How long the window waits for the first frame before giving up.
@@ -68,9 +68,9 @@ class LatestAtlas:
             return out
 
 
-def follow(url: str, token: str, mailbox: LatestAtlas, stop: threading.Event) -> None:
+def follow(url: str, token: str, mailbox: LatestAtlas, stop: threading.Event, codecs=None) -> None:
     async def run():
-        viewer = StreamViewer(url, "view", token)
+        viewer = StreamViewer(url, "view", token, codecs=codecs or DEFAULT_CODECS)
         async with contextlib.aclosing(viewer.updates()) as stream:
             async for u in stream:
                 if u.hash_ok:
@@ -86,7 +86,7 @@ def follow(url: str, token: str, mailbox: LatestAtlas, stop: threading.Event) ->
 
 
 def run_window(url: str, settings: LightSettings, camera_text: str, slices: int | None, size: tuple[int, int],
-               background, token: str = "", exit_after: int | None = None, screenshot: str | None = None) -> int:
+               background, token: str = "", exit_after: int | None = None, screenshot: str | None = None, codecs=None) -> int:
     import glfw
     import moderngl
 
@@ -100,7 +100,7 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
         raise NoDisplay(f"GLFW could not open the display {os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY')}; "
                         "use flatcloud render for headless frames")
     mailbox, stop = LatestAtlas(), threading.Event()
-    net = threading.Thread(target=follow, args=(url, token, mailbox, stop), daemon=True, name="flatcloud-net")
+    net = threading.Thread(target=follow, args=(url, token, mailbox, stop, codecs), daemon=True, name="flatcloud-net")
     try:
         net.start()
         if not mailbox.ready.wait(STREAM_WAIT_S) or mailbox.error is not None:

@@ -1,14 +1,19 @@
 """The run behind ``flatcloud demo`` (``make demo``; flags in flatcloud.commands.demo): one server, viewers over localhost, one offline run.
 
-Starts ``flatcloud serve`` on the built-in scene for N ticks; two ``flatcloud
-watch`` processes follow it until tick N and two ``flatcloud render``
-processes draw frames of the same weather from two cameras; ``flatcloud sim``
-runs the same N ticks offline.  Then it checks that both replicas and the
-offline atlas are byte for byte the same, and says where the files are.
+Starts ``flatcloud serve`` on the built-in scene for N ticks, holding the
+first tick until its four viewers are streaming (``--wait-viewers``: on a
+loaded machine the processes may take longer to start than the run lasts);
+two ``flatcloud watch`` processes follow it until tick N, viewer-a with the
+cell codec (it runs the smoothing itself), viewer-b with the atlas codec, and
+two ``flatcloud render`` processes draw frames of the same weather from two
+cameras; ``flatcloud sim`` runs the same N ticks offline.  Then it checks
+that both replicas and the offline atlas are byte for byte the same, prints
+both codecs' bytes per tick, and says where the files are.
 """
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +24,9 @@ from flatcloud.errors import Failure
 from flatcloud.ports import ServerDidNotStart, wait_for_port_file
 
 START_TIMEOUT_S = 60.0
+#: The demo's viewers: the server waits for all of them before its first tick.
+VIEWERS = {"viewer-a": "cells", "viewer-b": "atlas"}
+RENDERS = 2
 
 
 def _cli(*args: str) -> list[str]:
@@ -32,7 +40,8 @@ def run(args) -> int:
     port_file.unlink(missing_ok=True)
     n = args.ticks
     with open(out / "server.log", "w") as server_log:
-        server = subprocess.Popen(_cli("serve", "--port", "0", "--port-file", str(port_file), "--ticks", str(n)),
+        server = subprocess.Popen(_cli("serve", "--port", "0", "--port-file", str(port_file), "--ticks", str(n),
+                                       "--wait-viewers", str(len(VIEWERS) + RENDERS), "--wait-timeout", str(START_TIMEOUT_S)),
                                   stdout=server_log, stderr=subprocess.STDOUT)
         watchers: dict[str, subprocess.Popen] = {}
         renders: dict[str, subprocess.Popen] = {}
@@ -44,9 +53,9 @@ def run(args) -> int:
                 return 1
             url = f"ws://127.0.0.1:{port}"
             print(f"demo: server on {url}, streaming the built-in scene for {n} ticks")
-            watchers = {name: subprocess.Popen(_cli("watch", url, "--until", str(n), "--name", name, "--quiet",
+            watchers = {name: subprocess.Popen(_cli("watch", url, "--until", str(n), "--name", name, "--quiet", "--codec", codec,
                                                     "--out", str(out / f"{name}.npz")), stdout=subprocess.PIPE, text=True)
-                        for name in ("viewer-a", "viewer-b")}
+                        for name, codec in VIEWERS.items()}
             cameras = {"view-a": "orbit:-60,20,0.9", "view-b": "orbit:135,35,0.8"}
             renders = {name: subprocess.Popen(_cli("render", url, "--frames", "3", "--size", "480x360", "--camera", cam,
                                                    "--out", str(out / f"{name}.png")), stdout=subprocess.PIPE, text=True)
@@ -86,8 +95,16 @@ def run(args) -> int:
                 ok = False
                 print(f"  {name} ended at tick {int(f['tick'])}, not {n}")
     same = ok and all(np.array_equal(a, atlases["sim"]) for a in atlases.values())
-    print(f"demo: both viewers verified every frame's hash; at tick {n} viewer-a, viewer-b and the offline run are "
-          f"{'byte-identical' if same else 'NOT identical'}")
+    print(f"demo: both viewers verified every frame's hash; at tick {n} viewer-a (cell codec), viewer-b (atlas codec) and "
+          f"the offline run are {'byte-identical' if same else 'NOT identical'}")
+    per_tick = {}
+    for name, (text, _) in results.items():
+        found = re.search(r"(\d+) B per tick", text)
+        if found:
+            per_tick[VIEWERS[name]] = int(found.group(1))
+    if len(per_tick) == 2:
+        print(f"demo: bytes per viewer per tick: cell codec {per_tick['cells']} B, atlas codec {per_tick['atlas']} B "
+              f"({per_tick['atlas'] / max(1, per_tick['cells']):.1f}x less with cells)")
     for name, (text, code) in rendered.items():
         frames = [line.split(": ", 1)[1] for line in text.splitlines() if line.startswith("tick")]
         if code != 0 or len(frames) != 3:

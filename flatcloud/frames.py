@@ -40,12 +40,15 @@ def scene_frames(path: str, frames: int, ticks: int):
         yield pipe.tick, pipe.atlas(), None
 
 
-def stream_frames(url: str, frames: int, token: str, reconnect: bool = True):
-    """Frames as the server streams them; blocks the calling thread (runs its own event loop)."""
+def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, codecs=None):
+    """Frames as the server streams them (``codecs`` offered, default both); blocks the calling thread (runs its own
+    event loop).  Only frames that applied with the right hash are yielded: nothing of a failed replica is shown."""
     from flatcloud.client.session import StreamViewer, Update
     from flatcloud.client.watch import CONNECTION_ERRORS, unreachable
 
-    viewer = StreamViewer(url, "render", token, reconnect=reconnect)
+    from flatcloud.client.session import DEFAULT_CODECS
+
+    viewer = StreamViewer(url, "render", token, reconnect=reconnect, codecs=codecs or DEFAULT_CODECS)
     loop = asyncio.new_event_loop()
     stream = cast(AsyncGenerator[Update, None], viewer.updates())
     try:

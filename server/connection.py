@@ -173,6 +173,8 @@ class ViewerConnection:
         svc.viewers.add(viewer)
         svc.stats.connects += 1
         log.info("viewer %r connected from %s (%d viewers)", viewer.name, peer, len(svc.viewers))
+        if cells and svc.cells is not None and svc.cells.newest is None:
+            await asyncio.to_thread(svc._prime_cells)      # the first cell-codec viewer: the encoder starts now
         viewer.wake.set()
         sender = asyncio.create_task(self._send_loop(), name=f"flatcloud-send-{viewer.name}")
         reason = "connection closed by the viewer"

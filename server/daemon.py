@@ -35,10 +35,11 @@ def tls_context(cert: str, key: str) -> ssl.SSLContext:
 async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max_ticks: int | None, max_viewers: int,
                      max_per_ip: int, tokens: Tokens | None, ssl_context: ssl.SSLContext | None, checkpoint_dir: str | None,
                      checkpoint_every: int, ops_host: str, ops_port: int | None, port_file: str | None,
-                     checkpoint_key: bytes | None = None, scene_was_given: bool = True) -> int:
+                     checkpoint_key: bytes | None = None, scene_was_given: bool = True, **service_options) -> int:
     service = WeatherService(scene, host, port, zstd_level=zstd_level, max_ticks=max_ticks, max_viewers=max_viewers,
                              max_per_ip=max_per_ip, tokens=tokens, ssl=ssl_context, checkpoint_dir=checkpoint_dir,
-                             checkpoint_every=checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=scene_was_given)
+                             checkpoint_every=checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=scene_was_given,
+                             **service_options)
     try:
         await service.start()
     except OSError as exc:          # e.g. the port is taken

@@ -290,22 +290,35 @@ class WeatherService:
             atlas = self.pipeline.atlas()
             tick = self.pipeline.tick
             plane = self.pipeline.cld_plane() if cells else None
-        if changed is not None:
-            with self._pending_lock:
-                self._scenes.append((tick, changed))       # the step tick - 1 -> tick used it: before any frame of tick
-        sent = int(time.time() * 1e6)
-        self.encoder.push(tick, atlas, sent)
-        if self.cells is not None:
-            if plane is not None:
-                self.cells.push(tick, plane, self.scene.wind_shifts(tick - 1) if self.scene.wants(Effect.WIND) else
-                                np.zeros(self.scene.nz, np.int32), step_rule(self.scene), self._restart_tick,
-                                self.encoder.digest(tick), sent)
-            elif self.cells.newest is not None:
-                self.cells.clear()
+            if changed is not None:
+                with self._pending_lock:
+                    self._scenes.append((tick, changed))       # the step tick - 1 -> tick used it: before any frame of tick
+            sent = int(time.time() * 1e6)
+            self.encoder.push(tick, atlas, sent)
+            if self.cells is not None:                     # under the lock: _prime_cells pushes too
+                if plane is not None:
+                    self._push_cells(tick, plane, sent)
+                elif self.cells.newest is not None:
+                    self.cells.clear()
         if self.checkpoint_dir and tick % self.checkpoint_every == 0:
             self._try_checkpoint()
         self.stats.record_tick(time.perf_counter() - t0)
         return changed
+
+    def _push_cells(self, tick: int, plane: np.ndarray, sent: int) -> None:
+        """The cell encoder's push of ``tick`` (the step into it used ``self.scene``); the caller holds ``_lock``."""
+        scene = self.scene
+        shifts = scene.wind_shifts(tick - 1) if scene.wants(Effect.WIND) else np.zeros(scene.nz, np.int32)
+        self.cells.push(tick, plane, shifts, step_rule(scene), self._restart_tick, self.encoder.digest(tick), sent)
+
+    def _prime_cells(self) -> None:
+        """Give the cell encoder the current tick's plane when it holds none (the first cell-codec viewer arrived):
+        at the start, before any tick, the window is that plane alone, so a keyframe is ready at once."""
+        if self.cells is None:
+            return
+        with self._lock:
+            if self.cells.newest is None and self.encoder.digest(self.pipeline.tick) is not None:
+                self._push_cells(self.pipeline.tick, self.pipeline.cld_plane(), int(time.time() * 1e6))
 
     # -- viewers --------------------------------------------------------------
     def summary(self, scene: Scene | None = None, cells: bool = False) -> m.SceneSummary:
@@ -376,6 +389,22 @@ class WeatherService:
     def set_wind(self, speeds) -> None:
         """Wind speeds per layer (cells per tick along +x), from the next tick."""
         self._queue_change("wind", speeds)
+
+    def set_smoothing(self, *, radius: int | None = None, frames: int | None = None, kernel: str | None = None,
+                      spread: int | None = None) -> None:
+        """Change the smoothing window from the next tick (any subset; checked as a scene file's would be).
+
+        The smoothing history restarts at that tick, on the server and on every cell-codec viewer.
+        """
+        from dataclasses import replace
+
+        from flatcloud.server.scene import SmoothingKernel, revalidated
+        with self._pending_lock:
+            base = self._pending_scene or self.scene
+            sm = base.smoothing
+            new = replace(sm, radius=sm.radius if radius is None else int(radius), frames=sm.frames if frames is None else int(frames),
+                          kernel=sm.kernel if kernel is None else SmoothingKernel(kernel), spread=sm.spread if spread is None else int(spread))
+            self._pending_scene = revalidated(replace(base, smoothing=new), "change (smoothing)")
 
     def set_effects(self, effects) -> None:
         self._queue_change("effects", effects)

@@ -14,6 +14,7 @@ import time
 import numpy as np
 from websockets.asyncio.client import connect
 
+from flatcloud.client.cell_replica import CellReplica
 from flatcloud.client.replica import AtlasReplica
 from flatcloud.ports import ServerDidNotStart, wait_for_port_file
 from flatcloud.proto import messages as m
@@ -81,10 +82,11 @@ async def wait_for(predicate, timeout=30.0, step=0.01):
 class BareViewer:
     """A viewer built from the sans-I/O pieces over a websockets client whose reading the test controls."""
 
-    def __init__(self, url: str, name: str = "bare", rcvbuf: int | None = None) -> None:
+    def __init__(self, url: str, name: str = "bare", rcvbuf: int | None = None, codecs=()) -> None:
         self.url, self.name, self.rcvbuf = url, name, rcvbuf
-        self.session = ViewerSession(viewer_name=name)
-        self.replica: AtlasReplica | None = None
+        self.session = ViewerSession(viewer_name=name, codecs=tuple(codecs))
+        self.replica: AtlasReplica | CellReplica | None = None
+        self.frames: list = []          # (kind, base_tick, tick) of every frame applied
         self.applied: list[tuple[int, bool]] = []
 
     async def __aenter__(self):
@@ -108,10 +110,14 @@ class BareViewer:
         data = await asyncio.wait_for(self.ws.recv(), timeout)
         for event in self.session.receive(data):
             if isinstance(event, m.Welcome):
-                self.replica = AtlasReplica(event.scene.layout)
-            elif isinstance(event, (m.Keyframe, m.Delta)):
+                cells = event.codec is m.Codec.CELLS
+                self.replica = CellReplica(event.scene.layout, event.scene) if cells else AtlasReplica(event.scene.layout)
+            elif isinstance(event, m.SceneUpdate) and isinstance(self.replica, CellReplica):
+                self.replica.scene_update(event.tick, event.scene)
+            elif isinstance(event, (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)):
                 applied = self.replica.apply(event)
                 self.applied.append((applied.tick, applied.hash_ok))
+                self.frames.append((applied.kind, getattr(event, "base_tick", None), applied.tick))
                 if not applied.hash_ok:
                     self.session.request_keyframe("hash mismatch")
         for out in self.session.data_to_send():

@@ -1,12 +1,20 @@
-"""``flatcloud bench stream``: what streaming costs, in bytes and in server CPU.
+"""``flatcloud bench stream``: what streaming costs, in bytes and in server CPU, with both codecs.
+
+Runs on each scene given (default: ``server/scenes/sky.toml`` and the built-in scene, in one run):
 
 1. Codec, offline, on the scene's own atlases after a warm-up: keyframe and
    steady-state delta sizes against the raw atlas, and encode/decode
-   throughput (raw atlas MB per second) per zstd level.
-2. The service with 1, 8, 32 and 64 viewers, in one run: the viewers live in
-   one separate process that only reads frames (so their CPU is not the
-   server's); the server's CPU time per tick, and its encode time per tick,
-   which must stay flat as viewers grow (one encode per tick, shared).
+   throughput (raw atlas MB per second) per zstd level (the atlas codec).
+2. Atlas codec against cell codec, offline, on the same ticks: frame bytes per
+   viewer per tick, keyframe bytes, the server's encode ms per tick, the
+   viewer's decode (+ smoothing, NumPy, + hash) ms per tick, and how close the
+   cell frames come to the entropy of as many independent flips.  Every cell
+   replica is checked against the server's atlas.
+3. The service with 1, 8, 32 and 64 viewers of the atlas codec and 1, 16 and
+   64 of the cell codec: the viewers live in one separate process that only
+   reads frames (so their CPU is not the server's); the server's CPU time per
+   tick, its encode time per tick, which must stay flat as viewers grow (one
+   encode per tick, shared), and the bytes sent per tick.
 
 Medians throughout.  Prints tables and writes JSON.
 """
@@ -30,14 +38,15 @@ from flatcloud.files import atomic_write
 def add_arguments(p) -> None:
     from flatcloud.commands import args as a
 
-    p.add_argument("scene", nargs="?", help="scene (default: the built-in scene)")
-    p.add_argument("--viewers", type=a.integers(1, 4096), default="1,8,32,64", help="viewer counts to measure (default 1,8,32,64)")
+    p.add_argument("scenes", nargs="*", help="scenes (default: server/scenes/sky.toml and the built-in scene)")
+    p.add_argument("--viewers", type=a.integers(1, 4096), default="1,8,32,64", help="atlas-codec viewer counts (default 1,8,32,64)")
+    p.add_argument("--cell-viewers", type=a.integers(1, 4096), default="1,16,64", help="cell-codec viewer counts (default 1,16,64)")
     p.add_argument("--levels", type=a.integers(-7, 22), default="1,3,9", help="zstd levels for the codec table (default 1,3,9)")
     p.add_argument("--warmup", type=a.ticks, default=60, help="ticks before measuring (default 60)")
     p.add_argument("--ticks", type=a.integer(1, a.MAX_TICKS), default=100, help="ticks measured in the codec table (default 100)")
     p.add_argument("--seconds", type=a.real(0, 1e6, lo_open=True), default=4.0, help="seconds measured per viewer count (default 4)")
     p.add_argument("--out", default="out/bench/stream.json", help="JSON output (default out/bench/stream.json)")
-    p.add_argument("--sink", nargs=3, metavar=("URL", "N", "SECONDS"), help=argparse_hidden())
+    p.add_argument("--sink", nargs=4, metavar=("URL", "N", "SECONDS", "CODEC"), help=argparse_hidden())
     p.set_defaults(run=run)
 
 
@@ -90,8 +99,74 @@ def codec_table(scene, levels, warmup: int, ticks: int) -> list[dict]:
     return rows
 
 
-async def _sink(url: str, n: int, seconds: float) -> None:
-    """N connections that say hello and read frames without decoding them."""
+def codec_comparison(scene, warmup: int, ticks: int, level: int = 1) -> dict:
+    """Both codecs on the same ticks, as the service encodes them (whole frames, one viewer one tick behind)."""
+    from flatcloud.bench.cell_payloads import flip_entropy_bytes
+    from flatcloud.client.cell_replica import CellReplica
+    from flatcloud.client.replica import AtlasReplica
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.cells import shift_plane
+    from flatcloud.server.cell_encoder import CellEncoder
+    from flatcloud.server.encoder import DeltaEncoder
+    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.service import WeatherService, step_rule
+
+    pipe = Pipeline(scene)
+    pipe.step(warmup)
+    svc = WeatherService(scene)            # never started: its summary and step rule only
+    atlas_enc = DeltaEncoder(scene.layout, level)
+    cell_enc = CellEncoder(scene.shape, pipe.atlas().nbytes, level, window=64)
+    rule = step_rule(scene)
+    summary = svc.summary(scene, cells=True)
+    atlas_rep, cell_rep = AtlasReplica(scene.layout), CellReplica(scene.layout, summary)
+    rows = {k: [] for k in ("atlas_bytes", "cell_bytes", "atlas_encode_ms", "cell_encode_ms", "atlas_decode_ms", "cell_decode_ms",
+                            "flips", "entropy_bytes")}
+    keys = {}
+    prev_plane = None
+    for n in range(ticks + scene.smoothing.frames + 3 * scene.smoothing.spread + 1):
+        if n:
+            pipe.step()
+        atlas, plane = pipe.atlas(), pipe.cld_plane()
+        t0 = time.perf_counter()
+        atlas_enc.push(pipe.tick, atlas)
+        atlas_ms = (time.perf_counter() - t0) * 1e3
+        shifts = scene.wind_shifts(pipe.tick - 1) if "wind" in summary.effects else np.zeros(scene.nz, np.int32)
+        e0 = cell_enc.stats.encode_s
+        cell_enc.push(pipe.tick, plane, shifts, rule, 0, atlas_enc.digest(pipe.tick))
+        cell_ms = (cell_enc.stats.encode_s - e0) * 1e3
+        if cell_rep.tick is None:
+            enc = cell_enc.frame_for(None)
+            if enc is None:
+                prev_plane = plane
+                continue
+            keys = {"cell_keyframe_bytes": len(enc.data), "atlas_keyframe_bytes": len(atlas_enc.frame_for(None).data)}
+            assert cell_rep.apply(m.decode(enc.data)).hash_ok and atlas_rep.apply(m.decode(atlas_enc.frame_for(None).data)).hash_ok
+            prev_plane = plane
+            continue
+        a_frame, c_frame = atlas_enc.frame_for(atlas_rep.tick), cell_enc.frame_for(cell_rep.tick)
+        t0 = time.perf_counter()
+        ok_a = atlas_rep.apply(m.decode(a_frame.data)).hash_ok
+        rows["atlas_decode_ms"].append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        ok_c = cell_rep.apply(m.decode(c_frame.data)).hash_ok
+        rows["cell_decode_ms"].append((time.perf_counter() - t0) * 1e3)
+        if not (ok_a and ok_c and np.array_equal(cell_rep.atlas, atlas)):
+            raise RuntimeError(f"tick {pipe.tick}: a replica does not match the server's atlas")
+        flips = int(np.unpackbits((shift_plane(prev_plane, shifts, scene.nx) ^ plane).view(np.uint8)).sum())
+        prev_plane = plane
+        rows["atlas_bytes"].append(len(a_frame.data))
+        rows["cell_bytes"].append(len(c_frame.data))
+        rows["atlas_encode_ms"].append(atlas_ms)
+        rows["cell_encode_ms"].append(cell_ms)
+        rows["flips"].append(flips)
+        rows["entropy_bytes"].append(flip_entropy_bytes(scene.cells, flips))
+    med = {k: statistics.median(v) for k, v in rows.items()}
+    return {"scene": scene.source, "size": list(scene.size), "bits": scene.atlas_bits, "ticks": len(rows["cell_bytes"]), **med, **keys,
+            "atlas_over_cell": med["atlas_bytes"] / med["cell_bytes"], "cell_over_entropy": med["cell_bytes"] / med["entropy_bytes"]}
+
+
+async def _sink(url: str, n: int, seconds: float, codec: str = "atlas") -> None:
+    """N connections that say hello (listing ``codec``; "v1": none) and read frames without decoding them."""
     from websockets.asyncio.client import connect
 
     from flatcloud.proto import limits
@@ -100,7 +175,8 @@ async def _sink(url: str, n: int, seconds: float) -> None:
     async def one(i):
         received = 0
         async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES, ping_interval=None, open_timeout=30) as ws:
-            await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", f"sink{i}")))
+            codecs = {"atlas": (m.Codec.ATLAS,), "cells": (m.Codec.CELLS,)}.get(codec, ())
+            await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", f"sink{i}", codecs)))
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 try:
@@ -113,28 +189,29 @@ async def _sink(url: str, n: int, seconds: float) -> None:
     print(json.dumps({"bytes": sum(totals)}))
 
 
-async def _measure_viewers(scene, n: int, seconds: float) -> dict:
+async def _measure_viewers(scene, n: int, seconds: float, codec: str = "atlas") -> dict:
     from flatcloud.server.service import WeatherService
 
     async with WeatherService(scene, port=0) as svc:
         sink = await asyncio.create_subprocess_exec(sys.executable, "-m", "flatcloud", "bench", "stream", "--sink", svc.url, str(n),
-                                                    str(seconds + 30), stdout=subprocess.PIPE)
+                                                    str(seconds + 30), codec, stdout=subprocess.PIPE)
+        encoder = svc.cells if codec == "cells" else svc.encoder
         deadline = time.monotonic() + 60
         while len(svc.viewers) < n or any(v.baseline is None for v in svc.viewers):
             if time.monotonic() > deadline:
                 raise RuntimeError(f"only {len(svc.viewers)} of {n} viewers connected")
             await asyncio.sleep(0.05)
         await asyncio.sleep(0.5)
-        cpu0, tick0, enc0 = time.process_time(), svc.tick, svc.encoder.stats.encode_s
-        d0, k0 = svc.encoder.stats.deltas, svc.encoder.stats.keyframes
+        cpu0, tick0, enc0 = time.process_time(), svc.tick, encoder.stats.encode_s
+        d0, k0 = encoder.stats.deltas, encoder.stats.keyframes
         sent0 = sum(v.bytes_sent for v in svc.viewers)
         await asyncio.sleep(seconds)
         ticks = svc.tick - tick0
         result = {
-            "viewers": n, "ticks": ticks,
+            "codec": codec, "viewers": n, "ticks": ticks,
             "server_cpu_ms_per_tick": (time.process_time() - cpu0) / ticks * 1e3,
-            "encode_ms_per_tick": (svc.encoder.stats.encode_s - enc0) / ticks * 1e3,
-            "encodes_per_tick": (svc.encoder.stats.deltas - d0 + svc.encoder.stats.keyframes - k0) / ticks,
+            "encode_ms_per_tick": (encoder.stats.encode_s - enc0) / ticks * 1e3,
+            "encodes_per_tick": (encoder.stats.deltas - d0 + encoder.stats.keyframes - k0) / ticks,
             "bytes_sent_per_tick": (sum(v.bytes_sent for v in svc.viewers) - sent0) / ticks,
             "skipped": sum(v.skipped for v in svc.viewers),
             "tick_ms_median": statistics.median(svc.stats.tick_s[-ticks:]) * 1e3,
@@ -144,29 +221,55 @@ async def _measure_viewers(scene, n: int, seconds: float) -> dict:
     return result
 
 
+SKY = Path(__file__).resolve().parents[2] / "server" / "scenes" / "sky.toml"
+
+
 def run(args) -> int:
     if args.sink:
-        url, n, seconds = args.sink
-        asyncio.run(_sink(url, int(n), float(seconds)))
+        url, n, seconds, codec = args.sink
+        asyncio.run(_sink(url, int(n), float(seconds), codec))
         return 0
     from flatcloud.server.scene import load_scene
 
-    scene = load_scene(args.scene)
+    scenes = [load_scene(p) for p in args.scenes] if args.scenes else [load_scene(SKY), load_scene(None)]
     levels = [int(x) for x in args.levels.split(",")]
-    print(f"codec on {scene.source}, {scene.nx}x{scene.ny}x{scene.nz} {scene.atlas_bits}-bit, after {args.warmup} ticks, {args.ticks} ticks measured:")
+    report = {"benchmark": "stream", "scenes": []}
+    for scene in scenes:
+        report["scenes"].append(_one_scene(scene, args, levels))
+    comparison = [r["codecs"] for r in report["scenes"]]
+    print("\nsummary, per viewer per tick (frame bytes):")
+    _print_table(["scene", "atlas B", "cell B", "atlas / cell", "cell / flip entropy"],
+                 [[c["scene"], f"{c['atlas_bytes']:.0f}", f"{c['cell_bytes']:.0f}", f"{c['atlas_over_cell']:.1f}x",
+                   f"{c['cell_over_entropy']:.2f}"] for c in comparison])
+    atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+def _one_scene(scene, args, levels) -> dict:
+    print(f"\n== {scene.source}, {scene.nx}x{scene.ny}x{scene.nz} {scene.atlas_bits}-bit, after {args.warmup} ticks, "
+          f"{args.ticks} ticks measured")
+    print("atlas codec per zstd level:")
     codec = codec_table(scene, levels, args.warmup, args.ticks)
     _print_table(["zstd", "raw B", "keyframe B", "delta B", "raw/delta", "tiles changed", "delta enc MB/s", "delta dec MB/s",
                   "key enc MB/s", "key dec MB/s"],
                  [[r["zstd_level"], r["raw_atlas_bytes"], f"{r['keyframe_bytes']:.0f}", f"{r['delta_bytes']:.0f}", f"{r['delta_ratio']:.1f}x",
                    f"{r['tiles_changed']:.0f}/{r['tiles']}", f"{r['delta_encode_mbs']:.0f}", f"{r['delta_decode_mbs']:.0f}",
                    f"{r['keyframe_encode_mbs']:.0f}", f"{r['keyframe_decode_mbs']:.0f}"] for r in codec])
-    counts = [int(x) for x in args.viewers.split(",")]
+    print("\natlas codec against cell codec (zstd 1; frames as sent, one viewer one tick behind; decode = NumPy viewer):")
+    both = codec_comparison(scene, args.warmup, args.ticks)
+    _print_table(["codec", "B per tick", "keyframe B", "server encode ms/tick", "viewer decode ms/tick"],
+                 [["atlas", f"{both['atlas_bytes']:.0f}", both["atlas_keyframe_bytes"], f"{both['atlas_encode_ms']:.2f}",
+                   f"{both['atlas_decode_ms']:.2f}"],
+                  ["cells", f"{both['cell_bytes']:.0f}", both["cell_keyframe_bytes"], f"{both['cell_encode_ms']:.2f}",
+                   f"{both['cell_decode_ms']:.2f} (+ smoothing)"]])
+    print(f"cells: {both['atlas_over_cell']:.1f}x fewer bytes than the atlas codec; {both['flips']:.0f} flips per tick, "
+          f"independent-flip entropy {both['entropy_bytes']:.0f} B, cell frame = {both['cell_over_entropy']:.2f}x of it")
+    service = []
+    for kind, counts in (("atlas", args.viewers), ("cells", args.cell_viewers)):
+        service += [asyncio.run(_measure_viewers(scene, int(n), args.seconds, kind)) for n in counts.split(",")]
     print(f"\nservice at {scene.tick_hz:g} Hz, viewers in a separate process, {args.seconds:g} s each:")
-    service = [asyncio.run(_measure_viewers(scene, n, args.seconds)) for n in counts]
-    _print_table(["viewers", "ticks", "server CPU ms/tick", "encode ms/tick", "encodes/tick", "sent B/tick", "skipped"],
-                 [[r["viewers"], r["ticks"], f"{r['server_cpu_ms_per_tick']:.2f}", f"{r['encode_ms_per_tick']:.3f}",
+    _print_table(["codec", "viewers", "ticks", "server CPU ms/tick", "encode ms/tick", "encodes/tick", "sent B/tick", "skipped"],
+                 [[r["codec"], r["viewers"], r["ticks"], f"{r['server_cpu_ms_per_tick']:.2f}", f"{r['encode_ms_per_tick']:.3f}",
                    f"{r['encodes_per_tick']:.2f}", f"{r['bytes_sent_per_tick']:.0f}", r["skipped"]] for r in service])
-    report = {"benchmark": "stream", "scene": scene.source, "codec": codec, "service": service}
-    atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
-    print(f"\nwrote {args.out}")
-    return 0
+    return {"scene": scene.source, "codec": codec, "codecs": both, "service": service}

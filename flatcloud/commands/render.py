@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from flatcloud.commands import args as a
+from flatcloud.commands.watch import add_codec_argument, codecs_of
 from flatcloud.errors import BadInput
 
 DEFAULT_BACKGROUND = (0.35, 0.55, 0.85)
@@ -77,6 +78,7 @@ def add_arguments(p) -> None:
     p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4)")
     p.add_argument("--token", default="", help="access token for a server source")
     p.add_argument("--no-reconnect", action="store_true", help="server source: exit (code 3) when the connection fails instead of retrying")
+    add_codec_argument(p)
     add_light_arguments(p)
 
 
@@ -119,7 +121,7 @@ def run(args) -> int:
     a.writable(args.lit_out, "--lit-out")
     src = args.source
     if src.startswith(("ws://", "wss://")):
-        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect)
+        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
     elif src.endswith(".toml"):
         frames = sources.scene_frames(src, args.frames, args.ticks)
     elif src.endswith(".npz"):

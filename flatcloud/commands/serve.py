@@ -32,6 +32,13 @@ def add_arguments(p) -> None:
     p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
     p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
     p.add_argument("--port-file", help="once serving, write the WebSocket port (and on a second line the ops port) to this file")
+    p.add_argument("--codecs", choices=("cells,atlas", "atlas", "cells"), default="cells,atlas",
+                   help="codecs offered to viewers: cells (the automaton's cloud cells, viewers smooth), atlas (the smoothed "
+                        "atlas); default both, cells picked for viewers that accept it (viewers that list none get atlas)")
+    p.add_argument("--wait-viewers", type=a.integer(0, limits.MAX_VIEWERS), default=0, metavar="K",
+                   help="hold the first tick until K viewers are streaming (default 0: tick at once)")
+    p.add_argument("--wait-timeout", type=a.real(0, 3600, lo_open=True), default=30.0, metavar="SECONDS",
+                   help="with --wait-viewers: start ticking anyway after this long (default 30)")
 
 
 def run(args) -> int:
@@ -60,4 +67,11 @@ def run(args) -> int:
         scene, host=args.host, port=args.port, zstd_level=args.zstd_level, max_ticks=args.ticks, max_viewers=args.max_viewers,
         max_per_ip=args.max_per_ip, tokens=tokens, ssl_context=context, checkpoint_dir=args.checkpoint,
         checkpoint_every=args.checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=args.scene is not None,
-        ops_host=args.ops_host, ops_port=args.ops_port, port_file=args.port_file))
+        ops_host=args.ops_host, ops_port=args.ops_port, port_file=args.port_file,
+        codecs=codecs_from(args.codecs), wait_viewers=args.wait_viewers, wait_timeout_s=args.wait_timeout))
+
+
+def codecs_from(text: str) -> tuple:
+    from flatcloud.proto.messages import Codec
+
+    return tuple(Codec[name.upper()] for name in text.split(","))

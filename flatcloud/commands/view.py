@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from flatcloud.commands import args as a
 from flatcloud.commands.render import _size, add_light_arguments, background_from, settings_from
+from flatcloud.commands.watch import add_codec_argument, codecs_of
 
 
 def add_arguments(p) -> None:
@@ -11,6 +12,7 @@ def add_arguments(p) -> None:
     p.add_argument("--token", default="", help="access token, if the server asks for one")
     p.add_argument("--exit-after", type=a.integer(1), help="close after this many frames (scripts, tests)")
     p.add_argument("--screenshot", help="with --exit-after: save the last frame (.png/.exr)")
+    add_codec_argument(p)
     add_light_arguments(p)
     p.set_defaults(size="1024x768")
 
@@ -25,4 +27,5 @@ def run(args) -> int:
     if args.screenshot:
         check_image_path(args.screenshot)
         a.writable(args.screenshot, "--screenshot")
-    return run_window(args.url, settings, args.camera, args.slices, size, background, args.token, args.exit_after, args.screenshot)
+    return run_window(args.url, settings, args.camera, args.slices, size, background, args.token, args.exit_after, args.screenshot,
+                      codecs=codecs_of(args))

@@ -2,7 +2,9 @@
 
 Prints one line per frame applied (tick, kind, bytes, compression ratio,
 latency from the server's tick to applied here, hash status) and can write the
-replica as a state file.  Tick counting: ``--ticks N`` watches N ticks from the
+replica as a state file.  ``--codec atlas|cells`` forces a codec (default
+``auto``: offer both, the cell codec preferred); the summary says which the
+server picked and the bytes per tick.  Tick counting: ``--ticks N`` watches N ticks from the
 first one received, ``--until T`` stops at the first replica tick >= T.
 """
 
@@ -20,8 +22,22 @@ from flatcloud.commands import args as a
 from flatcloud.errors import BadInput, Failure
 
 
+def add_codec_argument(p) -> None:
+    """``--codec``, shared by ``watch``, ``render`` and ``view``."""
+    p.add_argument("--codec", choices=("auto", "atlas", "cells"), default="auto",
+                   help="how the server sends the weather: atlas (the smoothed atlas) or cells (the automaton's cloud cells; "
+                        "this viewer runs the smoothing); default auto: offer both, cells preferred")
+
+
+def codecs_of(args) -> tuple:
+    from flatcloud.client.session import CODEC_NAMES
+
+    return CODEC_NAMES[getattr(args, "codec", "auto")]
+
+
 def add_arguments(p) -> None:
     p.add_argument("url", help="server address, e.g. ws://127.0.0.1:8765")
+    add_codec_argument(p)
     p.add_argument("--ticks", type=a.ticks, help="stop after watching this many ticks")
     p.add_argument("--until", type=a.ticks, metavar="TICK", help="stop once the replica reaches this tick")
     p.add_argument("--out", metavar="STATE.npz", help="write the replica at the end (atlas, tick, seed, density)")
@@ -38,7 +54,7 @@ async def watch(args) -> int:
     if args.out and not args.out.endswith(".npz"):
         raise BadInput(f"{args.out}: state files are .npz")
     a.writable(args.out, "--out")
-    viewer = StreamViewer(args.url, args.name, args.token, reconnect=not args.no_reconnect)
+    viewer = StreamViewer(args.url, args.name, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
     first = None
     updates = []
     try:
@@ -48,7 +64,7 @@ async def watch(args) -> int:
                 updates.append(u)
                 if not args.quiet:
                     latency = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
-                    print(f"tick {u.tick:6d} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{latency}  "
+                    print(f"tick {u.tick:6d} {u.codec:5s} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{latency}  "
                           f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
                 if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
                     break
@@ -61,7 +77,10 @@ async def watch(args) -> int:
     raw = sum(u.raw_bytes for u in updates)
     lat = [u.latency_s for u in updates if not math.isnan(u.latency_s)]
     bad = sum(not u.hash_ok for u in updates)
-    print(f"watched ticks {first}..{updates[-1].tick}: {len(updates)} frames, {wire} B for {raw} B of atlas "
+    span = updates[-1].tick - first
+    per_tick = (wire - updates[0].wire_bytes) / span if span else float("nan")
+    print(f"watched ticks {first}..{updates[-1].tick} with the {updates[-1].codec} codec: {len(updates)} frames, "
+          f"{per_tick:.0f} B per tick after the first frame ({updates[0].wire_bytes} B), {wire} B for {raw} B of atlas "
           f"(ratio {raw / max(1, wire):.1f}x), median latency {statistics.median(lat) * 1e3 if lat else float('nan'):.2f} ms, "
           f"{bad} hash mismatches, {viewer.resyncs} resyncs, {viewer.reconnects} reconnects; replica at tick {replica.tick} "
           f"{'valid' if replica.valid else 'INVALID'}")
