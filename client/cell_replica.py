@@ -155,7 +155,7 @@ class CellReplica:
         for n, step in enumerate(frame.steps):
             t = frame.base_tick + n
             rule = self.rule_at(t + 1)
-            new = cells.apply_delta(plane, self.shape, rule.shifts(t), step)
+            new = cells.apply_delta(plane, self.shape, rule.shifts(t).tolist(), step)
             if restarts(self.weather_at(t), self.weather_at(t + 1)):
                 history = SmoothingHistory(rule.smoothing, bitplanes.unpack(plane, nx), t)
             history.push(bitplanes.unpack(new, nx), t + 1)

@@ -135,7 +135,7 @@ def cell_vector_messages():
                                                            atlas_hash(run["atlases"][t0]), 1700000000000000)))
         rule = StepRule.of(summary.cells, summary.effects, summary.layout.nz)
         from flatcloud.proto.cells import shift_plane
-        steps = {t: z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1), summary.layout.nx), planes[t], summary.layout.nx)
+        steps = {t: z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1).tolist(), summary.layout.nx), planes[t], summary.layout.nx)
                  for t in range(t0 + 1, t0 + 4)}
         out.append((f"cell_delta_{name}", m.CellDelta(t0, t0 + 1, (steps[t0 + 1],), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
         out.append((f"cell_delta_{name}_two_steps", m.CellDelta(t0 + 1, t0 + 3, (steps[t0 + 2], steps[t0 + 3]),
@@ -166,7 +166,7 @@ def cell_run(bits: int, smoothing: tuple[str, int, int], spread: int) -> dict:
     planes = [bitplanes.pack(rng.random((5, 3, 8)) < 0.3)]
     for t in range(1, 12):
         flips = bitplanes.pack(rng.random((5, 3, 8)) < 0.1)
-        planes.append(shift_plane(planes[-1], rule.shifts(t - 1), layout.nx) ^ flips)
+        planes.append(shift_plane(planes[-1], rule.shifts(t - 1).tolist(), layout.nx) ^ flips)
     history = SmoothingHistory(rule.smoothing, bitplanes.unpack(planes[0], 8), 0)
     atlases = {0: history.atlas(layout)}
     for t in range(1, 12):

@@ -53,7 +53,7 @@ class CellEncoder:
     """Thread-safe: the tick thread pushes, viewer tasks ask for frames."""
 
     def __init__(self, shape: tuple[int, int, int], raw_bytes: int, level: int = 1, window: int = 1) -> None:
-        self.shape = tuple(int(x) for x in shape)         # (nz, ny, nx)
+        self.shape: tuple[int, int, int] = (int(shape[0]), int(shape[1]), int(shape[2]))   # (nz, ny, nx)
         self.nx = self.shape[2]
         self.raw_bytes = raw_bytes                        # the atlas bytes a frame stands for
         plane_bytes = bitplanes.plane_bytes(self.shape)
@@ -143,7 +143,7 @@ class CellEncoder:
             return None                                   # the ring does not hold the window yet
         planes = [self._ring[t].plane for t in ticks]
         zero = np.zeros(self.shape[0], dtype=np.int32)
-        shifts = [self._ring[a].shifts if a != b else zero for a, b in zip(ticks, ticks[1:])]
+        shifts = [(self._ring[a].shifts if a != b else zero).tolist() for a, b in zip(ticks, ticks[1:])]
         top = self._ring[newest]
         payload = self._compressor.keyframe(planes, shifts, self.nx, state)
         self.stats.keyframes += 1

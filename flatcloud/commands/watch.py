@@ -77,7 +77,7 @@ async def watch(args) -> int:
     raw = sum(u.raw_bytes for u in updates)
     lat = [u.latency_s for u in updates if not math.isnan(u.latency_s)]
     bad = sum(not u.hash_ok for u in updates)
-    span = updates[-1].tick - first
+    span = updates[-1].tick - updates[0].tick
     per_tick = (wire - updates[0].wire_bytes) / span if span else float("nan")
     print(f"watched ticks {first}..{updates[-1].tick} with the {updates[-1].codec} codec: {len(updates)} frames, "
           f"{per_tick:.0f} B per tick after the first frame ({updates[0].wire_bytes} B), {wire} B for {raw} B of atlas "
