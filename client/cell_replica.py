@@ -52,6 +52,16 @@ def keyframe_bound(shape: tuple[int, int, int], frames: int, spread: int) -> int
     return 3 + 16 + 4 * shape[0] * (planes - 1) + planes * (4 + step_bound(shape))
 
 
+def max_frame_bytes(shape: tuple[int, int, int]) -> int:
+    """Largest cell frame a server may send for ``shape``: a CellDelta of the most steps, or a CellKeyframe of the
+    largest window the scene format allows, each with the frame's overhead."""
+    from flatcloud.proto import limits
+
+    most = max(m.MAX_CELL_STEPS * (step_bound(shape) + 8),
+               keyframe_bound(shape, limits.MAX_SMOOTHING_FRAMES, limits.MAX_SMOOTHING_SPREAD))
+    return most + limits.FRAME_OVERHEAD_BYTES
+
+
 def changed_tiles(layout: AtlasLayout, old: np.ndarray, new: np.ndarray) -> tuple[int, ...]:
     """Slices whose texels differ between two atlases."""
     diff = (old != new).reshape(layout.rows, layout.ny, layout.cols, layout.nx).any(axis=(1, 3)).ravel()[:layout.nz]

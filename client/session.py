@@ -22,6 +22,7 @@ import websockets
 from websockets.asyncio.client import connect
 
 from flatcloud.client.cell_replica import CellReplica
+from flatcloud.client.cell_replica import max_frame_bytes as cell_max_frame
 from flatcloud.client.replica import AtlasReplica
 from flatcloud.errors import Refused
 from flatcloud.proto import limits
@@ -162,7 +163,10 @@ class StreamViewer:
         if self.welcome is not None and self.welcome.epoch != welcome.epoch:
             log.info("%s: server restarted (epoch %d -> %d)", self.name, self.welcome.epoch, welcome.epoch)
         self.welcome, self.scene = welcome, welcome.scene
-        ws.protocol.max_message_size = session.max_frame = max_frame_for(layout)
+        limit = max_frame_for(layout)
+        if welcome.codec is m.Codec.CELLS:     # 64 steps or the largest window may outgrow an atlas keyframe
+            limit = max(limit, cell_max_frame((layout.nz, layout.ny, layout.nx)))
+        ws.protocol.max_message_size = session.max_frame = limit
 
     def _apply(self, frame, wire_bytes: int, received_at: float, session: ViewerSession) -> Update | None:
         replica = self.replica

@@ -171,6 +171,7 @@ class ViewerConnection:
         viewer = self.viewer = Viewer(hello.viewer_name or "anonymous", peer, session, ws, codec=m.Codec.ATLAS if not cells else codec,
                                       scene_tick=scene_tick)
         svc.viewers.add(viewer)
+        svc.cell_viewers += cells
         svc.stats.connects += 1
         log.info("viewer %r connected from %s (%d viewers)", viewer.name, peer, len(svc.viewers))
         if cells and svc.cells is not None and svc.cells.newest is None:
@@ -218,6 +219,7 @@ class ViewerConnection:
             sender.cancel()
             await asyncio.gather(sender, return_exceptions=True)
             svc.viewers.discard(viewer)
+            svc.cell_viewers -= cells
             svc.stats.bytes_sent += viewer.bytes_sent
             svc.stats.skipped += viewer.skipped
             svc.stats.keyframes += viewer.keyframes_sent
