@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -84,4 +85,37 @@ def test_demo_shows_two_viewers_in_sync(tmp_path, capsys):
     assert main(["demo", "--ticks", "60", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "byte-identical" in out and out.count("replica at tick 60 valid") == 2
+    assert re.search(r"bytes per viewer per tick: cell codec \d+ B, atlas codec \d+ B", out)
     assert (tmp_path / "atlas.png").exists()
+
+
+def test_watch_with_either_codec_equals_offline_sim_and_reports_bytes_per_tick(tmp_path, capsys):
+    """One server waiting for its two viewers (--wait-viewers), one watching with the cell codec and one with the atlas
+    codec: both replicas equal the offline run, and each summary names its codec and its bytes per tick."""
+    import threading
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text(SCENE)
+    server, url = start_server(tmp_path, str(scene), "--ticks", "30", "--wait-viewers", "2", "--wait-timeout", "60")
+    codes = {}
+    try:
+        def watch(codec):
+            codes[codec] = main(["watch", url, "--until", "30", "--codec", codec, "--quiet", "--name", codec,
+                                 "--out", str(tmp_path / f"{codec}.npz")])
+        threads = [threading.Thread(target=watch, args=(c,)) for c in ("cells", "atlas")]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        assert server.wait(timeout=60) == 0
+    finally:
+        server.kill()
+    assert codes == {"cells": 0, "atlas": 0}
+    out = capsys.readouterr().out
+    per_tick = {c: int(re.search(rf"with the {c} codec: .*? (\d+) B per tick", out).group(1)) for c in ("cells", "atlas")}
+    assert 0 < per_tick["cells"] < per_tick["atlas"]
+    assert main(["sim", str(scene), "--ticks", "30", "--out", str(tmp_path / "sim.npz")]) == 0
+    with np.load(tmp_path / "sim.npz") as s, np.load(tmp_path / "cells.npz") as c, np.load(tmp_path / "atlas.npz") as a:
+        assert np.array_equal(c["atlas"], s["atlas"]) and np.array_equal(a["atlas"], s["atlas"])
+    log = (tmp_path / "server.log").read_text()
+    assert "waiting for 2 viewers before the first tick" in log and "2 viewers streaming: ticking" in log

@@ -192,7 +192,7 @@ async def _sink(url: str, n: int, seconds: float, codec: str = "atlas") -> None:
 async def _measure_viewers(scene, n: int, seconds: float, codec: str = "atlas") -> dict:
     from flatcloud.server.service import WeatherService
 
-    async with WeatherService(scene, port=0) as svc:
+    async with WeatherService(scene, port=0, max_per_ip=max(16, n), max_viewers=max(256, n)) as svc:   # one address, n viewers
         sink = await asyncio.create_subprocess_exec(sys.executable, "-m", "flatcloud", "bench", "stream", "--sink", svc.url, str(n),
                                                     str(seconds + 30), codec, stdout=subprocess.PIPE)
         encoder = svc.cells if codec == "cells" else svc.encoder
