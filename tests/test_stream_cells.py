@@ -236,3 +236,23 @@ def test_the_server_waits_for_its_viewers_before_the_first_tick():
     before, sinks = asyncio.run(main())
     assert before == 0
     assert all(s[0][0].tick == 0 and s[0][0].kind == "keyframe" for s in sinks)      # both saw the very first tick
+
+
+def test_after_a_resume_cell_viewers_are_exact(tmp_path):
+    """A service resumed from a checkpoint does not know its smoothing restart: the cell encoder serves a keyframe only
+    once the whole window (spread snapshots included) lies after the resume, and it is exact."""
+    scene = replace(small_scene(tick_hz=50.0), smoothing=Smoothing(1, 2, SmoothingKernel.BOX, 3))
+    truth = offline_atlases(scene, 140)
+
+    async def main():
+        async with WeatherService(scene, port=0, max_ticks=37, checkpoint_dir=str(tmp_path), checkpoint_every=1000) as svc:
+            await svc.finished.wait()
+        async with WeatherService(scene, port=0, max_ticks=90, checkpoint_dir=str(tmp_path)) as svc:
+            assert svc._restart_tick is None
+            sink = []
+            await follow(svc.url, "resumed", 120, sink, CELLS)
+            return sink
+
+    sink = asyncio.run(main())
+    assert sink[0][0].kind == "keyframe" and sink[0][0].tick > 37
+    assert all(u.codec == "cells" and u.hash_ok and np.array_equal(a, truth[u.tick]) for u, a in sink)
