@@ -52,12 +52,14 @@ class _Tick:
 class CellEncoder:
     """Thread-safe: the tick thread pushes, viewer tasks ask for frames."""
 
-    def __init__(self, shape: tuple[int, int, int], raw_bytes: int, level: int = 1, window: int = 1) -> None:
+    def __init__(self, shape: tuple[int, int, int], raw_bytes: int, level: int = 1, window: int = 0) -> None:
         self.shape: tuple[int, int, int] = (int(shape[0]), int(shape[1]), int(shape[2]))   # (nz, ny, nx)
         self.nx = self.shape[2]
         self.raw_bytes = raw_bytes                        # the atlas bytes a frame stands for
         plane_bytes = bitplanes.plane_bytes(self.shape)
-        self.capacity = max(window + 1, min(m.MAX_CELL_STEPS + 1, RING_BYTES // plane_bytes))
+        # deltas of up to MAX_CELL_STEPS steps while the planes fit RING_BYTES, and always the keyframe's window
+        self._base_capacity = max(2, window + 1, min(m.MAX_CELL_STEPS + 1, RING_BYTES // plane_bytes))
+        self.capacity = self._base_capacity
         self._ring: OrderedDict[int, _Tick] = OrderedDict()
         self._cache: dict[int | None, Encoded] = {}
         self._rule: StepRule | None = None
@@ -92,6 +94,8 @@ class CellEncoder:
             self.stats.encode_s += time.perf_counter() - t0
         with self._lock:
             self._ring[tick] = _Tick(plane, shifts, step, digest, sent)
+            spread_back = 3 * rule.spread - 2 if rule.spread > 1 else 0
+            self.capacity = max(self._base_capacity, rule.frames + spread_back + 1)
             while len(self._ring) > self.capacity:
                 self._ring.popitem(last=False)
             self._rule, self._restart = rule, UNKNOWN_RESTART if restart_tick is None else restart_tick

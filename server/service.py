@@ -165,10 +165,8 @@ class WeatherService:
         if m.Codec.CELLS in self.codecs and refusal is not None:
             log.info("cell codec off for this scene (%s): every viewer gets the atlas codec", refusal)
             self.codecs = tuple(c for c in self.codecs if c is not m.Codec.CELLS) or (m.Codec.ATLAS,)
-        if m.Codec.CELLS in self.codecs:
-            sm = self.scene.smoothing
-            self.cells = CellEncoder(self.scene.shape, atlas.nbytes, self.zstd_level,
-                                     window=3 * limits.MAX_SMOOTHING_SPREAD - 2 + limits.MAX_SMOOTHING_FRAMES if sm else 1)
+        if m.Codec.CELLS in self.codecs:      # its ring grows to whatever window the smoothing of the day needs
+            self.cells = CellEncoder(self.scene.shape, atlas.nbytes, self.zstd_level)
         self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
                                    open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,

@@ -33,7 +33,7 @@ class Room:
 
     def __init__(self, scene) -> None:
         self.sim = ReferenceSimulation(scene)
-        self.encoder = CellEncoder(scene.shape, scene.layout.shape[0] * scene.layout.shape[1] * (scene.atlas_bits // 8), window=80)
+        self.encoder = CellEncoder(scene.shape, scene.layout.shape[0] * scene.layout.shape[1] * (scene.atlas_bits // 8))
         self.restart = 0
         self.timeline = [(0, scene)]
         self.truth = {}
