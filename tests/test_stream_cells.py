@@ -143,12 +143,16 @@ def test_a_mixed_room_is_exact_and_v1_viewers_get_todays_bytes():
     assert welcome == m.encode(m.Welcome(summary, m.decode(welcome).epoch, m.decode(welcome).server))
     decoded = m.decode(welcome)
     assert decoded.codec is m.Codec.UNSPECIFIED and decoded.scene.cells is None
-    atlas_sizes = {u.tick: u.wire_bytes for u, _ in sinks[2] if u.kind == "delta"}
+    seen = [u for u, _ in sinks[2]]
+    atlas_sizes = {b.tick: b.wire_bytes for a, b in zip(seen, seen[1:]) if b.kind == "delta" and b.tick == a.tick + 1}
+    same = 0
     for data in raw[2:]:
         msg = m.decode(data)
         assert isinstance(msg, m.Delta) and atlas_hash(truth[msg.tick]) == msg.atlas_hash
         if msg.tick in atlas_sizes and msg.base_tick == msg.tick - 1:
             assert len(data) == atlas_sizes[msg.tick]      # the shared atlas frame itself
+            same += 1
+    assert same > 10
     cell_bytes = np.median([u.wire_bytes for u, _ in sinks[0] if u.kind == "delta"])
     atlas_bytes = np.median([u.wire_bytes for u, _ in sinks[2] if u.kind == "delta"])
     assert cell_bytes < atlas_bytes
