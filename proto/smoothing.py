@@ -100,27 +100,64 @@ def shifted(a: np.ndarray, axis: int, offset: int) -> np.ndarray:
 _X, _Y, _Z = 2, 1, 0
 
 
+def sums_dtype(total_weight: int) -> np.dtype:
+    """The narrowest unsigned integer that holds every partial sum of a window of ``total_weight``."""
+    for dtype in (np.uint8, np.uint16, np.uint32):
+        if total_weight <= np.iinfo(dtype).max:
+            return np.dtype(dtype)
+    raise ValueError(f"a smoothing window's total weight must be below 2**32, got {total_weight}")
+
+
+def _axis_pass(s: np.ndarray, axis: int, weights: np.ndarray) -> np.ndarray:
+    """``out[i] = Σ_o weights[o + r] · s[i + o]`` along ``axis``, zero outside the grid (in place over slices)."""
+    r = len(weights) // 2
+    n = s.shape[axis]
+    out = s * s.dtype.type(weights[r]) if weights[r] != 1 else s.copy()
+    for o in range(1, r + 1):
+        if o >= n:
+            break
+        lo = [slice(None)] * s.ndim
+        hi = [slice(None)] * s.ndim
+        lo[axis], hi[axis] = slice(0, n - o), slice(o, n)
+        lo_t, hi_t = tuple(lo), tuple(hi)
+        w_plus, w_minus = s.dtype.type(weights[r + o]), s.dtype.type(weights[r - o])
+        out[lo_t] += s[hi_t] if w_plus == 1 else s[hi_t] * w_plus      # s at index + o
+        out[hi_t] += s[lo_t] if w_minus == 1 else s[lo_t] * w_minus    # s at index - o
+    return out
+
+
 def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
     """Integer space-time weighted sum of cld; ``history`` is newest first, ``frames`` long.
 
     Separable: the temporal sum, then x, y and z passes, each with zero outside
     the grid (``smooth_t``, ``smooth_x``, ``smooth_y``, ``smooth_z_*`` in
-    ``kernels/smoothing.cl``).  Weights are integers so the device matches exactly.
+    ``kernels/smoothing.cl``).  Weights are integers so the device matches
+    exactly; every partial sum is at most the window's total weight, so the
+    passes run in the narrowest integer type that holds it (as the device's
+    sums do) and the result is returned as uint32.
     """
-    wt, ws, r = smoothing.temporal_weights(), smoothing.spatial_weights(), smoothing.radius
-    s = np.zeros(history[0].shape, dtype=np.uint32)
+    wt, ws = smoothing.temporal_weights(), smoothing.spatial_weights()
+    dtype = sums_dtype(smoothing.total_weight())
+    s = np.zeros(history[0].shape, dtype=dtype)
     for w, cld in zip(wt, history):
-        s += np.uint32(w) * cld.astype(np.uint32)
+        plane = np.asarray(cld).view(np.uint8) if np.asarray(cld).dtype == np.bool_ else np.asarray(cld, dtype=np.uint8)
+        s += plane if w == 1 else plane * dtype.type(w)
     for axis in (_X, _Y, _Z):
-        acc = np.zeros_like(s)
-        for o in range(-r, r + 1):
-            acc += np.uint32(ws[o + r]) * shifted(s, axis, -o)   # s at index + o
-        s = acc
-    return s
+        s = _axis_pass(s, axis, ws)
+    return s.astype(np.uint32, copy=False)
+
+
+#: Largest total weight quantised through a lookup table (one entry per possible sum) instead of 64-bit arithmetic.
+QUANTISE_TABLE_MAX = 1 << 20
 
 
 def quantise(sums: np.ndarray, total_weight: int, layout: AtlasLayout) -> np.ndarray:
     """Round-to-nearest ``sums / total * max`` in integers: (sums·max + total/2) // total."""
+    if total_weight <= QUANTISE_TABLE_MAX:
+        # the same formula, evaluated once per possible sum (0..total) and looked up
+        table = ((np.arange(total_weight + 1, dtype=np.uint64) * np.uint64(layout.max_value) + np.uint64(total_weight // 2))
+                 // np.uint64(total_weight)).astype(layout.dtype)
+        return table[sums]
     q = (sums.astype(np.uint64) * np.uint64(layout.max_value) + np.uint64(total_weight // 2)) // np.uint64(total_weight)
     return q.astype(layout.dtype)
 
