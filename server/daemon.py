@@ -35,7 +35,7 @@ def tls_context(cert: str, key: str) -> ssl.SSLContext:
 async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max_ticks: int | None, max_viewers: int,
                      max_per_ip: int, tokens: Tokens | None, ssl_context: ssl.SSLContext | None, checkpoint_dir: str | None,
                      checkpoint_every: int, ops_host: str, ops_port: int | None, port_file: str | None,
-                     checkpoint_key: bytes | None = None, scene_was_given: bool = True) -> int:
+                     checkpoint_key: bytes | None = None, scene_was_given: bool = True, publisher=None) -> int:
     service = WeatherService(scene, host, port, zstd_level=zstd_level, max_ticks=max_ticks, max_viewers=max_viewers,
                              max_per_ip=max_per_ip, tokens=tokens, ssl=ssl_context, checkpoint_dir=checkpoint_dir,
                              checkpoint_every=checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=scene_was_given)
@@ -45,7 +45,12 @@ async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max
         await service.stop()
         raise CannotListen(f"cannot serve on {host}:{port}: {exc}") from None
     ops = None
+    sink = None
     try:
+        if publisher is not None:       # serve --nats: a FramePublisher factory (server/publisher.py)
+            sink = publisher(service)
+            await sink.start()
+            service.frame_sinks.append(sink)
         if ops_port is not None:
             from flatcloud.server.ops import OpsServer
 
@@ -75,6 +80,8 @@ async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max
             log.info("signal received: shutting down")
     finally:
         await service.stop()
+        if sink is not None:
+            await sink.stop()
         if ops is not None:
             await ops.stop()
     s = service.stats

@@ -92,6 +92,9 @@ class WeatherService:
         self._server = None
         self._tick_task: asyncio.Task | None = None
         self.finished = asyncio.Event()                # set when max_ticks were run or stop() was called
+        #: Called in the tick thread once per tick, after encoding, as ``sink(tick, changed_scene_or_None)``
+        #: (e.g. server/publisher.py's FramePublisher); a sink must not block.
+        self.frame_sinks: list = []
 
     # -- life cycle -----------------------------------------------------------
     async def start(self) -> None:
@@ -224,6 +227,8 @@ class WeatherService:
             atlas = self.pipeline.atlas()
             tick = self.pipeline.tick
         self.encoder.push(tick, atlas)
+        for sink in self.frame_sinks:
+            sink(tick, changed)
         if self.checkpoint_dir and tick % self.checkpoint_every == 0:
             self._try_checkpoint()
         self.stats.record_tick(time.perf_counter() - t0)

@@ -21,6 +21,7 @@ from flatcloud.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, FlatcloudError
 COMMANDS = (
     ("sim", "run the simulation offline and write its state and atlas"),
     ("serve", "run the weather daemon: simulate and stream to viewers over WebSocket"),
+    ("relay", "serve viewers an origin's stream from NATS JetStream (fan-out past one machine)"),
     ("watch", "headless viewer: print what a server streams, optionally save the replica"),
     ("render", "headless frames (PNG/EXR) of a server's stream, a scene or a state file"),
     ("view", "interactive window on a server's weather (needs a display)"),

@@ -32,6 +32,13 @@ def add_arguments(p) -> None:
     p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
     p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
     p.add_argument("--port-file", help="once serving, write the WebSocket port (and on a second line the ops port) to this file")
+    from flatcloud.server.publisher import DEFAULT_KEYFRAME_EVERY, DEFAULT_RETENTION_S, add_nats_arguments
+
+    add_nats_arguments(p, required=False)
+    p.add_argument("--nats-keyframe-every", type=a.integer(1, 100_000), default=DEFAULT_KEYFRAME_EVERY,
+                   help=f"--nats: publish a keyframe (the relays' joiners start there) every N ticks (default {DEFAULT_KEYFRAME_EVERY})")
+    p.add_argument("--nats-retention", type=a.real(1, 86400), default=DEFAULT_RETENTION_S,
+                   help=f"--nats: seconds the stream keeps frames (default {DEFAULT_RETENTION_S:g})")
 
 
 def run(args) -> int:
@@ -56,8 +63,22 @@ def run(args) -> int:
     if bool(args.tls_cert) != bool(args.tls_key):
         raise BadInput("--tls-cert and --tls-key go together")
     context = daemon.tls_context(args.tls_cert, args.tls_key) if args.tls_cert else None
+    publisher = None
+    if args.nats:
+        from flatcloud.errors import require_extra
+
+        require_extra("relay", "nats")
+        from flatcloud.server.publisher import FramePublisher, NatsOptions, check_weather
+
+        opts, weather = NatsOptions.from_args(args), check_weather(args.weather)
+        if args.nats_keyframe_every / scene.tick_hz >= args.nats_retention:
+            raise BadInput(f"--nats-keyframe-every {args.nats_keyframe_every} ticks at {scene.tick_hz:g} Hz outlasts --nats-retention "
+                           f"{args.nats_retention:g} s: the retained keyframe would age out")
+
+        def publisher(service):
+            return FramePublisher(service, opts, weather, args.nats_keyframe_every, args.nats_retention)
     return asyncio.run(daemon.run_daemon(
         scene, host=args.host, port=args.port, zstd_level=args.zstd_level, max_ticks=args.ticks, max_viewers=args.max_viewers,
         max_per_ip=args.max_per_ip, tokens=tokens, ssl_context=context, checkpoint_dir=args.checkpoint,
         checkpoint_every=args.checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=args.scene is not None,
-        ops_host=args.ops_host, ops_port=args.ops_port, port_file=args.port_file))
+        ops_host=args.ops_host, ops_port=args.ops_port, port_file=args.port_file, publisher=publisher))

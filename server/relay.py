@@ -1,0 +1,489 @@
+"""A relay: serves viewers the origin's stream, read from NATS JetStream, without decoding a frame.
+
+Theory of operation
+-------------------
+The origin (``serve --nats``, :mod:`flatcloud.server.publisher`) publishes
+each tick's delta, a keyframe every few ticks and the scene summary to one
+stream per weather.  A :class:`RelayService` subscribes to the stream's
+subjects and keeps, per the origin's epoch:
+
+* ``deltas``: the recent deltas, contiguous, the last one at :attr:`newest`
+  (each delta's ``Flatcloud-Base`` header is the tick before it);
+* ``key``: the newest keyframe, kept only while every delta from it to
+  ``newest`` is held, so a joiner can always be brought to ``newest``;
+* ``meta``: the scene summary (the Welcome's), and the epoch.
+
+A delta that does not chain onto ``newest`` (a frame lost while NATS was
+away, a relay that started late) empties the ring: viewers wait for the next
+keyframe, so a viewer is never sent a delta that does not start at its
+baseline.  On start and after every NATS reconnect the relay reads the
+stream's last values (meta, keyframe, the deltas after it) from JetStream,
+so joiners are answered at once.
+
+Viewers speak the same WebSocket protocol as with the daemon: the handshake,
+token checks, budgets and the receive loop are the daemon's
+(:class:`~flatcloud.server.connection.ViewerConnection`); only the sender
+differs.  Its mailbox is still latest-only (a wake flag and a baseline): it
+sends the deltas from the viewer's baseline to ``newest``, or the keyframe
+and the deltas after it when that is fewer frames, forwarding the bytes the
+origin encoded.  A WeatherChange is refused with a ChangeResult that says to
+send it to the origin.  A new epoch (the origin restarted) closes every
+viewer with SHUTTING_DOWN; they reconnect and get the new Welcome.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import websockets
+from websockets.asyncio.server import ServerConnection, serve
+
+import flatcloud
+from flatcloud.errors import Unreachable
+from flatcloud.proto import limits
+from flatcloud.proto import messages as m
+from flatcloud.proto.limits import (
+    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S, SHUTDOWN_GRACE_S,
+    WRITE_LIMIT_BYTES,
+)
+from flatcloud.server.access import Tokens
+from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection
+from flatcloud.server.ops import OpsServer
+from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, NatsOptions, connect, stream_name, subject
+from flatcloud.server.stats import ServiceStats
+
+log = logging.getLogger("flatcloud.relay")
+
+RING_TICKS = 256            # deltas held (a viewer further behind gets the keyframe)
+CODEC = "atlas"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame as published: its tick, its base tick (None: a keyframe), the bytes the origin encoded."""
+
+    tick: int
+    base_tick: int | None
+    data: bytes
+
+
+@dataclass
+class RelayStats:
+    received: int = 0
+    received_bytes: int = 0
+    gaps: int = 0
+    epochs: int = 0
+    recoveries: int = 0
+    stale: int = 0
+    last_frame_at: float = 0.0
+
+
+class RelayService:
+    """Serve viewers at ``ws://host:port`` the weather ``weather`` that the origin publishes on NATS."""
+
+    def __init__(self, nats: NatsOptions, weather: str = "default", host: str = "127.0.0.1", port: int = 8765, *,
+                 tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS, max_per_ip: int = MAX_PER_IP, ssl=None,
+                 ring_ticks: int = RING_TICKS) -> None:
+        self.nats, self.weather = nats, weather
+        self.host, self.port, self.ssl = host, port, ssl
+        self.tokens, self.max_viewers, self.max_per_ip = tokens, max_viewers, max_per_ip
+        self.ring_ticks = ring_ticks
+        self.viewers: set[Viewer] = set()
+        self.stats = ServiceStats()            # what ViewerConnection counts (connects, refusals, resyncs, traffic)
+        self.relay_stats = RelayStats()
+        self._per_ip: dict[str, int] = {}
+        self.failure: str | None = None
+        self.epoch: int | None = None
+        self.meta: bytes | None = None          # the published SceneUpdate bytes
+        self.scene: m.SceneSummary | None = None
+        self.deltas: OrderedDict[int, Frame] = OrderedDict()
+        self.key: Frame | None = None
+        self.newest: int | None = None
+        self.nats_connected = False
+        self._nc = None
+        self._js = None
+        self._server = None
+        self._recovering: asyncio.Task | None = None
+        self._buffer: list | None = None        # live messages held while a recovery reads the stream
+        self.finished = asyncio.Event()
+
+    # -- what ViewerConnection asks of its service ----------------------------------------
+    def summary(self) -> m.SceneSummary:
+        assert self.scene is not None
+        return self.scene
+
+    @property
+    def tick(self) -> int | None:
+        return self.newest
+
+    @property
+    def url(self) -> str:
+        return f"{'wss' if self.ssl else 'ws'}://{self.host}:{self.port}"
+
+    # -- life cycle ------------------------------------------------------------------------
+    async def start(self) -> None:
+        from nats.errors import Error as NatsError
+
+        async def disconnected() -> None:
+            self.nats_connected = False
+            log.warning("NATS: relay disconnected; viewers keep their frames and wait")
+
+        async def reconnected() -> None:
+            self.nats_connected = True
+            log.info("NATS: relay reconnected; reading the stream's last values")
+            self._recover()
+
+        try:
+            self._nc = await connect(self.nats, f"flatcloud-relay-{self.weather}", disconnected_cb=disconnected,
+                                     reconnected_cb=reconnected)
+        except (OSError, NatsError, asyncio.TimeoutError) as exc:
+            raise Unreachable(f"cannot reach NATS at {','.join(self.nats.servers)}: {exc or type(exc).__name__}") from None
+        self.nats_connected = True
+        self._js = self._nc.jetstream(timeout=2.0)
+        await self._nc.subscribe(subject(self.weather, ">"), cb=self._on_msg, pending_bytes_limit=256 << 20)
+        self._recover()
+        self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
+                                   ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
+                                   open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
+                                   create_connection=BudgetedConnection)
+        self.port = self._server.sockets[0].getsockname()[1]
+        log.info("relaying weather %r from NATS %s on %s", self.weather, ",".join(self.nats.servers), self.url)
+
+    async def stop(self) -> None:
+        for v in list(self.viewers):
+            v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "relay is shutting down")
+            v.wake.set()
+        if self._server is not None:
+            deadline = time.monotonic() + SHUTDOWN_GRACE_S
+            while self.viewers and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            self._server.close()
+            await self._server.wait_closed()
+            self._server = None
+        if self._recovering is not None:
+            self._recovering.cancel()
+            await asyncio.gather(self._recovering, return_exceptions=True)
+        if self._nc is not None:
+            try:
+                await self._nc.close()
+            except Exception:                  # the NATS server may be gone already
+                pass
+            self._nc = None
+        self.finished.set()
+
+    async def __aenter__(self) -> "RelayService":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.stop()
+
+    # -- the stream ------------------------------------------------------------------------
+    async def _on_msg(self, msg) -> None:
+        if self._buffer is not None:
+            self._buffer.append((msg.subject, msg.headers or {}, msg.data))
+            return
+        self._take(msg.subject, msg.headers or {}, msg.data)
+
+    def _take(self, subj: str, headers: dict, data: bytes) -> None:
+        try:
+            epoch, tick = int(headers[H_EPOCH]), int(headers[H_TICK])
+            base = int(headers[H_BASE]) if H_BASE in headers else None
+        except (KeyError, ValueError):
+            self.relay_stats.stale += 1
+            log.warning("NATS message on %s without the Flatcloud headers: ignored", subj)
+            return
+        parts = subj.split(".")
+        if len(parts) < 3 or parts[1] != self.weather:
+            return
+        if self.epoch is not None and epoch < self.epoch:
+            self.relay_stats.stale += 1            # an older origin's frames (still retained, or in flight)
+            return
+        if parts[2] == "meta":
+            self._take_meta(epoch, tick, data)
+            return
+        if epoch != self.epoch:                    # frames of an epoch whose scene we have not seen yet
+            self.relay_stats.stale += 1
+            self._recover()
+            return
+        if parts[2] != CODEC:
+            return                                 # another codec: not served by this relay (yet)
+        if parts[3:4] == ["key"] and base is None:
+            self._take_frame(Frame(tick, None, data))
+        elif parts[3:4] == ["delta"] and base is not None:
+            self._take_frame(Frame(tick, base, data))
+
+    def _take_meta(self, epoch: int, tick: int, data: bytes) -> None:
+        try:
+            update = m.decode(data)
+        except m.ProtocolError as exc:
+            log.warning("meta message for tick %d is not a SceneUpdate (%s): ignored", tick, exc)
+            return
+        if not isinstance(update, m.SceneUpdate):
+            log.warning("meta message for tick %d is a %s, not a SceneUpdate: ignored", tick, type(update).__name__)
+            return
+        if epoch != self.epoch:
+            if self.epoch is not None:
+                self.relay_stats.epochs += 1
+                log.info("the origin restarted (epoch %d -> %d): every viewer reconnects", self.epoch, epoch)
+                for v in list(self.viewers):
+                    v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "the origin restarted (new epoch); reconnect")
+                    v.wake.set()
+            self.epoch, self.meta, self.scene = epoch, data, update.scene
+            self.deltas.clear()
+            self.key = self.newest = None
+            return
+        if data != self.meta and update.scene != self.scene:
+            self.meta, self.scene = data, update.scene
+            for v in list(self.viewers):          # the origin's SceneUpdate, forwarded as it was encoded
+                if not v.session.closed and v.baseline is not None:
+                    v.session.send_encoded(data)
+                    v.wake.set()
+        self.meta = data
+
+    def _take_frame(self, f: Frame) -> None:
+        st = self.relay_stats
+        st.received += 1
+        st.received_bytes += len(f.data)
+        st.last_frame_at = time.monotonic()
+        if f.base_tick is None:
+            if self.newest is None or f.tick > self.newest:
+                if self.newest is not None:
+                    st.gaps += 1
+                self.deltas.clear()
+                self.newest = f.tick
+                self.key = f
+            elif self.key is None or f.tick > self.key.tick:
+                if f.tick == self.newest or (f.tick + 1) in self.deltas:
+                    self.key = f
+            for v in self.viewers:
+                v.wake.set()
+            return
+        if self.newest is not None and f.tick <= self.newest:
+            return                                  # already held (a recovery read it first)
+        if self.newest is None or f.base_tick != self.newest or f.tick != f.base_tick + 1:
+            if self.newest is not None:
+                st.gaps += 1
+                log.info("delta %d -> %d does not follow tick %d: waiting for the next keyframe", f.base_tick, f.tick, self.newest)
+            self.deltas.clear()
+            self.key = self.newest = None
+            return
+        self.deltas[f.tick] = f
+        self.newest = f.tick
+        while len(self.deltas) > self.ring_ticks:
+            dropped, _ = self.deltas.popitem(last=False)
+            if self.key is not None and self.key.tick < dropped:
+                self.key = None                     # no longer joinable: the next keyframe is
+        self.stats.record_tick(0.0)
+        for v in self.viewers:
+            v.wake.set()
+
+    def next_frame(self, baseline: int | None) -> Frame | None:
+        """The frame to send a viewer at ``baseline`` next (None: nothing it can use yet)."""
+        newest, key = self.newest, self.key
+        if newest is None or baseline == newest:
+            return None
+        chain = baseline is not None and baseline < newest and (baseline + 1) in self.deltas
+        if chain and (key is None or key.tick <= baseline or newest - baseline <= newest - key.tick + 1):
+            return self.deltas[baseline + 1]
+        if key is not None and (baseline is None or key.tick > baseline):
+            return key                              # never back in time: a viewer ahead of the key waits for the chain
+        return None
+
+    def _recover(self) -> None:
+        """Read the stream's last values (meta, keyframe, the deltas after it), unless a recovery is under way."""
+        if self._recovering is None or self._recovering.done():
+            self._recovering = asyncio.get_running_loop().create_task(self._read_last_values(), name="flatcloud-relay-recover")
+
+    async def _read_last_values(self) -> None:
+        from nats.errors import Error as NatsError
+        from nats.js.errors import NotFoundError
+
+        self.relay_stats.recoveries += 1
+        self._buffer = []
+        stream = stream_name(self.weather)
+        try:
+            got = []
+            try:
+                meta = await self._js.get_last_msg(stream, subject(self.weather, "meta"))
+                got.append(meta)
+                key = await self._js.get_last_msg(stream, subject(self.weather, CODEC, "key"))
+                got.append(key)
+                if str((meta.headers or {}).get(H_EPOCH)) == str((key.headers or {}).get(H_EPOCH)):
+                    t = int(key.headers[H_TICK])
+                    while True:
+                        t += 1
+                        got.append(await self._js.get_last_msg(stream, subject(self.weather, CODEC, "delta", t)))
+            except NotFoundError:
+                pass
+            for msg in got:
+                self._take(msg.subject, msg.headers or {}, msg.data)
+        except (NatsError, OSError, asyncio.TimeoutError) as exc:
+            log.warning("could not read the stream's last values (%s: %s); live frames only", type(exc).__name__, exc)
+        finally:
+            held, self._buffer = self._buffer or [], None
+            for subj, headers, data in held:
+                self._take(subj, headers, data)
+            for v in self.viewers:
+                v.wake.set()
+
+    # -- viewers ---------------------------------------------------------------------------
+    async def _handler(self, ws: ServerConnection) -> None:
+        ip = ws.remote_address[0] if ws.remote_address else "?"
+        self._per_ip[ip] = self._per_ip.get(ip, 0) + 1
+        try:
+            await RelayConnection(self, ws, ip).serve()
+        finally:
+            self._per_ip[ip] -= 1
+            if not self._per_ip[ip]:
+                del self._per_ip[ip]
+
+
+class RelayConnection(ViewerConnection):
+    """The daemon's viewer connection, with a sender that forwards the origin's frames."""
+
+    service: RelayService       # type: ignore[assignment]
+
+    async def serve(self) -> None:
+        if self.service.scene is None:       # nothing from the origin yet: the viewer retries (or fails over)
+            await self._refuse(m.ErrorCode.SHUTTING_DOWN, "the relay has no stream from the origin yet; try again")
+            return
+        await super().serve()
+
+    async def _send_loop(self) -> None:
+        ws, viewer, relay = self.ws, self.viewer, self.service
+        session = viewer.session
+        try:
+            while True:
+                await viewer.wake.wait()
+                viewer.wake.clear()
+                for data in session.data_to_send():
+                    await ws.send(data)
+                if session.closed:
+                    await ws.close()
+                    return
+                while not session.closed:
+                    f = relay.next_frame(viewer.baseline)
+                    if f is None:
+                        break
+                    if f.base_tick is None:
+                        viewer.keyframes_sent += 1
+                        if viewer.baseline is not None:
+                            viewer.skipped += max(0, f.tick - viewer.baseline - 1)
+                    session.send_encoded(f.data)
+                    for data in session.data_to_send():
+                        await ws.send(data)
+                    viewer.baseline = f.tick
+                    viewer.frames_sent += 1
+                    viewer.bytes_sent += len(f.data)
+        except websockets.ConnectionClosed:
+            pass
+
+    def _weather_change(self, req: m.WeatherChange) -> m.ChangeResult:
+        self.service.stats.reject("change_at_relay")
+        self.logs.info("change refused", "weather change %d from %r refused: sent to a relay", req.request_id, self.viewer.name)
+        return m.ChangeResult(req.request_id, False, "this is a relay: send weather changes to the origin server (flatcloud control ORIGIN_URL)")
+
+
+# -- operations endpoints ------------------------------------------------------------------
+
+class RelayCollector:
+    def __init__(self, relay: RelayService) -> None:
+        self.relay = relay
+
+    def collect(self):
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+        r, st, rs = self.relay, self.relay.stats, self.relay.relay_stats
+        yield GaugeMetricFamily("flatcloud_viewers", "Viewers connected", value=len(r.viewers))
+        yield GaugeMetricFamily("flatcloud_tick", "Newest tick held", value=r.newest or 0)
+        yield GaugeMetricFamily("flatcloud_relay_nats_connected", "1 while connected to NATS", value=int(r.nats_connected))
+        yield CounterMetricFamily("flatcloud_relay_frames_received", "Frames received from NATS", value=rs.received)
+        yield CounterMetricFamily("flatcloud_relay_bytes_received", "Frame bytes received from NATS", value=rs.received_bytes)
+        yield CounterMetricFamily("flatcloud_relay_gaps", "Times the chain of deltas broke (waited for a keyframe)", value=rs.gaps)
+        yield CounterMetricFamily("flatcloud_relay_epochs", "Origin restarts seen", value=rs.epochs)
+        yield CounterMetricFamily("flatcloud_relay_recoveries", "Reads of the stream's last values", value=rs.recoveries)
+        yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
+        yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in r.viewers))
+        yield CounterMetricFamily("flatcloud_frames_skipped", "Ticks viewers skipped", value=st.skipped + sum(v.skipped for v in r.viewers))
+        yield CounterMetricFamily("flatcloud_keyframes_sent", "Keyframes sent", value=st.keyframes + sum(v.keyframes_sent for v in r.viewers))
+        yield CounterMetricFamily("flatcloud_resyncs", "Keyframes viewers asked for", value=st.resyncs)
+        rej = CounterMetricFamily("flatcloud_rejections", "Connections or requests refused", labels=["reason"])
+        for reason, n in sorted(st.rejected.items()):
+            rej.add_metric([reason], n)
+        yield rej
+
+
+class RelayOps(OpsServer):
+    """/healthz and /metrics for a relay: the daemon's endpoints over the relay's figures."""
+
+    STALL_S = 5.0
+
+    def __init__(self, relay: RelayService, host: str, port: int) -> None:
+        from prometheus_client import CollectorRegistry
+
+        super().__init__(relay, host, port)
+        self.registry = CollectorRegistry(auto_describe=False)
+        self.registry.register(RelayCollector(relay))
+
+    def healthy(self) -> tuple[bool, str]:
+        r = self.service
+        if not r.nats_connected:
+            return False, "NATS disconnected"
+        if r.scene is None:
+            return False, "no stream from the origin yet"
+        period = 1.0 / r.scene.tick_hz
+        limit = max(self.STALL_S, 20 * period)
+        age = time.monotonic() - r.relay_stats.last_frame_at
+        if age > limit:
+            return False, f"stream stalled: last frame {age:.1f} s ago (limit {limit:.1f} s)"
+        return True, f"ok tick {r.newest} epoch {r.epoch} viewers {len(r.viewers)}"
+
+
+async def run_relay(nats: NatsOptions, weather: str, *, host: str, port: int, tokens: Tokens | None, max_viewers: int,
+                    max_per_ip: int, ssl_context, ops_host: str, ops_port: int | None, port_file: str | None) -> int:
+    """``flatcloud relay``: serve until SIGINT/SIGTERM."""
+    import signal
+
+    from flatcloud.errors import CannotListen
+
+    relay = RelayService(nats, weather, host, port, tokens=tokens, max_viewers=max_viewers, max_per_ip=max_per_ip, ssl=ssl_context)
+    try:
+        await relay.start()
+    except OSError as exc:
+        await relay.stop()
+        raise CannotListen(f"cannot serve on {host}:{port}: {exc}") from None
+    except BaseException:
+        await relay.stop()
+        raise
+    ops = None
+    try:
+        if ops_port is not None:
+            ops = RelayOps(relay, ops_host, ops_port)
+            try:
+                await ops.start()
+            except OSError as exc:
+                ops = None
+                raise CannotListen(f"cannot serve the operations endpoints on {ops_host}:{ops_port}: {exc}") from None
+        if port_file:
+            from pathlib import Path
+
+            from flatcloud.files import atomic_write
+
+            ports = f"{relay.port}\n" + (f"{ops.port}\n" if ops else "")
+            atomic_write(port_file, lambda tmp: Path(tmp).write_text(ports))
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await stop.wait()
+        log.info("signal received: shutting down")
+    finally:
+        await relay.stop()
+        if ops is not None:
+            await ops.stop()
+    return 0
