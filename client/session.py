@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
 
 import websockets
@@ -65,8 +65,15 @@ FATAL = {m.ErrorCode.UNAUTHORIZED, m.ErrorCode.UNSUPPORTED_VERSION}
 
 
 class StreamViewer:
-    def __init__(self, url: str, name: str = "viewer", token: str = "", reconnect: bool = True) -> None:
-        self.url, self.name, self.token, self.reconnect = url, name, token, reconnect
+    """``url`` is one server address or several (an origin and its relays, a list or comma-separated): a lost
+    connection fails over to the next at once; only after a whole round of failures does it back off."""
+
+    def __init__(self, url: str | Sequence[str], name: str = "viewer", token: str = "", reconnect: bool = True) -> None:
+        self.urls = [u.strip() for u in url.split(",") if u.strip()] if isinstance(url, str) else list(url)   # "ws://a,ws://b" too
+        if not self.urls:
+            raise ValueError("StreamViewer needs at least one server URL")
+        self.url, self.name, self.token, self.reconnect = self.urls[0], name, token, reconnect
+        self._at = 0                     # index of self.url in self.urls
         self.welcome: m.Welcome | None = None
         self.replica: AtlasReplica | None = None
         self.scene: m.SceneSummary | None = None
@@ -75,10 +82,12 @@ class StreamViewer:
 
     async def updates(self) -> AsyncIterator[Update]:
         backoff = BACKOFF_FIRST_S
+        failed = 0                       # connections in a row that ended without a frame
         while True:
+            got = False
             try:
                 async for update in self._one_connection():
-                    backoff = BACKOFF_FIRST_S
+                    backoff, got = BACKOFF_FIRST_S, True
                     yield update
                 if not self.reconnect:
                     return
@@ -87,7 +96,15 @@ class StreamViewer:
             except (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed, TimeoutError) as exc:
                 if not self.reconnect:
                     raise
-                log.info("%s: connection to %s lost (%s); retrying in %.1f s", self.name, self.url, exc, backoff)
+                log.info("%s: connection to %s lost (%s)", self.name, self.url, exc)
+            failed = 0 if got else failed + 1
+            if len(self.urls) > 1:       # fail over: the next address at once, backing off only after a whole round
+                self._at = (self._at + 1) % len(self.urls)
+                self.url = self.urls[self._at]
+                if got or failed % len(self.urls):
+                    self.reconnects += 1
+                    continue
+            log.info("%s: retrying %s in %.1f s", self.name, self.url, backoff)
             await asyncio.sleep(backoff)
             backoff = min(BACKOFF_MAX_S, backoff * 2)
             self.reconnects += 1

@@ -38,6 +38,7 @@ frame that does not apply.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import re
 from collections import deque
@@ -55,6 +56,8 @@ DEFAULT_RETENTION_S = 30.0
 MAX_PENDING = 64                 # frames waiting for NATS before the oldest are dropped
 PUBLISH_TIMEOUT_S = 2.0
 RECONNECT_WAIT_S = 0.25
+FIRST_CONNECT_TIMEOUT_S = 5.0
+ERROR_LOG_EVERY_S = 10.0
 WEATHER_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 H_EPOCH, H_TICK, H_BASE, H_SENT = "Flatcloud-Epoch", "Flatcloud-Tick", "Flatcloud-Base", "Flatcloud-Sent"
@@ -142,11 +145,30 @@ async def connect(opts: NatsOptions, name: str, **callbacks: Any):
     if opts.token is not None:
         kw["token"] = opts.token
 
-    async def on_error(exc: Exception) -> None:
-        log.warning("NATS (%s): %s: %s", name, type(exc).__name__, exc)
+    last = {"logged": 0.0, "quiet": 0}
 
-    return await nats.connect(list(opts.servers), name=name, allow_reconnect=True, max_reconnect_attempts=-1,
-                              reconnect_time_wait=RECONNECT_WAIT_S, connect_timeout=5, error_cb=on_error, **kw, **callbacks)
+    async def on_error(exc: Exception) -> None:      # while NATS is away this fires at every retry: one line per 10 s
+        import time
+
+        now = time.monotonic()
+        if now - last["logged"] < ERROR_LOG_EVERY_S:
+            last["quiet"] += 1
+            return
+        more = f" (and {last['quiet']} more since)" if last["quiet"] else ""
+        last["logged"], last["quiet"] = now, 0
+        log.warning("NATS (%s): %s: %s%s", name, type(exc).__name__, exc, more)
+
+    # Reconnects are retried for ever once connected, so the first connection has its own deadline.
+    nc = nats.NATS()
+    try:
+        await asyncio.wait_for(nc.connect(list(opts.servers), name=name, allow_reconnect=True, max_reconnect_attempts=-1,
+                                          reconnect_time_wait=RECONNECT_WAIT_S, connect_timeout=5, error_cb=on_error, **kw,
+                                          **callbacks), FIRST_CONNECT_TIMEOUT_S)
+    except asyncio.TimeoutError:
+        with contextlib.suppress(Exception):
+            await nc.close()
+        raise ConnectionRefusedError(f"no answer within {FIRST_CONNECT_TIMEOUT_S:g} s") from None
+    return nc
 
 
 async def ensure_stream(js, weather: str, retention_s: float) -> None:

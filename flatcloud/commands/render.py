@@ -70,7 +70,7 @@ def add_light_arguments(p) -> None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("source", help="ws://host:port, a scene .toml or a state .npz")
+    p.add_argument("source", help="ws://host:port (several, comma-separated: fail over between them), a scene .toml or a state .npz")
     p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
     p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
     p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame (default 0)")

@@ -21,7 +21,7 @@ from flatcloud.errors import BadInput, Failure
 
 
 def add_arguments(p) -> None:
-    p.add_argument("url", help="server address, e.g. ws://127.0.0.1:8765")
+    p.add_argument("url", nargs="+", help="server address, e.g. ws://127.0.0.1:8765; several (an origin and relays): fail over between them")
     p.add_argument("--ticks", type=a.ticks, help="stop after watching this many ticks")
     p.add_argument("--until", type=a.ticks, metavar="TICK", help="stop once the replica reaches this tick")
     p.add_argument("--out", metavar="STATE.npz", help="write the replica at the end (atlas, tick, seed, density)")
@@ -38,7 +38,11 @@ async def watch(args) -> int:
     if args.out and not args.out.endswith(".npz"):
         raise BadInput(f"{args.out}: state files are .npz")
     a.writable(args.out, "--out")
-    viewer = StreamViewer(args.url, args.name, args.token, reconnect=not args.no_reconnect)
+    urls = [u for arg in args.url for u in arg.split(",") if u]
+    bad = [u for u in urls if not u.startswith(("ws://", "wss://"))]
+    if bad:
+        raise BadInput(f"{bad[0][:80]}: a server address is ws://HOST:PORT or wss://HOST:PORT")
+    viewer = StreamViewer(urls, args.name, args.token, reconnect=not args.no_reconnect)
     first = None
     updates = []
     try:
@@ -53,7 +57,7 @@ async def watch(args) -> int:
                 if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
                     break
     except CONNECTION_ERRORS as exc:
-        raise unreachable(args.url, exc) from None
+        raise unreachable(viewer.url, exc) from None
     replica = viewer.replica
     if not updates or replica is None:
         raise Failure("the server closed the stream before sending any frame")

@@ -1,0 +1,317 @@
+"""Relays over loopback: an origin publishing to a nats-server started here, relays in their own processes, viewers.
+
+Every viewer checks each frame's hash (the relay forwards the origin's bytes)
+and compares its replica to the offline simulation at that tick.  A viewer
+that was sent a delta not starting at its baseline would fail to apply it and
+ask for a keyframe: ``resyncs == 0`` says no viewer was ever sent a wrong frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from helpers import offline_atlases, small_scene, wait_for
+
+pytest.importorskip("nats")
+
+from flatcloud.client.session import StreamViewer  # noqa: E402
+from flatcloud.ports import wait_for_port_file  # noqa: E402
+from flatcloud.server.publisher import FramePublisher, LocalNatsServer, NatsOptions  # noqa: E402
+from flatcloud.server.service import WeatherService  # noqa: E402
+
+WEATHER = "test"
+TICK_HZ = 10.0
+KEYFRAME_EVERY = 5
+START_TIMEOUT_S = 60.0
+
+
+@pytest.fixture
+def nats_server(tmp_path):
+    server = LocalNatsServer(tmp_path / "nats").start()
+    yield server
+    server.stop()
+
+
+def start_relay(folder, nats_url, *args):
+    port_file = folder / f"relay-{time.monotonic_ns()}"
+    log = open(folder / f"{port_file.name}.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "relay", "--nats", nats_url, "--weather", WEATHER, "--port", "0",
+                             "--port-file", str(port_file), *args], stdout=log, stderr=subprocess.STDOUT)
+    ports = wait_for_port_file(port_file, proc, START_TIMEOUT_S)
+    return proc, ports
+
+
+@contextlib.contextmanager
+def relays(folder, nats_url, n, *args):
+    procs = []
+    try:
+        for _ in range(n):
+            procs.append(start_relay(folder, nats_url, *args))
+        yield procs
+    finally:
+        for proc, _ in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc, _ in procs:
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+async def start_origin(scene, nats_url, max_ticks=None):
+    svc = WeatherService(scene, port=0, max_ticks=max_ticks)
+    await svc.start()
+    pub = FramePublisher(svc, NatsOptions((nats_url,)), WEATHER, keyframe_every=KEYFRAME_EVERY)
+    await pub.start()
+    svc.frame_sinks.append(pub)
+    return svc, pub
+
+
+async def stop_origin(svc, pub):
+    await svc.stop()
+    await pub.stop()
+
+
+class Watcher:
+    """A viewer that checks every frame against the offline run and remembers where each came from."""
+
+    def __init__(self, urls, offline, name):
+        self.viewer = StreamViewer(urls, name)
+        self.offline = offline
+        self.updates: list[tuple[int, str, int, float]] = []      # (tick, url, epoch, received at)
+        self.wrong: list[str] = []
+        self.task: asyncio.Task | None = None
+
+    def start(self, until=None):
+        self.task = asyncio.create_task(self._run(until))
+        return self
+
+    async def _run(self, until):
+        async for u in self.viewer.updates():
+            v = self.viewer
+            if not u.hash_ok:
+                self.wrong.append(f"tick {u.tick}: hash mismatch")
+            elif u.tick not in self.offline:
+                self.wrong.append(f"tick {u.tick}: beyond the offline run")
+            elif not np.array_equal(v.replica.atlas, self.offline[u.tick]):
+                self.wrong.append(f"tick {u.tick}: replica differs from the offline sim")
+            self.updates.append((u.tick, v.url, v.welcome.epoch, time.monotonic()))
+            if until is not None and u.tick >= until:
+                return
+
+    @property
+    def tick(self):
+        return self.updates[-1][0] if self.updates else -1
+
+    async def stop(self):
+        if self.task is not None:
+            self.task.cancel()
+            await asyncio.gather(self.task, return_exceptions=True)
+
+
+def urls(ports_list, first):
+    """Every relay's URL, starting at relay ``first`` (so viewers spread over the relays)."""
+    all_urls = [f"ws://127.0.0.1:{ports[0]}" for _, ports in ports_list]
+    return all_urls[first:] + all_urls[:first]
+
+
+@pytest.mark.slow
+def test_origin_three_relays_sixty_viewers_all_equal_the_offline_sim(tmp_path, nats_server):
+    scene = small_scene(tick_hz=TICK_HZ, size=(16, 12, 6))
+    offline = offline_atlases(scene, 400)
+    until = 30
+
+    async def main(procs):
+        svc, pub = await start_origin(scene, nats_server.url)
+        try:
+            early = [Watcher(urls(procs, i % 3), offline, f"early{i}").start(until) for i in range(40)]
+            await wait_for(lambda: all(w.updates for w in early), 60)
+            late = [Watcher(urls(procs, i % 3), offline, f"late{i}").start(until) for i in range(20)]
+            everyone = early + late
+            await asyncio.wait_for(asyncio.gather(*(w.task for w in everyone)), 120)
+            return everyone, pub.stats
+        finally:
+            await stop_origin(svc, pub)
+
+    with relays(tmp_path, nats_server.url, 3) as procs:
+        everyone, published = asyncio.run(main(procs))
+    assert all(not w.wrong for w in everyone), [w.wrong for w in everyone if w.wrong][:3]
+    assert all(w.tick >= until and w.viewer.resyncs == 0 for w in everyone)
+    served_by = {w.updates[0][1] for w in everyone}
+    assert len(served_by) == 3                                   # every relay served viewers
+    late_first = [w.updates[0][0] for w in everyone[40:]]
+    assert min(late_first) > 0                                   # the late ones joined mid-stream, from a retained keyframe
+    # the origin published each tick once, whatever the number of viewers: about one delta per tick plus a keyframe every few
+    assert published.published <= (published.keyframes + 1) * 2 + max(w.tick for w in everyone) * 2 + 10
+
+
+@pytest.mark.slow
+def test_kill_9_a_relay_its_viewers_fail_over_and_resync(tmp_path, nats_server):
+    scene = small_scene(tick_hz=TICK_HZ, size=(16, 12, 6))
+    offline = offline_atlases(scene, 400)
+
+    async def main(procs):
+        svc, pub = await start_origin(scene, nats_server.url)
+        try:
+            victims = [Watcher(urls(procs, 0), offline, f"v{i}").start() for i in range(10)]
+            await wait_for(lambda: all(w.tick >= 5 for w in victims), 60)
+            os.kill(procs[0][0].pid, signal.SIGKILL)
+            killed_at = time.monotonic()
+            at_kill = [w.tick for w in victims]
+            other = urls(procs, 1)[0]
+            await wait_for(lambda: all(w.updates[-1][1] == other and w.tick >= t + 10 for w, t in zip(victims, at_kill)), 60)
+            gaps = [min(u[3] for u in w.updates if u[1] == other) - killed_at for w in victims]
+            for w in victims:
+                await w.stop()
+            return victims, gaps
+        finally:
+            await stop_origin(svc, pub)
+
+    with relays(tmp_path, nats_server.url, 2) as procs:
+        victims, gaps = asyncio.run(main(procs))
+    print(f"failover after kill -9: first frame from the other relay after {max(gaps):.2f} s at most")
+    assert all(not w.wrong and w.viewer.resyncs == 0 for w in victims), [w.wrong for w in victims if w.wrong][:3]
+    assert all(w.viewer.reconnects >= 1 for w in victims)
+
+
+@pytest.mark.slow
+def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(tmp_path, nats_server):
+    scene = small_scene(tick_hz=TICK_HZ, size=(16, 12, 6))
+    offline = offline_atlases(scene, 600)
+
+    async def main(procs):
+        svc, pub = await start_origin(scene, nats_server.url)
+        try:
+            watchers = [Watcher(urls(procs, i % 2), offline, f"w{i}").start() for i in range(10)]
+            await wait_for(lambda: all(w.tick >= 5 for w in watchers), 60)
+            await asyncio.to_thread(nats_server.restart)          # SIGKILL, then the same port and store
+            restarted_at = svc.tick
+            await wait_for(lambda: all(w.tick >= restarted_at + 20 for w in watchers), 90)
+            for w in watchers:
+                await w.stop()
+            return watchers, pub.stats
+        finally:
+            await stop_origin(svc, pub)
+
+    with relays(tmp_path, nats_server.url, 2) as procs:
+        watchers, published = asyncio.run(main(procs))
+    assert all(not w.wrong and w.viewer.resyncs == 0 for w in watchers), [w.wrong for w in watchers if w.wrong][:3]
+    assert all(w.viewer.reconnects == 0 for w in watchers)          # the relays kept their viewers through the outage
+    assert all(len({u[2] for u in w.updates}) == 1 for w in watchers)
+
+
+@pytest.mark.slow
+def test_restarting_the_origin_a_new_epoch_everyone_resyncs(tmp_path, nats_server):
+    scene = small_scene(tick_hz=TICK_HZ, size=(16, 12, 6))
+    offline = offline_atlases(scene, 400)
+
+    async def main(procs):
+        svc, pub = await start_origin(scene, nats_server.url)
+        watchers = [Watcher(urls(procs, i % 2), offline, f"w{i}").start() for i in range(10)]
+        try:
+            await wait_for(lambda: all(w.tick >= 10 for w in watchers), 60)
+            first_epoch = svc.epoch
+        finally:
+            await stop_origin(svc, pub)
+        svc, pub = await start_origin(scene, nats_server.url)           # a new epoch, from tick 0 again
+        try:
+            await wait_for(lambda: all(w.updates[-1][2] == svc.epoch and w.tick >= 10 for w in watchers), 90)
+            for w in watchers:
+                await w.stop()
+            return watchers, first_epoch, svc.epoch
+        finally:
+            await stop_origin(svc, pub)
+
+    with relays(tmp_path, nats_server.url, 2) as procs:
+        watchers, old, new = asyncio.run(main(procs))
+    assert new > old
+    for w in watchers:
+        assert not w.wrong, w.wrong[:3]
+        epochs = [u[2] for u in w.updates]
+        assert epochs[0] == old and epochs[-1] == new and epochs == sorted(epochs)
+        after = [u for u in w.updates if u[2] == new]
+        assert after[0][0] < 10 or w.viewer.resyncs == 0               # resynced from the new origin's stream
+
+
+@pytest.mark.slow
+def test_relay_checks_tokens_refuses_weather_changes_and_serves_ops(tmp_path, nats_server):
+    import urllib.request
+
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.session import ViewerSession
+    from websockets.asyncio.client import connect
+
+    tokens = tmp_path / "tokens.toml"
+    tokens.write_text('viewer = ["viewer-token-0123456789abcdef"]\nadmin = ["admin-token-0123456789abcdef"]\n')
+    os.chmod(tokens, 0o600)
+    scene = small_scene(tick_hz=TICK_HZ, size=(16, 12, 6))
+
+    async def talk(url, token, change=False):
+        session = ViewerSession(token, "t")
+        events = []
+        async with connect(url, compression=None, max_size=None) as ws:
+            for d in session.data_to_send():
+                await ws.send(d)
+            async for data in ws:
+                got = session.receive(data)
+                events += got
+                if change and any(isinstance(e, m.Keyframe) for e in got):
+                    session.change_weather("admin-token-0123456789abcdef", 7, '{"wind": [1, 1, 1, 1, 1, 1]}')
+                for d in session.data_to_send():
+                    await ws.send(d)
+                if session.closed or any(isinstance(e, m.ChangeResult) for e in events) or (not change and any(
+                        isinstance(e, m.Keyframe) for e in events)):
+                    break
+        return events
+
+    async def main(url, ops):
+        svc, pub = await start_origin(scene, nats_server.url)
+        try:
+            await asyncio.sleep(1.0)
+            refused = await talk(url, "wrong")
+            ok = await talk(url, "viewer-token-0123456789abcdef")
+            change = await talk(url, "admin-token-0123456789abcdef", change=True)
+            health = await asyncio.to_thread(lambda: urllib.request.urlopen(f"http://127.0.0.1:{ops}/healthz").read().decode())
+            metrics = await asyncio.to_thread(lambda: urllib.request.urlopen(f"http://127.0.0.1:{ops}/metrics").read().decode())
+            return refused, ok, change, health, metrics
+        finally:
+            await stop_origin(svc, pub)
+
+    with relays(tmp_path, nats_server.url, 1, "--token-file", str(tokens), "--ops-port", "0") as procs:
+        (proc, ports), = procs
+        refused, ok, change, health, metrics = asyncio.run(main(f"ws://127.0.0.1:{ports[0]}", ports[1]))
+    assert any(getattr(e, "code", None) is m.ErrorCode.UNAUTHORIZED for e in refused)
+    assert not any(isinstance(e, (m.Keyframe, m.Welcome)) for e in refused)
+    assert any(isinstance(e, m.Keyframe) for e in ok)
+    result = next(e for e in change if isinstance(e, m.ChangeResult))
+    assert not result.ok and "relay" in result.message and "origin" in result.message
+    assert health.startswith("ok tick")
+    assert "flatcloud_relay_frames_received_total" in metrics and 'reason="unauthorized"' in metrics
+
+
+def test_relay_command_refuses_bad_flags(capsys):
+    from flatcloud.commands import main
+
+    assert main(["relay", "--nats", "http://127.0.0.1:4222"]) == 2
+    assert "nats://" in capsys.readouterr().err
+    assert main(["relay", "--nats", "nats://127.0.0.1:4222", "--weather", "a.b"]) == 2
+    assert "weather name" in capsys.readouterr().err
+    assert main(["relay", "--nats", "nats://127.0.0.1:4222", "--nats-user", "u"]) == 2
+    assert "go together" in capsys.readouterr().err
+
+
+def test_relay_reports_an_unreachable_nats(capsys):
+    from flatcloud.commands import main
+
+    assert main(["relay", "--nats", "nats://127.0.0.1:1", "--port", "0"]) == 3
+    assert "cannot reach NATS" in capsys.readouterr().err

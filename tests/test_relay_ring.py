@@ -1,0 +1,182 @@
+"""The relay's frame table without NATS: which frame a viewer at a baseline is sent, gaps, epochs, meta.
+
+Frames are fed as NATS would deliver them (subject, headers, bytes) to a relay that was never started.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from flatcloud.proto import messages as m
+from flatcloud.proto.atlas import AtlasLayout
+from flatcloud.proto.session import ServerSession
+from flatcloud.server.connection import Viewer
+from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, NatsOptions, check_weather, stream_name, subject
+from flatcloud.server.relay import RelayService
+
+W = "test"
+
+
+def summary(seed=1):
+    return m.SceneSummary(AtlasLayout(8, 8, 4), 10.0, (), m.Light(), seed, "<ring>")
+
+
+def relay(ring_ticks=256):
+    r = RelayService(NatsOptions(("nats://127.0.0.1:1",)), W, ring_ticks=ring_ticks)
+    r._recover = lambda: None          # no NATS to read last values from
+    return r
+
+
+def meta(r, epoch, tick=0, seed=1):
+    r._take(subject(W, "meta"), {H_EPOCH: str(epoch), H_TICK: str(tick)}, m.encode(m.SceneUpdate(tick, summary(seed))))
+
+
+def key(r, epoch, tick):
+    r._take(subject(W, "atlas", "key"), {H_EPOCH: str(epoch), H_TICK: str(tick)}, b"K%d" % tick)
+
+
+def delta(r, epoch, tick, base=None):
+    base = tick - 1 if base is None else base
+    r._take(subject(W, "atlas", "delta", tick), {H_EPOCH: str(epoch), H_TICK: str(tick), H_BASE: str(base)}, b"D%d" % tick)
+
+
+def path(r, baseline):
+    """The frames a viewer at ``baseline`` is sent, in order, until it is at the newest tick."""
+    out = []
+    for _ in range(1000):
+        f = r.next_frame(baseline)
+        if f is None:
+            return out
+        out.append(f.data.decode())
+        baseline = f.tick
+    raise AssertionError("no end")
+
+
+def test_joiner_gets_the_keyframe_then_the_deltas_after_it():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 10)
+    for t in range(11, 14):
+        delta(r, 5, t)
+    assert path(r, None) == ["K10", "D11", "D12", "D13"]
+    assert path(r, 12) == ["D13"]
+    assert path(r, 13) == []
+
+
+def test_fewer_frames_wins_and_a_viewer_never_goes_back():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    for t in range(1, 21):
+        delta(r, 5, t)
+        if t == 18:
+            key(r, 5, 18)
+    assert path(r, 2) == ["K18", "D19", "D20"]          # 18 deltas against a keyframe and 2
+    assert path(r, 17) == ["D18", "D19", "D20"]
+    assert path(r, 25) == []                             # ahead (a stale baseline): nothing, never an older keyframe
+
+
+def test_a_gap_empties_the_ring_until_the_next_keyframe():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    delta(r, 5, 1)
+    delta(r, 5, 3)                                      # 2 was lost
+    assert r.newest is None and path(r, 1) == [] and path(r, None) == []
+    delta(r, 5, 4)                                      # still nothing to chain onto
+    assert path(r, None) == []
+    key(r, 5, 4)
+    delta(r, 5, 5)
+    assert path(r, 1) == ["K4", "D5"] and path(r, None) == ["K4", "D5"]
+    assert r.relay_stats.gaps == 1
+
+
+def test_a_delta_whose_base_is_not_the_tick_before_is_never_chained():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    delta(r, 5, 2, base=0)                              # from a baseline other than the newest
+    assert path(r, 0) == [] and r.newest is None
+
+
+def test_old_epochs_are_dropped_and_a_new_one_closes_viewers():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    delta(r, 5, 1)
+    session = ServerSession()
+    session.receive(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "v")))
+    session.accept(m.Welcome(summary(), 5))
+    session.data_to_send()
+    v = Viewer("v", "?", session, baseline=1)
+    r.viewers.add(v)
+    key(r, 4, 7)                                        # an older origin's keyframe, still retained
+    assert r.newest == 1 and r.relay_stats.stale == 1
+    meta(r, 6)
+    assert r.epoch == 6 and r.newest is None and session.closed
+    sent = [m.decode(d) for d in session.data_to_send()]
+    assert isinstance(sent[-1], m.Error) and sent[-1].code is m.ErrorCode.SHUTTING_DOWN and "restarted" in sent[-1].message
+    key(r, 6, 0)
+    assert path(r, None) == ["K0"]
+
+
+def test_a_changed_scene_is_forwarded_as_published_and_a_repeated_meta_is_not():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    session = ServerSession()
+    session.receive(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "v")))
+    session.accept(m.Welcome(summary(), 5))
+    session.data_to_send()
+    r.viewers.add(Viewer("v", "?", session, baseline=0))
+    meta(r, 5, 10)                                      # republished with a keyframe: same scene
+    assert session.data_to_send() == []
+    meta(r, 5, 11, seed=2)
+    sent = session.data_to_send()
+    assert len(sent) == 1 and m.decode(sent[0]) == m.SceneUpdate(11, summary(2)) and r.scene == summary(2)
+
+
+def test_the_ring_is_bounded_and_an_unjoinable_key_is_forgotten():
+    r = relay(ring_ticks=4)
+    meta(r, 5)
+    key(r, 5, 0)
+    for t in range(1, 10):
+        delta(r, 5, t)
+    assert list(r.deltas) == [6, 7, 8, 9] and r.key is None
+    assert path(r, None) == [] and path(r, 6) == ["D7", "D8", "D9"]
+
+
+def test_frames_without_headers_are_ignored():
+    r = relay()
+    r._take(subject(W, "atlas", "key"), {}, b"x")
+    assert r.newest is None and r.relay_stats.stale == 1
+
+
+@pytest.mark.parametrize("name", ["", "a.b", "a b", "x" * 65, "*", ">"])
+def test_weather_names_that_are_not_one_subject_token_are_refused(name):
+    from flatcloud.errors import BadInput
+
+    with pytest.raises(BadInput, match="weather name"):
+        check_weather(name)
+
+
+def test_names():
+    assert stream_name("my-sky") == "FLATCLOUD_MY_SKY" and subject("a", "atlas", "delta", 3) == "flatcloud.a.atlas.delta.3"
+
+
+def test_nats_options_are_checked():
+    from flatcloud.errors import BadInput
+
+    with pytest.raises(BadInput, match="nats://"):
+        NatsOptions(("http://x",)).check()
+    with pytest.raises(BadInput, match="go together"):
+        NatsOptions(("nats://127.0.0.1:4222",), user="u").check()
+    with pytest.raises(BadInput, match="no such file"):
+        NatsOptions(("nats://127.0.0.1:4222",), creds="/nonexistent.creds").check()
+
+
+def test_asyncio_unused():      # the table is plain code: no event loop was needed above
+    with pytest.raises(RuntimeError):
+        asyncio.get_running_loop()
