@@ -119,6 +119,13 @@ class Watcher:
             await asyncio.gather(self.task, return_exceptions=True)
 
 
+def _metric(ops_port, name):
+    import urllib.request
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/metrics").read().decode()
+    return float(next(line.split()[1] for line in text.splitlines() if line.startswith(name + " ")))
+
+
 def urls(ports_list, first):
     """Every relay's URL, starting at relay ``first`` (so viewers spread over the relays)."""
     all_urls = [f"ws://127.0.0.1:{ports[0]}" for _, ports in ports_list]
@@ -194,7 +201,9 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
         try:
             watchers = [Watcher(urls(procs, i % 2), offline, f"w{i}").start() for i in range(10)]
             await wait_for(lambda: all(w.tick >= 5 for w in watchers), 60)
-            await asyncio.to_thread(nats_server.restart)          # SIGKILL, then the same port and store
+            await asyncio.to_thread(nats_server.kill)             # SIGKILL; away longer than a publish waits for its ack,
+            await asyncio.sleep(3.0)                              # so the origin drops frames and the relays see gaps
+            await asyncio.to_thread(nats_server.start)            # the same port and store
             restarted_at = svc.tick
             await wait_for(lambda: all(w.tick >= restarted_at + 20 for w in watchers), 90)
             for w in watchers:
@@ -203,8 +212,10 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
         finally:
             await stop_origin(svc, pub)
 
-    with relays(tmp_path, nats_server.url, 2) as procs:
+    with relays(tmp_path, nats_server.url, 2, "--ops-port", "0") as procs:
         watchers, published = asyncio.run(main(procs))
+        gaps = [_metric(ports[1], "flatcloud_relay_gaps_total") for _, ports in procs]
+    assert published.dropped > 0 and sum(gaps) > 0                 # frames were lost on the way: the relays had to resync
     assert all(not w.wrong and w.viewer.resyncs == 0 for w in watchers), [w.wrong for w in watchers if w.wrong][:3]
     assert all(w.viewer.reconnects == 0 for w in watchers)          # the relays kept their viewers through the outage
     assert all(len({u[2] for u in w.updates}) == 1 for w in watchers)
@@ -239,8 +250,7 @@ def test_restarting_the_origin_a_new_epoch_everyone_resyncs(tmp_path, nats_serve
         assert not w.wrong, w.wrong[:3]
         epochs = [u[2] for u in w.updates]
         assert epochs[0] == old and epochs[-1] == new and epochs == sorted(epochs)
-        after = [u for u in w.updates if u[2] == new]
-        assert after[0][0] < 10 or w.viewer.resyncs == 0               # resynced from the new origin's stream
+        assert w.viewer.reconnects >= 1                                # the relay closed it at the new epoch: a new Welcome
 
 
 @pytest.mark.slow
