@@ -89,12 +89,14 @@ def test_dockerfiles_lint_and_run_commands_the_tests_exercise(name):
 def test_compose_file_runs_a_server_and_two_viewers():
     compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
     services = compose["services"]
-    assert set(services) == {"server", "viewer-a", "viewer-b"}
+    assert {"server", "viewer-a", "viewer-b"} <= set(services)
     parser = build_parser()
     for name, svc in services.items():
         assert svc["build"]["context"] == ".." and (ROOT / svc["build"]["dockerfile"]).exists()   # context: the repository root
+        if "entrypoint" in svc:         # nats: nats-server from the image (tests/test_relay_ring.py checks it)
+            continue
         parser.parse_args(svc["command"])
-        if name != "server":
+        if name.startswith("viewer"):
             assert any("ws://server:8765" in part for part in svc["command"])
             assert svc["depends_on"]["server"]["condition"] == "service_healthy"
     assert services["server"]["healthcheck"]["test"][0] == "CMD"
