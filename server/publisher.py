@@ -137,7 +137,7 @@ async def connect(opts: NatsOptions, name: str, **callbacks: Any):
     """A nats-py client that reconnects for ever (a restarted nats-server is found again)."""
     import nats
 
-    kw: dict[str, Any] = {}
+    kw: dict[str, Any] = {"reconnect_time_wait": RECONNECT_WAIT_S}
     if opts.creds:
         kw["user_credentials"] = opts.creds
     if opts.user is not None:
@@ -162,7 +162,7 @@ async def connect(opts: NatsOptions, name: str, **callbacks: Any):
     nc = nats.NATS()
     try:
         await asyncio.wait_for(nc.connect(list(opts.servers), name=name, allow_reconnect=True, max_reconnect_attempts=-1,
-                                          reconnect_time_wait=RECONNECT_WAIT_S, connect_timeout=5, error_cb=on_error, **kw,
+                                          connect_timeout=5, error_cb=on_error, **kw,
                                           **callbacks), FIRST_CONNECT_TIMEOUT_S)
     except asyncio.TimeoutError:
         with contextlib.suppress(Exception):
@@ -212,8 +212,8 @@ class FramePublisher:
         self._wake = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._task: asyncio.Task | None = None
-        self._nc = None
-        self._js = None
+        self._nc: Any = None
+        self._js: Any = None
         self._stream_ok = False
 
     # -- life cycle (in the event loop) ------------------------------------------
@@ -367,11 +367,12 @@ class LocalNatsServer:
 
     def __init__(self, store_dir, port: int | None = None, max_payload: int = 8 << 20) -> None:
         from pathlib import Path
+        import subprocess
 
         self.store_dir = Path(store_dir)
         self.port = port
         self.max_payload = max_payload
-        self.proc = None
+        self.proc: subprocess.Popen | None = None
 
     @property
     def url(self) -> str:
@@ -402,7 +403,7 @@ class LocalNatsServer:
                     break
                 except (ValueError, KeyError, IndexError):
                     pass                      # written but not complete yet
-            if self.proc.poll() is not None or time.monotonic() > deadline:
+            if self.proc is None or self.proc.poll() is not None or time.monotonic() > deadline:
                 self.stop()
                 raise RuntimeError(f"nats-server did not start (see {self.store_dir / 'nats.log'})")
             time.sleep(0.02)

@@ -38,6 +38,7 @@ import logging
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 import websockets
 from websockets.asyncio.server import ServerConnection, serve
@@ -104,9 +105,9 @@ class RelayService:
         self.key: Frame | None = None
         self.newest: int | None = None
         self.nats_connected = False
-        self._nc = None
-        self._js = None
-        self._server = None
+        self._nc: Any = None
+        self._js: Any = None
+        self._server: Any = None
         self._recovering: asyncio.Task | None = None
         self._buffer: list | None = None        # live messages held while a recovery reads the stream
         self.finished = asyncio.Event()
@@ -287,9 +288,9 @@ class RelayService:
         newest, key = self.newest, self.key
         if newest is None or baseline == newest:
             return None
-        chain = baseline is not None and baseline < newest and (baseline + 1) in self.deltas
-        if chain and (key is None or key.tick <= baseline or newest - baseline <= newest - key.tick + 1):
-            return self.deltas[baseline + 1]
+        if baseline is not None and baseline < newest and (baseline + 1) in self.deltas:
+            if key is None or key.tick <= baseline or newest - baseline <= newest - key.tick + 1:
+                return self.deltas[baseline + 1]
         if key is not None and (baseline is None or key.tick > baseline):
             return key                              # never back in time: a viewer ahead of the key waits for the chain
         return None
@@ -336,7 +337,7 @@ class RelayService:
         ip = ws.remote_address[0] if ws.remote_address else "?"
         self._per_ip[ip] = self._per_ip.get(ip, 0) + 1
         try:
-            await RelayConnection(self, ws, ip).serve()
+            await RelayConnection(self, ws, ip).serve()   # type: ignore[arg-type]  # the service a connection needs, duck-typed
         finally:
             self._per_ip[ip] -= 1
             if not self._per_ip[ip]:
@@ -356,6 +357,7 @@ class RelayConnection(ViewerConnection):
 
     async def _send_loop(self) -> None:
         ws, viewer, relay = self.ws, self.viewer, self.service
+        assert viewer is not None                  # the sender starts once the viewer is welcomed
         session = viewer.session
         try:
             while True:
@@ -385,7 +387,8 @@ class RelayConnection(ViewerConnection):
 
     def _weather_change(self, req: m.WeatherChange) -> m.ChangeResult:
         self.service.stats.reject("change_at_relay")
-        self.logs.info("change refused", "weather change %d from %r refused: sent to a relay", req.request_id, self.viewer.name)
+        name = self.viewer.name if self.viewer is not None else "?"
+        self.logs.info("change refused", "weather change %d from %r refused: sent to a relay", req.request_id, name)
         return m.ChangeResult(req.request_id, False, "this is a relay: send weather changes to the origin server (flatcloud control ORIGIN_URL)")
 
 

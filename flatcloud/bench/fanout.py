@@ -143,6 +143,7 @@ def _measure(origin, relays, n: int, seconds: float, tick_hz: float) -> dict:
     urls = ",".join(f"ws://127.0.0.1:{ports[0]}" for _, ports in rpids)
     sink = subprocess.Popen([sys.executable, "-m", "flatcloud", "bench", "fanout", "--sink", urls, str(n), str(seconds)],
                             stdout=subprocess.PIPE, text=True)
+    assert sink.stdout is not None
     try:
         line = sink.stdout.readline()
         if line.strip() != "ready":

@@ -39,9 +39,9 @@ async def watch(args) -> int:
         raise BadInput(f"{args.out}: state files are .npz")
     a.writable(args.out, "--out")
     urls = [u for arg in args.url for u in arg.split(",") if u]
-    bad = [u for u in urls if not u.startswith(("ws://", "wss://"))]
-    if bad:
-        raise BadInput(f"{bad[0][:80]}: a server address is ws://HOST:PORT or wss://HOST:PORT")
+    not_ws = [u for u in urls if not u.startswith(("ws://", "wss://"))]
+    if not_ws:
+        raise BadInput(f"{not_ws[0][:80]}: a server address is ws://HOST:PORT or wss://HOST:PORT")
     viewer = StreamViewer(urls, args.name, args.token, reconnect=not args.no_reconnect)
     first = None
     updates = []
