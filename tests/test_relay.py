@@ -325,3 +325,35 @@ def test_relay_reports_an_unreachable_nats(capsys):
 
     assert main(["relay", "--nats", "nats://127.0.0.1:1", "--port", "0"]) == 3
     assert "cannot reach NATS" in capsys.readouterr().err
+
+
+def test_serve_and_watch_refuse_bad_relay_flags(capsys):
+    from flatcloud.commands import main
+
+    assert main(["serve", "--nats", "nats://127.0.0.1:4222", "--weather", "a b"]) == 2
+    assert "weather name" in capsys.readouterr().err
+    assert main(["serve", "--nats", "nats://127.0.0.1:4222", "--nats-keyframe-every", "1000", "--nats-retention", "5"]) == 2
+    assert "age out" in capsys.readouterr().err
+    assert main(["serve", "--nats", "nats://127.0.0.1:4222", "--nats-token-file", "/nonexistent/token"]) == 2
+    assert "--nats-token-file" in capsys.readouterr().err
+    assert main(["watch", "ws://127.0.0.1:1", "http://127.0.0.1:2"]) == 2
+    assert "ws://HOST:PORT" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_serve_nats_relay_and_watch_from_the_command_line(tmp_path, nats_server, capsys):
+    from helpers import start_daemon
+
+    from flatcloud.commands import main
+
+    origin, (port,) = start_daemon(tmp_path, "--port", "0", "--nats", nats_server.url, "--weather", WEATHER, "--ticks", "2000")
+    try:
+        with relays(tmp_path, nats_server.url, 1) as procs:
+            (_, ports), = procs
+            relay_url, origin_url = f"ws://127.0.0.1:{ports[0]}", f"ws://127.0.0.1:{port}"
+            assert main(["watch", relay_url, origin_url, "--ticks", "15", "--quiet"]) == 0
+    finally:
+        origin.send_signal(signal.SIGTERM)
+        origin.wait(30)
+    out = capsys.readouterr().out
+    assert "0 hash mismatches, 0 resyncs, 0 reconnects" in out and "valid" in out
