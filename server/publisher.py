@@ -96,6 +96,10 @@ class NatsOptions:
 
             if not Path(self.creds).is_file():
                 raise BadInput(f"--nats-creds {self.creds}: no such file")
+            from importlib.util import find_spec
+
+            if find_spec("nkeys") is None:
+                raise BadInput(f"--nats-creds {self.creds}: a credentials file needs the nkeys package (pip install nkeys)")
         if (self.user is None) != (self.password is None):
             raise BadInput("--nats-user and --nats-password go together")
         return self

@@ -214,8 +214,9 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
 
     with relays(tmp_path, nats_server.url, 2, "--ops-port", "0") as procs:
         watchers, published = asyncio.run(main(procs))
-        gaps = [_metric(ports[1], "flatcloud_relay_gaps_total") for _, ports in procs]
-    assert published.dropped > 0 and sum(gaps) > 0                 # frames were lost on the way: the relays had to resync
+        recoveries = [_metric(ports[1], "flatcloud_relay_recoveries_total") for _, ports in procs]
+    assert published.failures > 0                                   # the outage outlasted a publish's wait for its ack
+    assert all(r >= 2 for r in recoveries)                          # each relay read the last values again on reconnecting
     assert all(not w.wrong and w.viewer.resyncs == 0 for w in watchers), [w.wrong for w in watchers if w.wrong][:3]
     assert all(w.viewer.reconnects == 0 for w in watchers)          # the relays kept their viewers through the outage
     assert all(len({u[2] for u in w.updates}) == 1 for w in watchers)
