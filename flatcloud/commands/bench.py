@@ -13,6 +13,7 @@ BENCHMARKS = (
     ("soak", "soak", "a long run with viewers: tick percentiles, skipped frames, RSS over time"),
     ("abuse", "abuse", "one flooding connection per kind: the tick rate and a good viewer's missed ticks"),
     ("gl-smoothing", "gl_smoothing", "a cell-codec viewer's smoothing ms per tick, GL against NumPy, next to the light pass"),
+    ("fanout", "fanout", "origin, relays on NATS JetStream and sink viewers: origin and relay CPU, bytes published, latency"),
 )
 
 

@@ -36,7 +36,7 @@ def codecs_of(args) -> tuple:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("url", help="server address, e.g. ws://127.0.0.1:8765")
+    p.add_argument("url", nargs="+", help="server address, e.g. ws://127.0.0.1:8765; several (an origin and relays): fail over between them")
     add_codec_argument(p)
     p.add_argument("--ticks", type=a.ticks, help="stop after watching this many ticks")
     p.add_argument("--until", type=a.ticks, metavar="TICK", help="stop once the replica reaches this tick")
@@ -54,7 +54,11 @@ async def watch(args) -> int:
     if args.out and not args.out.endswith(".npz"):
         raise BadInput(f"{args.out}: state files are .npz")
     a.writable(args.out, "--out")
-    viewer = StreamViewer(args.url, args.name, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
+    urls = [u for arg in args.url for u in arg.split(",") if u]
+    not_ws = [u for u in urls if not u.startswith(("ws://", "wss://"))]
+    if not_ws:
+        raise BadInput(f"{not_ws[0][:80]}: a server address is ws://HOST:PORT or wss://HOST:PORT")
+    viewer = StreamViewer(urls, args.name, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
     first = None
     updates = []
     try:
@@ -69,7 +73,7 @@ async def watch(args) -> int:
                 if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
                     break
     except CONNECTION_ERRORS as exc:
-        raise unreachable(args.url, exc) from None
+        raise unreachable(viewer.url, exc) from None
     replica = viewer.replica
     if not updates or replica is None:
         raise Failure("the server closed the stream before sending any frame")
