@@ -19,10 +19,14 @@ def gl_context():
 
 @pytest.fixture
 def gl(gl_context):
-    """The GL context, failing the test on any GL error it leaves behind."""
-    assert gl_context.error == "GL_NO_ERROR"
-    yield gl_context
-    err = gl_context.error
+    """The GL context, current, failing the test on any GL error it leaves behind.
+
+    Made current for each test: an in-process ``render`` earlier in the run makes
+    (and releases) a context of its own, after which GL calls would go elsewhere."""
+    with gl_context:
+        assert gl_context.error == "GL_NO_ERROR"
+        yield gl_context
+        err = gl_context.error
     assert err == "GL_NO_ERROR", f"OpenGL error: {err}"
 
 
