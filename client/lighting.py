@@ -37,7 +37,32 @@ Algorithm 1, as built here
 Modes: ``unlit`` (no light pass: colour 1), ``shadows`` (colour c·T at the
 voxel's own texel, no gather, no albedo), ``forward`` (Algorithm 1) and
 ``single`` (Algorithm 1, times the phase 0.75(1 + cos²θ) toward the eye in
-the view pass, Harris & Lastra 2001).
+the view pass, Harris & Lastra 2001), and ``ms``: light beyond Algorithm 1.
+
+The ``ms`` mode
+---------------
+The same light buffer and DrawSlice as Algorithm 1 (so the same cost per
+slice); what changes is what the gather reads out of it and what the view
+pass does with it.
+
+* Multiple scattering (Wrenninge et al. 2013, as in Frostbite and Nubis):
+  ``octaves`` N ≤ 4 octaves i = 0..N−1, octave i seeing the extinction
+  scaled by a_ms^i, the scattering by b_ms^i and the phase eccentricity by
+  c_ms^i.  The light buffer holds T = exp(−τ), so octave i's transmittance
+  is T^(a_ms^i) = exp(−a_ms^i·τ), read in the same (2r+1)² window:
+  O_i = b_ms^i · mean(T^(a_ms^i)).  The four O_i are stored in a second
+  RGBA texture (the octave atlas).
+* Sky light: the sky (radiance ``sky``, RGB, uniform over the sphere like
+  the path tracer's ``constant`` emitter) reaches each voxel along the six
+  axis directions (a cheap column march per axis, ``kernels/light_sky.glsl``);
+  the ambient light is S = Σ_i b_ms^i · mean_dirs exp(−a_ms^i·τ_dir), τ_dir
+  the optical depth from the voxel centre (half its own voxel) to the box
+  edge along each direction (``sky_directions``: ``axes``, all six; ``vertical``,
+  up and down only).  The lit atlas's rgb holds a·sky·S.
+* View pass: the colour of a sample is a·sky·S + a·c·Σ_i O_i·4π·p_i(θ),
+  p_i the dual-lobe Henyey–Greenstein phase (1 − w)·HG(g·c_ms^i) +
+  w·HG(g₂·c_ms^i), cos θ = l·ray (``phase_g``, ``phase_g2``, ``phase_mix``;
+  all 0: isotropic, 4π·p = 1).
 """
 
 from __future__ import annotations
@@ -50,7 +75,10 @@ import numpy as np
 from flatcloud.errors import BadInput
 from flatcloud.proto.messages import DEFAULT_ALBEDO, DEFAULT_EXTINCTION, DEFAULT_LIGHT_DIRECTION
 
-MODES = ("unlit", "shadows", "forward", "single")
+MODES = ("unlit", "shadows", "forward", "single", "ms")
+SKY_DIRECTIONS = ("axes", "vertical")
+#: Octaves of the multiple-scattering approximation the octave atlas (RGBA) can hold.
+MAX_OCTAVES = 4
 NORMALISATIONS = ("normalised", "paper")
 #: ProjectPixel adds this many texels before taking the floor, so that projections
 #: landing exactly on a texel edge (shifts like 3/8 are exact) fall the same way in
@@ -85,6 +113,16 @@ class LightSettings:
     normalisation: str = "normalised"
     mode: str = "forward"
     light_scale: float = 1.0      # light-buffer texels per voxel
+    # the ms mode (module docstring); ignored by the other modes
+    octaves: int = 4              # N, 1..4
+    ms_a: float = 0.5             # a_ms: extinction seen by octave i scaled by a_ms^i, 0 < a_ms <= 1
+    ms_b: float = 0.5             # b_ms: scattering of octave i scaled by b_ms^i, 0..1
+    ms_c: float = 0.5             # c_ms: phase eccentricity of octave i scaled by c_ms^i, 0..1
+    phase_g: float = 0.0          # Henyey–Greenstein eccentricity of the first lobe, -0.95..0.95
+    phase_g2: float = 0.0         # of the second lobe
+    phase_mix: float = 0.0        # weight of the second lobe, 0..1
+    sky: tuple[float, float, float] = (0.0, 0.0, 0.0)   # sky radiance lighting the cloud, RGB >= 0
+    sky_directions: str = "axes"
 
     def __post_init__(self) -> None:
         d = np.asarray(self.direction, dtype=np.float64)
@@ -111,15 +149,44 @@ class LightSettings:
             raise SettingsError("the paper's normalisation a·e/(4π²r²) is undefined for r = 0; use r >= 1 or --normalisation normalised")
         if not (math.isfinite(self.light_scale) and 0.125 <= self.light_scale <= 8):
             raise SettingsError(f"light-buffer scale must be in 0.125..8 texels per voxel, got {self.light_scale}")
+        if not isinstance(self.octaves, int) or not 1 <= self.octaves <= MAX_OCTAVES:
+            raise SettingsError(f"octaves N must be an integer in 1..{MAX_OCTAVES}, got {self.octaves!r}")
+        if not (math.isfinite(self.ms_a) and 0 < self.ms_a <= 1):
+            raise SettingsError(f"octave extinction attenuation a_ms must be in (0, 1], got {self.ms_a}")
+        for name in ("ms_b", "ms_c", "phase_mix"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 1):
+                raise SettingsError(f"{name} must be in 0..1, got {v}")
+        for name in ("phase_g", "phase_g2"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and -0.95 <= v <= 0.95):
+                raise SettingsError(f"{name} (Henyey–Greenstein eccentricity) must be in -0.95..0.95, got {v}")
+        if len(self.sky) != 3 or not all(math.isfinite(c) and c >= 0 for c in self.sky):
+            raise SettingsError(f"sky colour must be 3 finite numbers >= 0, got {self.sky}")
+        object.__setattr__(self, "sky", tuple(float(c) for c in self.sky))
+        if self.sky_directions not in SKY_DIRECTIONS:
+            raise SettingsError(f"unknown sky directions {self.sky_directions!r} (known: {', '.join(SKY_DIRECTIONS)})")
+        if self.mode == "ms" and self.normalisation != "normalised":
+            raise SettingsError("the ms mode gathers with the normalised mean; the paper's normalisation is Algorithm 1's (--mode forward)")
 
     @property
     def lit(self) -> bool:
         return self.mode != "unlit"
 
+    def octave_weights(self) -> tuple[tuple[float, float, float], ...]:
+        """(extinction scale a_ms^i, scattering scale b_ms^i, eccentricity scale c_ms^i) for each octave."""
+        return tuple((self.ms_a ** i, self.ms_b ** i, self.ms_c ** i) for i in range(self.octaves))
+
+    def sky_weights(self) -> tuple[float, float, float, float, float, float]:
+        """Weights of the directions −x, +x, −y, +y, −z, +z in the sky light's mean."""
+        return (1 / 6,) * 6 if self.sky_directions == "axes" else (0.0, 0.0, 0.0, 0.0, 0.5, 0.5)
+
     def scale_factor(self) -> float:
         """What multiplies τ (the window's sum of transmittance) into I."""
         if self.mode == "shadows":
             return 1.0
+        if self.mode == "ms":
+            return 1.0 / (2 * self.radius + 1) ** 2       # octaves hold the mean transmittance; a enters in the view pass
         if self.normalisation == "paper":
             return self.albedo * self.extinction / (4 * math.pi**2 * self.radius**2)
         return self.albedo / (2 * self.radius + 1) ** 2
@@ -156,3 +223,15 @@ class LightGeometry:
 
     def slice_index(self, s: int) -> int:
         return self.first + s * self.step
+
+
+def hg_4pi(cos_theta, g: float):
+    """4π times the Henyey–Greenstein phase: (1 − g²)/(1 + g² − 2g·cos θ)^{3/2} (1 for g = 0)."""
+    return (1.0 - g * g) / np.power(1.0 + g * g - 2.0 * g * cos_theta, 1.5)
+
+
+def octave_phases(cos_theta, settings: LightSettings) -> list:
+    """4π·p_i(θ) for each octave: the dual-lobe HG with both eccentricities scaled by c_ms^i."""
+    w = settings.phase_mix
+    return [(1 - w) * hg_4pi(cos_theta, settings.phase_g * cs) + w * hg_4pi(cos_theta, settings.phase_g2 * cs)
+            for _, _, cs in settings.octave_weights()]

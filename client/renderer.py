@@ -1,4 +1,5 @@
-"""The moderngl renderer: atlas on the GPU, the light pass (Algorithm 1), the view pass.
+"""The moderngl renderer: atlas on the GPU, the light pass (Algorithm 1; in the ms mode also the
+octaves and the sky pass), the view pass.
 
 Headless through EGL (Mesa llvmpipe here, any GPU driver elsewhere) or on a
 window's context.  Needs OpenGL 4.3 (compute shaders, image store).
@@ -64,7 +65,8 @@ class Renderer:
         ctx = self.ctx
         self.density = ctx.texture((w, h), 1, dtype="f4")
         self.lit = ctx.texture((w, h), 4, dtype="f4")
-        for tex in (self.density, self.lit):
+        self.octaves = ctx.texture((w, h), 4, dtype="f4")      # the ms mode's O_0..O_3
+        for tex in (self.density, self.lit, self.octaves):
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = False
         self.lit_valid = False
@@ -73,10 +75,12 @@ class Renderer:
         self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX"),
                                        fragment_shader=shaders.source("light_draw_slice.glsl", "FRAGMENT"))
         self._views = {}
-        for mode, defines in (("lit", {}), ("unlit", {"UNLIT": 1}), ("single", {"SINGLE_SCATTERING": 1})):
+        self._sky = ctx.compute_shader(shaders.source("light_sky.glsl", "COMPUTE"))
+        for mode, defines in (("lit", {}), ("unlit", {"UNLIT": 1}), ("single", {"SINGLE_SCATTERING": 1}),
+                              ("ms", {"MULTIPLE_SCATTERING": 1})):
             self._views[mode] = ctx.program(vertex_shader=shaders.source("view_pass.glsl", "VERTEX", defines),
                                             fragment_shader=shaders.source("view_pass.glsl", "FRAGMENT", defines))
-        for prog in (self._gather, self._draw_slice, *self._views.values()):
+        for prog in (self._gather, self._draw_slice, self._sky, *self._views.values()):
             _set(prog, "u_grid", grid)
             _set(prog, "u_cols", layout.cols)
         self._raymarch = ctx.program(vertex_shader=shaders.source("raymarch.glsl", "VERTEX"),
@@ -141,14 +145,23 @@ class Renderer:
         _set(gather, "u_factor", settings.scale_factor())
         _set(gather, "u_color", tuple(settings.color))
         _set(gather, "u_shadows_only", settings.mode == "shadows")
+        ms = settings.mode == "ms"
+        weights = settings.octave_weights()
+        ms_extinction = tuple(weights[i][0] if i < len(weights) else 0.0 for i in range(4))
+        ms_scattering = tuple(weights[i][1] if i < len(weights) else 0.0 for i in range(4))
+        _set(gather, "u_ms", ms)
+        _set(gather, "u_ms_extinction", ms_extinction)
+        _set(gather, "u_ms_scattering", ms_scattering)
         _set(gather, "u_density", 0)
         _set(gather, "u_light_buffer", 1)
         _set(gather, "u_lit", 0)
+        _set(gather, "u_octaves", 1)
         _set(draw, "u_density", 0)
         _set(draw, "u_path", g.path)
         self.density.use(0)
         buffer.use(1)
         self.lit.bind_to_image(0, read=False, write=True)
+        self.octaves.bind_to_image(1, read=False, write=True)
         n1, n2 = ((lay.nx, lay.ny, lay.nz)[a] for a in g.others)
         groups = (math.ceil(n1 / 8), math.ceil(n2 / 8), 1)
         ctx.blend_func = moderngl.ZERO, moderngl.ONE_MINUS_SRC_ALPHA
@@ -164,16 +177,43 @@ class Renderer:
             self._quad.render()                             # line 11: DrawSlice(b, s)
             ctx.disable(moderngl.BLEND)
         ctx.memory_barrier()
+        if ms:
+            self._sky_pass(settings, ms_extinction, ms_scattering)
         self.stats.light_passes += 1
         self.stats.light_slices += g.count
         self.lit_valid = True
 
-    def lit_volume(self) -> np.ndarray:
-        """The lit atlas read back as a volume (nz, ny, nx, 4), float32."""
+    def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering) -> None:
+        """The ms mode's sky light into the lit atlas: one column march per axis (kernels/light_sky.glsl)."""
+        lay, sky = self.layout, self._sky
+        n = (lay.nx, lay.ny, lay.nz)
+        w = settings.sky_weights()
+        for k, v in (("u_ms_extinction", ms_extinction), ("u_ms_scattering", ms_scattering), ("u_extinction", settings.extinction),
+                     ("u_sky", tuple(settings.albedo * c for c in settings.sky)), ("u_density", 0), ("u_lit", 0)):
+            _set(sky, k, v)
+        self.density.use(0)
+        self.lit.bind_to_image(0, read=True, write=True)
+        for axis in (0, 1, 2):
+            others = tuple(a for a in range(3) if a != axis)
+            for k, v in (("u_axis", axis), ("u_others", others), ("u_weights", (w[2 * axis], w[2 * axis + 1])),
+                         ("u_first", axis == 0), ("u_last", axis == 2)):
+                _set(sky, k, v)
+            sky.run(math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
+            self.ctx.memory_barrier()
+
+    def _volume(self, tex) -> np.ndarray:
         lay = self.layout
         h, w = lay.shape
-        flat = np.frombuffer(self.lit.read(), dtype="f4").reshape(h, w, 4)
+        flat = np.frombuffer(tex.read(), dtype="f4").reshape(h, w, 4)
         return np.stack([lay.unpack(flat[..., c]) for c in range(4)], axis=-1)
+
+    def lit_volume(self) -> np.ndarray:
+        """The lit atlas read back as a volume (nz, ny, nx, 4), float32 (ms mode: rgb is the sky's light)."""
+        return self._volume(self.lit)
+
+    def octave_volume(self) -> np.ndarray:
+        """The ms mode's octave atlas read back as a volume (nz, ny, nx, 4), float32: O_0..O_3."""
+        return self._volume(self.octaves)
 
     # -- view pass ----------------------------------------------------------------
     def _target(self, size) -> moderngl.Framebuffer:
@@ -203,7 +243,7 @@ class Renderer:
             corners[:, v, m] = planes[order]
             corners[:, v, others[0]] = c1 * n[others[0]]
             corners[:, v, others[1]] = c2 * n[others[1]]
-        prog = self._views["unlit" if not settings.lit else "single" if settings.mode == "single" else "lit"]
+        prog = self._views["unlit" if not settings.lit else settings.mode if settings.mode in ("single", "ms") else "lit"]
         vbo = ctx.buffer(corners.tobytes())
         vao = ctx.vertex_array(prog, [(vbo, "3f", "in_position")])
         _set(prog, "u_view_projection", tuple(camera.view_projection(w, h).T.astype("f4").ravel()))
@@ -213,6 +253,13 @@ class Renderer:
         _set(prog, "u_light_dir", tuple(settings.direction))
         _set(prog, "u_extinction", settings.extinction)
         _set(prog, "u_volume", 0)
+        if settings.mode == "ms":
+            _set(prog, "u_octaves", 1)
+            _set(prog, "u_sun", tuple(settings.albedo * c for c in settings.color))
+            cs = [w[2] for w in settings.octave_weights()]
+            _set(prog, "u_ms_eccentricity", tuple(cs[i] if i < len(cs) else 0.0 for i in range(4)))
+            _set(prog, "u_phase", (settings.phase_g, settings.phase_g2, settings.phase_mix))
+            self.octaves.use(1)
         (self.density if not settings.lit else self.lit).use(0)
         ctx.enable(moderngl.BLEND)
         ctx.blend_func = moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA

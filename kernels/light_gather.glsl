@@ -1,6 +1,8 @@
 // Algorithm 1, lines 4-10, for one slice: ProjectPixel, the (2r+1)^2 gather of
 // the light buffer's transmittance, the scale, SetPixelColor into the lit atlas.
-// NumPy twin: client/render_twin.py light_pass.  Geometry: client/lighting.py.
+// In the ms mode the same window gives each octave i its mean of T^(a_ms^i), times
+// b_ms^i, into the octave atlas (the sky pass, light_sky.glsl, writes the lit atlas).
+// NumPy twin: client/render_twin.py light_passes.  Geometry: client/lighting.py.
 #if defined COMPUTE_SHADER
 layout(local_size_x = 8, local_size_y = 8) in;
 #define PROJECT_BIAS (1.0 / 1024.0)     // client/lighting.py PROJECT_BIAS
@@ -10,6 +12,7 @@ layout(local_size_x = 8, local_size_y = 8) in;
 uniform sampler2D u_density;        // density atlas in [0, 1], R32F
 uniform sampler2D u_light_buffer;   // transmittance T, R32F, size u_buffer_size
 layout(rgba32f) uniform writeonly image2D u_lit;
+layout(rgba32f) uniform writeonly image2D u_octaves;
 
 uniform int u_axis;                 // m
 uniform ivec2 u_others;             // the other two axes, increasing
@@ -24,6 +27,9 @@ uniform float u_factor;             // a/(2r+1)^2 (normalised), a.e/(4 pi^2 r^2)
 uniform vec3 u_color;               // c
 uniform float u_extinction;         // e
 uniform bool u_shadows_only;
+uniform bool u_ms;                  // the ms mode: octaves instead of the lit colour
+uniform vec4 u_ms_extinction;       // a_ms^i per octave (0 past N)
+uniform vec4 u_ms_scattering;       // b_ms^i per octave (0 past N)
 
 float transmittance(ivec2 b)
 {
@@ -47,6 +53,17 @@ void main()
     // (common: shifts like 3/8 are exact) the same way in float32 and float64.
     ivec2 b = ivec2(floor((vec2(a) + 0.5 + u_step * u_shift - u_lo) * u_scale + PROJECT_BIAS));
     float tau = 0.0;
+    if (u_ms) {
+        vec4 acc = vec4(0.0);
+        for (int du = -u_radius; du <= u_radius; ++du)
+            for (int dv = -u_radius; dv <= u_radius; ++dv) {
+                float t = transmittance(b + ivec2(du, dv));
+                for (int i = 0; i < 4; ++i)     // T^k = exp(-k tau): the octave's attenuated extinction
+                    acc[i] += t > 0.0 ? pow(t, u_ms_extinction[i]) : 0.0;
+            }
+        imageStore(u_octaves, atlas_texel(v), acc * u_ms_scattering * u_factor);
+        return;
+    }
     if (u_shadows_only) {
         tau = transmittance(b);
     } else {

@@ -23,6 +23,14 @@ uniform int u_axis;                 // the stack's axis
 uniform float u_spacing;            // between slices, voxels
 uniform vec3 u_light_dir;
 uniform float u_extinction;
+#if defined MULTIPLE_SCATTERING
+uniform sampler2D u_octaves;        // O_i of the ms mode's octaves (client/lighting.py)
+uniform vec3 u_sun;                 // a * c
+uniform vec4 u_ms_eccentricity;     // c_ms^i
+uniform vec3 u_phase;               // g, g2, weight of the second lobe
+
+float hg_4pi(float c, float g) { return (1.0 - g * g) / pow(1.0 + g * g - 2.0 * g * c, 1.5); }
+#endif
 in vec3 v_position;
 out vec4 frag;
 
@@ -40,6 +48,15 @@ void main()
 #if defined SINGLE_SCATTERING
     float c = dot(ray, u_light_dir);
     rgb *= 0.75 * (1.0 + c * c);    // Rayleigh-like phase toward the eye (Harris & Lastra 2001)
+#endif
+#if defined MULTIPLE_SCATTERING
+    // rgb is the sky's light; each octave adds the sun's through its dual-lobe HG phase
+    float cs = dot(ray, u_light_dir);
+    vec4 o = sample_flat3d(u_octaves, v_position);
+    float sun = 0.0;
+    for (int i = 0; i < 4; ++i)
+        sun += o[i] * mix(hg_4pi(cs, u_phase.x * u_ms_eccentricity[i]), hg_4pi(cs, u_phase.y * u_ms_eccentricity[i]), u_phase.z);
+    rgb += u_sun * sun;
 #endif
     float a = 1.0 - pow(max(1.0 - alpha, 0.0), u_spacing / abs(ray[u_axis]));
     frag = vec4(rgb * a, a);
