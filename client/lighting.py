@@ -49,20 +49,21 @@ pass does with it.
   ``octaves`` N ≤ 4 octaves i = 0..N−1, octave i seeing the extinction
   scaled by a_ms^i, the scattering by b_ms^i and the phase eccentricity by
   c_ms^i.  The light buffer holds T = exp(−τ), so octave i's transmittance
-  is T^(a_ms^i) = exp(−a_ms^i·τ), read in the same (2r+1)² window:
-  O_i = b_ms^i · mean(T^(a_ms^i)).  The four O_i are stored in a second
-  RGBA texture (the octave atlas).
+  is T^(a_ms^i) = exp(−a_ms^i·τ); taken of the (2r+1)² window's mean m
+  (one power per octave and voxel, not per texel): O_i = b_ms^i · m^(a_ms^i).
+  The four O_i are stored in a second RGBA texture (the octave atlas).
 * Sky light: the sky (radiance ``sky``, RGB, uniform over the sphere like
   the path tracer's ``constant`` emitter) reaches each voxel along the six
   axis directions (a cheap column march per axis, ``kernels/light_sky.glsl``);
   the ambient light is S = Σ_i b_ms^i · mean_dirs exp(−a_ms^i·τ_dir), τ_dir
   the optical depth from the voxel centre (half its own voxel) to the box
   edge along each direction (``sky_directions``: ``axes``, all six; ``vertical``,
-  up and down only).  The lit atlas's rgb holds a·sky·S.
+  up and down only).  The lit atlas's rgb holds a·sky·S, plus a·c·Σ_i O_i
+  when the phase is isotropic (the view pass is then the forward mode's).
 * View pass: the colour of a sample is a·sky·S + a·c·Σ_i O_i·4π·p_i(θ),
   p_i the dual-lobe Henyey–Greenstein phase (1 − w)·HG(g·c_ms^i) +
   w·HG(g₂·c_ms^i), cos θ = l·ray (``phase_g``, ``phase_g2``, ``phase_mix``;
-  all 0: isotropic, 4π·p = 1).
+  all 0: isotropic, 4π·p = 1, folded into the lit atlas by the light pass).
 """
 
 from __future__ import annotations
@@ -115,14 +116,14 @@ class LightSettings:
     light_scale: float = 1.0      # light-buffer texels per voxel
     # the ms mode (module docstring); ignored by the other modes
     octaves: int = 4              # N, 1..4
-    ms_a: float = 0.5             # a_ms: extinction seen by octave i scaled by a_ms^i, 0 < a_ms <= 1
+    ms_a: float = 0.75            # a_ms: extinction seen by octave i scaled by a_ms^i, 0 < a_ms <= 1 (bench accuracy: 0.75 beats 0.5)
     ms_b: float = 0.5             # b_ms: scattering of octave i scaled by b_ms^i, 0..1
     ms_c: float = 0.5             # c_ms: phase eccentricity of octave i scaled by c_ms^i, 0..1
     phase_g: float = 0.0          # Henyey–Greenstein eccentricity of the first lobe, -0.95..0.95
     phase_g2: float = 0.0         # of the second lobe
     phase_mix: float = 0.0        # weight of the second lobe, 0..1
     sky: tuple[float, float, float] = (0.0, 0.0, 0.0)   # sky radiance lighting the cloud, RGB >= 0
-    sky_directions: str = "axes"
+    sky_directions: str = "vertical"   # "axes" is a little closer to the path tracer at ~3x the sky pass
 
     def __post_init__(self) -> None:
         d = np.asarray(self.direction, dtype=np.float64)
@@ -172,6 +173,11 @@ class LightSettings:
     @property
     def lit(self) -> bool:
         return self.mode != "unlit"
+
+    @property
+    def isotropic(self) -> bool:
+        """The ms mode's phase is isotropic (4π·p = 1): the sun's octaves fold into the lit atlas."""
+        return self.phase_g == 0 and (self.phase_g2 == 0 or self.phase_mix == 0)
 
     def octave_weights(self) -> tuple[tuple[float, float, float], ...]:
         """(extinction scale a_ms^i, scattering scale b_ms^i, eccentricity scale c_ms^i) for each octave."""

@@ -43,7 +43,7 @@ def light_pass(density: np.ndarray, settings: LightSettings) -> np.ndarray:
 
 
 def octave_pass(density: np.ndarray, settings: LightSettings) -> np.ndarray:
-    """The ``ms`` mode's octave volume (nz, ny, nx, 4): O_i = b_ms^i · mean(T^(a_ms^i)), 0 past N."""
+    """The ``ms`` mode's octave volume (nz, ny, nx, 4): O_i = b_ms^i · m^(a_ms^i), m the window's mean T, 0 past N."""
     octaves = light_passes(density, settings)[1]
     if octaves is None:
         raise ValueError(f"the {settings.mode} mode has no octaves (only ms)")
@@ -106,8 +106,9 @@ def light_passes(density: np.ndarray, settings: LightSettings) -> tuple[np.ndarr
         if settings.mode == "shadows":
             tau = T[np.ix_(b1, b2)]
         elif ms:
+            mean = factor * _window_sum(T, b1, b2, r)
             for i, (ka, kb, _) in enumerate(settings.octave_weights()):
-                oct_out[k, :, :, i] = kb * factor * _window_sum(T ** ka, b1, b2, r)
+                oct_out[k, :, :, i] = kb * mean ** ka
         else:
             tau = _window_sum(T, b1, b2, r)
         if not ms:
@@ -117,6 +118,8 @@ def light_passes(density: np.ndarray, settings: LightSettings) -> tuple[np.ndarr
         u2 = g.lo[1] + (w2 + 0.5) / g.scale - s * g.shift[1]
         d = _bilinear_zero(vol[k], u1[:, None], u2[None, :])
         T *= 1.0 - opacity(d, settings.extinction, g.path)
+    if ms and settings.isotropic:                     # the sun's octaves with 4π·p = 1 (kernels/light_sky.glsl)
+        lit[..., :3] += settings.albedo * octaves.sum(axis=-1)[..., None] * np.asarray(settings.color)
     return lit, octaves
 
 
@@ -133,7 +136,7 @@ def _window_sum(T: np.ndarray, b1: np.ndarray, b2: np.ndarray, r: int) -> np.nda
 
 def combined(lit: np.ndarray, octaves: np.ndarray | None, settings: LightSettings) -> np.ndarray:
     """The light at each voxel with an isotropic phase: ``lit`` itself, in ms mode lit + a·c·Σ O_i."""
-    if octaves is None:
+    if octaves is None or settings.isotropic:
         return lit
     out = lit.copy()
     out[..., :3] += settings.albedo * octaves.sum(axis=-1)[..., None] * np.asarray(settings.color)
@@ -174,8 +177,8 @@ def view_pass(volume: np.ndarray, camera: Camera, size: tuple[int, int], slices:
     opacity from the interpolated density).  In ``ms`` mode ``octaves`` is the octave
     volume from :func:`octave_pass` (computed here from nothing else: it is required).
     """
-    if settings.mode == "ms" and octaves is None:
-        raise ValueError("the ms mode's view pass needs the octave volume")
+    if settings.mode == "ms" and not settings.isotropic and octaves is None:
+        raise ValueError("the ms mode's view pass with a Henyey–Greenstein phase needs the octave volume")
     unlit = settings.mode == "unlit"
     lit = np.asarray(volume, dtype=np.float64)[..., None] if unlit else np.asarray(volume, dtype=np.float64)
     nz, ny, nx = lit.shape[:3]
@@ -193,7 +196,8 @@ def view_pass(volume: np.ndarray, camera: Camera, size: tuple[int, int], slices:
     order = np.argsort(-np.abs(planes - eye[m]), kind="stable")       # back to front
     light = np.asarray(settings.direction)
     phase = 0.75 * (1 + (rays @ light) ** 2) if settings.mode == "single" else None
-    if settings.mode == "ms":
+    ms_phase = settings.mode == "ms" and not settings.isotropic     # isotropic: the sun is in ``volume`` already
+    if ms_phase:
         sun = settings.albedo * np.asarray(settings.color)
         phases = np.stack(octave_phases(rays @ light, settings) + [np.zeros(len(rays))] * (4 - settings.octaves), axis=1)
         lit = np.concatenate([lit, np.asarray(octaves, dtype=np.float64)], axis=-1)
@@ -214,7 +218,7 @@ def view_pass(volume: np.ndarray, camera: Camera, size: tuple[int, int], slices:
             alpha = 1.0 - np.power(np.maximum(1.0 - alpha, 0.0), spacing / np.abs(rays[hit, m]))
             if phase is not None:
                 rgb = rgb * phase[hit, None]
-            if settings.mode == "ms":
+            if ms_phase:
                 rgb = rgb + np.sum(sample[:, 4:8] * phases[hit], axis=1)[:, None] * sun
             src = np.concatenate([rgb * alpha[:, None], alpha[:, None]], axis=1)
             acc[hit] = src + (1.0 - alpha)[:, None] * acc[hit]

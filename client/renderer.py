@@ -152,6 +152,7 @@ class Renderer:
         _set(gather, "u_ms", ms)
         _set(gather, "u_ms_extinction", ms_extinction)
         _set(gather, "u_ms_scattering", ms_scattering)
+        _set(gather, "u_octave_count", settings.octaves)
         _set(gather, "u_density", 0)
         _set(gather, "u_light_buffer", 1)
         _set(gather, "u_lit", 0)
@@ -189,14 +190,19 @@ class Renderer:
         n = (lay.nx, lay.ny, lay.nz)
         w = settings.sky_weights()
         for k, v in (("u_ms_extinction", ms_extinction), ("u_ms_scattering", ms_scattering), ("u_extinction", settings.extinction),
-                     ("u_sky", tuple(settings.albedo * c for c in settings.sky)), ("u_density", 0), ("u_lit", 0)):
+                     ("u_sky", tuple(settings.albedo * c for c in settings.sky)), ("u_density", 0), ("u_lit", 0),
+                     ("u_octave_count", settings.octaves), ("u_fold_sun", settings.isotropic),
+                     ("u_sun", tuple(settings.albedo * c for c in settings.color)), ("u_octaves", 1)):
             _set(sky, k, v)
         self.density.use(0)
+        self.octaves.use(1)
         self.lit.bind_to_image(0, read=True, write=True)
-        for axis in (0, 1, 2):
+        axes = [axis for axis in (0, 1, 2) if w[2 * axis] or w[2 * axis + 1]]    # z always: it writes the texel
+        axes = axes if 2 in axes else axes + [2]
+        for axis in axes:
             others = tuple(a for a in range(3) if a != axis)
             for k, v in (("u_axis", axis), ("u_others", others), ("u_weights", (w[2 * axis], w[2 * axis + 1])),
-                         ("u_first", axis == 0), ("u_last", axis == 2)):
+                         ("u_first", axis == axes[0]), ("u_last", axis == 2)):
                 _set(sky, k, v)
             sky.run(math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
             self.ctx.memory_barrier()
@@ -243,7 +249,8 @@ class Renderer:
             corners[:, v, m] = planes[order]
             corners[:, v, others[0]] = c1 * n[others[0]]
             corners[:, v, others[1]] = c2 * n[others[1]]
-        prog = self._views["unlit" if not settings.lit else settings.mode if settings.mode in ("single", "ms") else "lit"]
+        ms_phase = settings.mode == "ms" and not settings.isotropic      # isotropic: the sun is in the lit atlas already
+        prog = self._views["unlit" if not settings.lit else "single" if settings.mode == "single" else "ms" if ms_phase else "lit"]
         vbo = ctx.buffer(corners.tobytes())
         vao = ctx.vertex_array(prog, [(vbo, "3f", "in_position")])
         _set(prog, "u_view_projection", tuple(camera.view_projection(w, h).T.astype("f4").ravel()))
@@ -253,7 +260,7 @@ class Renderer:
         _set(prog, "u_light_dir", tuple(settings.direction))
         _set(prog, "u_extinction", settings.extinction)
         _set(prog, "u_volume", 0)
-        if settings.mode == "ms":
+        if ms_phase:
             _set(prog, "u_octaves", 1)
             _set(prog, "u_sun", tuple(settings.albedo * c for c in settings.color))
             cs = [w[2] for w in settings.octave_weights()]

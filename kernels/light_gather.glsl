@@ -1,7 +1,7 @@
 // Algorithm 1, lines 4-10, for one slice: ProjectPixel, the (2r+1)^2 gather of
 // the light buffer's transmittance, the scale, SetPixelColor into the lit atlas.
-// In the ms mode the same window gives each octave i its mean of T^(a_ms^i), times
-// b_ms^i, into the octave atlas (the sky pass, light_sky.glsl, writes the lit atlas).
+// In the ms mode the same window's mean transmittance m gives each octave i
+// b_ms^i m^(a_ms^i), into the octave atlas (the sky pass, light_sky.glsl, writes the lit atlas).
 // NumPy twin: client/render_twin.py light_passes.  Geometry: client/lighting.py.
 #if defined COMPUTE_SHADER
 layout(local_size_x = 8, local_size_y = 8) in;
@@ -30,6 +30,7 @@ uniform bool u_shadows_only;
 uniform bool u_ms;                  // the ms mode: octaves instead of the lit colour
 uniform vec4 u_ms_extinction;       // a_ms^i per octave (0 past N)
 uniform vec4 u_ms_scattering;       // b_ms^i per octave (0 past N)
+uniform int u_octave_count;         // N
 
 float transmittance(ivec2 b)
 {
@@ -54,14 +55,17 @@ void main()
     ivec2 b = ivec2(floor((vec2(a) + 0.5 + u_step * u_shift - u_lo) * u_scale + PROJECT_BIAS));
     float tau = 0.0;
     if (u_ms) {
-        vec4 acc = vec4(0.0);
         for (int du = -u_radius; du <= u_radius; ++du)
-            for (int dv = -u_radius; dv <= u_radius; ++dv) {
-                float t = transmittance(b + ivec2(du, dv));
-                for (int i = 0; i < 4; ++i)     // T^k = exp(-k tau): the octave's attenuated extinction
-                    acc[i] += t > 0.0 ? pow(t, u_ms_extinction[i]) : 0.0;
-            }
-        imageStore(u_octaves, atlas_texel(v), acc * u_ms_scattering * u_factor);
+            for (int dv = -u_radius; dv <= u_radius; ++dv)
+                tau += transmittance(b + ivec2(du, dv));
+        float mean = tau * u_factor;
+        vec4 o = vec4(0.0);
+        if (mean > 0.0) {
+            float lm = log2(mean);
+            for (int i = 0; i < u_octave_count; ++i)    // T^k = exp(-k tau): the octave's attenuated extinction
+                o[i] = u_ms_scattering[i] * exp2(u_ms_extinction[i] * lm);
+        }
+        imageStore(u_octaves, atlas_texel(v), o);
         return;
     }
     if (u_shadows_only) {

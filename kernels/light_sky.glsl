@@ -3,7 +3,8 @@
 // the box edge toward -axis and +axis, tau = e (d/2 + the densities beyond), and
 //   S += sum_i b_ms^i (w_minus exp(-a_ms^i tau_minus) + w_plus exp(-a_ms^i tau_plus)),
 // accumulated in the lit atlas's red channel; the last axis (z) writes the lit texel
-// (a sky S, alpha).  NumPy twin: client/render_twin.py sky_light.
+// (a sky S, alpha), and with an isotropic phase adds the sun's octaves a c sum_i O_i
+// (the view pass then has nothing to add: it is the forward mode's).  NumPy twin: client/render_twin.py sky_light.
 #if defined COMPUTE_SHADER
 layout(local_size_x = 8, local_size_y = 8) in;
 
@@ -16,10 +17,14 @@ uniform ivec2 u_others;             // the other two, increasing
 uniform vec2 u_weights;             // w for the -axis and +axis directions
 uniform vec4 u_ms_extinction;       // a_ms^i (0 past N)
 uniform vec4 u_ms_scattering;       // b_ms^i (0 past N)
+uniform int u_octave_count;         // N
 uniform float u_extinction;         // e
 uniform vec3 u_sky;                 // a * sky radiance
 uniform bool u_first;               // the first axis: start S at 0
 uniform bool u_last;                // the last axis: write the lit texel
+uniform bool u_fold_sun;            // isotropic phase: add a c sum_i O_i to it
+uniform vec3 u_sun;                 // a c
+uniform sampler2D u_octaves;        // O_i from the gather
 
 ivec3 voxel(ivec2 a, int k)
 {
@@ -35,7 +40,7 @@ float density(ivec3 v) { return texelFetch(u_density, atlas_texel(v), 0).r; }
 float octaves(float tau)
 {
     float s = 0.0;
-    for (int i = 0; i < 4; ++i)
+    for (int i = 0; i < u_octave_count; ++i)
         s += u_ms_scattering[i] * exp(-u_ms_extinction[i] * tau);
     return s;
 }
@@ -59,7 +64,14 @@ void main()
         ivec2 texel = atlas_texel(v);
         if (!u_first)
             s += imageLoad(u_lit, texel).r;
-        imageStore(u_lit, texel, u_last ? vec4(u_sky * s, 1.0 - exp(-u_extinction * d)) : vec4(s, 0.0, 0.0, 0.0));
+        if (u_last) {
+            vec3 rgb = u_sky * s;
+            if (u_fold_sun)
+                rgb += u_sun * dot(texelFetch(u_octaves, texel, 0), vec4(1.0));
+            imageStore(u_lit, texel, vec4(rgb, 1.0 - exp(-u_extinction * d)));
+        } else {
+            imageStore(u_lit, texel, vec4(s, 0.0, 0.0, 0.0));
+        }
     }
 }
 #endif

@@ -227,3 +227,131 @@ def test_flat_texture_sampling_does_not_bleed_between_tiles(gl):
     camera = Camera((-20.0, 3.05, 2.13), (10.0, 3.01, 2.07), fov_y=21)   # generic: no quad edge on a pixel centre
     img = r.view_pass(camera, (48, 32), 6, st)
     np.testing.assert_allclose(img, ref.view_pass(d, camera, (48, 32), 6, st), atol=VIEW_TOL)
+
+
+# -- the ms mode: octaves, sky light, Henyey–Greenstein phase ------------------------------
+
+SKY = (0.35, 0.55, 0.85)
+MS = [dict(), dict(octaves=1), dict(octaves=3, ms_a=0.5, ms_b=0.6), dict(sky_directions="axes"), dict(radius=0, light_scale=2.0),
+      dict(phase_g=0.6, phase_g2=-0.3, phase_mix=0.3, ms_c=0.5), dict(sky=(0.0, 0.0, 0.0), radius=2)]
+
+
+@pytest.mark.parametrize("light", LIGHTS[:8], ids=str)
+@pytest.mark.parametrize("kw", range(len(MS)))
+def test_ms_light_pass_matches_reference(gl, light, kw):
+    r, d = setup(gl, volume((7, 9, 12), seed=kw))
+    st = LightSettings(**{"direction": light, "extinction": 2.5, "mode": "ms", "sky": SKY, "color": (1.0, 0.9, 0.8), **MS[kw]})
+    r.light_pass(st)
+    lit, octaves = ref.light_passes(d, st)
+    np.testing.assert_allclose(r.lit_volume(), lit, atol=LIGHT_TOL, rtol=1e-5)
+    np.testing.assert_allclose(r.octave_volume(), octaves, atol=LIGHT_TOL, rtol=1e-5)
+    assert not octaves[..., st.octaves:].any()
+
+
+@pytest.mark.parametrize("cam", range(len(CAMERAS)))
+@pytest.mark.parametrize("kw", [0, 3, 5])
+def test_ms_view_pass_matches_reference(gl, cam, kw):
+    r, d = setup(gl, volume((7, 9, 12), seed=cam, kind="blob"))
+    st = LightSettings(**{"extinction": 1.5, "mode": "ms", "sky": SKY, **MS[kw]})
+    camera = CAMERAS[cam]
+    n = (12, 9, 7)[major_axis(camera.forward)]
+    img = r.view_pass(camera, (40, 30), n, st, background=SKY)
+    lit, octaves = ref.light_passes(d, st)
+    want = ref.view_pass(lit, camera, (40, 30), n, st, background=SKY, octaves=octaves)
+    assert np.isfinite(img).all()
+    np.testing.assert_allclose(img, want, atol=VIEW_TOL * max(1.0, float(want.max())), rtol=0)
+    assert want[..., 3].max() > 0.05
+
+
+def test_ms_empty_volume_gets_every_octave_and_the_whole_sky():
+    d = np.zeros((4, 5, 6))
+    st = LightSettings(mode="ms", albedo=0.8, color=(1.0, 0.5, 0.25), sky=(0.2, 0.4, 0.6), octaves=3, ms_b=0.5)
+    lit, octaves = ref.light_passes(d, st)
+    np.testing.assert_allclose(octaves[..., :3], np.broadcast_to([1.0, 0.5, 0.25], (4, 5, 6, 3)))
+    total = 1 + 0.5 + 0.25                                   # sum of b^i over the octaves, nothing in the way
+    np.testing.assert_allclose(lit[..., :3], np.broadcast_to(0.8 * total * (np.array([0.2, 0.4, 0.6]) + [1.0, 0.5, 0.25]), (4, 5, 6, 3)))
+
+
+def test_ms_sky_light_of_a_uniform_slab_is_beer_lambert_up_and_down():
+    nz, d0, e = 6, 0.5, 0.8
+    st = LightSettings(mode="ms", extinction=e, octaves=2, ms_a=0.5, ms_b=0.5, sky_directions="vertical")
+    S = ref.sky_light(np.full((nz, 3, 3), d0), st)
+    for k in range(nz):
+        up, down = e * d0 * (nz - k - 0.5), e * d0 * (k + 0.5)
+        want = sum(b * 0.5 * (np.exp(-a * up) + np.exp(-a * down)) for a, b in ((1, 1), (0.5, 0.5)))
+        assert S[k, 1, 1] == pytest.approx(want, rel=1e-12)
+
+
+def test_ms_with_one_octave_and_no_sky_is_the_forward_mode():
+    d = volume((6, 7, 8), seed=5).astype(np.float64) / 255
+    st = LightSettings(direction=(0.3, -0.2, 0.9), extinction=2.0, radius=1)
+    lit = ref.light_pass(d, st)
+    ms = ref.light_pass(d, LightSettings(direction=st.direction, extinction=2.0, radius=1, mode="ms", octaves=1))
+    np.testing.assert_allclose(ms, lit, rtol=1e-12, atol=0)
+
+
+def test_hg_phase_is_normalised_and_dual_lobe_mixes():
+    from flatcloud.client.lighting import hg_4pi, octave_phases
+
+    mu = np.linspace(-1, 1, 200001)
+    for g in (-0.8, 0.0, 0.3, 0.95):
+        assert np.trapezoid(hg_4pi(mu, g), mu) / 2 == pytest.approx(1.0, rel=1e-4)   # ∫ p dω = 1
+    st = LightSettings(mode="ms", phase_g=0.6, phase_g2=-0.3, phase_mix=0.25, ms_c=0.5, octaves=2)
+    p0, p1 = octave_phases(np.array([1.0]), st)
+    assert p0[0] == pytest.approx(0.75 * hg_4pi(1.0, 0.6) + 0.25 * hg_4pi(1.0, -0.3))
+    assert p1[0] == pytest.approx(0.75 * hg_4pi(1.0, 0.3) + 0.25 * hg_4pi(1.0, -0.15))
+
+
+MS_HARD = {
+    "albedo 1, octaves that do not fade": dict(albedo=1.0, ms_a=1.0, ms_b=1.0, octaves=4),
+    "huge a*e": dict(albedo=1.0, extinction=1e4),
+    "fully opaque": dict(extinction=1e4),
+    "empty": dict(),
+    "grazing light": dict(direction=(1.0, 1e-7, 1e-4)),
+    "strong forward phase": dict(phase_g=0.95, phase_g2=-0.95, phase_mix=0.5, ms_c=1.0),
+    "e=0": dict(extinction=0.0),
+}
+
+
+@pytest.mark.parametrize("case", MS_HARD, ids=list(MS_HARD))
+@pytest.mark.parametrize("bits, shape", [(8, (6, 7, 9)), (16, (2, 13, 3)), (8, (1, 1, 1))])
+def test_ms_hard_cases_stay_finite_and_bounded(gl, case, bits, shape):
+    vol = volume(shape, seed=3, bits=bits)
+    if case == "fully opaque":
+        vol[:] = (1 << bits) - 1
+    if case == "empty":
+        vol[:] = 0
+    r, d = setup(gl, vol, bits)
+    st = LightSettings(**{"direction": (0.3, 0.4, 0.86), "extinction": 3.0, "mode": "ms", "sky": SKY, **MS_HARD[case]})
+    r.light_pass(st)
+    lit, octaves = r.lit_volume(), r.octave_volume()
+    assert np.isfinite(lit).all() and np.isfinite(octaves).all()
+    assert (lit >= 0).all() and (lit[..., 3] <= 1).all() and (octaves >= 0).all()
+    b_sum = sum(b for _, b, _ in st.octave_weights())
+    assert (octaves <= np.array([b for _, b, _ in st.octave_weights()] + [0] * (4 - st.octaves)) * (1 + 1e-6)).all()
+    bound = st.albedo * b_sum * (np.asarray(st.sky) + np.asarray(st.color))
+    assert (lit[..., :3] <= bound * (1 + 1e-6)).all()
+    want_lit, want_oct = ref.light_passes(d, st)
+    np.testing.assert_allclose(lit, want_lit, atol=LIGHT_TOL * max(1.0, b_sum), rtol=5e-3)
+    np.testing.assert_allclose(octaves, want_oct, atol=LIGHT_TOL, rtol=5e-3)
+    peak = max(max(hg_max(st.phase_g * c), hg_max(st.phase_g2 * c)) for _, _, c in st.octave_weights())
+    inside = Camera((d.shape[2] / 2 + 0.1, d.shape[1] / 2 + 0.2, d.shape[0] / 2), (40.0, 30.0, 1.0))
+    for camera in (CAMERAS[0], inside):
+        img = r.view_pass(camera, (16, 12), 9, st, background=SKY)
+        assert np.isfinite(img).all() and (img >= 0).all()
+        assert (img[..., :3] <= np.maximum(bound.max() * peak, max(SKY)) * (1 + 1e-5)).all()
+
+
+def hg_max(g: float) -> float:
+    """The largest 4π·p of a Henyey–Greenstein lobe: (1 + |g|)/(1 − |g|)²."""
+    return (1 + abs(g)) / (1 - abs(g)) ** 2
+
+
+def test_ms_settings_refuse_bad_values():
+    for kw, what in [(dict(octaves=0), "octaves N"), (dict(octaves=5), "octaves N"), (dict(ms_a=0.0), r"\(0, 1\]"),
+                     (dict(ms_b=1.5), "ms_b must be in 0..1"), (dict(ms_c=-0.1), "ms_c"), (dict(phase_g=0.99), "-0.95..0.95"),
+                     (dict(phase_mix=2.0), "phase_mix"), (dict(sky=(0.0, -1.0, 0.0)), "sky colour"),
+                     (dict(sky_directions="diagonal"), "unknown sky directions"), (dict(normalisation="paper"), "normalised mean"),
+                     (dict(ms_b=float("nan")), "ms_b")]:
+        with pytest.raises(SettingsError, match=what):
+            LightSettings(mode="ms", **kw)

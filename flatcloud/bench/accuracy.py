@@ -10,8 +10,15 @@ of the lit volume against c·a·T at the voxel centres.  The ray-marched
 baseline runs on the same device in the same run.  On the server side the
 zstd level trades delta bytes against encode time.
 
+The ``ms`` light model (multiple-scattering octaves, sky light, HG phase:
+client/lighting.py) has no Beer–Lambert reference (its GL passes are held to
+their float64 twin by the tests); its rows are measured against the path
+tracer (Mitsuba 3, when installed), as is every other row.
+
 Writes results.csv (one row per setting), pareto.png (error against time,
-slicing and ray marching, Pareto fronts highlighted) and REPORT.md.
+slicing and ray marching, Pareto fronts highlighted; a second panel against
+the path tracer with the ms frontier) and REPORT.md (with the best setting at
+each time budget).
 """
 
 from __future__ import annotations
@@ -54,7 +61,24 @@ def settings_grid(n_slices: int, resolution: int):
     rows += [("atlas_bits", 16, {"bits": 16})]
     rows += [("resolution", resolution // 2, {"resolution": resolution // 2})]
     rows += [("raymarch_steps", s, {"method": "raymarch", "steps": s, "shadow_steps": max(4, s // 4)}) for s in (8, 16, 32, 64, 128, 256)]
+    # the ms model: its defaults, then one knob at a time from them
+    ms = {"mode": "ms"}
+    rows += [("ms", "default", ms)]
+    rows += [("ms_octaves", n, {**ms, "octaves": n}) for n in (1, 2, 3)]
+    rows += [("ms_a", v, {**ms, "ms_a": v}) for v in (0.5, 0.6, 1.0)]
+    rows += [("ms_b", v, {**ms, "ms_b": v}) for v in (0.3, 0.45, 0.6)]
+    rows += [("ms_sky", v, {**ms, "sky_directions": v} if v != "none" else {**ms, "sky": (0.0, 0.0, 0.0)}) for v in ("axes", "none")]
+    rows += [("ms_phase", label, {**ms, **kw}) for label, kw in (("hg g=0.3", {"phase_g": 0.3}), ("hg g=0.6", {"phase_g": 0.6}),
+                                                                 ("dual 0.6/-0.3 w=0.3", {"phase_g": 0.6, "phase_g2": -0.3, "phase_mix": 0.3}))]
+    rows += [("ms_c", v, {**ms, "phase_g": 0.6, "ms_c": v}) for v in (0.25, 1.0)]
+    rows += [("ms_radius", v, {**ms, "radius": v}) for v in (0, 2)]
+    rows += [("ms_slices", s, {**ms, "slices": s}) for s in (8, 16) if s < n_slices]
     return rows
+
+
+#: LightSettings fields a row of the grid may override.
+LIGHT_KNOBS = ("light_scale", "radius", "normalisation", "mode", "octaves", "ms_a", "ms_b", "ms_c", "phase_g", "phase_g2",
+               "phase_mix", "sky", "sky_directions")
 
 
 def run(args) -> int:
@@ -89,7 +113,7 @@ def run(args) -> int:
     ctx = create_headless_context()
     device = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
     nx, ny, nz = size
-    base_light = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, radius=1, albedo=0.9)
+    base_light = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, radius=1, albedo=0.9, sky=BACKGROUND)
     camera = Camera.orbit((nx / 2, ny / 2, nz / 2), 1.3 * math.dist((0, 0, 0), size), -60, 20)
     n_slices = size[major_axis(camera.forward)]
 
@@ -135,25 +159,32 @@ def run(args) -> int:
         method = o.get("method", "slicing")
         res = o.get("resolution", resolution)
         bits = o.get("bits", 8)
-        light = replace(base_light, **{k: o[k] for k in ("light_scale", "radius", "normalisation") if k in o})
-        if light.normalisation == "paper":
-            light = replace(light, albedo=base_light.albedo)
+        light = replace(base_light, **{k: o[k] for k in LIGHT_KNOBS if k in o})
+        ms = light.mode == "ms"
         r = renderer(bits)
-        row = {"method": method, "knob": knob, "value": value, "slices": o.get("slices", n_slices) if method == "slicing" else "",
+        row = {"method": method, "mode": light.mode if method == "slicing" else "", "knob": knob, "value": value,
+               "slices": o.get("slices", n_slices) if method == "slicing" else "",
                "light_scale": light.light_scale, "radius": light.radius, "normalisation": light.normalisation, "atlas_bits": bits,
                "resolution": res, "raymarch_steps": o.get("steps", ""), "shadow_steps": o.get("shadow_steps", "")}
+        if ms:
+            row.update({k: getattr(light, k) for k in ("octaves", "ms_a", "ms_b", "ms_c", "phase_g", "phase_g2", "phase_mix")},
+                       sky_directions=light.sky_directions if any(light.sky) else "none")
         if method == "slicing":
             def light_pass():
                 r.light_pass(light)
             _, light_ms = timed_gl(ctx, light_pass, repeats)
             image, view_ms = timed_gl(ctx, lambda: r.view_pass(camera, (res, res), row["slices"], light, BACKGROUND), repeats)
             lit = r.lit_volume()[..., :3]
-            row.update(light_ms=light_ms, view_ms=view_ms, frame_ms=light_ms + view_ms, lit_rmse=truth.rmse(lit, lit_truth))
+            row.update(light_ms=light_ms, view_ms=view_ms, frame_ms=light_ms + view_ms,
+                       lit_rmse="" if ms else truth.rmse(lit, lit_truth))
         else:
             image, frame_ms = timed_gl(ctx, lambda: r.raymarch(camera, (res, res), o["steps"], o["shadow_steps"], light, BACKGROUND), repeats)
             row.update(light_ms="", view_ms="", frame_ms=frame_ms, lit_rmse="")
         ref_image = truth_image(res)
-        row.update(rmse=truth.rmse(image[..., :3], ref_image[..., :3]), psnr=truth.psnr(image[..., :3], ref_image[..., :3]))
+        if not ms:           # the Beer–Lambert reference is the forward model's, not ms's
+            row.update(rmse=truth.rmse(image[..., :3], ref_image[..., :3]), psnr=truth.psnr(image[..., :3], ref_image[..., :3]))
+        else:
+            row.update(rmse="", psnr="")
         pt = path_traced_image(res)
         if pt is not None:
             row.update(pt_rmse=truth.rmse(image[..., :3], pt), pt_psnr=truth.psnr(image[..., :3], pt))
@@ -183,7 +214,7 @@ def run(args) -> int:
         r.upload_atlas(layout8.pack(np.rint(field * 255).astype(np.uint8)))
         _, light_ms = timed_gl(ctx, lambda: r.light_pass(base_light), repeats)
         image, view_ms = timed_gl(ctx, lambda: r.view_pass(camera, (resolution, resolution), n_slices, base_light, BACKGROUND), repeats)
-        row = {"method": "slicing", "knob": "smoothing", "value": label, "slices": n_slices, "light_scale": base_light.light_scale,
+        row = {"method": "slicing", "mode": base_light.mode, "knob": "smoothing", "value": label, "slices": n_slices, "light_scale": base_light.light_scale,
                "radius": base_light.radius, "normalisation": base_light.normalisation, "atlas_bits": 8, "resolution": resolution,
                "raymarch_steps": "", "shadow_steps": "", "light_ms": light_ms, "view_ms": view_ms, "frame_ms": light_ms + view_ms,
                "server_smoothing_ms": server_ms, "rmse": truth.rmse(image[..., :3], ref[..., :3]),
@@ -206,7 +237,8 @@ def run(args) -> int:
         rows.append({"method": "stream", "knob": "zstd_level", "value": level, "delta_bytes": statistics.median(sizes),
                      "encode_ms": statistics.median(times) * 1e3})
 
-    fields = ["method", "knob", "value", "slices", "light_scale", "radius", "normalisation", "atlas_bits", "resolution",
+    fields = ["method", "mode", "knob", "value", "slices", "light_scale", "radius", "normalisation", "atlas_bits", "resolution",
+              "octaves", "ms_a", "ms_b", "ms_c", "phase_g", "phase_g2", "phase_mix", "sky_directions",
               "raymarch_steps", "shadow_steps", "light_ms", "view_ms", "frame_ms", "server_smoothing_ms", "rmse", "psnr", "lit_rmse",
               "pt_rmse", "pt_psnr",
               "delta_bytes", "encode_ms"]
@@ -259,29 +291,47 @@ def pareto_front(points):
     return front
 
 
+def _series(rows):
+    """(label, colour, rows) of the three families: Algorithm 1 slicing, ms slicing, ray marching."""
+    return (("slicing (Algorithm 1)", "tab:blue", [r for r in rows if r["method"] == "slicing" and r.get("mode") != "ms"]),
+            ("slicing, ms model", "tab:green", [r for r in rows if r["method"] == "slicing" and r.get("mode") == "ms"]),
+            ("ray march", "tab:orange", [r for r in rows if r["method"] == "raymarch"]))
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def plot_pareto(rows, path: Path, device: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 5))
-    for method, colour in (("slicing", "tab:blue"), ("raymarch", "tab:orange")):
-        pts = [(r["frame_ms"], r["rmse"], f"{r['knob']}={r['value']}") for r in rows if r["method"] == method]
-        if not pts:
-            continue
-        ax.scatter([p[0] for p in pts], [p[1] for p in pts], color=colour, alpha=0.45, label=method)
-        front = [pts[i] for i in pareto_front([(p[0], p[1]) for p in pts])]
-        ax.plot([p[0] for p in front], [p[1] for p in front], "-o", color=colour, lw=2, label=f"{method} Pareto front")
-        for t, e, label in front:
-            ax.annotate(label, (t, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("ms per frame (median)")
-    ax.set_ylabel("RMSE against the float64 Beer–Lambert reference (linear)")
-    ax.set_title(f"accuracy against time on {device.split(' (')[0]}", fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    with_pt = any(_number(r.get("pt_rmse")) for r in rows)
+    fig, axes = plt.subplots(1, 2 if with_pt else 1, figsize=(14 if with_pt else 7.5, 5), squeeze=False)
+    panels = [("rmse", "RMSE against the float64 Beer–Lambert reference (linear)")]
+    if with_pt:
+        panels.append(("pt_rmse", "RMSE against the path tracer (Mitsuba 3 volpath, linear)"))
+    for ax, (column, ylabel) in zip(axes[0], panels):
+        for label, colour, family in _series(rows):
+            pts = [(r["frame_ms"], r[column], f"{r['knob']}={r['value']}") for r in family if _number(r.get(column))]
+            if not pts:
+                continue
+            ax.scatter([p[0] for p in pts], [p[1] for p in pts], color=colour, alpha=0.45, label=label)
+            front = [pts[i] for i in pareto_front([(p[0], p[1]) for p in pts])]
+            ax.plot([p[0] for p in front], [p[1] for p in front], "-o", color=colour, lw=2, label=f"{label}: Pareto front")
+            for t, e, text in front:
+                ax.annotate(text, (t, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        if column == "pt_rmse":
+            ax.axhline(0.08, color="grey", ls="--", lw=1, label="goal: 0.08")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("ms per frame (median)")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"accuracy against time on {device.split(' (')[0]}", fontsize=10)
     fig.tight_layout()
 
     def write(tmp):
@@ -291,6 +341,20 @@ def plot_pareto(rows, path: Path, device: str) -> None:
     plt.close(fig)
 
 
+#: Time budgets of the report's table, as multiples of the default frame time.
+BUDGETS = (1.0, 1.25, 1.5, 2.0, 4.0, 16.0)
+
+
+def best_at_budgets(rows, default_ms: float, column: str = "pt_rmse"):
+    """(budget factor, budget ms, the row with the least ``column`` at frame_ms <= budget, or None) per budget."""
+    scored = [r for r in rows if r["method"] in ("slicing", "raymarch") and _number(r.get(column)) and r["knob"] != "smoothing"]
+    out = []
+    for f in BUDGETS:
+        fits = [r for r in scored if r["frame_ms"] <= f * default_ms]
+        out.append((f, f * default_ms, min(fits, key=lambda r: r[column]) if fits else None))
+    return out
+
+
 def make_report(rows, device, size, resolution, repeats, supersample, pt_spp=None) -> str:
     img = [r for r in rows if r["method"] in ("slicing", "raymarch")]
     stream = [r for r in rows if r["method"] == "stream"]
@@ -298,20 +362,20 @@ def make_report(rows, device, size, resolution, repeats, supersample, pt_spp=Non
              f"Device: {device}.  Volume {size[0]}×{size[1]}×{size[2]} (the default scene scaled, 40 ticks), image {resolution}², "
              f"median of {repeats} runs.  Reference: float64 Beer–Lambert march, 8 samples per voxel, light transmittance on a "
              f"{supersample}× finer grid.  Regenerate with `flatcloud bench accuracy --out DIR` (`--quick` for the small run).", "",
-             "| method | knob | value | light ms | view ms | frame ms | image RMSE | PSNR dB | lit-volume RMSE | RMSE vs path tracer |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    fmt = lambda v, f: (f.format(v) if isinstance(v, (int, float)) and v != "" else "")  # noqa: E731
+             "| method | mode | knob | value | light ms | view ms | frame ms | image RMSE | PSNR dB | lit-volume RMSE | RMSE vs path tracer |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    fmt = lambda v, f: (f.format(v) if _number(v) else "")  # noqa: E731
     for r in img:
-        lines.append(f"| {r['method']} | {r['knob']} | {r['value']} | {fmt(r['light_ms'], '{:.1f}')} | {fmt(r['view_ms'], '{:.1f}')} | "
-                     f"{r['frame_ms']:.1f} | {r['rmse']:.4f} | {r['psnr']:.1f} | {fmt(r['lit_rmse'], '{:.4f}')} | "
-                     f"{fmt(r.get('pt_rmse', ''), '{:.4f}')} |")
+        lines.append(f"| {r['method']} | {r.get('mode', '')} | {r['knob']} | {r['value']} | {fmt(r['light_ms'], '{:.1f}')} | "
+                     f"{fmt(r['view_ms'], '{:.1f}')} | {r['frame_ms']:.1f} | {fmt(r['rmse'], '{:.4f}')} | {fmt(r['psnr'], '{:.1f}')} | "
+                     f"{fmt(r['lit_rmse'], '{:.4f}')} | {fmt(r.get('pt_rmse', ''), '{:.4f}')} |")
     lines += ["", "| zstd level | steady delta bytes | encode ms |", "|---|---|---|"]
     lines += [f"| {r['value']} | {r['delta_bytes']:.0f} | {r['encode_ms']:.2f} |" for r in stream]
     default = next(r for r in img if r["knob"] == "default")
     marches = [r for r in img if r["method"] == "raymarch"]
     as_good = [r for r in marches if r["rmse"] <= default["rmse"]]
     cheapest = min(as_good, key=lambda r: r["frame_ms"]) if as_good else None
-    best_slice = min((r for r in img if r["method"] == "slicing"), key=lambda r: r["rmse"])
+    best_slice = min((r for r in img if r["method"] == "slicing" and _number(r["rmse"])), key=lambda r: r["rmse"])
     # knobs in the order their cost rises: does the error fall at every step?
     default_value = {"slices": default["slices"], "light_scale": default["light_scale"], "radius": default["radius"]}
     non_monotone = []
@@ -348,11 +412,26 @@ def make_report(rows, device, size, resolution, repeats, supersample, pt_spp=Non
         lines.append(f"The paper's normalisation scores a lower image error ({paper['rmse']:.4f}) only because its over-bright light "
                      f"offsets the slicer's darkening: its lit-volume error ({paper['lit_rmse']:.4f}) is the larger.")
     reference = next((r for r in rows if r["method"] == "reference"), None)
+    budgets: list[str] = []
     if reference is not None:
         lines.append(f"Model error: against Mitsuba 3 (`volpath`, `heterogeneous` medium, {pt_spp} spp: multiple scattering, "
                      f"isotropic phase and the sky's light on the cloud), the Beer–Lambert reference itself is at RMSE "
                      f"{reference['pt_rmse']:.4f} and default slicing at {default['pt_rmse']:.4f}: the single-scattering light "
                      "model, not its implementation, is the larger error.")
+        ms_default = next((r for r in img if r["knob"] == "ms"), None)
+        if ms_default is not None and _number(ms_default.get("pt_rmse")):
+            ratio = ms_default["frame_ms"] / default["frame_ms"]
+            met = ms_default["pt_rmse"] <= 0.08 and ratio <= 1.5
+            lines.append(f"The ms model (Wrenninge octaves N={ms_default['octaves']}, a={ms_default['ms_a']:g}, b={ms_default['ms_b']:g}, "
+                         f"c={ms_default['ms_c']:g}; sky light: {ms_default['sky_directions']}; phase g={ms_default['phase_g']:g}) at its "
+                         f"defaults is at RMSE {ms_default['pt_rmse']:.4f} against the path tracer, at {ms_default['frame_ms']:.1f} ms "
+                         f"({ratio:.2f}× the default frame): the goal (≤ 0.08 at ≤ 1.5×) is "
+                         + ("met." if met else "not met here (" + ("error" if ms_default["pt_rmse"] > 0.08 else "time") + ")."))
+        budgets += ["", "## Best setting at each time budget (RMSE against the path tracer)", "",
+                    "| budget | ms | best setting | frame ms | RMSE vs path tracer |", "|---|---|---|---|---|"]
+        for f, ms_budget, r in best_at_budgets(img, default["frame_ms"]):
+            budgets.append(f"| {f:g}× default | {ms_budget:.1f} | " + (f"{r['method']} {r.get('mode', '')} {r['knob']}={r['value']} | "
+                           f"{r['frame_ms']:.1f} | {r['pt_rmse']:.4f} |" if r else "none measured | | |"))
     else:
         lines.append("Model error: Mitsuba 3 is not installed (`pip install 'flatcloud[pathtrace]'`), so there is no path-traced column.")
     smooth = [r for r in img if r["knob"] == "smoothing"]
@@ -363,5 +442,6 @@ def make_report(rows, device, size, resolution, repeats, supersample, pt_spp=Non
                      + f" (the default window: {default.get('server_smoothing_ms', float('nan')):.2f} ms, RMSE {default['rmse']:.4f})."
                      + ("  The unsmoothed field renders worst: a wider window smooths what the viewer has to reproduce, where slicing's "
                         "coarse light model errs least." if max(smooth, key=lambda r: r["rmse"])["value"].startswith("box r=0") else ""))
+    lines += budgets
     lines.append("")
     return "\n".join(lines)
