@@ -115,7 +115,7 @@ class LightSettings:
     mode: str = "forward"
     light_scale: float = 1.0      # light-buffer texels per voxel
     # the ms mode (module docstring); ignored by the other modes
-    octaves: int = 4              # N, 1..4
+    octaves: int = 3              # N, 1..4 (bench accuracy: a 4th octave adds nothing measurable)
     ms_a: float = 0.75            # a_ms: extinction seen by octave i scaled by a_ms^i, 0 < a_ms <= 1 (bench accuracy: 0.75 beats 0.5)
     ms_b: float = 0.5             # b_ms: scattering of octave i scaled by b_ms^i, 0..1
     ms_c: float = 0.5             # c_ms: phase eccentricity of octave i scaled by c_ms^i, 0..1

@@ -64,7 +64,7 @@ def settings_grid(n_slices: int, resolution: int):
     # the ms model: its defaults, then one knob at a time from them
     ms = {"mode": "ms"}
     rows += [("ms", "default", ms)]
-    rows += [("ms_octaves", n, {**ms, "octaves": n}) for n in (1, 2, 3)]
+    rows += [("ms_octaves", n, {**ms, "octaves": n}) for n in (1, 2, 4)]
     rows += [("ms_a", v, {**ms, "ms_a": v}) for v in (0.5, 0.6, 1.0)]
     rows += [("ms_b", v, {**ms, "ms_b": v}) for v in (0.3, 0.45, 0.6)]
     rows += [("ms_sky", v, {**ms, "sky_directions": v} if v != "none" else {**ms, "sky": (0.0, 0.0, 0.0)}) for v in ("axes", "none")]

@@ -49,12 +49,13 @@ def _size(text: str) -> tuple[int, int]:
 
 def add_light_arguments(p) -> None:
     """Lighting and view flags shared by ``render`` and ``view``."""
-    from flatcloud.client.lighting import MODES, NORMALISATIONS, LightSettings as L   # the defaults' one home
+    from flatcloud.client.lighting import MAX_OCTAVES, MODES, NORMALISATIONS, SKY_DIRECTIONS, LightSettings as L   # the defaults' one home
 
     light = ",".join(f"{x:g}" for x in L.direction)
     p.add_argument("--light", default=light, help=f"direction toward the light, X,Y,Z (default {light})")
     p.add_argument("--mode", default=L.mode, choices=MODES,
-                   help=f"lighting: unlit (no light pass), shadows, forward (Algorithm 1), single (+ phase toward the eye); default {L.mode}")
+                   help=f"lighting: unlit (no light pass), shadows, forward (Algorithm 1), single (+ phase toward the eye), "
+                        f"ms (multiple-scattering octaves, sky light, Henyey–Greenstein phase); default {L.mode}")
     p.add_argument("--normalisation", default=L.normalisation, choices=NORMALISATIONS,
                    help=f"gather normalisation: normalised or the paper's a*e/(4 pi^2 r^2) (default {L.normalisation})")
     p.add_argument("--radius", type=a.integer(0, 64), default=L.radius, help=f"gather radius r in light-buffer texels, 0..64 (default {L.radius})")
@@ -63,6 +64,18 @@ def add_light_arguments(p) -> None:
                    help=f"extinction e per unit density per voxel, 0..{MAX_EXTINCTION:g} (default {L.extinction:g})")
     p.add_argument("--light-scale", type=a.real(0.125, 8), default=L.light_scale,
                    help=f"light-buffer texels per voxel, 0.125..8 (default {L.light_scale:g})")
+    ms = p.add_argument_group("the ms mode", "multiple scattering (Wrenninge et al. 2013 octaves), sky light and phase")
+    ms.add_argument("--octaves", type=a.integer(1, MAX_OCTAVES), default=L.octaves, help=f"octaves N, 1..{MAX_OCTAVES} (default {L.octaves})")
+    ms.add_argument("--ms-a", type=a.real(0, 1, lo_open=True), default=L.ms_a, help=f"extinction of octave i scaled by a^i, (0, 1] (default {L.ms_a:g})")
+    ms.add_argument("--ms-b", type=a.real(0, 1), default=L.ms_b, help=f"scattering of octave i scaled by b^i, 0..1 (default {L.ms_b:g})")
+    ms.add_argument("--ms-c", type=a.real(0, 1), default=L.ms_c, help=f"phase eccentricity of octave i scaled by c^i, 0..1 (default {L.ms_c:g})")
+    ms.add_argument("--phase-g", type=a.real(-0.95, 0.95), default=L.phase_g,
+                    help=f"Henyey–Greenstein eccentricity g, -0.95..0.95 (default {L.phase_g:g}: isotropic)")
+    ms.add_argument("--phase-g2", type=a.real(-0.95, 0.95), default=L.phase_g2, help=f"second lobe's eccentricity (default {L.phase_g2:g})")
+    ms.add_argument("--phase-mix", type=a.real(0, 1), default=L.phase_mix, help=f"weight of the second lobe, 0..1 (default {L.phase_mix:g})")
+    ms.add_argument("--sky", help="sky radiance lighting the cloud, R,G,B linear (default: the --background colour; 0,0,0 for none)")
+    ms.add_argument("--sky-directions", default=L.sky_directions, choices=SKY_DIRECTIONS,
+                    help=f"directions the sky light is gathered from: vertical (up and down) or axes (all six) (default {L.sky_directions})")
     p.add_argument("--slices", type=a.integer(1), help="view slices, >= 1 (default: one per voxel layer of the stack drawn)")
     p.add_argument("--camera", default="orbit:-60,20", help="orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV] (default orbit:-60,20)")
     p.add_argument("--size", default="512x512", help="image size WxH (default 512x512)")
@@ -83,8 +96,11 @@ def add_arguments(p) -> None:
 def settings_from(args):
     from flatcloud.client.lighting import LightSettings
 
+    sky = _floats(args.sky, 3, "--sky", lo=0.0) if args.sky is not None else background_from(args)
     return LightSettings(direction=_floats(args.light, 3, "--light"), albedo=args.albedo, extinction=args.extinction,
-                         radius=args.radius, normalisation=args.normalisation, mode=args.mode, light_scale=args.light_scale)
+                         radius=args.radius, normalisation=args.normalisation, mode=args.mode, light_scale=args.light_scale,
+                         octaves=args.octaves, ms_a=args.ms_a, ms_b=args.ms_b, ms_c=args.ms_c, phase_g=args.phase_g,
+                         phase_g2=args.phase_g2, phase_mix=args.phase_mix, sky=sky, sky_directions=args.sky_directions)
 
 
 def background_from(args) -> tuple[float, ...]:
