@@ -11,7 +11,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,dev,bench]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,dev,bench,pathtrace]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -355,3 +355,26 @@ def test_ms_settings_refuse_bad_values():
                      (dict(ms_b=float("nan")), "ms_b")]:
         with pytest.raises(SettingsError, match=what):
             LightSettings(mode="ms", **kw)
+
+
+def test_render_command_in_the_ms_mode_lights_with_the_sky(tmp_path):
+    from flatcloud.commands import main
+    from flatcloud.files import read_image
+
+    scene = tmp_path / "scene.toml"
+    scene.write_text("[grid]\nsize = [24, 20, 10]\n[sim]\nseed = 2\n[[ellipsoids]]\ncenter = [12, 10, 4]\nradii = [8, 7, 3]\n"
+                     "p_ext = 0.001\np_hum = 0.3\np_act = 0.02\n")
+    state = tmp_path / "state.npz"
+    assert main(["sim", str(scene), "--ticks", "30", "--out", str(state)]) == 0
+    out, lit = tmp_path / "below.png", tmp_path / "lit.npz"
+    args = ["render", str(state), "--out", str(out), "--size", "40x30", "--mode", "ms", "--camera", "orbit:30,-40",
+            "--phase-g", "0.4", "--octaves", "2", "--background", "0.3,0.5,0.8", "--lit-out", str(lit)]
+    assert main(args) == 0
+    assert read_image(out).shape == (30, 40, 3)
+    st = LightSettings(mode="ms", phase_g=0.4, octaves=2, sky=(0.3, 0.5, 0.8))
+    with np.load(state) as s:
+        d = AtlasLayout(24, 20, 10).unpack(s["atlas"]) / 255.0
+    assert d.max() > 0.3                      # there is a cloud
+    with np.load(lit) as f:
+        np.testing.assert_allclose(f["lit"], ref.combined(*ref.light_passes(d, st), st), atol=LIGHT_TOL, rtol=1e-5)
+    assert main(args[:-2] + ["--sky", "0,0,-1"]) == 2

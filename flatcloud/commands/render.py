@@ -87,8 +87,12 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
     p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
     p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame (default 0)")
-    p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4)")
+    p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4) "
+                                                        "(ms mode: rgb is the light with an isotropic phase, sky and octaves summed)")
     p.add_argument("--token", default="", help="access token for a server source")
+    p.add_argument("--path-trace", metavar="SPP", type=a.integer(1, 1 << 16),
+                   help="render with the path tracer instead (Mitsuba 3 volpath, the 'pathtrace' extra): the same density, "
+                        "sun, sky (--background), camera and albedo, SPP samples per pixel; a reference for the light model")
     p.add_argument("--no-reconnect", action="store_true", help="server source: exit (code 3) when the connection fails instead of retrying")
     add_light_arguments(p)
 
@@ -126,6 +130,10 @@ def run(args) -> int:
     from flatcloud.client.renderer import Renderer, check_view
 
     settings = settings_from(args)
+    if args.path_trace:
+        from flatcloud.errors import require_extra
+
+        require_extra("pathtrace", "mitsuba")
     size = _size(args.size)
     check_view(size, args.slices or 1)
     background = background_from(args)
@@ -154,13 +162,23 @@ def run(args) -> int:
                 renderer.upload_atlas(atlas)
             else:
                 renderer.update_tiles(atlas, tiles)
-            image = renderer.view_pass(camera, size, slices, settings, background)
+            if args.path_trace:
+                from flatcloud.client import pathtrace
+
+                density = layout.unpack(atlas).astype(np.float64) / layout.max_value
+                image = pathtrace.render(density, camera, size, settings, background, spp=args.path_trace)
+            else:
+                image = renderer.view_pass(camera, size, slices, settings, background)
             save_frame(path, image)
             print(f"tick {tick}: {path}", flush=True)
     finally:
         frames.close()          # a stream source ends its connection and event loop here
     if args.lit_out:
-        if settings.lit:
+        if settings.mode == "ms":          # the light at each voxel with an isotropic phase, the octaves summed
+            from flatcloud.client.render_twin import combined
+
+            lit = combined(renderer.lit_volume(), renderer.octave_volume(), settings)
+        elif settings.lit:
             lit = renderer.lit_volume()
         else:
             d = layout.unpack(np.frombuffer(renderer.density.read(), "f4").reshape(layout.shape))
