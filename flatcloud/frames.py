@@ -40,8 +40,9 @@ def scene_frames(path: str, frames: int, ticks: int):
         yield pipe.tick, pipe.atlas(), None
 
 
-def stream_frames(url: str, frames: int, token: str, reconnect: bool = True):
-    """Frames as the server streams them; blocks the calling thread (runs its own event loop)."""
+def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, on_welcome=None):
+    """Frames as the server streams them; blocks the calling thread (runs its own event loop).
+    ``on_welcome``, if given, is called with the server's Welcome before the layout is yielded."""
     from flatcloud.client.session import StreamViewer, Update
     from flatcloud.client.watch import CONNECTION_ERRORS, unreachable
 
@@ -60,6 +61,8 @@ def stream_frames(url: str, frames: int, token: str, reconnect: bool = True):
                 if u.hash_ok and viewer.replica is not None:
                     return u, viewer.replica
         first, replica = next_update()
+        if on_welcome is not None:
+            on_welcome(viewer.welcome)
         yield replica.layout
         yield first.tick, replica.atlas, None
         for _ in range(frames - 1):

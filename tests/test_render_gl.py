@@ -378,3 +378,18 @@ def test_render_command_in_the_ms_mode_lights_with_the_sky(tmp_path):
     with np.load(lit) as f:
         np.testing.assert_allclose(f["lit"], ref.combined(*ref.light_passes(d, st), st), atol=LIGHT_TOL, rtol=1e-5)
     assert main(args[:-2] + ["--sky", "0,0,-1"]) == 2
+
+
+def test_light_flags_not_given_take_the_servers_welcome_light():
+    from flatcloud.commands import build_parser
+    from flatcloud.commands.render import settings_from
+    from flatcloud.proto.messages import Light
+
+    served = Light((0.0, 0.6, 0.8), 0.5, 7.0)
+    args = build_parser().parse_args(["render", "ws://127.0.0.1:1", "--out", "x.png"])
+    st = settings_from(args, served)
+    assert st.direction == pytest.approx((0.0, 0.6, 0.8), abs=1e-6) and st.albedo == 0.5 and st.extinction == 7.0
+    assert settings_from(args) == LightSettings(sky=st.sky)                 # no Welcome: the defaults
+    args = build_parser().parse_args(["render", "ws://127.0.0.1:1", "--out", "x.png", "--albedo", "0.25", "--light", "1,0,0"])
+    st = settings_from(args, served)
+    assert st.albedo == 0.25 and st.direction == (1.0, 0.0, 0.0) and st.extinction == 7.0   # a flag given wins

@@ -52,16 +52,17 @@ def add_light_arguments(p) -> None:
     from flatcloud.client.lighting import MAX_OCTAVES, MODES, NORMALISATIONS, SKY_DIRECTIONS, LightSettings as L   # the defaults' one home
 
     light = ",".join(f"{x:g}" for x in L.direction)
-    p.add_argument("--light", default=light, help=f"direction toward the light, X,Y,Z (default {light})")
+    welcome = "the light a ws:// server announces in its Welcome, else "
+    p.add_argument("--light", help=f"direction toward the light, X,Y,Z (default: {welcome}{light})")
     p.add_argument("--mode", default=L.mode, choices=MODES,
                    help=f"lighting: unlit (no light pass), shadows, forward (Algorithm 1), single (+ phase toward the eye), "
                         f"ms (multiple-scattering octaves, sky light, Henyey–Greenstein phase); default {L.mode}")
     p.add_argument("--normalisation", default=L.normalisation, choices=NORMALISATIONS,
                    help=f"gather normalisation: normalised or the paper's a*e/(4 pi^2 r^2) (default {L.normalisation})")
     p.add_argument("--radius", type=a.integer(0, 64), default=L.radius, help=f"gather radius r in light-buffer texels, 0..64 (default {L.radius})")
-    p.add_argument("--albedo", type=a.real(0), default=L.albedo, help=f"scattering coefficient a (default {L.albedo:g})")
-    p.add_argument("--extinction", type=a.real(0, MAX_EXTINCTION), default=L.extinction,
-                   help=f"extinction e per unit density per voxel, 0..{MAX_EXTINCTION:g} (default {L.extinction:g})")
+    p.add_argument("--albedo", type=a.real(0), help=f"scattering coefficient a (default: {welcome}{L.albedo:g})")
+    p.add_argument("--extinction", type=a.real(0, MAX_EXTINCTION),
+                   help=f"extinction e per unit density per voxel, 0..{MAX_EXTINCTION:g} (default: {welcome}{L.extinction:g})")
     p.add_argument("--light-scale", type=a.real(0.125, 8), default=L.light_scale,
                    help=f"light-buffer texels per voxel, 0.125..8 (default {L.light_scale:g})")
     ms = p.add_argument_group("the ms mode", "multiple scattering (Wrenninge et al. 2013 octaves), sky light and phase")
@@ -97,11 +98,16 @@ def add_arguments(p) -> None:
     add_light_arguments(p)
 
 
-def settings_from(args):
-    from flatcloud.client.lighting import LightSettings
+def settings_from(args, light=None):
+    """The flags' light; where --light, --albedo or --extinction is not given, ``light`` (a server's
+    ``Welcome.scene.light``) fills it, and without one the defaults of ``LightSettings``."""
+    from flatcloud.client.lighting import LightSettings as L
 
     sky = _floats(args.sky, 3, "--sky", lo=0.0) if args.sky is not None else background_from(args)
-    return LightSettings(direction=_floats(args.light, 3, "--light"), albedo=args.albedo, extinction=args.extinction,
+    direction = _floats(args.light, 3, "--light") if args.light is not None else light.direction if light is not None else L.direction
+    albedo = args.albedo if args.albedo is not None else light.albedo if light is not None else L.albedo
+    extinction = args.extinction if args.extinction is not None else light.extinction if light is not None else L.extinction
+    return L(direction=direction, albedo=albedo, extinction=extinction,
                          radius=args.radius, normalisation=args.normalisation, mode=args.mode, light_scale=args.light_scale,
                          octaves=args.octaves, ms_a=args.ms_a, ms_b=args.ms_b, ms_c=args.ms_c, phase_g=args.phase_g,
                          phase_g2=args.phase_g2, phase_mix=args.phase_mix, sky=sky, sky_directions=args.sky_directions)
@@ -143,7 +149,11 @@ def run(args) -> int:
     a.writable(args.lit_out, "--lit-out")
     src = args.source
     if src.startswith(("ws://", "wss://")):
-        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect)
+        def welcomed(welcome) -> None:           # the flags not given take the server's light
+            nonlocal settings
+            settings = settings_from(args, welcome.scene.light if welcome is not None else None)
+
+        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, on_welcome=welcomed)
     elif src.endswith(".toml"):
         frames = sources.scene_frames(src, args.frames, args.ticks)
     elif src.endswith(".npz"):
