@@ -50,6 +50,11 @@ CASES = {
     "torus_unlit_inside": (torus(), LightSettings(mode="unlit", extinction=2.0), Camera((6.0, 5.0, 3.1), (12.0, 8.0, 2.0), fov_y=70)),
     "sphere_paper": (sphere(), LightSettings(direction=(0, 0, 1), extinction=3.0, albedo=1.0, radius=1, normalisation="paper"),
                      Camera.orbit((4, 4, 4), 22, 10, 5)),
+    "sphere_ms_from_below": (sphere(), LightSettings(direction=(0.4, 0.3, 0.87), extinction=3.0, mode="ms", sky=(0.3, 0.5, 0.8)),
+                             Camera.orbit((4, 4, 4), 22, 30, -40)),
+    "torus_ms_dual_lobe_toward_the_sun": (torus(), LightSettings(direction=(0.2, -0.5, 0.8), extinction=4.0, mode="ms", sky=(0.3, 0.5, 0.8),
+                                                                  phase_g=0.6, phase_g2=-0.3, phase_mix=0.3, sky_directions="axes"),
+                                          Camera.orbit((6, 5, 3), 30, 110, -35)),
 }
 
 
