@@ -29,7 +29,11 @@ uniform vec3 u_sun;                 // a * c
 uniform vec4 u_ms_eccentricity;     // c_ms^i
 uniform vec3 u_phase;               // g, g2, weight of the second lobe
 
-float hg_4pi(float c, float g) { return (1.0 - g * g) / pow(1.0 + g * g - 2.0 * g * c, 1.5); }
+float hg_4pi(float c, float g)
+{
+    float x = 1.0 + g * g - 2.0 * g * c;   // >= (1 - |g|)^2 > 0
+    return (1.0 - g * g) / (x * sqrt(x));
+}
 #endif
 in vec3 v_position;
 out vec4 frag;

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -369,7 +372,9 @@ def test_render_command_in_the_ms_mode_lights_with_the_sky(tmp_path):
     out, lit = tmp_path / "below.png", tmp_path / "lit.npz"
     args = ["render", str(state), "--out", str(out), "--size", "40x30", "--mode", "ms", "--camera", "orbit:30,-40",
             "--phase-g", "0.4", "--octaves", "2", "--background", "0.3,0.5,0.8", "--lit-out", str(lit)]
-    assert main(args) == 0
+    # its own process: a render in this one would make its EGL context current under the session's
+    proc = subprocess.run([sys.executable, "-m", "flatcloud", *args], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
     assert read_image(out).shape == (30, 40, 3)
     st = LightSettings(mode="ms", phase_g=0.4, octaves=2, sky=(0.3, 0.5, 0.8))
     with np.load(state) as s:
@@ -377,7 +382,7 @@ def test_render_command_in_the_ms_mode_lights_with_the_sky(tmp_path):
     assert d.max() > 0.3                      # there is a cloud
     with np.load(lit) as f:
         np.testing.assert_allclose(f["lit"], ref.combined(*ref.light_passes(d, st), st), atol=LIGHT_TOL, rtol=1e-5)
-    assert main(args[:-2] + ["--sky", "0,0,-1"]) == 2
+    assert main(args[:-2] + ["--sky", "0,0,-1"]) == 2                      # refused before any GL
 
 
 def test_light_flags_not_given_take_the_servers_welcome_light():
