@@ -1,4 +1,5 @@
-"""``flatcloud bench render``: ms per frame of the light pass and of the view pass, separately.
+"""``flatcloud bench render``: ms per frame of the light pass and of the view pass, separately,
+for Algorithm 1 (``forward``) and for the ``ms`` light model beside it.
 
 Volumes are the default scene scaled to n³ and simulated for a while (so the
 clouds have shape); each pass is timed with the GL pipeline drained
@@ -51,6 +52,7 @@ def run(args) -> int:
     device = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
     print(f"GL device: {device}")
     settings = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, radius=1)
+    ms = LightSettings(direction=settings.direction, extinction=4.0, radius=1, mode="ms", sky=(0.35, 0.55, 0.85))
     rows = []
     for n in (int(s) for s in args.sizes.split(",")):
         scene = scaled(default_scene(), (n, n, n))
@@ -58,14 +60,15 @@ def run(args) -> int:
         pipe.step(args.ticks)
         renderer = Renderer(scene.layout, ctx)
         renderer.upload_atlas(pipe.atlas())
-        _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(settings), args.repeats)
         camera = Camera.orbit((n / 2, n / 2, n / 2), 1.6 * n * 3**0.5, -60, 20)
-        for res in (int(s) for s in args.resolutions.split(",")):
-            _, view_ms = timed_gl(ctx, lambda: renderer.view_pass(camera, (res, res), n, settings), args.repeats)
-            rows.append({"size": n, "slices": n, "resolution": res, "light_pass_ms": light_ms, "view_pass_ms": view_ms,
-                         "frame_ms": light_ms + view_ms})
-    _print_table(["volume", "slices", "image", "light pass ms", "view pass ms", "frame ms"],
-                 [[f"{r['size']}³", r["slices"], f"{r['resolution']}²", f"{r['light_pass_ms']:.1f}", f"{r['view_pass_ms']:.1f}",
+        for st in (settings, ms):
+            _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(st), args.repeats)
+            for res in (int(s) for s in args.resolutions.split(",")):
+                _, view_ms = timed_gl(ctx, lambda: renderer.view_pass(camera, (res, res), n, st), args.repeats)
+                rows.append({"size": n, "slices": n, "resolution": res, "mode": st.mode, "light_pass_ms": light_ms,
+                             "view_pass_ms": view_ms, "frame_ms": light_ms + view_ms})
+    _print_table(["volume", "slices", "image", "mode", "light pass ms", "view pass ms", "frame ms"],
+                 [[f"{r['size']}³", r["slices"], f"{r['resolution']}²", r["mode"], f"{r['light_pass_ms']:.1f}", f"{r['view_pass_ms']:.1f}",
                    f"{r['frame_ms']:.1f}"] for r in rows])
     report = {"benchmark": "render", "device": device, "repeats": args.repeats, "results": rows}
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
