@@ -78,6 +78,9 @@ from flatcloud.proto.messages import DEFAULT_ALBEDO, DEFAULT_EXTINCTION, DEFAULT
 
 MODES = ("unlit", "shadows", "forward", "single", "ms")
 SKY_DIRECTIONS = ("axes", "vertical")
+#: The sky's radiance (linear RGB): what the viewers show behind the cloud (``--background``) and, in the
+#: ms mode, the light it gets from the sky (``--sky`` defaults to the background).
+DEFAULT_SKY = (0.35, 0.55, 0.85)
 #: Octaves of the multiple-scattering approximation the octave atlas (RGBA) can hold.
 MAX_OCTAVES = 4
 NORMALISATIONS = ("normalised", "paper")
@@ -122,7 +125,7 @@ class LightSettings:
     phase_g: float = 0.0          # Henyey–Greenstein eccentricity of the first lobe, -0.95..0.95
     phase_g2: float = 0.0         # of the second lobe
     phase_mix: float = 0.0        # weight of the second lobe, 0..1
-    sky: tuple[float, float, float] = (0.0, 0.0, 0.0)   # sky radiance lighting the cloud, RGB >= 0
+    sky: tuple[float, float, float] = DEFAULT_SKY      # sky radiance lighting the cloud, RGB >= 0
     sky_directions: str = "vertical"   # "axes" is a little closer to the path tracer at ~3x the sky pass
 
     def __post_init__(self) -> None:

@@ -289,7 +289,7 @@ def test_ms_with_one_octave_and_no_sky_is_the_forward_mode():
     d = volume((6, 7, 8), seed=5).astype(np.float64) / 255
     st = LightSettings(direction=(0.3, -0.2, 0.9), extinction=2.0, radius=1)
     lit = ref.light_pass(d, st)
-    ms = ref.light_pass(d, LightSettings(direction=st.direction, extinction=2.0, radius=1, mode="ms", octaves=1))
+    ms = ref.light_pass(d, LightSettings(direction=st.direction, extinction=2.0, radius=1, mode="ms", octaves=1, sky=(0.0, 0.0, 0.0)))
     np.testing.assert_allclose(ms, lit, rtol=1e-12, atol=0)
 
 

@@ -17,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.client.lighting import DEFAULT_SKY
 from flatcloud.commands import args as a
 from flatcloud.errors import BadInput
 
-DEFAULT_BACKGROUND = (0.35, 0.55, 0.85)
+#: The sky behind the cloud; in the ms mode also the light it gets from the sky (client/lighting.py).
+DEFAULT_BACKGROUND = DEFAULT_SKY
 #: The most frames one run renders (each is a file).
 MAX_FRAMES = 100_000
 #: Extinction per unit density per voxel above this makes every non-empty voxel opaque
