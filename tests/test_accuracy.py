@@ -114,26 +114,3 @@ def test_path_tracer_conventions_match_the_reference():
     pt = pathtrace.render(d, cam, (48, 36), single, spp=256, max_depth=2, sky_light=False)     # single scattering only
     assert truth.rmse(pt, ref[..., :3]) < 8e-3 and pt.mean() == pytest.approx(ref[..., :3].mean(), rel=0.02)
 
-
-#: The ms model's error against the path tracer on the small blob below (multiple scattering and the
-#: sky's light in both): the issue's goal.  Measured with Mitsuba 3.9.1: forward 0.186, ms 0.043, of which
-#: ~0.022 is the path tracer's own noise at 128 spp (two seeds differ by 0.031).
-MS_MODEL_BOUND = 0.08
-
-
-def test_ms_model_is_closer_to_the_path_tracer_than_algorithm_1(scene_gl):
-    """Model error (needs Mitsuba 3): the ms light model against volpath, Algorithm 1 beside it."""
-    from flatcloud.client import pathtrace
-
-    if not pathtrace.available():
-        pytest.skip("Mitsuba 3 is not installed (pip install 'flatcloud[pathtrace]')")
-    r, d, cam = scene_gl
-    bg = (0.35, 0.55, 0.85)
-    forward = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, albedo=0.9)
-    ms = LightSettings(direction=forward.direction, extinction=4.0, albedo=0.9, mode="ms", sky=bg)
-    pt = pathtrace.render(d, cam, (48, 36), forward, bg, spp=128)
-    errors = {}
-    for st in (forward, ms):
-        r.light_pass(st)
-        errors[st.mode] = truth.rmse(r.view_pass(cam, (48, 36), 12, st, bg)[..., :3], pt)
-    assert errors["ms"] < MS_MODEL_BOUND < errors["forward"] and errors["ms"] < errors["forward"] / 2, errors

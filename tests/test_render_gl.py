@@ -398,3 +398,35 @@ def test_light_flags_not_given_take_the_servers_welcome_light():
     args = build_parser().parse_args(["render", "ws://127.0.0.1:1", "--out", "x.png", "--albedo", "0.25", "--light", "1,0,0"])
     st = settings_from(args, served)
     assert st.albedo == 0.25 and st.direction == (1.0, 0.0, 0.0) and st.extinction == 7.0   # a flag given wins
+
+
+#: The ms model's error against the path tracer on the small blob below (multiple scattering and the
+#: sky's light in both): the issue's goal.  Measured with Mitsuba 3.9.1: forward 0.186, ms 0.043, of which
+#: ~0.022 is the path tracer's own noise at 128 spp (two seeds differ by 0.031).
+MS_MODEL_BOUND = 0.08
+
+
+def test_ms_model_is_closer_to_the_path_tracer_than_algorithm_1(gl):
+    """Model error (needs Mitsuba 3): the ms light model against volpath, Algorithm 1 beside it."""
+    from flatcloud.client import pathtrace
+    from flatcloud.client.truth import rmse
+
+    if not pathtrace.available():
+        pytest.skip("Mitsuba 3 is not installed (pip install 'flatcloud[pathtrace]')")
+    from test_accuracy import blob
+
+    d = blob()
+    nz, ny, nx = d.shape
+    layout = AtlasLayout(nx, ny, nz, 16)
+    r = Renderer(layout, gl)
+    r.upload_atlas(layout.pack(np.rint(d * 65535).astype(np.uint16)))
+    cam = Camera.orbit((nx / 2, ny / 2, nz / 2), 30, 35, 25)
+    bg = (0.35, 0.55, 0.85)
+    forward = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, albedo=0.9)
+    ms = LightSettings(direction=forward.direction, extinction=4.0, albedo=0.9, mode="ms", sky=bg)
+    pt = pathtrace.render(d, cam, (48, 36), forward, bg, spp=128)
+    errors = {}
+    for st in (forward, ms):
+        r.light_pass(st)
+        errors[st.mode] = rmse(r.view_pass(cam, (48, 36), 12, st, bg)[..., :3], pt)
+    assert errors["ms"] < MS_MODEL_BOUND < errors["forward"] and errors["ms"] < errors["forward"] / 2, errors
