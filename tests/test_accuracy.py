@@ -113,3 +113,4 @@ def test_path_tracer_conventions_match_the_reference():
     ref = truth.view_truth(d, truth.light_truth(d, single, supersample=3), cam, (48, 36), single)
     pt = pathtrace.render(d, cam, (48, 36), single, spp=256, max_depth=2, sky_light=False)     # single scattering only
     assert truth.rmse(pt, ref[..., :3]) < 8e-3 and pt.mean() == pytest.approx(ref[..., :3].mean(), rel=0.02)
+

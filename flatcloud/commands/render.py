@@ -17,11 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from flatcloud.client.lighting import DEFAULT_SKY
 from flatcloud.commands import args as a
 from flatcloud.commands.watch import add_codec_argument, codecs_of
 from flatcloud.errors import BadInput
 
-DEFAULT_BACKGROUND = (0.35, 0.55, 0.85)
+#: The sky behind the cloud; in the ms mode also the light it gets from the sky (client/lighting.py).
+DEFAULT_BACKGROUND = DEFAULT_SKY
 #: The most frames one run renders (each is a file).
 MAX_FRAMES = 100_000
 #: Extinction per unit density per voxel above this makes every non-empty voxel opaque
@@ -50,20 +52,34 @@ def _size(text: str) -> tuple[int, int]:
 
 def add_light_arguments(p) -> None:
     """Lighting and view flags shared by ``render`` and ``view``."""
-    from flatcloud.client.lighting import MODES, NORMALISATIONS, LightSettings as L   # the defaults' one home
+    from flatcloud.client.lighting import MAX_OCTAVES, MODES, NORMALISATIONS, SKY_DIRECTIONS, LightSettings as L   # the defaults' one home
 
     light = ",".join(f"{x:g}" for x in L.direction)
-    p.add_argument("--light", default=light, help=f"direction toward the light, X,Y,Z (default {light})")
+    welcome = "the light a ws:// server announces in its Welcome, else "
+    p.add_argument("--light", help=f"direction toward the light, X,Y,Z (default: {welcome}{light})")
     p.add_argument("--mode", default=L.mode, choices=MODES,
-                   help=f"lighting: unlit (no light pass), shadows, forward (Algorithm 1), single (+ phase toward the eye); default {L.mode}")
+                   help=f"lighting: unlit (no light pass), shadows, forward (Algorithm 1), single (+ phase toward the eye), "
+                        f"ms (multiple-scattering octaves, sky light, Henyey–Greenstein phase); default {L.mode}")
     p.add_argument("--normalisation", default=L.normalisation, choices=NORMALISATIONS,
                    help=f"gather normalisation: normalised or the paper's a*e/(4 pi^2 r^2) (default {L.normalisation})")
     p.add_argument("--radius", type=a.integer(0, 64), default=L.radius, help=f"gather radius r in light-buffer texels, 0..64 (default {L.radius})")
-    p.add_argument("--albedo", type=a.real(0), default=L.albedo, help=f"scattering coefficient a (default {L.albedo:g})")
-    p.add_argument("--extinction", type=a.real(0, MAX_EXTINCTION), default=L.extinction,
-                   help=f"extinction e per unit density per voxel, 0..{MAX_EXTINCTION:g} (default {L.extinction:g})")
+    p.add_argument("--albedo", type=a.real(0), help=f"scattering coefficient a (default: {welcome}{L.albedo:g})")
+    p.add_argument("--extinction", type=a.real(0, MAX_EXTINCTION),
+                   help=f"extinction e per unit density per voxel, 0..{MAX_EXTINCTION:g} (default: {welcome}{L.extinction:g})")
     p.add_argument("--light-scale", type=a.real(0.125, 8), default=L.light_scale,
                    help=f"light-buffer texels per voxel, 0.125..8 (default {L.light_scale:g})")
+    ms = p.add_argument_group("the ms mode", "multiple scattering (Wrenninge et al. 2013 octaves), sky light and phase")
+    ms.add_argument("--octaves", type=a.integer(1, MAX_OCTAVES), default=L.octaves, help=f"octaves N, 1..{MAX_OCTAVES} (default {L.octaves})")
+    ms.add_argument("--ms-a", type=a.real(0, 1, lo_open=True), default=L.ms_a, help=f"extinction of octave i scaled by a^i, (0, 1] (default {L.ms_a:g})")
+    ms.add_argument("--ms-b", type=a.real(0, 1), default=L.ms_b, help=f"scattering of octave i scaled by b^i, 0..1 (default {L.ms_b:g})")
+    ms.add_argument("--ms-c", type=a.real(0, 1), default=L.ms_c, help=f"phase eccentricity of octave i scaled by c^i, 0..1 (default {L.ms_c:g})")
+    ms.add_argument("--phase-g", type=a.real(-0.95, 0.95), default=L.phase_g,
+                    help=f"Henyey–Greenstein eccentricity g, -0.95..0.95 (default {L.phase_g:g}: isotropic)")
+    ms.add_argument("--phase-g2", type=a.real(-0.95, 0.95), default=L.phase_g2, help=f"second lobe's eccentricity (default {L.phase_g2:g})")
+    ms.add_argument("--phase-mix", type=a.real(0, 1), default=L.phase_mix, help=f"weight of the second lobe, 0..1 (default {L.phase_mix:g})")
+    ms.add_argument("--sky", help="sky radiance lighting the cloud, R,G,B linear (default: the --background colour; 0,0,0 for none)")
+    ms.add_argument("--sky-directions", default=L.sky_directions, choices=SKY_DIRECTIONS,
+                    help=f"directions the sky light is gathered from: vertical (up and down) or axes (all six) (default {L.sky_directions})")
     p.add_argument("--slices", type=a.integer(1), help="view slices, >= 1 (default: one per voxel layer of the stack drawn)")
     p.add_argument("--camera", default="orbit:-60,20", help="orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV] (default orbit:-60,20)")
     p.add_argument("--size", default="512x512", help="image size WxH (default 512x512)")
@@ -75,18 +91,30 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
     p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
     p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame (default 0)")
-    p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4)")
+    p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4) "
+                                                        "(ms mode: rgb is the light with an isotropic phase, sky and octaves summed)")
     p.add_argument("--token", default="", help="access token for a server source")
+    p.add_argument("--path-trace", metavar="SPP", type=a.integer(1, 1 << 16),
+                   help="render with the path tracer instead (Mitsuba 3 volpath, the 'pathtrace' extra): the same density, "
+                        "sun, sky (--background), camera and albedo, SPP samples per pixel; a reference for the light model")
     p.add_argument("--no-reconnect", action="store_true", help="server source: exit (code 3) when the connection fails instead of retrying")
     add_codec_argument(p)
     add_light_arguments(p)
 
 
-def settings_from(args):
-    from flatcloud.client.lighting import LightSettings
+def settings_from(args, light=None):
+    """The flags' light; where --light, --albedo or --extinction is not given, ``light`` (a server's
+    ``Welcome.scene.light``) fills it, and without one the defaults of ``LightSettings``."""
+    from flatcloud.client.lighting import LightSettings as L
 
-    return LightSettings(direction=_floats(args.light, 3, "--light"), albedo=args.albedo, extinction=args.extinction,
-                         radius=args.radius, normalisation=args.normalisation, mode=args.mode, light_scale=args.light_scale)
+    sky = _floats(args.sky, 3, "--sky", lo=0.0) if args.sky is not None else background_from(args)
+    direction = _floats(args.light, 3, "--light") if args.light is not None else light.direction if light is not None else L.direction
+    albedo = args.albedo if args.albedo is not None else light.albedo if light is not None else L.albedo
+    extinction = args.extinction if args.extinction is not None else light.extinction if light is not None else L.extinction
+    return L(direction=direction, albedo=albedo, extinction=extinction,
+                         radius=args.radius, normalisation=args.normalisation, mode=args.mode, light_scale=args.light_scale,
+                         octaves=args.octaves, ms_a=args.ms_a, ms_b=args.ms_b, ms_c=args.ms_c, phase_g=args.phase_g,
+                         phase_g2=args.phase_g2, phase_mix=args.phase_mix, sky=sky, sky_directions=args.sky_directions)
 
 
 def background_from(args) -> tuple[float, ...]:
@@ -112,6 +140,10 @@ def run(args) -> int:
     from flatcloud.client.renderer import Renderer, check_view
 
     settings = settings_from(args)
+    if args.path_trace:
+        from flatcloud.errors import require_extra
+
+        require_extra("pathtrace", "mitsuba")
     size = _size(args.size)
     check_view(size, args.slices or 1)
     background = background_from(args)
@@ -121,7 +153,12 @@ def run(args) -> int:
     a.writable(args.lit_out, "--lit-out")
     src = args.source
     if src.startswith(("ws://", "wss://")):
-        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
+        def welcomed(welcome) -> None:           # the flags not given take the server's light
+            nonlocal settings
+            settings = settings_from(args, welcome.scene.light if welcome is not None else None)
+
+        frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args),
+                                       on_welcome=welcomed)
     elif src.endswith(".toml"):
         frames = sources.scene_frames(src, args.frames, args.ticks)
     elif src.endswith(".npz"):
@@ -140,13 +177,23 @@ def run(args) -> int:
                 renderer.upload_atlas(atlas)
             else:
                 renderer.update_tiles(atlas, tiles)
-            image = renderer.view_pass(camera, size, slices, settings, background)
+            if args.path_trace:
+                from flatcloud.client import pathtrace
+
+                density = layout.unpack(atlas).astype(np.float64) / layout.max_value
+                image = pathtrace.render(density, camera, size, settings, background, spp=args.path_trace)
+            else:
+                image = renderer.view_pass(camera, size, slices, settings, background)
             save_frame(path, image)
             print(f"tick {tick}: {path}", flush=True)
     finally:
         frames.close()          # a stream source ends its connection and event loop here
     if args.lit_out:
-        if settings.lit:
+        if settings.mode == "ms":          # the light at each voxel with an isotropic phase, the octaves summed
+            from flatcloud.client.render_twin import combined
+
+            lit = combined(renderer.lit_volume(), renderer.octave_volume(), settings)
+        elif settings.lit:
             lit = renderer.lit_volume()
         else:
             d = layout.unpack(np.frombuffer(renderer.density.read(), "f4").reshape(layout.shape))
