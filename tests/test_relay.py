@@ -143,6 +143,7 @@ def test_origin_three_relays_sixty_viewers_all_equal_the_offline_sim(tmp_path, n
         try:
             early = [Watcher(urls(procs, i % 3), offline, f"early{i}").start(until) for i in range(40)]
             await wait_for(lambda: all(w.updates for w in early), 60)
+            await wait_for(lambda: svc.tick > KEYFRAME_EVERY, 60)     # a keyframe past tick 0 is retained for the late ones
             late = [Watcher(urls(procs, i % 3), offline, f"late{i}").start(until) for i in range(20)]
             everyone = early + late
             await asyncio.wait_for(asyncio.gather(*(w.task for w in everyone)), 120)
