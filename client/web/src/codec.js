@@ -1,0 +1,183 @@
+// The atlas codec of proto/README.md ("The atlas", "Keyframe", "Delta", "Hash"),
+// for the page: zstd frames (fzstd), wrapping per-texel differences, BLAKE2b-128
+// (blakejs, a real 16-byte-digest BLAKE2b, not a truncated BLAKE2b-512).
+// No DOM, no WebGL: node's test runner checks it against proto/vectors/frames.json.
+import { decompress } from 'fzstd';
+import blake from 'blakejs';
+
+/** A payload the codec refuses; `code` is the protocol's ErrorCode name. */
+export class CodecError extends Error {
+  constructor(code, message) {
+    super(message);
+    this.code = code;
+  }
+}
+
+const ZSTD_MAGIC = 0xfd2fb528;
+
+/** Content size declared by a zstd frame header (RFC 8878, 3.1.1.1), or throws when absent. */
+export function zstdContentSize(bytes) {
+  if (bytes.length < 6) throw new CodecError('BAD_FRAME', `zstd frame of ${bytes.length} bytes is too short`);
+  const magic = (bytes[0] | (bytes[1] << 8) | (bytes[2] << 16) | (bytes[3] << 24)) >>> 0;
+  if (magic !== ZSTD_MAGIC) throw new CodecError('BAD_FRAME', 'not a zstd frame (bad magic number)');
+  const fhd = bytes[4];
+  const fcsFlag = fhd >> 6;
+  const single = (fhd >> 5) & 1;
+  const dictFlag = fhd & 3;
+  let p = 5 + (single ? 0 : 1) + [0, 1, 2, 4][dictFlag];
+  const fcsSize = [single ? 1 : 0, 2, 4, 8][fcsFlag];
+  if (fcsSize === 0) throw new CodecError('BAD_FRAME', 'zstd frame does not declare its content size');
+  if (bytes.length < p + fcsSize) throw new CodecError('BAD_FRAME', 'zstd frame header is cut short');
+  let size = 0;
+  for (let i = fcsSize - 1; i >= 0; i--) size = size * 256 + bytes[p + i];
+  return fcsSize === 2 ? size + 256 : size;
+}
+
+/** Decompress one zstd frame that must hold exactly `expected` bytes; the size is checked before decompressing. */
+export function decompressExact(bytes, expected, what) {
+  const declared = zstdContentSize(bytes);
+  if (declared !== expected) {
+    throw new CodecError(declared > expected ? 'TOO_LARGE' : 'BAD_FRAME',
+      `${what}: zstd frame declares ${declared} bytes, expected ${expected}`);
+  }
+  let out;
+  try {
+    out = decompress(bytes);
+  } catch (e) {
+    throw new CodecError('BAD_FRAME', `${what}: corrupt zstd frame (${e.message})`);
+  }
+  // fzstd goes on reading frames after the first: anything more than `expected` bytes is trailing data.
+  if (out.length !== expected) throw new CodecError('BAD_FRAME', `${what}: zstd data holds ${out.length} bytes, expected ${expected}`);
+  return out;
+}
+
+/** Sizes of an atlas layout (Welcome.scene.atlas), checked like proto/atlas.py. */
+export function layoutSizes(layout) {
+  const { nx, ny, nz, bits, cols, rows } = layout;
+  if (![nx, ny, nz, cols, rows].every((v) => Number.isInteger(v) && v > 0)) throw new CodecError('BAD_FRAME', 'atlas layout has a zero or missing side');
+  if (bits !== 8 && bits !== 16) throw new CodecError('BAD_FRAME', `atlas bits must be 8 or 16, got ${bits}`);
+  const wantRows = Math.floor(Math.sqrt(nz));
+  if (rows !== wantRows || cols !== Math.ceil(nz / rows)) {
+    throw new CodecError('BAD_FRAME', `atlas ${cols}x${rows} tiles does not match nz=${nz} (rows floor(sqrt(nz)), cols ceil(nz/rows))`);
+  }
+  const bpt = bits / 8;
+  const width = cols * nx;
+  const height = rows * ny;
+  return { width, height, bpt, atlasBytes: width * height * bpt, tileBytes: nx * ny * bpt, max: bits === 8 ? 255 : 65535 };
+}
+
+/** BLAKE2b with a 16-byte digest, no key (RFC 7693). */
+export function atlasHash(bytes) {
+  return blake.blake2b(bytes, undefined, 16);
+}
+
+export function toHex(bytes) {
+  let s = '';
+  for (const b of bytes) s += b.toString(16).padStart(2, '0');
+  return s;
+}
+
+function equalBytes(a, b) {
+  if (a.length !== b.length) return false;
+  for (let i = 0; i < a.length; i++) if (a[i] !== b[i]) return false;
+  return true;
+}
+
+const littleEndian = new Uint8Array(new Uint16Array([1]).buffer)[0] === 1;
+
+/**
+ * The page's copy of the atlas, raw bytes as on the wire.  `valid` is false until a
+ * keyframe arrives and after any hash mismatch: the page shows a replica only while valid.
+ */
+export class AtlasReplica {
+  constructor(layout) {
+    this.layout = layout;
+    this.sizes = layoutSizes(layout);
+    this.atlas = new Uint8Array(this.sizes.atlasBytes);
+    this.tick = null;
+    this.valid = false;
+    this.hash = null;
+  }
+
+  /**
+   * Apply a Keyframe ({tick, atlas, atlas_hash}) or a Delta ({base_tick, tick, tiles, diffs, atlas_hash}).
+   * Throws CodecError for a malformed payload (the replica is untouched) or a delta on another
+   * baseline; returns {tick, kind, tiles, hashOk}.  On hashOk false the replica is invalid: ask for a keyframe.
+   */
+  apply(frame, kind) {
+    const { nz } = this.layout;
+    let tiles;
+    if (kind === 'keyframe') {
+      this.atlas = decompressExact(frame.atlas, this.sizes.atlasBytes, 'keyframe atlas');
+      tiles = null;                              // all of them
+    } else {
+      if (!this.valid || frame.base_tick !== this.tick) {
+        throw new CodecError('UNEXPECTED_MESSAGE', `delta from tick ${frame.base_tick} does not apply to the replica at tick ${this.tick}`);
+      }
+      tiles = Array.from(frame.tiles);
+      for (let i = 0; i < tiles.length; i++) {
+        if (!(tiles[i] < nz) || (i > 0 && tiles[i] <= tiles[i - 1])) {
+          throw new CodecError('BAD_FRAME', `delta tiles must be strictly increasing and < nz=${nz}`);
+        }
+      }
+      const expected = tiles.length * this.sizes.tileBytes;
+      if (expected && !frame.diffs.length) throw new CodecError('BAD_FRAME', 'delta lists tiles but carries no diffs');
+      const diffs = frame.diffs.length ? decompressExact(frame.diffs, expected, 'delta diffs') : new Uint8Array(0);
+      this.applyDiffs(tiles, diffs);
+    }
+    this.tick = frame.tick;
+    this.hash = atlasHash(this.atlas);
+    this.valid = equalBytes(this.hash, frame.atlas_hash);
+    return { tick: frame.tick, kind, tiles, hashOk: this.valid };
+  }
+
+  applyDiffs(tiles, diffs) {
+    const { nx, ny, cols } = this.layout;
+    const { width, bpt } = this.sizes;
+    if (bpt === 1) {
+      const a = this.atlas;
+      let p = 0;
+      for (const z of tiles) {
+        const r0 = Math.floor(z / cols) * ny;
+        const c0 = (z % cols) * nx;
+        for (let j = 0; j < ny; j++) {
+          let q = (r0 + j) * width + c0;
+          for (let i = 0; i < nx; i++, q++, p++) a[q] = (a[q] + diffs[p]) & 255;
+        }
+      }
+      return;
+    }
+    if (!littleEndian) throw new CodecError('INTERNAL', '16-bit atlases need a little-endian host');
+    const a = new Uint16Array(this.atlas.buffer, this.atlas.byteOffset, this.atlas.length / 2);
+    const d = new Uint16Array(diffs.buffer.slice(diffs.byteOffset, diffs.byteOffset + diffs.length));
+    let p = 0;
+    for (const z of tiles) {
+      const r0 = Math.floor(z / cols) * ny;
+      const c0 = (z % cols) * nx;
+      for (let j = 0; j < ny; j++) {
+        let q = (r0 + j) * width + c0;
+        for (let i = 0; i < nx; i++, q++, p++) a[q] = (a[q] + d[p]) & 65535;
+      }
+    }
+  }
+
+  /** Density in [0, 1] as float32, the whole atlas image (rows·ny × cols·nx) or one tile. */
+  density(tile = null) {
+    const { nx, ny, cols } = this.layout;
+    const { width, height, bpt, max } = this.sizes;
+    const src = bpt === 1 ? this.atlas : new Uint16Array(this.atlas.buffer, this.atlas.byteOffset, this.atlas.length / 2);
+    if (tile === null) {
+      const out = new Float32Array(width * height);
+      for (let i = 0; i < out.length; i++) out[i] = src[i] / max;
+      return out;
+    }
+    const out = new Float32Array(nx * ny);
+    const r0 = Math.floor(tile / cols) * ny;
+    const c0 = (tile % cols) * nx;
+    for (let j = 0; j < ny; j++) {
+      const q = (r0 + j) * width + c0;
+      for (let i = 0; i < nx; i++) out[j * nx + i] = src[q + i] / max;
+    }
+    return out;
+  }
+}
