@@ -1,0 +1,239 @@
+// The page: the weather of the server it was loaded from, in a WebGL2 canvas.
+//
+// URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
+// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B
+// Without a token the page connects without one and asks for it if the server refuses.
+// State for tests and people: window.flatcloud (tick, hash, hashOk, fps, ...).
+import schema from '../../../proto/flatcloud.proto';
+import { frameCodec } from './wire.js';
+import { toHex } from './codec.js';
+import { Stream } from './stream.js';
+import { Renderer } from './renderer.js';
+import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
+
+const DEFAULT_CAMERA = 'orbit:-60,20';                 // flatcloud render/view's default
+const DEFAULT_BACKGROUND = [0.35, 0.55, 0.85];         // flatcloud render/view's default sky
+const HASH_HISTORY = 512;
+
+const params = new URLSearchParams(location.hash.slice(1));
+const $ = (id) => document.getElementById(id);
+const canvas = $('view');
+const hud = $('hud');
+
+const numbers = (text, n) => {
+  if (!text) return null;
+  const v = text.split(',').map(Number);
+  return v.length === n && v.every(Number.isFinite) ? v : null;
+};
+
+const state = {
+  status: 'connecting', statusKind: 'wait', message: '',
+  tick: null, epoch: null, hash: null, hashOk: null, shownTick: null, shownHash: null,
+  hashes: {}, fps: 0, bytesPerS: 0, ratio: 0, decodeMs: { keyframe: [], delta: [] },
+  frames: 0, mismatches: 0, settings: null, slices: null, error: null, stats: null, counts: null,
+};
+window.flatcloud = state;
+
+function show(text, kind) {
+  state.status = kind;
+  state.message = text;
+  const box = $('message');
+  box.hidden = kind === 'ok' || kind === 'wait';
+  $('message-text').textContent = text;
+  $('token-form').hidden = kind !== 'refused';
+  if (kind === 'refused') $('token-input').focus();
+}
+
+// -- the stream ---------------------------------------------------------------
+const codec = frameCodec(schema);
+const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/`;
+let renderer = null;
+let dirty = null;                                       // null: nothing; 'all'; or a Set of tiles
+const traffic = [];                                     // [time ms, wire bytes, raw bytes]
+
+const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
+  status: (text, kind) => show(text, kind),
+  welcome: (welcome) => {
+    state.epoch = welcome.epoch;
+    const gl = canvas.getContext('webgl2', { antialias: false, preserveDrawingBuffer: true, alpha: false });
+    try {
+      if (!gl) throw new Error('this browser has no WebGL2');
+      if (!renderer || JSON.stringify(renderer.layout) !== JSON.stringify(welcome.scene.atlas)) renderer = new Renderer(gl, welcome.scene.atlas);
+    } catch (e) {
+      state.error = e.message;
+      show(`cannot draw the weather here: ${e.message}`, 'down');
+      stream.stop();
+      return;
+    }
+    if (!state.settings) state.settings = initialSettings(welcome.scene.light);
+    show('connected, waiting for the keyframe', 'wait');
+  },
+  frame: (f) => {
+    state.tick = f.tick;
+    state.hash = toHex(f.replica.hash);
+    state.hashOk = f.hashOk;
+    state.counts = { ...stream.counts };
+    const raw = f.replica.sizes.atlasBytes;
+    traffic.push([performance.now(), f.wireBytes, raw]);
+    const ms = state.decodeMs[f.kind];
+    ms.push(f.decodeMs);
+    if (ms.length > 100) ms.shift();
+    if (!f.hashOk) {
+      state.mismatches++;
+      return;                                           // never shown: a keyframe was asked for
+    }
+    state.hashes[f.tick] = state.hash;
+    const keys = Object.keys(state.hashes);
+    if (keys.length > HASH_HISTORY) delete state.hashes[keys[0]];
+    if (f.kind === 'keyframe' || dirty === 'all') dirty = 'all';
+    else {
+      dirty = dirty ?? new Set();
+      for (const z of f.tiles) dirty.add(z);
+    }
+    if (state.status !== 'ok') show('', 'ok');
+  },
+});
+
+function initialSettings(light) {
+  const dir = numbers(params.get('light'), 3) ?? (light ? [light.dir_x, light.dir_y, light.dir_z] : [0.4, 0.3, 0.87]);
+  const s = {
+    direction: unit(dir), color: [1, 1, 1],
+    albedo: Number(params.get('albedo') ?? light?.albedo ?? 0.9),
+    extinction: Number(params.get('extinction') ?? light?.extinction ?? 4),
+    radius: Number(params.get('radius') ?? 1),
+    normalisation: params.get('normalisation') ?? 'normalised',
+    mode: params.get('mode') ?? 'forward',
+    lightScale: Number(params.get('light_scale') ?? 1),
+  };
+  const err = checkSettings(s);
+  if (err) {
+    state.error = `fragment settings: ${err}`;
+    return { ...s, normalisation: 'normalised', mode: 'forward', radius: 1, lightScale: 1, albedo: Math.min(1, s.albedo) };
+  }
+  return s;
+}
+
+// -- camera and controls (as flatcloud view) -----------------------------------
+let orbit = null;                                       // {az, el, dist, target, fov}
+const background = numbers(params.get('background'), 3) ?? DEFAULT_BACKGROUND;
+const fixedSlices = params.get('slices') ? Math.max(1, Math.min(4096, Number(params.get('slices')) | 0)) : null;
+state.slices = fixedSlices;
+
+function startOrbit(n) {
+  const cam = parseOrbit(params.get('camera') ?? DEFAULT_CAMERA, n) ?? parseOrbit(DEFAULT_CAMERA, n);
+  const off = cam.eye.map((e, i) => e - cam.target[i]);
+  const dist = Math.hypot(...off);
+  orbit = { az: (Math.atan2(off[1], off[0]) * 180) / Math.PI, el: (Math.asin(off[2] / dist) * 180) / Math.PI, dist, target: cam.target, fov: cam.fovY };
+}
+const camera = () => Camera.orbit(orbit.target, orbit.dist, orbit.az, orbit.el, orbit.fov);
+
+let drag = null;
+canvas.addEventListener('pointerdown', (e) => { drag = [e.clientX, e.clientY]; canvas.setPointerCapture(e.pointerId); });
+canvas.addEventListener('pointerup', () => { drag = null; });
+canvas.addEventListener('pointermove', (e) => {
+  if (!drag || !orbit) return;
+  orbit.az -= (e.clientX - drag[0]) * 0.3;
+  orbit.el = Math.max(-89, Math.min(89, orbit.el + (e.clientY - drag[1]) * 0.3));
+  drag = [e.clientX, e.clientY];
+});
+canvas.addEventListener('wheel', (e) => {
+  e.preventDefault();
+  if (orbit) orbit.dist = Math.max(1, orbit.dist * (e.deltaY < 0 ? 0.9 : 1.1));
+}, { passive: false });
+window.addEventListener('keydown', (e) => {
+  if (!orbit || !state.settings || e.target instanceof HTMLInputElement) return;
+  const s = state.settings;
+  const relight = (next) => { state.settings = next; if (renderer) renderer.litValid = false; };
+  const k = e.key;
+  if (k === '+' || k === '=') state.slices = Math.min(4096, (state.slices ?? currentSlices()) * 2);
+  else if (k === '-' || k === '_') state.slices = Math.max(2, Math.floor((state.slices ?? currentSlices()) / 2));
+  else if (k === 'm' || k === 'M') relight({ ...s, mode: MODES[(MODES.indexOf(s.mode) + 1) % MODES.length] });
+  else if (k === 'n' || k === 'N') {
+    const next = { ...s, normalisation: NORMALISATIONS[(NORMALISATIONS.indexOf(s.normalisation) + 1) % NORMALISATIONS.length] };
+    if (!checkSettings(next)) relight(next);
+  } else if (k.startsWith('Arrow')) {
+    const d = s.direction;
+    let az = Math.atan2(d[1], d[0]);
+    let el = Math.asin(Math.max(-1, Math.min(1, d[2])));
+    az += { ArrowLeft: -0.1, ArrowRight: 0.1 }[k] ?? 0;
+    el = Math.max(-1.5, Math.min(1.5, el + ({ ArrowUp: 0.1, ArrowDown: -0.1 }[k] ?? 0)));
+    relight({ ...s, direction: [Math.cos(el) * Math.cos(az), Math.cos(el) * Math.sin(az), Math.sin(el)] });
+  } else {
+    const [right, up, fwd] = camera().basis();
+    const move = { w: fwd, s: fwd.map((x) => -x), d: right, a: right.map((x) => -x), e: up, q: up.map((x) => -x) }[k.toLowerCase()];
+    if (!move) return;
+    const step = Math.max(1, orbit.dist * 0.05);
+    orbit.target = orbit.target.map((t, i) => t + move[i] * step);
+  }
+  e.preventDefault();
+});
+$('token-form').addEventListener('submit', (e) => {
+  e.preventDefault();
+  const token = $('token-input').value;
+  history.replaceState(null, '', `#token=${encodeURIComponent(token)}`);
+  show('connecting', 'wait');
+  stream.retry(token);
+});
+
+function currentSlices() {
+  const lay = renderer.layout;
+  return [lay.nx, lay.ny, lay.nz][majorAxis(camera().forward)];
+}
+
+// -- drawing --------------------------------------------------------------------
+let fpsCount = 0;
+let fpsStart = performance.now();
+
+function draw(now) {
+  requestAnimationFrame(draw);
+  if (!renderer || !stream.replica) return;
+  const replica = stream.replica;
+  if (dirty && replica.valid) {                          // only a replica whose hash matched is shown
+    if (dirty === 'all') renderer.uploadAtlas(replica.density());
+    else for (const z of dirty) renderer.uploadTile(z, replica.density(z));
+    dirty = null;
+    state.shownTick = replica.tick;
+    state.shownHash = toHex(replica.hash);
+  }
+  if (state.shownTick === null) return;
+  if (!orbit) startOrbit([renderer.layout.nx, renderer.layout.ny, renderer.layout.nz]);
+  const w = Math.max(1, Math.round(canvas.clientWidth * devicePixelRatio));
+  const h = Math.max(1, Math.round(canvas.clientHeight * devicePixelRatio));
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  renderer.frame(camera(), w, h, state.slices ?? currentSlices(), state.settings, background);
+  state.frames++;
+  state.stats = { ...renderer.stats, formats: renderer.formats };
+  fpsCount++;
+  if (now - fpsStart >= 500) {
+    state.fps = (fpsCount * 1000) / (now - fpsStart);
+    fpsCount = 0;
+    fpsStart = now;
+    updateHud(now);
+  }
+}
+
+function mean(a) { return a.length ? a.reduce((x, y) => x + y, 0) / a.length : NaN; }
+
+function updateHud(now) {
+  while (traffic.length && traffic[0][0] < now - 2000) traffic.shift();
+  const span = traffic.length > 1 ? (traffic[traffic.length - 1][0] - traffic[0][0]) / 1000 : 0;
+  const wire = traffic.reduce((s, t) => s + t[1], 0);
+  const raw = traffic.reduce((s, t) => s + t[2], 0);
+  state.bytesPerS = span > 0 ? wire / span : 0;
+  state.ratio = wire ? raw / wire : 0;
+  const s = state.settings;
+  const hash = state.hashOk === null ? 'waiting' : state.hashOk ? 'ok' : 'MISMATCH (keyframe asked)';
+  const cls = state.hashOk === false ? ' class="bad"' : '';
+  const lines = [
+    `tick ${state.tick}   epoch ${state.epoch}`,
+    `${(state.bytesPerS / 1024).toFixed(1)} KiB/s   compression ${state.ratio.toFixed(1)}x`,
+    `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
+    `${state.fps.toFixed(1)} fps   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe`,
+    `${s.mode} / ${s.normalisation}   ${state.slices ?? currentSlices()} slices`,
+  ];
+  hud.innerHTML = lines.join('\n');
+}
+
+show('connecting', 'wait');
+stream.start();
+requestAnimationFrame(draw);

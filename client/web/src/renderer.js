@@ -1,0 +1,333 @@
+// The WebGL2 renderer: the light model of client/renderer.py, by render-to-texture.
+//
+// * Density atlas: one float texture, tiles uploaded as deltas change them.
+// * Light pass (Algorithm 1): the light buffer (transmittance, filled with 1) and, per
+//   slice from the light on, the gather (src/glsl/light_gather_rtt.glsl: one point per
+//   voxel onto its texel of the lit atlas), then DrawSlice (kernels/light_draw_slice.glsl,
+//   the moderngl renderer's own shader) blending ZERO, ONE_MINUS_SRC_ALPHA into the buffer.
+// * View pass (kernels/view_pass.glsl, again the same shader): the object-aligned stack most
+//   aligned with the view, back to front, opacity corrected for the spacing, clipped at the
+//   near plane by the projection; then the image over the sky colour, sRGB (present.glsl).
+import flat3d from '../../../kernels/flat3d.glsl';
+import viewPass from '../../../kernels/view_pass.glsl';
+import drawSlice from '../../../kernels/light_draw_slice.glsl';
+import gatherRtt from './glsl/light_gather_rtt.glsl';
+import present from './glsl/present.glsl';
+import { lightGeometry, majorAxis, scaleFactor } from './camera.js';
+
+const FILES = { 'flat3d.glsl': flat3d, 'view_pass.glsl': viewPass, 'light_draw_slice.glsl': drawSlice,
+  'light_gather_rtt.glsl': gatherRtt, 'present.glsl': present };
+const HEADER = '#version 300 es\nprecision highp float;\nprecision highp int;\nprecision highp sampler2D;\n';
+
+/** GLSL ES for one stage of a file, with `#include` resolved as client/shaders.py does. */
+export function shaderSource(name, stage, defines = {}) {
+  const expand = (text, seen) => text.replace(/^\s*#include\s+"([^"]+)"\s*$/gm, (_, inc) => {
+    if (seen.includes(inc)) throw new Error(`recursive #include of ${inc}`);
+    if (!(inc in FILES)) throw new Error(`unknown #include ${inc}`);
+    return expand(FILES[inc], [...seen, inc]);
+  });
+  const defs = Object.entries(defines).sort().map(([k, v]) => `#define ${k} ${v}\n`).join('');
+  return `${HEADER}#define ${stage}_SHADER\n${defs}${expand(FILES[name], [name])}`;
+}
+
+export class RendererError extends Error {}
+
+function compile(gl, name, defines = {}) {
+  const prog = gl.createProgram();
+  for (const [stage, type] of [['VERTEX', gl.VERTEX_SHADER], ['FRAGMENT', gl.FRAGMENT_SHADER]]) {
+    const sh = gl.createShader(type);
+    gl.shaderSource(sh, shaderSource(name, stage, defines));
+    gl.compileShader(sh);
+    if (!gl.getShaderParameter(sh, gl.COMPILE_STATUS)) throw new RendererError(`${name} ${stage}: ${gl.getShaderInfoLog(sh)}`);
+    gl.attachShader(prog, sh);
+  }
+  gl.linkProgram(prog);
+  if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new RendererError(`${name}: ${gl.getProgramInfoLog(prog)}`);
+  // uniforms by name and type, set only when the compiled program kept them
+  const uniforms = {};
+  for (let i = 0; i < gl.getProgramParameter(prog, gl.ACTIVE_UNIFORMS); i++) {
+    const info = gl.getActiveUniform(prog, i);
+    uniforms[info.name] = { loc: gl.getUniformLocation(prog, info.name), type: info.type };
+  }
+  return { prog, uniforms };
+}
+
+function set(gl, program, name, value) {
+  const u = program.uniforms[name];
+  if (!u) return;
+  const v = typeof value === 'boolean' ? (value ? 1 : 0) : value;
+  switch (u.type) {
+    case gl.FLOAT: gl.uniform1f(u.loc, v); break;
+    case gl.FLOAT_VEC2: gl.uniform2fv(u.loc, v); break;
+    case gl.FLOAT_VEC3: gl.uniform3fv(u.loc, v); break;
+    case gl.FLOAT_MAT4: gl.uniformMatrix4fv(u.loc, false, v); break;
+    case gl.INT: case gl.BOOL: case gl.SAMPLER_2D: gl.uniform1i(u.loc, v); break;
+    case gl.INT_VEC2: gl.uniform2iv(u.loc, v); break;
+    case gl.INT_VEC3: gl.uniform3iv(u.loc, v); break;
+    default: throw new RendererError(`uniform ${name} of unhandled type 0x${u.type.toString(16)}`);
+  }
+}
+
+export class Renderer {
+  /** `layout`: Welcome.scene.atlas. Throws RendererError without WebGL2 float render targets. */
+  constructor(gl, layout) {
+    this.gl = gl;
+    this.layout = layout;
+    if (!gl.getExtension('EXT_color_buffer_float')) throw new RendererError('this browser cannot render to float textures (EXT_color_buffer_float)');
+    const floatLinear = !!gl.getExtension('OES_texture_float_linear');
+    const floatBlend = !!gl.getExtension('EXT_float_blend');
+    // float32 wherever the browser filters and blends it; float16 otherwise (DESIGN.md: it loses
+    // attenuations below ~2.4e-4 per slice)
+    this.formats = {
+      density: floatLinear ? gl.R32F : gl.R16F,
+      lit: floatLinear ? gl.RGBA32F : gl.RGBA16F,
+      buffer: floatBlend ? gl.R32F : gl.R16F,
+    };
+    this.width = layout.cols * layout.nx;
+    this.height = layout.rows * layout.ny;
+    const max = gl.getParameter(gl.MAX_TEXTURE_SIZE);
+    if (this.width > max || this.height > max) throw new RendererError(`atlas ${this.width}x${this.height} is over this browser's texture limit ${max}`);
+    this.density = this._texture(this.formats.density, gl.RED, this.width, this.height, gl.LINEAR);
+    this.lit = this._texture(this.formats.lit, gl.RGBA, this.width, this.height, gl.LINEAR);
+    this.litFbo = this._framebuffer(this.lit);
+    this.litValid = false;
+    this.gather = compile(gl, 'light_gather_rtt.glsl');
+    this.drawSlice = compile(gl, 'light_draw_slice.glsl');
+    this.views = {
+      lit: compile(gl, 'view_pass.glsl'),
+      unlit: compile(gl, 'view_pass.glsl', { UNLIT: 1 }),
+      single: compile(gl, 'view_pass.glsl', { SINGLE_SCATTERING: 1 }),
+    };
+    this.present = compile(gl, 'present.glsl');
+    const grid = [layout.nx, layout.ny, layout.nz];
+    for (const p of [this.gather, this.drawSlice, ...Object.values(this.views)]) {
+      gl.useProgram(p.prog);
+      set(gl, p, 'u_grid', grid);
+      set(gl, p, 'u_cols', layout.cols);
+    }
+    this.quad = gl.createBuffer();
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.quad);
+    gl.bufferData(gl.ARRAY_BUFFER, new Float32Array([-1, -1, 1, -1, -1, 1, -1, 1, 1, -1, 1, 1]), gl.STATIC_DRAW);
+    this.quadVaos = new Map();
+    this.pointsVao = gl.createVertexArray();           // the gather's points need no attribute
+    this.sliceVbo = gl.createBuffer();
+    this.sliceVao = new Map();
+    this.buffer = null;                                  // light buffer {size, tex, fbo}
+    this.target = null;                                  // view target {w, h, tex, fbo}
+    this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0 };
+  }
+
+  _texture(internal, format, w, h, filter) {
+    const gl = this.gl;
+    const tex = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, tex);
+    gl.texStorage2D(gl.TEXTURE_2D, 1, internal, w, h);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, filter);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, filter);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+    return tex;
+  }
+
+  _framebuffer(tex) {
+    const gl = this.gl;
+    const fbo = gl.createFramebuffer();
+    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+    gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
+    const status = gl.checkFramebufferStatus(gl.FRAMEBUFFER);
+    if (status !== gl.FRAMEBUFFER_COMPLETE) throw new RendererError(`float render target incomplete (0x${status.toString(16)})`);
+    return fbo;
+  }
+
+  _quadVao(program) {
+    const gl = this.gl;
+    if (!this.quadVaos.has(program)) {
+      const vao = gl.createVertexArray();
+      gl.bindVertexArray(vao);
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.quad);
+      const loc = gl.getAttribLocation(program.prog, 'in_corner');
+      gl.enableVertexAttribArray(loc);
+      gl.vertexAttribPointer(loc, 2, gl.FLOAT, false, 0, 0);
+      this.quadVaos.set(program, vao);
+    }
+    return this.quadVaos.get(program);
+  }
+
+  // -- the atlas ------------------------------------------------------------
+  /** Upload the whole replica (`density`: Float32Array of the atlas image, row 0 first). */
+  uploadAtlas(density) {
+    const gl = this.gl;
+    gl.bindTexture(gl.TEXTURE_2D, this.density);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, this.width, this.height, gl.RED, gl.FLOAT, density);
+    this.stats.uploads++;
+    this.litValid = false;
+  }
+
+  /** Upload one slice's tile after a delta. */
+  uploadTile(z, density) {
+    const gl = this.gl;
+    const { nx, ny, cols } = this.layout;
+    gl.bindTexture(gl.TEXTURE_2D, this.density);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    gl.texSubImage2D(gl.TEXTURE_2D, 0, (z % cols) * nx, Math.floor(z / cols) * ny, nx, ny, gl.RED, gl.FLOAT, density);
+    this.stats.tileUploads++;
+    this.litValid = false;
+  }
+
+  // -- light pass: Algorithm 1 --------------------------------------------------
+  _lightBuffer(size) {
+    if (!this.buffer || this.buffer.size[0] !== size[0] || this.buffer.size[1] !== size[1]) {
+      const gl = this.gl;
+      if (this.buffer) { gl.deleteFramebuffer(this.buffer.fbo); gl.deleteTexture(this.buffer.tex); }
+      const tex = this._texture(this.formats.buffer, gl.RED, size[0], size[1], gl.NEAREST);
+      this.buffer = { size, tex, fbo: this._framebuffer(tex) };
+    }
+    return this.buffer;
+  }
+
+  /** Fill the lit atlas (rgb = light reaching each voxel, a = opacity per voxel length). */
+  lightPass(s) {
+    const gl = this.gl;
+    const lay = this.layout;
+    const n = [lay.nx, lay.ny, lay.nz];
+    const g = lightGeometry(n, s.direction, s.lightScale);
+    const buf = this._lightBuffer(g.size);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, buf.fbo);
+    gl.viewport(0, 0, g.size[0], g.size[1]);
+    gl.clearColor(1, 1, 1, 1);                           // CreateAndFillBuffer(b, c): transmittance 1
+    gl.clear(gl.COLOR_BUFFER_BIT);
+    const { gather, drawSlice } = this;
+    const common = { u_axis: g.axis, u_others: g.others, u_shift: g.shift, u_lo: g.lo, u_scale: g.scale, u_extinction: s.extinction };
+    for (const p of [gather, drawSlice]) {
+      gl.useProgram(p.prog);
+      for (const [k, v] of Object.entries(common)) set(gl, p, k, v);
+    }
+    gl.useProgram(gather.prog);
+    set(gl, gather, 'u_atlas_size', [this.width, this.height]);
+    set(gl, gather, 'u_buffer_size', g.size);
+    set(gl, gather, 'u_radius', s.radius);
+    set(gl, gather, 'u_factor', scaleFactor(s));
+    set(gl, gather, 'u_color', s.color);
+    set(gl, gather, 'u_shadows_only', s.mode === 'shadows');
+    set(gl, gather, 'u_density', 0);
+    set(gl, gather, 'u_light_buffer', 1);
+    gl.useProgram(drawSlice.prog);
+    set(gl, drawSlice, 'u_density', 0);
+    set(gl, drawSlice, 'u_path', g.path);
+    gl.activeTexture(gl.TEXTURE0);
+    gl.bindTexture(gl.TEXTURE_2D, this.density);
+    gl.activeTexture(gl.TEXTURE1);
+    gl.bindTexture(gl.TEXTURE_2D, buf.tex);
+    const points = n[g.others[0]] * n[g.others[1]];
+    const quad = this._quadVao(drawSlice);
+    gl.blendFunc(gl.ZERO, gl.ONE_MINUS_SRC_ALPHA);
+    for (let step = 0; step < g.count; step++) {
+      const k = g.first + step * g.step;
+      // lines 4-10: ProjectPixel, gather, SetPixelColor into the lit atlas
+      gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);
+      gl.viewport(0, 0, this.width, this.height);
+      gl.useProgram(gather.prog);
+      set(gl, gather, 'u_slice', k);
+      set(gl, gather, 'u_step', step);
+      gl.bindVertexArray(this.pointsVao);
+      gl.drawArrays(gl.POINTS, 0, points);
+      // line 11: DrawSlice(b, s), attenuating the buffer by blending
+      gl.bindFramebuffer(gl.FRAMEBUFFER, buf.fbo);
+      gl.viewport(0, 0, g.size[0], g.size[1]);
+      gl.useProgram(drawSlice.prog);
+      set(gl, drawSlice, 'u_slice', k);
+      set(gl, drawSlice, 'u_step', step);
+      gl.bindVertexArray(quad);
+      gl.enable(gl.BLEND);
+      gl.drawArrays(gl.TRIANGLES, 0, 6);
+      gl.disable(gl.BLEND);
+    }
+    gl.bindVertexArray(null);
+    this.stats.lightPasses++;
+    this.stats.lightSlices += g.count;
+    this.litValid = true;
+  }
+
+  // -- view pass ----------------------------------------------------------------
+  _target(w, h) {
+    if (!this.target || this.target.w !== w || this.target.h !== h) {
+      const gl = this.gl;
+      if (this.target) { gl.deleteFramebuffer(this.target.fbo); gl.deleteTexture(this.target.tex); }
+      const tex = this._texture(this.formats.lit, gl.RGBA, w, h, gl.NEAREST);
+      this.target = { w, h, tex, fbo: this._framebuffer(tex) };
+    }
+    return this.target;
+  }
+
+  /** Slices of the stack most aligned with the view, back to front (client/renderer.py draw_view). */
+  _sliceCorners(camera, slices) {
+    const lay = this.layout;
+    const n = [lay.nx, lay.ny, lay.nz];
+    const m = majorAxis(camera.forward);
+    const others = [0, 1, 2].filter((a) => a !== m);
+    const planes = Array.from({ length: slices }, (_, i) => ((i + 0.5) * n[m]) / slices);
+    const order = planes.map((p, i) => [-Math.abs(p - camera.eye[m]), i]).sort((a, b) => a[0] - b[0] || a[1] - b[1]).map((x) => x[1]);
+    const corners = new Float32Array(slices * 18);
+    const square = [[0, 0], [1, 0], [0, 1], [0, 1], [1, 0], [1, 1]];
+    order.forEach((idx, s) => {
+      square.forEach(([c1, c2], v) => {
+        const o = s * 18 + v * 3;
+        corners[o + m] = planes[idx];
+        corners[o + others[0]] = c1 * n[others[0]];
+        corners[o + others[1]] = c2 * n[others[1]];
+      });
+    });
+    return { corners, m, spacing: n[m] / slices };
+  }
+
+  /** Draw one frame onto the canvas: light pass when needed, view pass, sky colour, sRGB. */
+  frame(camera, width, height, slices, s, background) {
+    const gl = this.gl;
+    if (s.mode !== 'unlit' && !this.litValid) this.lightPass(s);
+    const target = this._target(width, height);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, target.fbo);
+    gl.viewport(0, 0, width, height);
+    gl.clearColor(0, 0, 0, 0);
+    gl.clear(gl.COLOR_BUFFER_BIT);
+    const { corners, m, spacing } = this._sliceCorners(camera, slices);
+    const prog = this.views[s.mode === 'unlit' ? 'unlit' : s.mode === 'single' ? 'single' : 'lit'];
+    gl.useProgram(prog.prog);
+    if (!this.sliceVao.has(prog)) {
+      const vao = gl.createVertexArray();
+      gl.bindVertexArray(vao);
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.sliceVbo);
+      const loc = gl.getAttribLocation(prog.prog, 'in_position');
+      gl.enableVertexAttribArray(loc);
+      gl.vertexAttribPointer(loc, 3, gl.FLOAT, false, 0, 0);
+      this.sliceVao.set(prog, vao);
+    }
+    gl.bindVertexArray(this.sliceVao.get(prog));
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.sliceVbo);
+    gl.bufferData(gl.ARRAY_BUFFER, corners, gl.STREAM_DRAW);
+    set(gl, prog, 'u_view_projection', camera.viewProjection(width, height));
+    set(gl, prog, 'u_eye', camera.eye);
+    set(gl, prog, 'u_axis', m);
+    set(gl, prog, 'u_spacing', spacing);
+    set(gl, prog, 'u_light_dir', s.direction);
+    set(gl, prog, 'u_extinction', s.extinction);
+    set(gl, prog, 'u_volume', 0);
+    gl.activeTexture(gl.TEXTURE0);
+    gl.bindTexture(gl.TEXTURE_2D, s.mode === 'unlit' ? this.density : this.lit);
+    gl.enable(gl.BLEND);
+    gl.blendFunc(gl.ONE, gl.ONE_MINUS_SRC_ALPHA);
+    gl.drawArrays(gl.TRIANGLES, 0, slices * 6);
+    gl.disable(gl.BLEND);
+    this.stats.viewPasses++;
+    // the image over the sky, onto the canvas
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.viewport(0, 0, width, height);
+    gl.useProgram(this.present.prog);
+    set(gl, this.present, 'u_image', 0);
+    set(gl, this.present, 'u_background', background);
+    gl.bindTexture(gl.TEXTURE_2D, target.tex);
+    gl.bindVertexArray(this._quadVao(this.present));
+    gl.drawArrays(gl.TRIANGLES, 0, 6);
+    gl.bindVertexArray(null);
+  }
+}
