@@ -34,9 +34,9 @@ CONTENT_TYPES = {
     ".svg": "image/svg+xml",
     ".ico": "image/x-icon",
 }
-#: The page runs only its own script (protobufjs compiles its codecs with Function: 'unsafe-eval')
+#: The page runs only its own script (protobufjs compiles its codecs with Function, hash-wasm its WebAssembly)
 #: and talks only to this server.
-POLICY = ("default-src 'none'; script-src 'self' 'unsafe-eval'; style-src 'self'; img-src 'self' data:; "
+POLICY = ("default-src 'none'; script-src 'self' 'unsafe-eval' 'wasm-unsafe-eval'; style-src 'self'; img-src 'self' data:; "
           "connect-src 'self' ws: wss:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 MAX_PATH_CHARS = 256
 

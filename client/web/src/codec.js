@@ -1,9 +1,11 @@
 // The atlas codec of proto/README.md ("The atlas", "Keyframe", "Delta", "Hash"),
 // for the page: zstd frames (fzstd), wrapping per-texel differences, BLAKE2b-128
-// (blakejs, a real 16-byte-digest BLAKE2b, not a truncated BLAKE2b-512).
+// (hash-wasm: a real 16-byte-digest BLAKE2b, not a truncated BLAKE2b-512; WebAssembly
+// embedded in the bundle, ~40x faster here than pure-JS blakejs, which took 190 ms
+// for a 256x256x32 sky atlas).
 // No DOM, no WebGL: node's test runner checks it against proto/vectors/frames.json.
 import { decompress } from 'fzstd';
-import blake from 'blakejs';
+import { createBLAKE2b } from 'hash-wasm';
 
 /** A payload the codec refuses; `code` is the protocol's ErrorCode name. */
 export class CodecError extends Error {
@@ -66,9 +68,19 @@ export function layoutSizes(layout) {
   return { width, height, bpt, atlasBytes: width * height * bpt, tileBytes: nx * ny * bpt, max: bits === 8 ? 255 : 65535 };
 }
 
+let hasher = null;
+
+/** Compiles the hash's WebAssembly (embedded in the bundle); await once before hashing. */
+export async function ready() {
+  if (!hasher) hasher = await createBLAKE2b(128);
+}
+
 /** BLAKE2b with a 16-byte digest, no key (RFC 7693). */
 export function atlasHash(bytes) {
-  return blake.blake2b(bytes, undefined, 16);
+  if (!hasher) throw new Error('codec not ready: await ready() first');
+  hasher.init();
+  hasher.update(bytes);
+  return hasher.digest('binary');
 }
 
 export function toHex(bytes) {

@@ -3,10 +3,10 @@
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
 // &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B
 // Without a token the page connects without one and asks for it if the server refuses.
-// State for tests and people: window.flatcloud (tick, hash, hashOk, fps, ...).
+// State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
 import schema from '../../../proto/flatcloud.proto';
 import { frameCodec } from './wire.js';
-import { toHex } from './codec.js';
+import { ready, toHex } from './codec.js';
 import { Stream } from './stream.js';
 import { Renderer } from './renderer.js';
 import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
@@ -31,6 +31,7 @@ const state = {
   tick: null, epoch: null, hash: null, hashOk: null, shownTick: null, shownHash: null,
   hashes: {}, fps: 0, bytesPerS: 0, ratio: 0, decodeMs: { keyframe: [], delta: [] },
   frames: 0, mismatches: 0, settings: null, slices: null, error: null, stats: null, counts: null,
+  hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
 };
 window.flatcloud = state;
 
@@ -188,7 +189,7 @@ function draw(now) {
   requestAnimationFrame(draw);
   if (!renderer || !stream.replica) return;
   const replica = stream.replica;
-  if (dirty && replica.valid) {                          // only a replica whose hash matched is shown
+  if (dirty && replica.valid && !state.hold) {            // only a replica whose hash matched is shown
     if (dirty === 'all') renderer.uploadAtlas(replica.density());
     else for (const z of dirty) renderer.uploadTile(z, replica.density(z));
     dirty = null;
@@ -235,5 +236,6 @@ function updateHud(now) {
 }
 
 show('connecting', 'wait');
+await ready();
 stream.start();
 requestAnimationFrame(draw);

@@ -1,0 +1,243 @@
+"""The browser viewer in headless Chromium against a live ``flatcloud serve``.
+
+The page comes from the stream's own port (server/page.py); its replica hash at
+a tick must be the hash of that tick's atlas simulated here, its picture must
+match the moderngl renderer's of the same atlas, camera and light, a wrong
+token must show a message and no weather, and after a server restart it must
+resync.  Chromium is Debian's (``.ci/run`` and ``make test`` install it as
+root); without it these tests skip, saying so.  Playwright drives it with
+``executable_path`` (no browser download).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import offline_atlases, start_daemon
+
+from flatcloud.server import page as page_module
+from flatcloud.server.scene import default_scene_text, parse_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+WEB = ROOT / "client" / "web"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+#: What the page's picture may differ from the moderngl renderer's (sRGB 8-bit, 0..1 units).
+MAX_RMSE = 0.02
+SIZE = (256, 192)
+PAGE_TIMEOUT_S = 90.0
+
+pytestmark = pytest.mark.slow
+
+
+def _scene_text() -> str:
+    """The built-in scene, smaller and slower (SwiftShader draws on the CPU, two cores shared)."""
+    text = default_scene_text()
+    for old, new in (("size = [64, 64, 32]", "size = [40, 32, 16]"), ("tick_hz = 20", "tick_hz = 4"),
+                     ("center = [32, 32, 10]", "center = [20, 16, 6]"), ("radii = [20, 16, 6]", "radii = [14, 10, 4]")):
+        assert old in text, f"the built-in scene changed: {old!r} not found"
+        text = text.replace(old, new)
+    return text
+
+
+@pytest.fixture(scope="module")
+def built_page():
+    """The bundle in client/web/dist (``make web`` builds it; built here when missing)."""
+    if not (page_module.page_root() / "index.html").is_file():
+        npm = shutil.which("npm")
+        assert npm, "the browser viewer is not built and npm is missing: run make web"
+        subprocess.run([npm, "ci", "--no-audit", "--no-fund", "--ignore-scripts"], cwd=WEB, check=True, capture_output=True)
+        subprocess.run(["node", "build.mjs"], cwd=WEB, check=True, capture_output=True)
+    return page_module.page_root()
+
+
+@pytest.fixture(scope="module")
+def browser(built_page):
+    if CHROMIUM is None:
+        pytest.skip("chromium is not installed (.ci/run installs Debian's chromium when it runs as root)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (the test extra) is not installed")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--no-first-run", "--disable-quic",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    path = tmp_path / "scene.toml"
+    path.write_text(_scene_text())
+    return path
+
+
+def _open(browser, url):
+    page = browser.new_page(viewport={"width": SIZE[0], "height": SIZE[1]})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    return page, errors
+
+
+def _wait(page, predicate_js: str, what: str, errors, timeout=PAGE_TIMEOUT_S):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if page.evaluate(f"() => {{ const s = window.flatcloud; return !!(s && ({predicate_js})); }}"):
+            return page.evaluate("() => ({...window.flatcloud, decodeMs: null})")
+        assert not errors, f"the page failed: {errors}"
+        time.sleep(0.2)
+    state = page.evaluate("() => window.flatcloud && {...window.flatcloud, decodeMs: null, hashes: null}")
+    raise AssertionError(f"the page never got to: {what}; its state: {state}")
+
+
+def _hash(atlas: np.ndarray) -> str:
+    return hashlib.blake2b(np.ascontiguousarray(atlas).tobytes(), digest_size=16).hexdigest()
+
+
+def _canvas_srgb(page, png: Path) -> np.ndarray:
+    """The canvas's pixels (H, W, 3) in 0..1, read through toDataURL (the HUD is not in it)."""
+    import OpenImageIO as oiio
+
+    url = page.evaluate("() => document.getElementById('view').toDataURL('image/png')")
+    png.write_bytes(base64.b64decode(url.split(",", 1)[1]))
+    inp = oiio.ImageInput.open(str(png))
+    pixels = inp.read_image(format="uint8")
+    inp.close()
+    return np.asarray(pixels[..., :3], dtype=np.float64) / 255.0
+
+
+def test_page_served_on_the_stream_port(tmp_path, built_page, scene_file):
+    """GET / is the page, its assets have their content types, paths outside the bundle are refused."""
+    import urllib.error
+    import urllib.request
+
+    server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
+    try:
+        base = f"http://127.0.0.1:{port}"
+        with urllib.request.urlopen(base + "/") as r:
+            assert r.headers["Content-Type"].startswith("text/html")
+            assert b'src="app.js"' in r.read()
+            assert "default-src 'none'" in r.headers["Content-Security-Policy"]
+        with urllib.request.urlopen(base + "/app.js") as r:
+            assert r.headers["Content-Type"].startswith("text/javascript")
+        with urllib.request.urlopen(base + "/style.css") as r:
+            assert r.headers["Content-Type"].startswith("text/css")
+        for bad in ("/../pyproject.toml", "/%2e%2e/%2e%2e/pyproject.toml", "/..%2fpyproject.toml", "/.gitignore", "/nothing.js",
+                    "//etc/passwd", "/a\\..\\b"):
+            req = urllib.request.Request(base + bad)
+            with pytest.raises(urllib.error.HTTPError) as err:
+                urllib.request.urlopen(req)
+            assert err.value.code == 404, bad
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def test_resolve_refuses_traversal(tmp_path):
+    root = tmp_path / "dist"
+    root.mkdir()
+    (root / "index.html").write_text("page")
+    (root / "app.js").write_text("js")
+    (tmp_path / "secret").write_text("no")
+    assert page_module.resolve("/", root).name == "index.html"
+    assert page_module.resolve("/app.js?v=1", root).name == "app.js"
+    for bad in ("/../secret", "/%2e%2e/secret", "/./app.js", "//app.js", "/app.js/", "app.js", "/x/../app.js", "/%00", "/.." + "/" * 300):
+        assert page_module.resolve(bad, root) is None, bad
+    assert page_module.respond("/", tmp_path / "not-built").status_code == 503
+
+
+def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl):
+    """The page's hash at its tick is the hash of that tick's atlas simulated here, and its picture
+    is the moderngl renderer's of that atlas (same camera, light, slices, sky) within MAX_RMSE."""
+    from flatcloud.client.camera import Camera
+    from flatcloud.client.images import to_srgb8
+    from flatcloud.client.lighting import LightSettings, major_axis
+    from flatcloud.client.renderer import Renderer
+    from flatcloud.proto.messages import Light
+
+    scene = parse_scene(scene_file.read_text(), str(scene_file))
+    server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
+    try:
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera=orbit:-60,20")
+        state = _wait(page, "s.shownTick !== null && s.shownTick >= 3 && s.frames > 2", "a shown replica at tick 3 or later", errors)
+        page.evaluate("() => { window.flatcloud.hold = true; }")
+        frames = page.evaluate("() => window.flatcloud.frames")
+        state = _wait(page, f"s.frames >= {frames + 2}", "two frames drawn while holding", errors)
+        tick, shown = state["shownTick"], state["shownHash"]
+        image = _canvas_srgb(page, tmp_path / "canvas.png")
+        page.screenshot(path=str(tmp_path / "page.png"))       # with the HUD, for people
+        if os.environ.get("FLATCLOUD_BROWSER_SHOTS"):
+            shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / "page.png")
+        assert state["hashOk"] is True and state["mismatches"] == 0
+        assert not state["error"], state["error"]
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    atlas = offline_atlases(scene, tick)[tick]
+    assert shown == _hash(atlas), f"the page's replica at tick {tick} is not the simulated atlas"
+    assert state["hashes"][str(tick)] == shown
+
+    # the same picture from the moderngl renderer
+    lay = scene.layout
+    n = (lay.nx, lay.ny, lay.nz)
+    camera = Camera.parse("orbit:-60,20", n)
+    light = Light()
+    settings = LightSettings(direction=tuple(light.direction), albedo=light.albedo, extinction=light.extinction)
+    renderer = Renderer(lay, gl)
+    renderer.upload_atlas(atlas)
+    ref = renderer.view_pass(camera, SIZE, n[major_axis(camera.forward)], settings, background=(0.35, 0.55, 0.85))
+    ref_srgb = to_srgb8(ref[..., :3]).astype(np.float64) / 255.0
+    assert image.shape == ref_srgb.shape
+    sky = np.abs(ref_srgb - ref_srgb[0, 0]).max(axis=-1) > 0.05
+    assert sky.mean() > 0.01, "the reference picture shows no cloud: the test would prove nothing"
+    rmse = float(np.sqrt(np.mean((image - ref_srgb) ** 2)))
+    print(f"page vs moderngl at tick {tick}: RMSE {rmse:.4f} (sRGB), cloud pixels {sky.mean():.1%}")
+    assert rmse <= MAX_RMSE
+
+
+def test_wrong_token_shows_a_message_and_no_weather(tmp_path, browser, scene_file):
+    tokens = tmp_path / "tokens.toml"
+    tokens.write_text('viewer = ["the-right-token-0123456789"]\n')
+    server, (port,) = start_daemon(tmp_path, "--port", "0", "--token-file", str(tokens), str(scene_file))
+    try:
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#token=a-wrong-token-0123456789")
+        state = _wait(page, "s.status === 'refused'", "the refusal shown", errors)
+        assert "token" in state["message"]
+        assert page.is_visible("#message") and page.is_visible("#token-form")
+        assert "refused the token" in page.inner_text("#message-text")
+        assert state["shownTick"] is None and state["tick"] is None and not state["hashes"]
+        time.sleep(1.0)                       # a refused token is final: no reconnect storm
+        assert page.evaluate("() => window.flatcloud.tick") is None
+        page.fill("#token-input", "the-right-token-0123456789")     # the prompt: the right one lets the weather in
+        page.click("#token-form button")
+        state = _wait(page, "s.shownTick !== null && s.hashOk === true", "the weather after the right token", errors)
+        assert not page.is_visible("#message")
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+
+
+def test_page_resyncs_after_a_server_restart(tmp_path, browser, scene_file):
+    server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
+    try:
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/")
+        first = _wait(page, "s.shownTick !== null && s.hashOk === true", "the first replica", errors)
+        server.terminate()
+        server.wait(timeout=30)
+        _wait(page, "s.status === 'down'", "a message that the server is down", errors)
+        assert "reconnecting" in page.inner_text("#message-text")
+        server, _ = start_daemon(tmp_path, "--port", str(port), str(scene_file))
+        state = _wait(page, f"s.epoch !== {first['epoch']} && s.status === 'ok' && s.hashOk === true && s.shownTick !== null",
+                      "a resync with the restarted server", errors)
+        assert state["counts"]["connects"] >= 2 and state["mismatches"] == 0
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
