@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test typecheck bench clean
+.PHONY: demo test typecheck bench clean web
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -14,10 +14,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,dev,bench]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) web
 	$(BIN)/flatcloud demo --out out/demo
 
-test: typecheck
+test: typecheck web
+	cd $(WEB) && node --test test/
 	$(BIN)/python -m pytest
 
 # mypy cannot follow setuptools' editable finder (flatcloud.server lives in server/, ...),
@@ -32,8 +33,18 @@ typecheck: $(STAMP)
 	  [os.symlink(os.path.abspath(src), os.path.join("$(TYPES)", dst)) for dst, src in links.items()]'
 	cd $(TYPES) && $(CURDIR)/$(BIN)/mypy --config-file $(CURDIR)/pyproject.toml --cache-dir $(CURDIR)/build/mypy_cache -p flatcloud
 
+# The browser viewer (client/web): npm ci from the committed lockfile, then esbuild bundles
+# the page into client/web/dist, package data of flatcloud.client that `serve` sends on GET /.
+WEB := client/web
+$(WEB)/node_modules/.package-lock.json: $(WEB)/package-lock.json
+	cd $(WEB) && npm ci --no-audit --no-fund --ignore-scripts
+$(WEB)/dist/index.html: $(WEB)/node_modules/.package-lock.json $(WEB)/build.mjs $(wildcard $(WEB)/src/* $(WEB)/src/glsl/*) \
+		proto/flatcloud.proto kernels/flat3d.glsl kernels/view_pass.glsl kernels/light_draw_slice.glsl
+	cd $(WEB) && node build.mjs
+web: $(WEB)/dist/index.html
+
 bench: $(STAMP)
 	$(BIN)/flatcloud bench sim --out out/bench/sim.json
 
 clean:
-	rm -rf $(VENV) out build *.egg-info
+	rm -rf $(VENV) out build *.egg-info $(WEB)/node_modules $(WEB)/dist
