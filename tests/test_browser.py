@@ -241,3 +241,23 @@ def test_page_resyncs_after_a_server_restart(tmp_path, browser, scene_file):
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_page_over_tls(tmp_path, browser, scene_file):
+    """With --tls-cert the page is https:// and it opens wss:// back to the same port."""
+    key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
+                    "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True)
+    server, (port,) = start_daemon(tmp_path, "--port", "0", "--tls-cert", str(cert), "--tls-key", str(key), str(scene_file))
+    context = browser.new_context(ignore_https_errors=True, viewport={"width": SIZE[0], "height": SIZE[1]})
+    try:
+        page = context.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"https://127.0.0.1:{port}/")
+        state = _wait(page, "s.shownTick !== null && s.hashOk === true", "the weather over TLS", errors)
+        assert page.evaluate("() => location.protocol") == "https:" and state["mismatches"] == 0
+    finally:
+        context.close()
+        server.terminate()
+        server.wait(timeout=30)
