@@ -17,6 +17,7 @@ import os
 import shutil
 import subprocess
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ from flatcloud.server.scene import default_scene_text, parse_scene
 ROOT = Path(__file__).resolve().parents[1]
 WEB = ROOT / "client" / "web"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-#: What the page's picture may differ from the moderngl renderer's (sRGB 8-bit, 0..1 units).
+#: What the page's picture may differ from the moderngl renderer's over the cloud's pixels (sRGB 8-bit, 0..1 units).
 MAX_RMSE = 0.02
 SIZE = (256, 192)
 PAGE_TIMEOUT_S = 90.0
@@ -154,9 +155,11 @@ def test_resolve_refuses_traversal(tmp_path):
     assert page_module.respond("/", tmp_path / "not-built").status_code == 503
 
 
-def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl):
+@pytest.mark.parametrize("mode,normalisation", [("forward", "normalised"), ("forward", "paper"), ("single", "normalised"),
+                                                ("shadows", "normalised"), ("unlit", "normalised")])
+def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl, mode, normalisation):
     """The page's hash at its tick is the hash of that tick's atlas simulated here, and its picture
-    is the moderngl renderer's of that atlas (same camera, light, slices, sky) within MAX_RMSE."""
+    is the moderngl renderer's of that atlas (same camera, light, mode, slices, sky) within MAX_RMSE."""
     from flatcloud.client.camera import Camera
     from flatcloud.client.images import to_srgb8
     from flatcloud.client.lighting import LightSettings, major_axis
@@ -166,7 +169,7 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl):
     scene = parse_scene(scene_file.read_text(), str(scene_file))
     server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
     try:
-        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera=orbit:-60,20")
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera=orbit:-60,20,0.7&mode={mode}&normalisation={normalisation}")
         state = _wait(page, "s.shownTick !== null && s.shownTick >= 3 && s.frames > 2", "a shown replica at tick 3 or later", errors)
         page.evaluate("() => { window.flatcloud.hold = true; }")
         frames = page.evaluate("() => window.flatcloud.frames")
@@ -188,18 +191,31 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl):
     # the same picture from the moderngl renderer
     lay = scene.layout
     n = (lay.nx, lay.ny, lay.nz)
-    camera = Camera.parse("orbit:-60,20", n)
+    camera = Camera.parse("orbit:-60,20,0.7", n)
     light = Light()
-    settings = LightSettings(direction=tuple(light.direction), albedo=light.albedo, extinction=light.extinction)
+    settings = LightSettings(direction=tuple(light.direction), albedo=light.albedo, extinction=light.extinction,
+                             mode=mode, normalisation=normalisation)
     renderer = Renderer(lay, gl)
     renderer.upload_atlas(atlas)
-    ref = renderer.view_pass(camera, SIZE, n[major_axis(camera.forward)], settings, background=(0.35, 0.55, 0.85))
-    ref_srgb = to_srgb8(ref[..., :3]).astype(np.float64) / 255.0
+    def reference(settings):
+        renderer.lit_valid = False             # the lit atlas is of the last settings
+        ref = renderer.view_pass(camera, SIZE, n[major_axis(camera.forward)], settings, background=(0.35, 0.55, 0.85))
+        return to_srgb8(ref[..., :3]).astype(np.float64) / 255.0
+
+    ref_srgb = reference(settings)
     assert image.shape == ref_srgb.shape
-    sky = np.abs(ref_srgb - ref_srgb[0, 0]).max(axis=-1) > 0.05
-    assert sky.mean() > 0.01, "the reference picture shows no cloud: the test would prove nothing"
-    rmse = float(np.sqrt(np.mean((image - ref_srgb) ** 2)))
-    print(f"page vs moderngl at tick {tick}: RMSE {rmse:.4f} (sRGB), cloud pixels {sky.mean():.1%}")
+    cloud = np.abs(ref_srgb - ref_srgb[0, 0]).max(axis=-1) > 0.02
+    assert cloud.mean() > 0.05, "the reference picture shows little cloud: the test would prove little"
+    rmse = float(np.sqrt(np.mean((image - ref_srgb)[cloud] ** 2)))
+    # the comparison can tell the modes apart: the neighbouring setting's picture is further off
+    if mode in ("unlit", "shadows"):          # no gather: the normalisation changes nothing there
+        other = replace(settings, mode="forward")
+    else:
+        other = replace(settings, normalisation="paper" if normalisation == "normalised" else "normalised")
+    rmse_other = float(np.sqrt(np.mean((image - reference(other))[cloud] ** 2)))
+    print(f"page vs moderngl, {mode}/{normalisation} at tick {tick}: RMSE {rmse:.4f} over the cloud's pixels "
+          f"({cloud.mean():.0%} of the image; against {other.mode}/{other.normalisation}: {rmse_other:.4f})")
+    assert rmse_other > rmse
     assert rmse <= MAX_RMSE
 
 

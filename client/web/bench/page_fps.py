@@ -1,0 +1,93 @@
+"""The browser viewer's numbers in one run: fps in headless Chromium (SwiftShader WebGL2) and
+decode ms per tick, for each scene, beside ``flatcloud bench render`` (moderngl on llvmpipe).
+
+    .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--seconds 15]
+
+Prints a table and writes out/bench/page.json.  Needs Debian's chromium and a built page (make web).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from playwright.sync_api import sync_playwright
+
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT / "tests"))
+from helpers import start_daemon  # noqa: E402
+
+ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--no-first-run", "--disable-quic",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def sample(page, seconds: float) -> list[float]:
+    fps = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        time.sleep(0.5)
+        fps.append(page.evaluate("() => window.flatcloud.fps"))
+    return fps
+
+
+def measure(browser, folder: Path, scene: str, seconds: float, size: int) -> dict:
+    args = ["--port", "0"] + ([] if scene == "default" else [scene])
+    server, (port,) = start_daemon(folder, *args)
+    try:
+        page = browser.new_page(viewport={"width": size, "height": size})
+        page.goto(f"http://127.0.0.1:{port}/")
+        deadline = time.monotonic() + 120
+        while not page.evaluate("() => window.flatcloud && window.flatcloud.shownTick !== null && window.flatcloud.frames > 3"):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{scene}: the page showed nothing in 120 s")
+            time.sleep(0.5)
+        streaming = sample(page, seconds)           # a light pass for every new tick, a view pass per frame
+        page.evaluate("() => { window.flatcloud.hold = true; }")
+        sample(page, 1.0)
+        held = sample(page, seconds / 2)            # the view pass only
+        st = page.evaluate("() => window.flatcloud")
+        page.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    return {"scene": scene, "image": size, "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:]),
+            "fps_view_only": statistics.median(held[1:]), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
+            "decode_ms_keyframe": statistics.median(st["decodeMs"]["keyframe"] or [float("nan")]),
+            "compression": st["ratio"], "kib_per_s": st["bytesPerS"] / 1024, "ticks_seen": st["counts"]["deltas"] + st["counts"]["keyframes"]}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenes", default="default,server/scenes/sky.toml")
+    p.add_argument("--seconds", type=float, default=15.0)
+    p.add_argument("--size", type=int, default=512)
+    p.add_argument("--out", default="out/bench/page.json")
+    a = p.parse_args()
+    folder = ROOT / "out" / "bench"
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=ARGS)
+        for scene in a.scenes.split(","):
+            rows.append(measure(browser, folder, scene, a.seconds, a.size))
+            print(json.dumps(rows[-1]), flush=True)
+        browser.close()
+    render = subprocess.run([sys.executable, "-m", "flatcloud", "bench", "render", "--sizes", "64", "--resolutions", str(a.size),
+                             "--repeats", "3", "--out", str(folder / "render-beside-page.json")], capture_output=True, text=True)
+    print(render.stdout[-3000:])
+    Path(a.out).write_text(json.dumps({"page": rows, "render_stdout": render.stdout}, indent=1))
+    print(f"{'scene':32} {'fps stream':>10} {'fps view':>9} {'decode delta ms':>16} {'keyframe ms':>12} {'ratio':>6}")
+    for r in rows:
+        print(f"{r['scene']:32} {r['fps_streaming']:10.1f} {r['fps_view_only']:9.1f} {r['decode_ms_delta']:16.2f} "
+              f"{r['decode_ms_keyframe']:12.2f} {r['compression']:6.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
