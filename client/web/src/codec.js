@@ -146,6 +146,25 @@ export class AtlasReplica {
   applyDiffs(tiles, diffs) {
     const { nx, ny, cols } = this.layout;
     const { width, bpt } = this.sizes;
+    if (bpt === 1 && nx % 4 === 0 && this.atlas.byteOffset % 4 === 0 && diffs.byteOffset % 4 === 0) {
+      // four texels a word: per-byte wrapping add without carries across bytes (SWAR)
+      const a = new Uint32Array(this.atlas.buffer, this.atlas.byteOffset, this.atlas.length >> 2);
+      const d = new Uint32Array(diffs.buffer, diffs.byteOffset, diffs.length >> 2);
+      const w4 = width >> 2, nx4 = nx >> 2;
+      let p = 0;
+      for (const z of tiles) {
+        const r0 = Math.floor(z / cols) * ny;
+        const c0 = ((z % cols) * nx) >> 2;
+        for (let j = 0; j < ny; j++) {
+          let q = (r0 + j) * w4 + c0;
+          for (let i = 0; i < nx4; i++, q++, p++) {
+            const x = a[q], y = d[p];
+            a[q] = ((x & 0x7f7f7f7f) + (y & 0x7f7f7f7f)) ^ ((x ^ y) & 0x80808080);
+          }
+        }
+      }
+      return;
+    }
     if (bpt === 1) {
       const a = this.atlas;
       let p = 0;

@@ -3,13 +3,14 @@
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
 import { readFileSync } from 'node:fs';
-import { AtlasReplica, CodecError, atlasHash, toHex, zstdContentSize, decompressExact } from '../src/codec.js';
+import { AtlasReplica, CodecError, atlasHash, ready, toHex, zstdContentSize, decompressExact } from '../src/codec.js';
 import { frameCodec } from '../src/wire.js';
 
 const root = new URL('../../../proto/', import.meta.url);
 const vectors = JSON.parse(readFileSync(new URL('vectors/frames.json', root), 'utf8'));
 const codec = frameCodec(readFileSync(new URL('flatcloud.proto', root), 'utf8'));
 const fromHex = (h) => Uint8Array.from(h.match(/../g) ?? [], (b) => parseInt(b, 16));
+await ready();
 const byName = Object.fromEntries(vectors.frames.map((f) => [f.name, f]));
 
 // The vectors write bytes fields as {hex}; the decoder gives Uint8Array.
@@ -112,4 +113,28 @@ test('a 16-bit atlas: differences wrap at 2^16, little-endian', () => {
   r.applyDiffs([0], Uint8Array.from([0x02, 0x00, 0xff, 0xff]));  // +2, -1
   assert.deepEqual(Array.from(r.atlas), [0x01, 0x00, 0x00, 0x00]);
   assert.deepEqual(Array.from(r.density()), [Math.fround(1 / 65535), 0]);
+});
+
+for (const nx of [8, 5]) test(`8-bit differences wrap per byte as the README's formula (nx ${nx}: ${nx % 4 ? 'texel loop' : 'four texels a word'})`, () => {
+  const layout = { nx, ny: 3, nz: 5, bits: 8, cols: 3, rows: 2 };
+  const fast = new AtlasReplica(layout);
+  const slow = new AtlasReplica({ ...layout });
+  let seed = 7;
+  const rnd = () => (seed = (seed * 1103515245 + 12345) >>> 0) >>> 24;
+  for (let i = 0; i < fast.atlas.length; i++) fast.atlas[i] = slow.atlas[i] = rnd();
+  const tiles = [0, 2, 4];
+  const diffs = Uint8Array.from({ length: tiles.length * nx * 3 }, rnd);
+  fast.applyDiffs(tiles, diffs);
+  // the reference: texel by texel, by the README's formula
+  const width = layout.cols * layout.nx;
+  let p = 0;
+  for (const z of tiles) {
+    for (let j = 0; j < layout.ny; j++) {
+      for (let i = 0; i < layout.nx; i++, p++) {
+        const q = (Math.floor(z / layout.cols) * layout.ny + j) * width + (z % layout.cols) * layout.nx + i;
+        slow.atlas[q] = (slow.atlas[q] + diffs[p]) % 256;
+      }
+    }
+  }
+  assert.deepEqual(Array.from(fast.atlas), Array.from(slow.atlas));
 });
