@@ -27,7 +27,7 @@ const numbers = (text, n) => {
 };
 
 const state = {
-  status: 'connecting', statusKind: 'wait', message: '',
+  status: 'connecting', message: '',
   tick: null, epoch: null, hash: null, hashOk: null, shownTick: null, shownHash: null,
   hashes: {}, fps: 0, bytesPerS: 0, ratio: 0, decodeMs: { keyframe: [], delta: [] },
   frames: 0, mismatches: 0, settings: null, slices: null, error: null, stats: null, counts: null,
