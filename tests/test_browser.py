@@ -2,7 +2,8 @@
 
 The page comes from the stream's own port (server/page.py); its replica hash at
 a tick must be the hash of that tick's atlas simulated here, its picture must
-match the moderngl renderer's of the same atlas, camera and light, a wrong
+match ``flatcloud render`` of the same state, camera and light (moderngl, in its
+own process: the session's GL context is left alone), a wrong
 token must show a message and no weather, and after a server restart it must
 resync.  Chromium is Debian's (``.ci/run`` and ``make test`` install it as
 root); without it these tests skip, saying so.  Playwright drives it with
@@ -16,8 +17,8 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 MAX_RMSE = 0.02
 SIZE = (256, 192)
 PAGE_TIMEOUT_S = 90.0
+CAMERA = "orbit:-60,20,0.7"
 
 pytestmark = pytest.mark.slow
 
@@ -155,21 +157,26 @@ def test_resolve_refuses_traversal(tmp_path):
     assert page_module.respond("/", tmp_path / "not-built").status_code == 503
 
 
+def _render(tmp_path, scene_file, tick: int, mode: str, normalisation: str) -> np.ndarray:
+    """``flatcloud render`` of the scene after ``tick`` ticks (moderngl, in its own process), sRGB 0..1."""
+    from flatcloud.files import read_image
+
+    out = tmp_path / f"render-{mode}-{normalisation}.png"
+    subprocess.run([sys.executable, "-m", "flatcloud", "render", str(scene_file), "--ticks", str(tick), "--out", str(out),
+                    "--camera", CAMERA, "--size", f"{SIZE[0]}x{SIZE[1]}", "--mode", mode, "--normalisation", normalisation],
+                   check=True, capture_output=True, timeout=300)
+    return np.asarray(read_image(out)[..., :3], dtype=np.float64) / 255.0
+
+
 @pytest.mark.parametrize("mode,normalisation", [("forward", "normalised"), ("forward", "paper"), ("single", "normalised"),
                                                 ("shadows", "normalised"), ("unlit", "normalised")])
-def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl, mode, normalisation):
+def test_page_replica_and_picture_match(tmp_path, browser, scene_file, mode, normalisation):
     """The page's hash at its tick is the hash of that tick's atlas simulated here, and its picture
-    is the moderngl renderer's of that atlas (same camera, light, mode, slices, sky) within MAX_RMSE."""
-    from flatcloud.client.camera import Camera
-    from flatcloud.client.images import to_srgb8
-    from flatcloud.client.lighting import LightSettings, major_axis
-    from flatcloud.client.renderer import Renderer
-    from flatcloud.proto.messages import Light
-
+    is ``flatcloud render``'s of that state (same camera, light, mode, slices, sky) within MAX_RMSE."""
     scene = parse_scene(scene_file.read_text(), str(scene_file))
     server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
     try:
-        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera=orbit:-60,20,0.7&mode={mode}&normalisation={normalisation}")
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&mode={mode}&normalisation={normalisation}")
         state = _wait(page, "s.shownTick !== null && s.shownTick >= 3 && s.frames > 2", "a shown replica at tick 3 or later", errors)
         page.evaluate("() => { window.flatcloud.hold = true; }")
         frames = page.evaluate("() => window.flatcloud.frames")
@@ -178,7 +185,7 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl, mode,
         image = _canvas_srgb(page, tmp_path / "canvas.png")
         page.screenshot(path=str(tmp_path / "page.png"))       # with the HUD, for people
         if os.environ.get("FLATCLOUD_BROWSER_SHOTS"):
-            shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / "page.png")
+            shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / f"page-{mode}-{normalisation}.png")
         assert state["hashOk"] is True and state["mismatches"] == 0
         assert not state["error"], state["error"]
     finally:
@@ -188,33 +195,19 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, gl, mode,
     assert shown == _hash(atlas), f"the page's replica at tick {tick} is not the simulated atlas"
     assert state["hashes"][str(tick)] == shown
 
-    # the same picture from the moderngl renderer
-    lay = scene.layout
-    n = (lay.nx, lay.ny, lay.nz)
-    camera = Camera.parse("orbit:-60,20,0.7", n)
-    light = Light()
-    settings = LightSettings(direction=tuple(light.direction), albedo=light.albedo, extinction=light.extinction,
-                             mode=mode, normalisation=normalisation)
-    renderer = Renderer(lay, gl)
-    renderer.upload_atlas(atlas)
-    def reference(settings):
-        renderer.lit_valid = False             # the lit atlas is of the last settings
-        ref = renderer.view_pass(camera, SIZE, n[major_axis(camera.forward)], settings, background=(0.35, 0.55, 0.85))
-        return to_srgb8(ref[..., :3]).astype(np.float64) / 255.0
-
-    ref_srgb = reference(settings)
-    assert image.shape == ref_srgb.shape
-    cloud = np.abs(ref_srgb - ref_srgb[0, 0]).max(axis=-1) > 0.02
+    ref = _render(tmp_path, scene_file, tick, mode, normalisation)
+    assert image.shape == ref.shape
+    cloud = np.abs(ref - ref[0, 0]).max(axis=-1) > 0.02
     assert cloud.mean() > 0.05, "the reference picture shows little cloud: the test would prove little"
-    rmse = float(np.sqrt(np.mean((image - ref_srgb)[cloud] ** 2)))
-    # the comparison can tell the modes apart: the neighbouring setting's picture is further off
+    rmse = float(np.sqrt(np.mean((image - ref)[cloud] ** 2)))
+    # the comparison can tell the settings apart: the neighbouring setting's picture is further off
     if mode in ("unlit", "shadows"):          # no gather: the normalisation changes nothing there
-        other = replace(settings, mode="forward")
+        other = ("forward", normalisation)
     else:
-        other = replace(settings, normalisation="paper" if normalisation == "normalised" else "normalised")
-    rmse_other = float(np.sqrt(np.mean((image - reference(other))[cloud] ** 2)))
-    print(f"page vs moderngl, {mode}/{normalisation} at tick {tick}: RMSE {rmse:.4f} over the cloud's pixels "
-          f"({cloud.mean():.0%} of the image; against {other.mode}/{other.normalisation}: {rmse_other:.4f})")
+        other = (mode, "paper" if normalisation == "normalised" else "normalised")
+    rmse_other = float(np.sqrt(np.mean((image - _render(tmp_path, scene_file, tick, *other))[cloud] ** 2)))
+    print(f"page vs flatcloud render, {mode}/{normalisation} at tick {tick}: RMSE {rmse:.4f} over the cloud's pixels "
+          f"({cloud.mean():.0%} of the image; against {'/'.join(other)}: {rmse_other:.4f})")
     assert rmse_other > rmse
     assert rmse <= MAX_RMSE
 
