@@ -120,7 +120,8 @@ export class AtlasReplica {
     const { nz } = this.layout;
     let tiles;
     if (kind === 'keyframe') {
-      this.atlas = decompressExact(frame.atlas, this.sizes.atlasBytes, 'keyframe atlas');
+      const atlas = decompressExact(frame.atlas, this.sizes.atlasBytes, 'keyframe atlas');
+      this.atlas = atlas.byteOffset % 4 ? atlas.slice() : atlas;   // word views (16-bit texels, 8-bit deltas) need alignment
       tiles = null;                              // all of them
     } else {
       if (!this.valid || frame.base_tick !== this.tick) {
