@@ -1,6 +1,6 @@
 // Decode ms per frame in node (V8, as in Chromium) over captured frames: a file of
 // u32-length-prefixed Frame bytes, the first a keyframe, after it that scene's deltas.
-//   node bench/decode.mjs FRAMES WELCOME_JSON_LAYOUT
+//   node bench/decode.mjs FRAMES LAYOUT_JSON   (both from bench/capture_frames.py)
 // Splits the time into zstd, difference apply and hash.
 import { readFileSync } from 'node:fs';
 import { decompress } from 'fzstd';
