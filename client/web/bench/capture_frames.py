@@ -23,12 +23,13 @@ from flatcloud.proto.session import Closed, ViewerSession, Violation
 async def capture(url: str, token: str, deltas: int) -> tuple[dict, list[bytes]]:
     session = ViewerSession(token, "capture")
     frames: list[bytes] = []
-    layout = None
+    layout: dict | None = None
     async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES) as ws:
         for out in session.data_to_send():
             await ws.send(out)
-        async for data in ws:
-            for event in session.receive(data if isinstance(data, bytes) else b""):
+        async for message in ws:
+            data = message if isinstance(message, bytes) else b""      # text is not the protocol: the session says so
+            for event in session.receive(data):
                 if isinstance(event, m.Welcome):
                     lay = event.scene.layout
                     layout = {"nx": lay.nx, "ny": lay.ny, "nz": lay.nz, "bits": lay.bits, "cols": lay.cols, "rows": lay.rows}
@@ -36,7 +37,7 @@ async def capture(url: str, token: str, deltas: int) -> tuple[dict, list[bytes]]
                     frames.append(data)
                 elif isinstance(event, (Closed, Violation)):
                     raise SystemExit(f"capture: the server closed the stream: {event.code.name}: {event.message}")
-            if len(frames) > deltas:
+            if len(frames) > deltas and layout is not None:
                 return layout, frames
     raise SystemExit("capture: the stream ended early")
 
