@@ -56,8 +56,9 @@ def run(args) -> int:
             watchers = {name: subprocess.Popen(_cli("watch", url, "--until", str(n), "--name", name, "--quiet", "--codec", codec,
                                                     "--out", str(out / f"{name}.npz")), stdout=subprocess.PIPE, text=True)
                         for name, codec in VIEWERS.items()}
-            cameras = {"view-a": "orbit:-60,20,0.9", "view-b": "orbit:135,35,0.8"}
-            renders = {name: subprocess.Popen(_cli("render", url, "--frames", "3", "--size", "480x360", "--camera", cam,
+            # One camera above the clouds, one below; the ms light (octaves + sky) so the undersides are not black.
+            cameras = {"view-a": "orbit:-60,20,0.9", "view-b": "orbit:135,-25,0.8"}
+            renders = {name: subprocess.Popen(_cli("render", url, "--frames", "3", "--size", "480x360", "--camera", cam, "--mode", "ms",
                                                    "--out", str(out / f"{name}.png")), stdout=subprocess.PIPE, text=True)
                        for name, cam in cameras.items()}
             sim = subprocess.run(_cli("sim", "--ticks", str(n), "--out", str(out / "sim.npz"), "--atlas-out", str(out / "atlas.png")),
