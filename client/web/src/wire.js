@@ -24,7 +24,9 @@ export function frameCodec(schemaText) {
     },
     /** {body: message} to bytes; fields equal to their proto3 default are left out (deterministic, as Python writes them). */
     encode(body, message) {
-      const obj = { [body]: stripDefaults(message) };
+      const field = Frame.fields[body];
+      if (!field) throw new Error(`cannot encode ${body}: not a body of Frame`);
+      const obj = { [body]: stripDefaults(field.resolvedType, message) };
       const err = Frame.verify(Frame.fromObject(obj));
       if (err) throw new Error(`cannot encode ${body}: ${err}`);
       return Frame.encode(Frame.fromObject(obj)).finish();
@@ -32,12 +34,16 @@ export function frameCodec(schemaText) {
   };
 }
 
-function stripDefaults(value) {
+/** ``value`` without the fields proto3 would not write: zero, empty, false, unset, and an enum's zero value (by the schema). */
+function stripDefaults(type, value) {
   const out = {};
   for (const [k, v] of Object.entries(value)) {
     if (v === '' || v === 0 || v === false || v === null || v === undefined) continue;
     if ((Array.isArray(v) || v instanceof Uint8Array) && v.length === 0) continue;
-    out[k] = (v && typeof v === 'object' && !Array.isArray(v) && !(v instanceof Uint8Array)) ? stripDefaults(v) : v;
+    const field = type && type.fields ? type.fields[k] : undefined;
+    const sub = field ? field.resolvedType : null;
+    if (sub instanceof protobuf.Enum && !field.repeated && sub.values[v] === 0) continue;
+    out[k] = (v && typeof v === 'object' && !Array.isArray(v) && !(v instanceof Uint8Array)) ? stripDefaults(sub, v) : v;
   }
   return out;
 }

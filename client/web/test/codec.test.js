@@ -13,11 +13,14 @@ const fromHex = (h) => Uint8Array.from(h.match(/../g) ?? [], (b) => parseInt(b, 
 await ready();
 const byName = Object.fromEntries(vectors.frames.map((f) => [f.name, f]));
 
-// The vectors write bytes fields as {hex}; the decoder gives Uint8Array.
+// The vectors write bytes fields as {hex} and leave out sub-messages that are not set;
+// the decoder gives Uint8Array and null for an unset sub-message.
 function plain(v) {
   if (v instanceof Uint8Array) return { hex: toHex(v) };
   if (Array.isArray(v)) return v.map(plain);
-  if (v && typeof v === 'object') return Object.fromEntries(Object.entries(v).map(([k, x]) => [k, plain(x)]));
+  if (v && typeof v === 'object') {
+    return Object.fromEntries(Object.entries(v).filter(([, x]) => x !== null).map(([k, x]) => [k, plain(x)]));
+  }
   return v;
 }
 function wire(v) {
