@@ -16,7 +16,7 @@ step U − 1 → U and those after (proto/README.md, "Cell codec stream").
   ``Pipeline.set_scene`` does), then the push of the new plane.
 
 Then the atlas is computed once (:meth:`CellReplica.compute_atlas`, the
-NumPy smoothing; a GL version can override it) and its BLAKE2b-128 checked
+NumPy smoothing; client/gl_cell_replica.py runs it on the GPU) and its BLAKE2b-128 checked
 against the frame's.  Every frame field is checked against the known grid
 before anything is decompressed, and the replica changes only when the
 whole frame applied and hashed right: a failed frame leaves the last good
@@ -25,6 +25,9 @@ atlas in place and ``valid`` False, so nothing from it is ever shown.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -66,6 +69,18 @@ def changed_tiles(layout: AtlasLayout, old: np.ndarray, new: np.ndarray) -> tupl
     """Slices whose texels differ between two atlases."""
     diff = (old != new).reshape(layout.rows, layout.ny, layout.cols, layout.nx).any(axis=(1, 3)).ravel()[:layout.nz]
     return tuple(int(z) for z in np.flatnonzero(diff))
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step ``tick`` → ``tick`` + 1 of a cell delta, decoded: the packed planes before and after it, the
+    rule in force at ``tick`` + 1, and whether the smoothing history restarts at ``tick`` (from ``base``) first."""
+
+    tick: int
+    rule: StepRule
+    base: np.ndarray
+    plane: np.ndarray
+    restart: bool
 
 
 class CellReplica:
@@ -113,9 +128,28 @@ class CellReplica:
         self._updates = {t: w for t, w in self._updates.items() if t > tick}
 
     # -- frames -------------------------------------------------------------------
+    # The smoothing: NumPy here; a GPU replica (client/gl_cell_replica.py) overrides these four.
     def compute_atlas(self, history: SmoothingHistory) -> np.ndarray:
         """The atlas of ``history``'s tick (NumPy; a GPU replica overrides this)."""
         return history.atlas(self.layout)
+
+    def history_of_keyframe(self, rule: StepRule, key: cells.CellKeyframe, tick: int):
+        """The smoothing history a decoded cell keyframe at ``tick`` starts."""
+        return history_from_keyframe(rule, key, tick, self.layout.nx)
+
+    def walk(self, steps: Iterable[Step]):
+        """The history after ``steps`` (decoded lazily, in order), leaving ``self.history`` as it was."""
+        assert self.history is not None
+        history, nx = _copy_history(self.history), self.layout.nx
+        for s in steps:
+            if s.restart:
+                history = SmoothingHistory(s.rule.smoothing, bitplanes.unpack(s.base, nx), s.tick)
+            history.push(bitplanes.unpack(s.plane, nx), s.tick + 1)
+        return history
+
+    def changed_tiles(self, atlas: np.ndarray) -> tuple[int, ...]:
+        """Slices whose texels differ between the replica's atlas and ``atlas`` (the next one)."""
+        return changed_tiles(self.layout, self.atlas, atlas)
 
     def apply(self, frame: m.CellKeyframe | m.CellDelta) -> Applied:
         """Apply a cell keyframe, or a cell delta whose base is this replica's tick.
@@ -136,7 +170,7 @@ class CellReplica:
         if atlas_hash(atlas) != frame.atlas_hash:
             self.valid = False
             return Applied(frame.tick, kind, (), False)
-        tiles = tuple(range(self.layout.nz)) if kind == "keyframe" else changed_tiles(self.layout, self.atlas, atlas)
+        tiles = tuple(range(self.layout.nz)) if kind == "keyframe" else self.changed_tiles(atlas)
         self.atlas, self.plane, self.history, self.tick, self.valid = atlas, plane, history, frame.tick, True
         self._forget_until(frame.tick)
         return Applied(frame.tick, kind, tiles, True)
@@ -148,7 +182,7 @@ class CellReplica:
             raise cells.CellCodecError(f"cell keyframe of {len(frame.payload)} bytes, the grid and window need at most {bound}",
                                        m.ErrorCode.TOO_LARGE)
         key = cells.decode_keyframe(frame.payload, self.shape, rule.frames, rule.spread)
-        return key.planes[0], history_from_keyframe(rule, key, frame.tick, self.layout.nx), "keyframe"
+        return key.planes[0], self.history_of_keyframe(rule, key, frame.tick), "keyframe"
 
     def _delta(self, frame: m.CellDelta):
         if not self.valid or frame.base_tick != self.tick or self.plane is None or self.history is None:
@@ -160,17 +194,17 @@ class CellReplica:
             if len(step) > bound:
                 raise cells.CellCodecError(f"cell delta step {n} of {len(step)} bytes, a step of this grid needs at most {bound}",
                                            m.ErrorCode.TOO_LARGE)
-        plane, history = self.plane, _copy_history(self.history)
-        nx = self.layout.nx
-        for n, step in enumerate(frame.steps):
-            t = frame.base_tick + n
-            rule = self.rule_at(t + 1)
-            new = cells.apply_delta(plane, self.shape, rule.shifts(t).tolist(), step)
-            if restarts(self.weather_at(t), self.weather_at(t + 1)):
-                history = SmoothingHistory(rule.smoothing, bitplanes.unpack(plane, nx), t)
-            history.push(bitplanes.unpack(new, nx), t + 1)
-            plane = new
-        return plane, history, "delta"
+        last: list[np.ndarray] = [self.plane]
+
+        def steps() -> Iterator[Step]:
+            for n, step in enumerate(frame.steps):
+                t = frame.base_tick + n
+                rule = self.rule_at(t + 1)
+                new = cells.apply_delta(last[0], self.shape, rule.shifts(t).tolist(), step)
+                yield Step(t, rule, last[0], new, restarts(self.weather_at(t), self.weather_at(t + 1)))
+                last[0] = new
+        history = self.walk(steps())
+        return last[0], history, "delta"
 
 
 def _copy_history(h: SmoothingHistory) -> SmoothingHistory:

@@ -183,6 +183,20 @@ class GLSmoothing:
         self._all_changed = True
         self._update(force=True)
 
+    def load(self, history) -> None:
+        """Take over a :class:`~flatcloud.proto.smoothing.SmoothingHistory` (a cell keyframe's): its smoothing,
+        planes, spread snapshots and ticks; the next push continues exactly as the history's would."""
+        planes = list(history.history)                 # newest first, bool (nz, ny, nx)
+        self.configure(history.smoothing, planes[0], history.tick)
+        for back, plane in enumerate(planes[:self.ring_len]):
+            self._ring.write(self._words(plane).tobytes(), offset=((-back) % self.ring_len) * self.plane_bytes)
+        if self.spread > 1:
+            for buf, sums in zip(self._snapshots, history.snapshots):
+                buf.write(np.ascontiguousarray(sums, "<u4").tobytes())
+        self.tick, self.published_tick, self.restart_tick = history.tick, history.published_tick, history.restart_tick
+        self._all_changed = True
+        self._update(force=True)
+
     def push(self, cld, tick: int) -> None:
         """The cld plane of ``tick`` (the tick just reached); finishes a spread snapshot when one is due."""
         words = self._words(cld)

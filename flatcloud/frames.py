@@ -40,16 +40,22 @@ def scene_frames(path: str, frames: int, ticks: int):
         yield pipe.tick, pipe.atlas(), None
 
 
-def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, codecs=None, on_welcome=None):
+def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, codecs=None, on_welcome=None, gl=None):
     """Frames as the server streams them (``codecs`` offered, default both); blocks the calling thread (runs its own
     event loop).  Only frames that applied with the right hash are yielded: nothing of a failed replica is shown.
-    ``on_welcome``, if given, is called with the server's Welcome before the layout is yielded."""
-    from flatcloud.client.session import StreamViewer, Update
+    ``on_welcome``, if given, is called with the server's Welcome before the layout is yielded.
+
+    ``gl``, a :class:`~flatcloud.client.gl_cell_replica.GLThread` of this thread's context: cell-codec frames are
+    smoothed on its GPU straight into ``gl.renderer_for(layout).density``, and yielded with no tiles to upload
+    (``()``; the atlas is the hash-checked read-back).  Without it the NumPy replica smooths."""
+    from flatcloud.client.gl_cell_replica import GLCellReplica, GLStreamViewer
+    from flatcloud.client.session import DEFAULT_CODECS, StreamViewer, Update
     from flatcloud.client.watch import CONNECTION_ERRORS, unreachable
 
-    from flatcloud.client.session import DEFAULT_CODECS
-
-    viewer = StreamViewer(url, "render", token, reconnect=reconnect, codecs=codecs or DEFAULT_CODECS)
+    if gl is not None:
+        viewer: StreamViewer = GLStreamViewer(url, "render", token, reconnect=reconnect, codecs=codecs or DEFAULT_CODECS, gl=gl)
+    else:
+        viewer = StreamViewer(url, "render", token, reconnect=reconnect, codecs=codecs or DEFAULT_CODECS)
     loop = asyncio.new_event_loop()
     stream = cast(AsyncGenerator[Update, None], viewer.updates())
     try:
@@ -67,13 +73,18 @@ def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, cod
         if on_welcome is not None:
             on_welcome(viewer.welcome)
         yield replica.layout
-        yield first.tick, replica.atlas, None
+        yield first.tick, replica.atlas, (() if isinstance(replica, GLCellReplica) else None)
         for _ in range(frames - 1):
             u, replica = next_update()
-            yield u.tick, replica.atlas, (None if u.kind == "keyframe" else u.tiles)
+            if isinstance(replica, GLCellReplica):      # already in the renderer's density texture
+                yield u.tick, replica.atlas, ()
+            else:
+                yield u.tick, replica.atlas, (None if u.kind == "keyframe" else u.tiles)
     finally:
         with contextlib.suppress(Exception):
             loop.run_until_complete(stream.aclose())
+        if isinstance(viewer.replica, GLCellReplica):
+            viewer.replica.release()
         # Whatever the connection left running (keep-alive, closing handshake) ends here, not at exit.
         pending = asyncio.all_tasks(loop)
         for task in pending:

@@ -86,6 +86,13 @@ def add_light_arguments(p) -> None:
     p.add_argument("--background", default=",".join(map(str, DEFAULT_BACKGROUND)), help="sky colour R,G,B, linear")
 
 
+def add_smoothing_argument(p) -> None:
+    """``--smoothing-on``, shared by ``render`` and ``view``."""
+    p.add_argument("--smoothing-on", choices=("gl", "numpy"), default="gl",
+                   help="cell codec: smooth on the GPU (gl: compute shaders writing the renderer's density texture, "
+                        "no upload) or in NumPy (then only the changed tiles are uploaded); default gl")
+
+
 def add_arguments(p) -> None:
     p.add_argument("source", help="ws://host:port (several, comma-separated: fail over between them), a scene .toml or a state .npz")
     p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
@@ -99,6 +106,7 @@ def add_arguments(p) -> None:
                         "sun, sky (--background), camera and albedo, SPP samples per pixel; a reference for the light model")
     p.add_argument("--no-reconnect", action="store_true", help="server source: exit (code 3) when the connection fails instead of retrying")
     add_codec_argument(p)
+    add_smoothing_argument(p)
     add_light_arguments(p)
 
 
@@ -137,7 +145,7 @@ def run(args) -> int:
     from flatcloud.client.images import save_frame, save_lit
     from flatcloud.client.lighting import major_axis
     from flatcloud.client.render_twin import opacity
-    from flatcloud.client.renderer import Renderer, check_view
+    from flatcloud.client.renderer import Renderer, check_view, create_headless_context
 
     settings = settings_from(args)
     if args.path_trace:
@@ -152,13 +160,19 @@ def run(args) -> int:
         raise BadInput(f"{args.lit_out}: the lit volume is written as .npz")
     a.writable(args.lit_out, "--lit-out")
     src = args.source
+    gl = None
     if src.startswith(("ws://", "wss://")):
+        if getattr(args, "smoothing_on", "gl") == "gl":        # cell-codec frames smoothed into the renderer's texture
+            from flatcloud.client.gl_cell_replica import GLThread
+
+            gl = GLThread(create_headless_context())
+
         def welcomed(welcome) -> None:           # the flags not given take the server's light
             nonlocal settings
             settings = settings_from(args, welcome.scene.light if welcome is not None else None)
 
         frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args),
-                                       on_welcome=welcomed)
+                                       on_welcome=welcomed, gl=gl)
     elif src.endswith(".toml"):
         frames = sources.scene_frames(src, args.frames, args.ticks)
     elif src.endswith(".npz"):
@@ -168,7 +182,7 @@ def run(args) -> int:
     try:
         layout = next(frames)
         camera = Camera.parse(args.camera, (layout.nx, layout.ny, layout.nz))
-        renderer = Renderer(layout)
+        renderer = gl.renderer_for(layout) if gl is not None else Renderer(layout)
         slices = args.slices or (layout.nx, layout.ny, layout.nz)[major_axis(camera.forward)]
         check_view(size, slices)
         tick = None

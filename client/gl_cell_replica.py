@@ -1,0 +1,234 @@
+"""The cell codec's replica with its smoothing on the GPU: what ``view`` and ``render`` draw from.
+
+Theory of operation
+-------------------
+:class:`GLCellReplica` is :class:`~flatcloud.client.cell_replica.CellReplica`
+(same frame checks, same weather timeline, same step walk) whose smoothing
+history is a :class:`~flatcloud.client.gl_smoothing.GLSmoothing` writing
+straight into the renderer's density texture, so nothing is re-uploaded:
+
+* a CellKeyframe's history (proto's ``history_from_keyframe``) is loaded into
+  the GPU (:meth:`GLSmoothing.load`);
+* a CellDelta's steps are all decoded first (on the calling thread, every
+  size checked before anything is decompressed), then pushed in one go, with
+  a history restart where the scene changed the smoothing;
+* the integer atlas is read back and its BLAKE2b-128 checked against the
+  frame's, as the NumPy replica does.  On a mismatch (or any failure once the
+  GPU was touched) the density texture is rewritten with the last good atlas
+  before the call returns, so nothing from a failed replica is ever drawn;
+  the replica is then invalid and only a keyframe (which rewrites every
+  texel) brings it back.
+
+Threads: GL calls must run on the thread that owns the context.  All of them
+go through a :class:`GLThread`: called from that thread they run at once
+(``render``: the stream's event loop runs on the GL thread between frames);
+called from another (``view``: the network thread) they are queued, and the
+calling thread waits until the GL thread runs them in :meth:`GLThread.run_pending`
+(once per drawn frame).  So the network thread decodes and hashes, the GL
+thread only smooths and reads back.
+
+:class:`GLStreamViewer` is the :class:`~flatcloud.client.session.StreamViewer`
+that builds these replicas for cell-codec connections (the atlas codec keeps
+its :class:`~flatcloud.client.replica.AtlasReplica`, uploaded as before).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Callable, Iterable
+from concurrent.futures import CancelledError, Future
+from typing import Any
+
+import numpy as np
+
+from flatcloud.client.cell_replica import CellReplica, Step
+from flatcloud.client.replica import Applied
+from flatcloud.client.session import StreamViewer
+from flatcloud.proto import cells
+from flatcloud.proto import messages as m
+from flatcloud.proto.atlas import AtlasLayout
+from flatcloud.proto.cell_stream import StepRule
+
+#: ``--smoothing-on`` choices: where a cell-codec viewer smooths.
+SMOOTHING_ON = ("gl", "numpy")
+
+
+class GLClosed(RuntimeError):
+    """The GL thread stopped serving calls (the window closed)."""
+
+
+class GLThread:
+    """Runs GL work on the thread that owns the context (the one that created this object).
+
+    ``ctx`` may be given later (``view`` opens its window once the Welcome
+    came); :meth:`renderer_for` makes (and keeps) the renderer of a layout on
+    that context.  ``wake``, if given, is set whenever a call is queued.
+    """
+
+    def __init__(self, ctx=None, wake: threading.Event | None = None) -> None:
+        self.ctx = ctx
+        self.owner = threading.get_ident()
+        self.wake = wake
+        self.renderer: Any = None
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def call(self, fn: Callable[[], Any]) -> Any:
+        if threading.get_ident() == self.owner:
+            return fn()
+        fut: Future = Future()
+        with self._lock:
+            if self._closed:
+                raise GLClosed("the GL thread is closed")
+            self._calls.put((fn, fut))
+        if self.wake is not None:
+            self.wake.set()
+        try:
+            return fut.result()
+        except CancelledError:
+            raise GLClosed("the GL thread closed before running the call") from None
+
+    def run_pending(self) -> int:
+        """Run the queued calls (on the GL thread); returns how many ran."""
+        n = 0
+        while True:
+            try:
+                fn, fut = self._calls.get_nowait()
+            except queue.Empty:
+                return n
+            if fut.set_running_or_notify_cancel():
+                try:
+                    fut.set_result(fn())
+                except BaseException as exc:       # handed to the caller's thread
+                    fut.set_exception(exc)
+            n += 1
+
+    def close(self) -> None:
+        """Serve no more calls; the waiting ones fail with :class:`GLClosed`."""
+        with self._lock:
+            self._closed = True
+        while True:
+            try:
+                _, fut = self._calls.get_nowait()
+            except queue.Empty:
+                return
+            fut.cancel()
+
+    def renderer_for(self, layout: AtlasLayout):
+        """The renderer of ``layout`` on this context, made on first use (GL thread only)."""
+        from flatcloud.client.renderer import Renderer
+
+        if self.renderer is None or self.renderer.layout != layout:
+            if self.ctx is None:
+                raise GLClosed("no GL context yet")
+            self.renderer = Renderer(layout, self.ctx)
+        return self.renderer
+
+
+def supports_compute(ctx) -> bool:
+    """Whether ``ctx`` runs compute shaders (OpenGL 4.3), as GLSmoothing needs."""
+    return ctx.version_code >= 430
+
+
+class GLCellReplica(CellReplica):
+    """A cell replica smoothing into the renderer's density texture (``gl.renderer_for(layout).density``)."""
+
+    def __init__(self, layout: AtlasLayout, scene: m.SceneSummary, gl: GLThread) -> None:
+        super().__init__(layout, scene)
+        self.gl = gl
+        self.gls: Any = None                # the GLSmoothing, made on the GL thread by the first keyframe
+        self.renderer: Any = None
+
+    # -- the GPU side (GL thread only) ---------------------------------------------
+    def _smoothing(self):
+        from flatcloud.client.gl_smoothing import GLSmoothing
+
+        if self.gls is None:
+            self.renderer = self.gl.renderer_for(self.layout)
+            self.gls = GLSmoothing(self.gl.ctx, self.layout, None, density=self.renderer.density)
+        return self.gls
+
+    def _restore(self) -> None:
+        """The density of the last good atlas (zeros before any), drawn until a keyframe applies."""
+        if self.renderer is not None:
+            self.renderer.density.write((self.atlas.astype(np.float32) / np.float32(self.layout.max_value)).astype("f4").tobytes())
+            self.renderer.lit_valid = False
+
+    def release(self) -> None:
+        def free():
+            if self.gls is not None:
+                self.gls.release()
+                self.gls = None
+        self.gl.call(free)
+
+    # -- CellReplica's smoothing hooks -----------------------------------------------
+    def history_of_keyframe(self, rule: StepRule, key: cells.CellKeyframe, tick: int):
+        history = super().history_of_keyframe(rule, key, tick)     # NumPy: the spread snapshots' sums, once
+
+        def run():
+            gls = self._smoothing()
+            gls.load(history)
+            return gls
+        return self.gl.call(run)
+
+    def walk(self, steps: Iterable[Step]):
+        decoded = list(steps)               # every step decoded (or refused) before the GPU is touched
+
+        def run():
+            gls = self._smoothing()
+            for s in decoded:
+                if s.restart:
+                    gls.configure(s.rule.smoothing, s.base, s.tick)
+                gls.push(s.plane, s.tick + 1)
+            return gls
+        return self.gl.call(run)
+
+    def compute_atlas(self, history) -> np.ndarray:
+        return self.gl.call(history.atlas)
+
+    def changed_tiles(self, atlas: np.ndarray) -> tuple[int, ...]:
+        def run():
+            tiles = self.gls.changed_tiles()
+            if tiles:
+                self.renderer.lit_valid = False
+            return tiles
+        return self.gl.call(run)
+
+    def apply(self, frame: m.CellKeyframe | m.CellDelta) -> Applied:
+        touched = self.gls is not None or isinstance(frame, m.CellKeyframe)
+        try:
+            applied = super().apply(frame)
+        except GLClosed:
+            self.valid = False
+            raise
+        except BaseException:
+            if touched:
+                self.gl.call(self._restore)
+            raise
+        if not applied.hash_ok:
+            self.gl.call(self._restore)
+        elif applied.kind == "keyframe":
+            self.gl.call(self._keyframe_shown)
+        return applied
+
+    def _keyframe_shown(self) -> None:
+        self.gls.changed_tiles()            # the flags of the keyframe's forced write
+        self.renderer.lit_valid = False
+
+
+class GLStreamViewer(StreamViewer):
+    """A StreamViewer whose cell-codec replicas smooth on ``gl``'s GPU (:class:`GLCellReplica`)."""
+
+    def __init__(self, *args, gl: GLThread, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.gl = gl
+
+    def _welcomed(self, welcome: m.Welcome, ws, session) -> None:
+        old = self.replica
+        super()._welcomed(welcome, ws, session)
+        if isinstance(old, GLCellReplica) and old is not self.replica:
+            old.release()
+        if welcome.codec is m.Codec.CELLS:
+            self.replica = GLCellReplica(welcome.scene.layout, welcome.scene, self.gl)

@@ -1,0 +1,181 @@
+"""The cell codec's GL replica (client/gl_cell_replica.py): exact against the server at every frame, straight into the
+renderer's density texture, nothing shown from a replica that failed its hash, GL work kept on the GL thread, and
+``render`` of a live cells stream drawing the very frames the atlas codec gives."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from flatcloud.client.camera import Camera
+from flatcloud.client.gl_cell_replica import GLCellReplica, GLClosed, GLThread
+from flatcloud.client.lighting import LightSettings
+from flatcloud.client.renderer import Renderer
+from flatcloud.files import read_image
+from flatcloud.proto import messages as m
+from flatcloud.proto.smoothing import SmoothingKernel
+from flatcloud.server.scene import load_scene
+from helpers import offline_atlases, small_scene, start_daemon
+from test_cell_stream import Room, summary
+
+
+def density_of(replica: GLCellReplica) -> np.ndarray:
+    return np.frombuffer(replica.renderer.density.read(), "f4").reshape(replica.layout.shape)
+
+
+def normalised(atlas: np.ndarray, layout) -> np.ndarray:
+    return (atlas.astype(np.float32) / np.float32(layout.max_value)).astype("f4")
+
+
+def gl_viewer(room: Room, gl, period: int = 1) -> GLCellReplica:
+    first, scene = [e for e in room.timeline if e[0] <= room.sim.tick][-1]
+    rep = GLCellReplica(scene.layout, summary(scene), GLThread(gl))
+    room.viewers.append([rep, first, period, 0, 0])
+    return rep
+
+
+@pytest.mark.parametrize("kw", [
+    dict(),                                                       # gaussian r1 f2 (make_scene's)
+    dict(radius=2, frames=3, kernel=SmoothingKernel.BOX),
+    dict(frames=2, spread=3),
+    dict(bits=16, spread=2),
+    dict(smoothing=False),
+], ids=["gaussian", "box", "spread", "16bit-spread", "none"])
+def test_the_gl_replica_is_exact_at_every_frame_and_in_the_density_texture(gl, kw):
+    smoothing_on = kw.pop("smoothing", True)
+    scene = small_scene(size=(20, 14, 6), **kw)
+    if not smoothing_on:
+        from flatcloud.server.scene import Effect
+
+        scene = replace(scene, effects=frozenset(scene.effects) - {Effect.SMOOTHING})
+    room = Room(scene)
+    viewers = [gl_viewer(room, gl)]                 # from tick 0
+    for t in range(14):
+        if t == 5:
+            viewers.append(gl_viewer(room, gl))     # joins late: a keyframe mid-stream (spread state included)
+            viewers.append(gl_viewer(room, gl, period=3))   # multi-step deltas
+        room.tick()                                 # asserts hash_ok and the truth's atlas for every viewer
+        for rep in viewers:
+            if rep.valid:
+                np.testing.assert_array_equal(density_of(rep), normalised(room.truth[rep.tick], rep.layout))
+    assert all(v[4] > 0 for v in room.viewers)
+
+
+def test_the_gl_replica_follows_a_smoothing_change_mid_stream(gl):
+    scene = small_scene(size=(20, 14, 6))
+    room = Room(scene)
+    rep = gl_viewer(room, gl)
+    for t in range(12):
+        if t == 4:
+            room.change(replace(room.sim.scene, smoothing=replace(room.sim.scene.smoothing, radius=2, frames=3)))
+        if t == 8:
+            room.change(replace(room.sim.scene, smoothing=replace(room.sim.scene.smoothing, spread=2)))
+        room.tick()
+        np.testing.assert_array_equal(density_of(rep), normalised(room.truth[rep.tick], rep.layout))
+    assert room.viewers[0][3] == 1                  # one keyframe: the restarts were followed from the deltas
+
+
+def test_a_hash_failure_shows_nothing_and_only_a_keyframe_recovers(gl):
+    scene = small_scene(size=(20, 14, 6))
+    room = Room(scene)
+    rep = gl_viewer(room, gl)
+    for _ in range(4):
+        room.tick()
+    good_tick, good = rep.tick, room.truth[rep.tick]
+    room.viewers.clear()                            # the test feeds it from here
+    room.sim.step()
+    room._push()
+    frame = m.decode(room.encoder.frame_for(rep.tick).data)
+    assert isinstance(frame, m.CellDelta)
+    bad = replace(frame, atlas_hash=bytes(16))
+    applied = rep.apply(bad)
+    assert not applied.hash_ok and not rep.valid
+    assert rep.tick == good_tick and np.array_equal(rep.atlas, good)
+    np.testing.assert_array_equal(density_of(rep), normalised(good, rep.layout))     # the last good atlas, not the bad one
+    with pytest.raises(ValueError):
+        rep.apply(frame)                            # invalid: no delta applies, only a keyframe
+    key = m.decode(room.encoder.frame_for(None).data)
+    assert isinstance(key, m.CellKeyframe) and rep.apply(key).hash_ok
+    np.testing.assert_array_equal(density_of(rep), normalised(room.truth[key.tick], rep.layout))
+
+
+def test_gl_work_from_another_thread_runs_on_the_gl_thread(gl):
+    scene = small_scene(size=(20, 14, 6))
+    room = Room(scene)
+    gl_thread = GLThread(gl)
+    rep = GLCellReplica(scene.layout, summary(scene), gl_thread)
+    frames, results = [], []
+    for _ in range(4):
+        room.tick()
+        frames.append(m.decode(room.encoder.frame_for(frames[-1].tick if frames else None).data))
+    ran_on = []
+    real_call = gl_thread.call
+
+    def traced(fn):
+        return real_call(lambda: (ran_on.append(threading.get_ident()), fn())[1])
+    gl_thread.call = traced
+
+    def network():
+        results.extend(rep.apply(f).hash_ok for f in frames)
+    worker = threading.Thread(target=network)
+    worker.start()
+    while worker.is_alive():
+        gl_thread.run_pending()
+        worker.join(0.001)
+    gl_thread.run_pending()
+    assert results == [True] * 4 and rep.tick == frames[-1].tick
+    assert ran_on and set(ran_on) == {threading.get_ident()}
+    np.testing.assert_array_equal(rep.atlas, room.truth[rep.tick])
+    gl_thread.close()                               # a closed GL thread refuses, it does not hang
+    out = []
+    worker = threading.Thread(target=lambda: out.append(pytest.raises(GLClosed, rep.apply, frames[0])))
+    worker.start()
+    worker.join(30)
+    assert out and not rep.valid
+
+
+SCENE = "[grid]\nsize = [24, 20, 10]\n[sim]\nseed = 2\ntick_hz = 50\n[[ellipsoids]]\ncenter = [12, 10, 4]\nradii = [8, 7, 3]\np_ext = 0.001\np_hum = 0.3\np_act = 0.02\n"
+VIEW = ["--size", "40x30", "--camera", "orbit:30,30", "--light", "0.3,0.4,0.8", "--albedo", "0.9", "--extinction", "3"]
+
+
+def test_render_of_a_cells_stream_on_the_gpu_draws_the_atlas_codecs_frames(tmp_path, gl):
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE)
+    server, (port,) = start_daemon(tmp_path, str(path), "--port", "0")
+    runs = {}
+    try:
+        url = f"ws://127.0.0.1:{port}"
+        for name, flags in (("gl", ["--codec", "cells", "--smoothing-on", "gl"]), ("atlas", ["--codec", "atlas"])):
+            proc = subprocess.run([sys.executable, "-m", "flatcloud", "render", url, "--frames", "4", "--out", str(tmp_path / f"{name}.png"),
+                                   *VIEW, *flags], capture_output=True, text=True, timeout=180)
+            assert proc.returncode == 0, proc.stderr
+            assert "hash mismatch" not in proc.stderr
+            runs[name] = [int(line.split()[1].rstrip(":")) for line in proc.stdout.splitlines() if line.startswith("tick")]
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert all(len(t) == 4 and t == sorted(t) for t in runs.values())
+    # Each frame is the image of the server's atlas at its tick, drawn by the atlas codec's path (an upload):
+    # so both runs draw the same frame wherever they reach the same tick.
+    scene = load_scene(path)
+    truth = offline_atlases(scene, max(max(t) for t in runs.values()))
+    renderer = Renderer(scene.layout, gl)
+    settings = LightSettings(direction=(0.3, 0.4, 0.8), albedo=0.9, extinction=3.0)
+    camera = Camera.parse("orbit:30,30", (scene.nx, scene.ny, scene.nz))
+    from flatcloud.client.images import save_frame
+    from flatcloud.client.lighting import major_axis
+    from flatcloud.commands.render import DEFAULT_BACKGROUND
+
+    slices = (scene.nx, scene.ny, scene.nz)[major_axis(camera.forward)]
+    for name, ticks in runs.items():
+        for i, tick in enumerate(ticks):
+            renderer.upload_atlas(truth[tick])
+            want = tmp_path / f"want_{name}_{i}.png"
+            save_frame(want, renderer.view_pass(camera, (40, 30), slices, settings, DEFAULT_BACKGROUND))
+            got = read_image(tmp_path / f"{name}_{i:04d}.png")
+            assert np.array_equal(got, read_image(want)), f"{name} frame {i} (tick {tick}) differs from the atlas's"
