@@ -71,6 +71,7 @@ class GLThread:
         self.owner = threading.get_ident()
         self.wake = wake
         self.renderer: Any = None
+        self._tiles: tuple[int, ...] = ()
         self._calls: queue.SimpleQueue = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._closed = False
@@ -164,58 +165,50 @@ class GLCellReplica(CellReplica):
         self.gl.call(free)
 
     # -- CellReplica's smoothing hooks -----------------------------------------------
+    # The history a frame yields is a job for the GL thread (a keyframe's NumPy history to load, or a delta's
+    # decoded steps); compute_atlas runs it, reads the atlas back and takes the changed-tile flags in ONE call,
+    # so a network thread waits for the GL thread once per frame.
     def history_of_keyframe(self, rule: StepRule, key: cells.CellKeyframe, tick: int):
-        history = super().history_of_keyframe(rule, key, tick)     # NumPy: the spread snapshots' sums, once
-
-        def run():
-            gls = self._smoothing()
-            gls.load(history)
-            return gls
-        return self.gl.call(run)
+        return ("load", super().history_of_keyframe(rule, key, tick))     # NumPy: the spread snapshots' sums, once
 
     def walk(self, steps: Iterable[Step]):
-        decoded = list(steps)               # every step decoded (or refused) before the GPU is touched
+        return ("walk", list(steps))        # every step decoded (or refused) before the GPU is touched
+
+    def compute_atlas(self, history) -> np.ndarray:
+        kind, job = history
 
         def run():
             gls = self._smoothing()
-            for s in decoded:
-                if s.restart:
-                    gls.configure(s.rule.smoothing, s.base, s.tick)
-                gls.push(s.plane, s.tick + 1)
-            return gls
+            if kind == "load":
+                gls.load(job)
+            else:
+                for s in job:
+                    if s.restart:
+                        gls.configure(s.rule.smoothing, s.base, s.tick)
+                    gls.push(s.plane, s.tick + 1)
+            atlas = gls.atlas()
+            self._tiles = gls.changed_tiles()
+            if self._tiles:
+                self.renderer.lit_valid = False
+            return atlas
         return self.gl.call(run)
-
-    def compute_atlas(self, history) -> np.ndarray:
-        return self.gl.call(history.atlas)
 
     def changed_tiles(self, atlas: np.ndarray) -> tuple[int, ...]:
-        def run():
-            tiles = self.gls.changed_tiles()
-            if tiles:
-                self.renderer.lit_valid = False
-            return tiles
-        return self.gl.call(run)
+        return self._tiles
 
     def apply(self, frame: m.CellKeyframe | m.CellDelta) -> Applied:
-        touched = self.gls is not None or isinstance(frame, m.CellKeyframe)
         try:
             applied = super().apply(frame)
         except GLClosed:
             self.valid = False
             raise
         except BaseException:
-            if touched:
+            if self.gls is not None:
                 self.gl.call(self._restore)
             raise
         if not applied.hash_ok:
             self.gl.call(self._restore)
-        elif applied.kind == "keyframe":
-            self.gl.call(self._keyframe_shown)
         return applied
-
-    def _keyframe_shown(self) -> None:
-        self.gls.changed_tiles()            # the flags of the keyframe's forced write
-        self.renderer.lit_valid = False
 
 
 class GLStreamViewer(StreamViewer):

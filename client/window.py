@@ -6,7 +6,11 @@ The frame rate is shown in the window title.
 
 The stream is followed on a background thread (its own asyncio loop); the
 render loop takes the newest atlas and uploads only the tiles that changed
-since the last frame it drew.
+since the last frame it drew.  With the cell codec and ``smoothing_on="gl"``
+(the default) nothing is uploaded: the network thread decodes and hashes, and
+hands each frame's smoothing to the render loop (a
+:class:`~flatcloud.client.gl_cell_replica.GLThread`, served once per drawn
+frame), which computes it straight into the renderer's density texture.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import numpy as np
 
 from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import MODES, LightSettings
+from flatcloud.client.gl_cell_replica import GLCellReplica, GLThread, GLStreamViewer
 from flatcloud.client.session import DEFAULT_CODECS, StreamViewer
 from flatcloud.errors import FlatcloudError, Unreachable
 
@@ -59,6 +64,12 @@ class LatestAtlas:
                 self.dirty |= set(tiles)
         self.ready.set()
 
+    def publish_resident(self, layout, tick) -> None:
+        """A frame already computed into the renderer's density texture (the GL replica): nothing to upload."""
+        with self.lock:
+            self.layout, self.tick = layout, tick
+        self.ready.set()
+
     def take(self):
         with self.lock:
             if self.atlas is None or (self.dirty is not None and not self.dirty):
@@ -68,12 +79,16 @@ class LatestAtlas:
             return out
 
 
-def follow(url: str, token: str, mailbox: LatestAtlas, stop: threading.Event, codecs=None) -> None:
+def follow(url: str, token: str, mailbox: LatestAtlas, stop: threading.Event, codecs=None, gl: GLThread | None = None) -> None:
     async def run():
-        viewer = StreamViewer(url, "view", token, codecs=codecs or DEFAULT_CODECS)
+        codec_list = codecs or DEFAULT_CODECS
+        viewer = GLStreamViewer(url, "view", token, codecs=codec_list, gl=gl) if gl is not None else \
+            StreamViewer(url, "view", token, codecs=codec_list)
         async with contextlib.aclosing(viewer.updates()) as stream:
             async for u in stream:
-                if u.hash_ok:
+                if u.hash_ok and isinstance(viewer.replica, GLCellReplica):
+                    mailbox.publish_resident(viewer.replica.layout, u.tick)
+                elif u.hash_ok:
                     mailbox.publish(viewer.replica.layout, viewer.replica.atlas, u.tick,
                                     None if u.kind == "keyframe" else u.tiles)
                 if stop.is_set():
@@ -86,7 +101,8 @@ def follow(url: str, token: str, mailbox: LatestAtlas, stop: threading.Event, co
 
 
 def run_window(url: str, settings: LightSettings, camera_text: str, slices: int | None, size: tuple[int, int],
-               background, token: str = "", exit_after: int | None = None, screenshot: str | None = None, codecs=None) -> int:
+               background, token: str = "", exit_after: int | None = None, screenshot: str | None = None, codecs=None,
+               smoothing_on: str = "gl") -> int:
     import glfw
     import moderngl
 
@@ -100,7 +116,9 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
         raise NoDisplay(f"GLFW could not open the display {os.environ.get('DISPLAY') or os.environ.get('WAYLAND_DISPLAY')}; "
                         "use flatcloud render for headless frames")
     mailbox, stop = LatestAtlas(), threading.Event()
-    net = threading.Thread(target=follow, args=(url, token, mailbox, stop, codecs), daemon=True, name="flatcloud-net")
+    # GL calls of the cell replica wake this thread as a frame does (the first keyframe needs the context)
+    gl = GLThread(wake=mailbox.ready) if smoothing_on == "gl" else None
+    net = threading.Thread(target=follow, args=(url, token, mailbox, stop, codecs, gl), daemon=True, name="flatcloud-net")
     try:
         net.start()
         if not mailbox.ready.wait(STREAM_WAIT_S) or mailbox.error is not None:
@@ -117,8 +135,18 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
         glfw.make_context_current(window)
         glfw.swap_interval(0)
         ctx = moderngl.create_context(require=GL_REQUIRE)
-        layout = mailbox.layout
-        renderer = Renderer(layout, ctx)
+        if gl is not None:              # serve the replica's first calls: they make the renderer of its layout
+            gl.ctx = ctx
+            deadline = time.monotonic() + STREAM_WAIT_S
+            while gl.renderer is None and mailbox.layout is None and mailbox.error is None and time.monotonic() < deadline:
+                if not gl.run_pending():
+                    time.sleep(0.002)
+            if mailbox.error is not None:
+                raise Unreachable(f"lost the stream from {url}: {mailbox.error}")
+            renderer = gl.renderer if gl.renderer is not None else gl.renderer_for(mailbox.layout)
+        else:
+            renderer = Renderer(mailbox.layout, ctx)
+        layout = renderer.layout
         n = np.array([layout.nx, layout.ny, layout.nz], float)
         start_cam = Camera.parse(camera_text, tuple(n))
         state = {"settings": settings, "slices": slices or int(n.max()), "mode": MODES.index(settings.mode)}
@@ -178,6 +206,9 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
         frames, fps_t, fps_n, tick = 0, time.perf_counter(), 0, None
         while not glfw.window_should_close(window):
             glfw.poll_events()
+            if gl is not None:
+                gl.run_pending()        # the cell replica's smoothing, into renderer.density
+                tick = mailbox.tick
             update = mailbox.take()
             if update is not None:
                 atlas, tick, tiles = update
@@ -209,4 +240,6 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
         return 0
     finally:
         stop.set()
+        if gl is not None:
+            gl.close()                  # the network thread, if waiting on a GL call, is released
         glfw.terminate()

@@ -179,3 +179,29 @@ def test_render_of_a_cells_stream_on_the_gpu_draws_the_atlas_codecs_frames(tmp_p
             save_frame(want, renderer.view_pass(camera, (40, 30), slices, settings, DEFAULT_BACKGROUND))
             got = read_image(tmp_path / f"{name}_{i:04d}.png")
             assert np.array_equal(got, read_image(want)), f"{name} frame {i} (tick {tick}) differs from the atlas's"
+
+
+@pytest.mark.parametrize("smoothing_on", ["gl", "numpy"])
+def test_view_window_of_a_cells_stream(tmp_path, smoothing_on):
+    """The window with the cell codec, smoothing on the GPU (GL calls served by the render loop) or in NumPy."""
+    import shutil
+
+    if shutil.which("xvfb-run") is None:
+        pytest.skip("xvfb-run is not installed; the windowed viewer needs an X display")
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE)
+    server, (port,) = start_daemon(tmp_path, str(path), "--port", "0")
+    try:
+        shot = tmp_path / "window.png"
+        proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 800x600x24", sys.executable, "-m", "flatcloud", "view",
+                               f"ws://127.0.0.1:{port}", "--exit-after", "10", "--screenshot", str(shot), "--codec", "cells",
+                               "--smoothing-on", smoothing_on, "--size", "320x240", "--camera", "orbit:-40,30,0.8"],
+                              capture_output=True, text=True, timeout=120)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    assert "hash mismatch" not in proc.stderr
+    img = read_image(shot)
+    sky = img[0, 0].astype(int)
+    assert (np.abs(img.astype(int) - sky).sum(axis=-1) > 30).mean() > 0.01    # a cloud in the window, not just sky

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from flatcloud.commands import args as a
-from flatcloud.commands.render import _size, add_light_arguments, background_from, settings_from
+from flatcloud.commands.render import _size, add_light_arguments, add_smoothing_argument, background_from, settings_from
 from flatcloud.commands.watch import add_codec_argument, codecs_of
 
 
@@ -13,6 +13,7 @@ def add_arguments(p) -> None:
     p.add_argument("--exit-after", type=a.integer(1), help="close after this many frames (scripts, tests)")
     p.add_argument("--screenshot", help="with --exit-after: save the last frame (.png/.exr)")
     add_codec_argument(p)
+    add_smoothing_argument(p)
     add_light_arguments(p)
     p.set_defaults(size="1024x768")
 
@@ -28,4 +29,4 @@ def run(args) -> int:
         check_image_path(args.screenshot)
         a.writable(args.screenshot, "--screenshot")
     return run_window(args.url, settings, args.camera, args.slices, size, background, args.token, args.exit_after, args.screenshot,
-                      codecs=codecs_of(args))
+                      codecs=codecs_of(args), smoothing_on=args.smoothing_on)
