@@ -8,7 +8,10 @@ every tick; the last ``--ticks`` of ``--warmup + --ticks`` are timed, medians of
 * GL: ``GLSmoothing.push`` + ``changed_tiles`` with the pipeline drained
   (``ctx.finish``): the atlas and the renderer's density texture are then current;
 * GL + read-back: the same plus ``atlas()`` (what hashing the replica every frame costs);
-* the light pass of the same volume (``Renderer.light_pass``, as ``bench render`` times it).
+* the light pass of the same volume (``Renderer.light_pass``, as ``bench render`` times it);
+* a viewer's whole frame, decode + smoothing + hash: the tick's CellDelta (from a
+  ``CellEncoder`` fed as the service feeds it) applied by the NumPy ``CellReplica``
+  (``watch``) and by the ``GLCellReplica`` writing a renderer's density (``view``/``render``).
 
 Every GL atlas is compared with the pipeline's: the table says whether all were exact.
 """
@@ -51,7 +54,14 @@ def run(args) -> int:
     from flatcloud.proto import bitplanes
     from flatcloud.proto.smoothing import SmoothingHistory
     from flatcloud.server.pipeline import Pipeline
+    from flatcloud.client.cell_replica import CellReplica
+    from flatcloud.client.gl_cell_replica import GLCellReplica, GLThread
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.cell_stream import settings_of
+    from flatcloud.proto.delta import atlas_hash
+    from flatcloud.server.cell_encoder import CellEncoder
     from flatcloud.server.scene import Effect, default_scene, load_scene
+    from flatcloud.server.service import step_rule
 
     ctx = create_headless_context()
     device = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
@@ -70,11 +80,31 @@ def run(args) -> int:
         history = SmoothingHistory(smoothing, pipe.state().cld, pipe.tick)
         gls = GLSmoothing(ctx, layout, smoothing, bitplanes.pack(pipe.state().cld), pipe.tick)
         numpy_times, gl_times, readback_times, exact = [], [], [], True
+        summary = m.SceneSummary(layout, scene.tick_hz, tuple(sorted(e.value for e in scene.effects)), m.Light(), scene.seed,
+                                 scene.source, settings_of(scene.smoothing, scene.wind))
+        encoder = CellEncoder(scene.shape, layout.shape[0] * layout.shape[1] * layout.dtype.itemsize)
+        replicas = {"numpy": CellReplica(layout, summary), "gl": GLCellReplica(layout, summary, GLThread(ctx))}
+        replica_times: dict[str, list[float]] = {k: [] for k in replicas}
+
+        def feed(atlas) -> None:
+            shifts = scene.wind_shifts(pipe.tick - 1) if scene.wants(Effect.WIND) else np.zeros(scene.nz, np.int32)
+            encoder.push(pipe.tick, bitplanes.pack(pipe.state().cld), shifts, step_rule(scene), 0, atlas_hash(atlas))
+        feed(pipe.atlas())
         for n in range(args.warmup + args.ticks):
             pipe.step()
             plane, want = pipe.state().cld, pipe.atlas()
             words = bitplanes.pack(plane)
             timed = n >= args.warmup
+            feed(want)
+            for name, rep in replicas.items():
+                enc = encoder.frame_for(rep.tick if rep.valid else None)
+                frame = m.decode(enc.data)
+                ctx.finish()
+                start = time.perf_counter()
+                applied = rep.apply(frame)
+                ctx.finish()
+                replica_times[name] += [time.perf_counter() - start] if timed and isinstance(frame, m.CellDelta) else []
+                exact &= applied.hash_ok
             start = time.perf_counter()
             history.push(plane, pipe.tick)
             history.atlas(layout)
@@ -93,6 +123,7 @@ def run(args) -> int:
         renderer.upload_atlas(want)
         _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(settings), args.repeats)
         gls.release()
+        replicas["gl"].release()
         gl_ms = _median_ms(gl_times)
         rows.append({"scene": scene.source, "size": list(scene.size), "bits": layout.bits,
                      "smoothing": None if smoothing is None else
@@ -100,12 +131,15 @@ def run(args) -> int:
                      "plane_bytes": bitplanes.plane_bytes(scene.shape), "ticks": args.ticks,
                      "numpy_ms": _median_ms(numpy_times), "gl_ms": gl_ms,
                      "gl_readback_ms": gl_ms + _median_ms(readback_times), "light_pass_ms": light_ms,
-                     "gl_below_light_pass": gl_ms < light_ms, "exact": exact})
-    _print_table(["scene", "volume", "smoothing", "NumPy ms/tick", "GL ms/tick", "GL+read-back ms", "light pass ms", "exact"],
+                     "gl_below_light_pass": gl_ms < light_ms, "exact": exact,
+                     "viewer_numpy_ms": _median_ms(replica_times["numpy"]), "viewer_gl_ms": _median_ms(replica_times["gl"])})
+    _print_table(["scene", "volume", "smoothing", "NumPy ms/tick", "GL ms/tick", "GL+read-back ms",
+                  "viewer NumPy ms", "viewer GL ms", "light pass ms", "exact"],
                  [[Path(r["scene"]).name, "x".join(map(str, r["size"])),
                    "none" if r["smoothing"] is None else
                    "{kernel} r{radius} f{frames}".format(**r["smoothing"]) + (f" s{r['smoothing']['spread']}" if r["smoothing"]["spread"] > 1 else ""),
-                   f"{r['numpy_ms']:.2f}", f"{r['gl_ms']:.2f}", f"{r['gl_readback_ms']:.2f}", f"{r['light_pass_ms']:.1f}",
+                   f"{r['numpy_ms']:.2f}", f"{r['gl_ms']:.2f}", f"{r['gl_readback_ms']:.2f}",
+                   f"{r['viewer_numpy_ms']:.2f}", f"{r['viewer_gl_ms']:.2f}", f"{r['light_pass_ms']:.1f}",
                    "yes" if r["exact"] else "NO"] for r in rows])
     report = {"benchmark": "gl-smoothing", "device": device, "warmup": args.warmup, "results": rows}
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
