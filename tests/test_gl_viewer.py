@@ -205,3 +205,55 @@ def test_view_window_of_a_cells_stream(tmp_path, smoothing_on):
     img = read_image(shot)
     sky = img[0, 0].astype(int)
     assert (np.abs(img.astype(int) - sky).sum(axis=-1) > 30).mean() > 0.01    # a cloud in the window, not just sky
+
+
+def test_a_stream_whose_gl_smoothing_goes_wrong_asks_for_a_keyframe_and_shows_nothing_of_it(tmp_path, gl, monkeypatch):
+    """A live cells stream into a GLStreamViewer; one plane is corrupted on its way to the GPU (the density texture
+    really gets the wrong atlas): the hash fails, the last good density is back before anything could draw, the
+    viewer asks for a keyframe, and the next frame is that keyframe, exact."""
+    import asyncio
+
+    from flatcloud.client import gl_smoothing
+    from flatcloud.client.gl_cell_replica import GLStreamViewer
+
+    real_push, pushes = gl_smoothing.GLSmoothing.push, []
+
+    def push(self, cld, tick):
+        pushes.append(tick)
+        if len(pushes) == 3:
+            cld = np.array(cld, copy=True)
+            cld.reshape(-1)[cld.size // 2] ^= np.uint32(1 << 5)     # one cloud cell flipped, mid-volume
+        return real_push(self, cld, tick)
+    monkeypatch.setattr(gl_smoothing.GLSmoothing, "push", push)
+    path = tmp_path / "scene.toml"
+    path.write_text(SCENE)
+    server, (port,) = start_daemon(tmp_path, str(path), "--port", "0")
+    seen = []                       # (update, density after it, replica's atlas)
+
+    async def follow():
+        viewer = GLStreamViewer(f"ws://127.0.0.1:{port}", "test", codecs=(m.Codec.CELLS,), gl=GLThread(gl))
+        stream = viewer.updates()
+        try:
+            while len(seen) < 8:
+                u = await asyncio.wait_for(stream.__anext__(), 60)
+                seen.append((u, density_of(viewer.replica), viewer.replica.atlas.copy()))
+        finally:
+            await stream.aclose()
+        return viewer
+    try:
+        viewer = asyncio.run(follow())
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    failed = [i for i, (u, _, _) in enumerate(seen) if not u.hash_ok]
+    assert len(failed) == 1 and viewer.resyncs == 1
+    i = failed[0]
+    assert 0 < i < len(seen) - 1
+    u, density, atlas = seen[i]
+    np.testing.assert_array_equal(density, normalised(seen[i - 1][2], viewer.replica.layout))   # the last good one
+    assert seen[i + 1][0].kind == "keyframe" and seen[i + 1][0].hash_ok
+    truth = offline_atlases(load_scene(path), max(u.tick for u, _, _ in seen))
+    for u, density, atlas in seen:
+        if u.hash_ok:
+            np.testing.assert_array_equal(atlas, truth[u.tick])
+            np.testing.assert_array_equal(density, normalised(truth[u.tick], viewer.replica.layout))
