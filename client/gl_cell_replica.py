@@ -151,11 +151,22 @@ class GLCellReplica(CellReplica):
             self.gls = GLSmoothing(self.gl.ctx, self.layout, None, density=self.renderer.density)
         return self.gls
 
-    def _restore(self) -> None:
-        """The density of the last good atlas (zeros before any), drawn until a keyframe applies."""
-        if self.renderer is not None:
-            self.renderer.density.write((self.atlas.astype(np.float32) / np.float32(self.layout.max_value)).astype("f4").tobytes())
+    def _tell_renderer(self, tiles: tuple[int, ...]) -> None:
+        """Slices of the density texture written on the GPU: a renderer that keeps state derived from the density
+        (``tiles_changed``: occupancy for skipping empty bricks) updates it; any other just relights."""
+        if not tiles:
+            return
+        hook = getattr(self.renderer, "tiles_changed", None)
+        if hook is not None:
+            hook(tiles)
+        else:
             self.renderer.lit_valid = False
+
+    def _restore(self) -> None:
+        """The density of the last good atlas (zeros before any), drawn until a keyframe applies (which rewrites
+        every texel: GLSmoothing's restart), so the upload does not leave the two textures disagreeing."""
+        if self.renderer is not None:
+            self.renderer.upload_atlas(self.atlas)
 
     def release(self) -> None:
         def free():
@@ -188,8 +199,7 @@ class GLCellReplica(CellReplica):
                     gls.push(s.plane, s.tick + 1)
             atlas = gls.atlas()
             self._tiles = gls.changed_tiles()
-            if self._tiles:
-                self.renderer.lit_valid = False
+            self._tell_renderer(self._tiles)
             return atlas
         return self.gl.call(run)
 
