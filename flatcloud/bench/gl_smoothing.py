@@ -83,7 +83,8 @@ def run(args) -> int:
         summary = m.SceneSummary(layout, scene.tick_hz, tuple(sorted(e.value for e in scene.effects)), m.Light(), scene.seed,
                                  scene.source, settings_of(scene.smoothing, scene.wind))
         encoder = CellEncoder(scene.shape, layout.shape[0] * layout.shape[1] * layout.dtype.itemsize)
-        replicas = {"numpy": CellReplica(layout, summary), "gl": GLCellReplica(layout, summary, GLThread(ctx))}
+        gl_replica = GLCellReplica(layout, summary, GLThread(ctx))
+        replicas: dict[str, CellReplica] = {"numpy": CellReplica(layout, summary), "gl": gl_replica}
         replica_times: dict[str, list[float]] = {k: [] for k in replicas}
 
         def feed(atlas) -> None:
@@ -98,7 +99,9 @@ def run(args) -> int:
             feed(want)
             for name, rep in replicas.items():
                 enc = encoder.frame_for(rep.tick if rep.valid else None)
-                frame = m.decode(enc.data)
+                frame = m.decode(enc.data) if enc is not None else None
+                if not isinstance(frame, (m.CellKeyframe, m.CellDelta)):
+                    raise Failure(f"the cell encoder gave no cell frame for tick {pipe.tick}")
                 ctx.finish()
                 start = time.perf_counter()
                 applied = rep.apply(frame)
@@ -123,7 +126,7 @@ def run(args) -> int:
         renderer.upload_atlas(want)
         _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(settings), args.repeats)
         gls.release()
-        replicas["gl"].release()
+        gl_replica.release()
         gl_ms = _median_ms(gl_times)
         rows.append({"scene": scene.source, "size": list(scene.size), "bits": layout.bits,
                      "smoothing": None if smoothing is None else
