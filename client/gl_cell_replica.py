@@ -50,10 +50,6 @@ from flatcloud.proto import messages as m
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.cell_stream import StepRule
 
-#: ``--smoothing-on`` choices: where a cell-codec viewer smooths.
-SMOOTHING_ON = ("gl", "numpy")
-
-
 class GLClosed(RuntimeError):
     """The GL thread stopped serving calls (the window closed)."""
 
@@ -126,11 +122,6 @@ class GLThread:
                 raise GLClosed("no GL context yet")
             self.renderer = Renderer(layout, self.ctx)
         return self.renderer
-
-
-def supports_compute(ctx) -> bool:
-    """Whether ``ctx`` runs compute shaders (OpenGL 4.3), as GLSmoothing needs."""
-    return ctx.version_code >= 430
 
 
 class GLCellReplica(CellReplica):
