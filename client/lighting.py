@@ -127,6 +127,8 @@ class LightSettings:
     phase_mix: float = 0.0        # weight of the second lobe, 0..1
     sky: tuple[float, float, float] = DEFAULT_SKY      # sky radiance lighting the cloud, RGB >= 0
     sky_directions: str = "vertical"   # "axes" is a little closer to the path tracer at ~3x the sky pass
+    # the GL renderer leaves out empty slices and bricks in both passes (same image, same lit atlas where it reaches the image)
+    skip_empty: bool = True
 
     def __post_init__(self) -> None:
         d = np.asarray(self.direction, dtype=np.float64)
@@ -170,6 +172,8 @@ class LightSettings:
         object.__setattr__(self, "sky", tuple(float(c) for c in self.sky))
         if self.sky_directions not in SKY_DIRECTIONS:
             raise SettingsError(f"unknown sky directions {self.sky_directions!r} (known: {', '.join(SKY_DIRECTIONS)})")
+        if not isinstance(self.skip_empty, bool):
+            raise SettingsError(f"skip_empty must be True or False, got {self.skip_empty!r}")
         if self.mode == "ms" and self.normalisation != "normalised":
             raise SettingsError("the ms mode gathers with the normalised mean; the paper's normalisation is Algorithm 1's (--mode forward)")
 

@@ -8,7 +8,7 @@ window's context.  Needs OpenGL 4.3 (compute shaders, image store).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import moderngl
 import numpy as np
@@ -23,6 +23,8 @@ GL_REQUIRE = 430
 #: Largest render target a frame may ask for (per side).
 MAX_IMAGE_SIDE = 8192
 MAX_SLICES = 4096
+#: Occupancy bricks: BRICK x BRICK voxels in x and y, one voxel (one tile) in z.
+BRICK = 4
 
 
 def check_view(size: tuple[int, int], slices: int) -> None:
@@ -48,6 +50,28 @@ class RenderStats:
     gl_calls: dict = field(default_factory=dict)
 
 
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """``mask`` grown by one cell along every axis (the 26-neighbourhood): the cells a trilinear
+    fetch next to an occupied one can reach."""
+    out = mask.copy()
+    for axis in range(mask.ndim):
+        lo, hi = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        grown = out.copy()
+        grown[tuple(lo)] |= out[tuple(hi)]
+        grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def _ranges(occupied: np.ndarray, cell: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``occupied`` (rows, cells), the voxel range [lo, hi) its occupied cells span (lo == hi: none)."""
+    has = occupied.any(axis=1)
+    first = np.argmax(occupied, axis=1)
+    last = occupied.shape[1] - np.argmax(occupied[:, ::-1], axis=1)
+    return np.where(has, first * cell, 0), np.where(has, np.minimum(last * cell, n), 0)
+
+
 def _set(program, name: str, value) -> None:
     """Set a uniform if the compiled program kept it (unused uniforms are optimised away)."""
     if name in program:
@@ -70,6 +94,11 @@ class Renderer:
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = False
         self.lit_valid = False
+        # max density per brick (nz, ceil(ny/BRICK), ceil(nx/BRICK)), normalised; what both passes skip by
+        self.occupancy = np.zeros((layout.nz, -(-layout.ny // BRICK), -(-layout.nx // BRICK)), np.float32)
+        self._density_fbo = ctx.framebuffer(color_attachments=[self.density])
+        self._lit_fbo = ctx.framebuffer(color_attachments=[self.lit, self.octaves])
+        self._partial: LightSettings | None = None     # the settings of the last light pass, when it skipped
         grid = (layout.nx, layout.ny, layout.nz)
         self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE"))
         self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX"),
@@ -99,22 +128,76 @@ class Renderer:
     def _normalised(self, pixels: np.ndarray) -> np.ndarray:
         return (pixels.astype(np.float32) / np.float32(self.layout.max_value)).astype("f4")
 
+    def _brick_max(self, slices: np.ndarray) -> np.ndarray:
+        """Max per brick of density slices (k, ny, nx) -> (k, ceil(ny/BRICK), ceil(nx/BRICK))."""
+        k, ny, nx = slices.shape
+        by, bx = self.occupancy.shape[1:]
+        padded = np.zeros((k, by * BRICK, bx * BRICK), np.float32)
+        padded[:, :ny, :nx] = slices
+        return padded.reshape(k, by, BRICK, bx, BRICK).max(axis=(2, 4))
+
     def upload_atlas(self, atlas: np.ndarray) -> None:
         if atlas.shape != self.layout.shape:
             raise ValueError(f"atlas shape {atlas.shape} does not match the layout {self.layout.shape}")
-        self.density.write(self._normalised(atlas).tobytes())
+        pixels = self._normalised(atlas)
+        self.density.write(pixels.tobytes())
+        self.occupancy[:] = self._brick_max(self.layout.unpack(pixels))
         self.stats.uploads += 1
         self.lit_valid = False
+
+    def tiles_changed(self, tiles) -> None:
+        """The density texture's listed slices were written on the GPU (GLSmoothing): read those tiles
+        back and recompute their occupancy; the lit atlas is stale if any changed."""
+        lay = self.layout
+        tiles = [int(z) for z in tiles]
+        bad = [z for z in tiles if not 0 <= z < lay.nz]
+        if bad:
+            raise ValueError(f"tiles {bad} outside 0..{lay.nz - 1}")
+        for z in tiles:
+            r, c = lay.tile_origin(z)
+            tile = np.frombuffer(self._density_fbo.read(viewport=(c, r, lay.nx, lay.ny), components=1, dtype="f4"), "f4")
+            self.occupancy[z] = self._brick_max(tile.reshape(1, lay.ny, lay.nx))[0]
+        if tiles:
+            self.lit_valid = False
 
     def update_tiles(self, atlas: np.ndarray, tiles) -> None:
         """Upload only the listed slices (after a delta)."""
         lay = self.layout
         for z in tiles:
             r, c = lay.tile_origin(z)
-            self.density.write(self._normalised(atlas[r:r + lay.ny, c:c + lay.nx]).tobytes(), viewport=(c, r, lay.nx, lay.ny))
+            pixels = self._normalised(atlas[r:r + lay.ny, c:c + lay.nx])
+            self.density.write(pixels.tobytes(), viewport=(c, r, lay.nx, lay.ny))
+            self.occupancy[z] = self._brick_max(pixels[None])[0]
         self.stats.tile_uploads += len(tiles)
         if len(tiles):
             self.lit_valid = False
+
+    # -- skipping what is empty ---------------------------------------------------
+    def _cells(self, mask: np.ndarray, m: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """A brick mask (nz, by, bx) as voxel slices along axis m: (n_m, cells along others[0], cells along
+        others[1]), and the cells' sizes in voxels along those two axes."""
+        lay = self.layout
+        if m == 2:
+            return mask.transpose(0, 2, 1), (BRICK, BRICK)
+        if m == 0:
+            return np.repeat(mask.transpose(2, 1, 0), BRICK, axis=0)[:lay.nx], (BRICK, 1)
+        return np.repeat(mask.transpose(1, 2, 0), BRICK, axis=0)[:lay.ny], (BRICK, 1)
+
+    def _rects(self, cells: np.ndarray, size: tuple[int, int], m: int) -> np.ndarray:
+        """(slices, 4): lo1, hi1, lo2, hi2, the voxel rectangle of each slice's occupied cells (empty: lo == hi)."""
+        others = [a for a in range(3) if a != m]
+        n = (self.layout.nx, self.layout.ny, self.layout.nz)
+        lo1, hi1 = _ranges(cells.any(axis=2), size[0], n[others[0]])
+        lo2, hi2 = _ranges(cells.any(axis=1), size[1], n[others[1]])
+        empty = (hi1 <= lo1) | (hi2 <= lo2)
+        return np.stack([lo1, np.where(empty, lo1, hi1), lo2, np.where(empty, lo2, hi2)], axis=1)
+
+    def reach(self) -> np.ndarray:
+        """Voxels (nz, ny, nx) whose lit texel can reach an image: the occupied bricks and their
+        neighbours.  A skipping light pass computes these exactly and leaves the others (0, 0, 0, 0)."""
+        lay = self.layout
+        grown = _dilate(self.occupancy > 0)
+        return np.repeat(np.repeat(grown, BRICK, axis=1), BRICK, axis=2)[:, :lay.ny, :lay.nx]
 
     # -- light pass: Algorithm 1 ------------------------------------------------
     def _light_buffer(self, size) -> tuple[moderngl.Texture, moderngl.Framebuffer]:
@@ -131,6 +214,15 @@ class Renderer:
         lay, ctx = self.layout, self.ctx
         g = LightGeometry.create((lay.nz, lay.ny, lay.nx), settings)
         buffer, fbo = self._light_buffer(g.size)
+        skip = settings.skip_empty
+        if skip:        # what is not gathered stays (0, 0, 0, 0): alpha 0 is every empty voxel's
+            self._lit_fbo.use()
+            self._lit_fbo.clear(0.0, 0.0, 0.0, 0.0)
+            occupied = self.occupancy > 0
+            draw_rects = self._rects(*self._cells(occupied, g.axis), g.axis)
+            reach = _dilate(occupied)
+            gather_rects = self._rects(*self._cells(reach, g.axis), g.axis)
+        fbo.scissor = None
         fbo.use()
         fbo.viewport = (0, 0, *g.size)
         fbo.clear(1.0, 1.0, 1.0, 1.0)                      # CreateAndFillBuffer(b, c): transmittance 1
@@ -165,26 +257,56 @@ class Renderer:
         self.octaves.bind_to_image(1, read=False, write=True)
         n1, n2 = ((lay.nx, lay.ny, lay.nz)[a] for a in g.others)
         groups = (math.ceil(n1 / 8), math.ceil(n2 / 8), 1)
+        _set(gather, "u_origin", (0, 0))
         ctx.blend_func = moderngl.ZERO, moderngl.ONE_MINUS_SRC_ALPHA
+        drawn = 0
         for s in range(g.count):
             k = g.slice_index(s)
             for prog in (gather, draw):
                 _set(prog, "u_slice", k)
                 _set(prog, "u_step", float(s))
-            gather.run(*groups)                             # lines 4-10: gather and SetPixelColor
-            ctx.memory_barrier()
-            ctx.enable(moderngl.BLEND)
+            if not skip:
+                gather.run(*groups)                         # lines 4-10: gather and SetPixelColor
+                ctx.memory_barrier()
+            else:       # only where the lit texel can reach an image (the transmittance read is the same)
+                lo1, hi1, lo2, hi2 = (int(x) for x in gather_rects[k])
+                if hi1 > lo1:
+                    _set(gather, "u_origin", (lo1, lo2))
+                    gather.run(math.ceil((hi1 - lo1) / 8), math.ceil((hi2 - lo2) / 8), 1)
+                    ctx.memory_barrier()
+                lo1, hi1, lo2, hi2 = (int(x) for x in draw_rects[k])
+                if hi1 <= lo1:
+                    continue                                # an empty slice attenuates nothing
+            if skip:    # the buffer texels whose bilinear density can be > 0 (outside: alpha exactly 0)
+                fbo.scissor = self._draw_scissor(g, s, (lo1, hi1), (lo2, hi2))
             fbo.use()
+            ctx.enable(moderngl.BLEND)
             self._quad.render()                             # line 11: DrawSlice(b, s)
             ctx.disable(moderngl.BLEND)
+            drawn += 1
+        fbo.scissor = None
         ctx.memory_barrier()
         if ms:
-            self._sky_pass(settings, ms_extinction, ms_scattering)
+            self._sky_pass(settings, ms_extinction, ms_scattering, reach if skip else None)
         self.stats.light_passes += 1
-        self.stats.light_slices += g.count
+        self.stats.light_slices += drawn
         self.lit_valid = True
+        self._partial = settings if skip else None
 
-    def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering) -> None:
+    @staticmethod
+    def _draw_scissor(g: LightGeometry, s: int, r1: tuple[int, int], r2: tuple[int, int]) -> tuple[int, int, int, int]:
+        """Buffer texels of slice s whose centre maps into voxel coordinates (lo - 1/2, hi + 1/2) (where a
+        bilinear fetch can touch an occupied voxel), one texel wider each side for rounding."""
+        box = []
+        for j, (lo, hi) in enumerate((r1, r2)):
+            offset = s * g.shift[j] - g.lo[j]
+            a = math.floor((lo - 0.5 + offset) * g.scale) - 1
+            b = math.ceil((hi + 0.5 + offset) * g.scale) + 1
+            a, b = max(a, 0), min(b, g.size[j])
+            box.append((a, max(b - a, 0)))
+        return box[0][0], box[1][0], box[0][1], box[1][1]
+
+    def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering, reach=None) -> None:
         """The ms mode's sky light into the lit atlas: one column march per axis (kernels/light_sky.glsl)."""
         lay, sky = self.layout, self._sky
         n = (lay.nx, lay.ny, lay.nz)
@@ -204,7 +326,14 @@ class Renderer:
             for k, v in (("u_axis", axis), ("u_others", others), ("u_weights", (w[2 * axis], w[2 * axis + 1])),
                          ("u_first", axis == axes[0]), ("u_last", axis == 2)):
                 _set(sky, k, v)
-            sky.run(math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
+            lo1, hi1, lo2, hi2 = 0, n[others[0]], 0, n[others[1]]
+            if reach is not None:   # only the columns through a voxel whose lit texel can reach an image
+                cells, size = self._cells(reach, axis)
+                lo1, hi1, lo2, hi2 = (int(x) for x in self._rects(cells.any(axis=0)[None], size, axis)[0])
+                if hi1 <= lo1:
+                    continue
+            _set(sky, "u_origin", (lo1, lo2))
+            sky.run(math.ceil((hi1 - lo1) / 8), math.ceil((hi2 - lo2) / 8), 1)
             self.ctx.memory_barrier()
 
     def _volume(self, tex) -> np.ndarray:
@@ -213,12 +342,20 @@ class Renderer:
         flat = np.frombuffer(tex.read(), dtype="f4").reshape(h, w, 4)
         return np.stack([lay.unpack(flat[..., c]) for c in range(4)], axis=-1)
 
-    def lit_volume(self) -> np.ndarray:
-        """The lit atlas read back as a volume (nz, ny, nx, 4), float32 (ms mode: rgb is the sky's light)."""
+    def _complete(self, complete: bool) -> None:
+        if complete and self._partial is not None and self.lit_valid:
+            self.light_pass(replace(self._partial, skip_empty=False))
+
+    def lit_volume(self, complete: bool = True) -> np.ndarray:
+        """The lit atlas read back as a volume (nz, ny, nx, 4), float32 (ms mode: rgb is the sky's light).
+        After a light pass that skipped empty bricks, ``complete`` first redoes it without skipping (a
+        read-back is not the fast path); ``complete=False`` reads what the skipping pass wrote."""
+        self._complete(complete)
         return self._volume(self.lit)
 
-    def octave_volume(self) -> np.ndarray:
+    def octave_volume(self, complete: bool = True) -> np.ndarray:
         """The ms mode's octave atlas read back as a volume (nz, ny, nx, 4), float32: O_0..O_3."""
+        self._complete(complete)
         return self._volume(self.octaves)
 
     # -- view pass ----------------------------------------------------------------
@@ -243,14 +380,27 @@ class Renderer:
         others = [a for a in range(3) if a != m]
         planes = slice_positions(n[m], slices)
         order = np.argsort(-np.abs(planes - eye[m]), kind="stable")      # back to front
-        corners = np.zeros((slices, 6, 3), dtype="f4")
+        planes = planes[order]
+        rect = np.tile(np.array([0, n[others[0]], 0, n[others[1]]]), (slices, 1))
+        if settings.skip_empty:     # each slice's quad clipped to where a trilinear fetch can see an occupied voxel
+            cells, size = self._cells(self.occupancy > 0, m)
+            k0 = np.clip(np.floor(planes - 0.5).astype(int), 0, n[m] - 1)
+            k1 = np.minimum(k0 + 1, n[m] - 1)
+            rect = self._rects(cells[k0] | cells[k1], size, m)
+            keep = rect[:, 1] > rect[:, 0]
+            planes, rect = planes[keep], rect[keep]
+            rect = np.clip(rect + [-1, 1, -1, 1], 0, [n[others[0]], n[others[0]], n[others[1]], n[others[1]]])
+        corners = np.zeros((len(planes), 6, 3), dtype="f4")
         square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
         for v, (c1, c2) in enumerate(square):
-            corners[:, v, m] = planes[order]
-            corners[:, v, others[0]] = c1 * n[others[0]]
-            corners[:, v, others[1]] = c2 * n[others[1]]
+            corners[:, v, m] = planes
+            corners[:, v, others[0]] = rect[:, c1]
+            corners[:, v, others[1]] = rect[:, 2 + c2]
         ms_phase = settings.mode == "ms" and not settings.isotropic      # isotropic: the sun is in the lit atlas already
         prog = self._views["unlit" if not settings.lit else "single" if settings.mode == "single" else "ms" if ms_phase else "lit"]
+        if not len(planes):
+            self.stats.view_passes += 1
+            return
         vbo = ctx.buffer(corners.tobytes())
         vao = ctx.vertex_array(prog, [(vbo, "3f", "in_position")])
         _set(prog, "u_view_projection", tuple(camera.view_projection(w, h).T.astype("f4").ravel()))

@@ -17,6 +17,7 @@ layout(rgba32f) uniform writeonly image2D u_octaves;
 uniform int u_axis;                 // m
 uniform ivec2 u_others;             // the other two axes, increasing
 uniform int u_slice;                // index along m
+uniform ivec2 u_origin;             // first voxel of the dispatched rectangle (skipping empty bricks; else 0)
 uniform float u_step;               // s: slices between this one and the light
 uniform vec2 u_shift;               // t_a
 uniform vec2 u_lo;                  // buffer origin (voxels)
@@ -41,7 +42,7 @@ float transmittance(ivec2 b)
 
 void main()
 {
-    ivec2 a = ivec2(gl_GlobalInvocationID.xy);
+    ivec2 a = u_origin + ivec2(gl_GlobalInvocationID.xy);
     ivec2 n = ivec2(u_grid[u_others.x], u_grid[u_others.y]);
     if (a.x >= n.x || a.y >= n.y)
         return;

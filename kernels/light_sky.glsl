@@ -14,6 +14,7 @@ uniform sampler2D u_density;
 layout(rgba32f) uniform image2D u_lit;
 uniform int u_axis;                 // this dispatch's axis
 uniform ivec2 u_others;             // the other two, increasing
+uniform ivec2 u_origin;             // first column of the dispatched rectangle (skipping empty bricks; else 0)
 uniform vec2 u_weights;             // w for the -axis and +axis directions
 uniform vec4 u_ms_extinction;       // a_ms^i (0 past N)
 uniform vec4 u_ms_scattering;       // b_ms^i (0 past N)
@@ -47,7 +48,7 @@ float octaves(float tau)
 
 void main()
 {
-    ivec2 a = ivec2(gl_GlobalInvocationID.xy);
+    ivec2 a = u_origin + ivec2(gl_GlobalInvocationID.xy);
     if (a.x >= u_grid[u_others.x] || a.y >= u_grid[u_others.y])
         return;
     int n = u_grid[u_axis];
