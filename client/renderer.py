@@ -50,11 +50,11 @@ class RenderStats:
     gl_calls: dict = field(default_factory=dict)
 
 
-def _dilate(mask: np.ndarray) -> np.ndarray:
-    """``mask`` grown by one cell along every axis (the 26-neighbourhood): the cells a trilinear
-    fetch next to an occupied one can reach."""
+def _dilate(mask: np.ndarray, axes=(0, 1, 2)) -> np.ndarray:
+    """``mask`` grown by one cell along ``axes`` (all three: the 26-neighbourhood): the cells a
+    trilinear fetch next to an occupied one can reach."""
     out = mask.copy()
-    for axis in range(mask.ndim):
+    for axis in axes:
         lo, hi = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
         lo[axis], hi[axis] = slice(None, -1), slice(1, None)
         grown = out.copy()
@@ -382,14 +382,8 @@ class Renderer:
         order = np.argsort(-np.abs(planes - eye[m]), kind="stable")      # back to front
         planes = planes[order]
         rect = np.tile(np.array([0, n[others[0]], 0, n[others[1]]]), (slices, 1))
-        if settings.skip_empty:     # each slice's quad clipped to where a trilinear fetch can see an occupied voxel
-            cells, size = self._cells(self.occupancy > 0, m)
-            k0 = np.clip(np.floor(planes - 0.5).astype(int), 0, n[m] - 1)
-            k1 = np.minimum(k0 + 1, n[m] - 1)
-            rect = self._rects(cells[k0] | cells[k1], size, m)
-            keep = rect[:, 1] > rect[:, 0]
-            planes, rect = planes[keep], rect[keep]
-            rect = np.clip(rect + [-1, 1, -1, 1], 0, [n[others[0]], n[others[0]], n[others[1]], n[others[1]]])
+        if settings.skip_empty:
+            planes, rect = self._view_quads(planes, m)
         corners = np.zeros((len(planes), 6, 3), dtype="f4")
         square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
         for v, (c1, c2) in enumerate(square):
@@ -425,6 +419,30 @@ class Renderer:
         vao.release()
         vbo.release()
         self.stats.view_passes += 1
+
+    def _view_quads(self, planes: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """The view slices (plane positions back to front) as quads over only where a trilinear fetch can
+        see an occupied voxel: the occupied cells of the two voxel slices a plane samples, grown by a cell.
+        A slice whose cells fill most of their box is one quad around them; another, one quad per cell
+        (neighbours share their corners exactly, so no fragment is drawn twice or missed).  Returns each
+        quad's plane and voxel rectangle (lo1, hi1, lo2, hi2), in drawing order."""
+        lay = self.layout
+        n = (lay.nx, lay.ny, lay.nz)
+        others = [a for a in range(3) if a != m]
+        cells, (s1, s2) = self._cells(self.occupancy > 0, m)
+        k0 = np.clip(np.floor(planes - 0.5).astype(int), 0, n[m] - 1)
+        k1 = np.minimum(k0 + 1, n[m] - 1)
+        seen = _dilate(cells[k0] | cells[k1], axes=(1, 2))
+        box = self._rects(seen, (s1, s2), m)
+        count = seen.sum(axis=(1, 2))
+        box_cells = -(-(box[:, 1] - box[:, 0]) // s1) * -(-(box[:, 3] - box[:, 2]) // s2)
+        whole = (count > 0) & (2 * count >= box_cells)
+        one = np.nonzero(whole)[0]
+        sl, a, b = np.nonzero(seen & ~whole[:, None, None])
+        pieces = np.stack([a * s1, np.minimum((a + 1) * s1, n[others[0]]), b * s2, np.minimum((b + 1) * s2, n[others[1]])], axis=1)
+        index = np.concatenate([one, sl])
+        order = np.argsort(index, kind="stable")       # back to front, slice by slice
+        return planes[index][order], np.concatenate([box[one], pieces])[order]
 
     def view_pass(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
                   background=(0.0, 0.0, 0.0)) -> np.ndarray:
