@@ -5,7 +5,8 @@ Volumes are the default scene scaled to n³ and simulated for a while (so the
 clouds have shape), a dense n³ volume (every voxel > 0: nothing to skip), and
 any ``--scene`` at its own size; each pass is timed with the GL pipeline drained
 (``ctx.finish``) around it, median of several runs, on the context's device,
-without and with skipping what is empty (``LightSettings.skip_empty``), in the same run.
+without and with skipping what is empty (``LightSettings.skip_empty``), alternating
+in the same run.
 """
 
 from __future__ import annotations
@@ -91,11 +92,16 @@ def run(args) -> int:
         for base in (settings, ms):
             for res in (int(s) for s in args.resolutions.split(",")):
                 row = {"volume": name, "slices": slices, "resolution": res, "mode": base.mode, "occupied_bricks": occupied}
-                for skip in (False, True):
-                    st = replace(base, skip_empty=skip)
-                    _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(st), args.repeats)
-                    _, view_ms = timed_gl(ctx, lambda: renderer.view_pass(camera, (res, res), slices, st), args.repeats)
-                    key = "skip" if skip else "full"
+                # without and with skipping, alternating run by run (a shared machine's load drifts)
+                times: dict[str, list[float]] = {}
+                for _ in range(args.repeats):
+                    for key, st in (("full", replace(base, skip_empty=False)), ("skip", base)):
+                        _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(st), 1)
+                        _, view_ms = timed_gl(ctx, lambda: renderer.view_pass(camera, (res, res), slices, st), 1)
+                        times.setdefault(f"{key}_light_pass_ms", []).append(light_ms)
+                        times.setdefault(f"{key}_view_pass_ms", []).append(view_ms)
+                for key in ("full", "skip"):
+                    light_ms, view_ms = (statistics.median(times[f"{key}_{p}_pass_ms"]) for p in ("light", "view"))
                     row.update({f"{key}_light_pass_ms": light_ms, f"{key}_view_pass_ms": view_ms, f"{key}_frame_ms": light_ms + view_ms})
                 rows.append(row)
     _print_table(["volume", "occupied", "slices", "image", "mode", "light ms", "view ms", "frame ms",
