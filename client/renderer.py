@@ -99,6 +99,7 @@ class Renderer:
         self._density_fbo = ctx.framebuffer(color_attachments=[self.density])
         self._lit_fbo = ctx.framebuffer(color_attachments=[self.lit, self.octaves])
         self._partial: LightSettings | None = None     # the settings of the last light pass, when it skipped
+        self._blocks = ctx.buffer(reserve=8)              # the 8x8 blocks a skipping dispatch computes
         grid = (layout.nx, layout.ny, layout.nz)
         self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE"))
         self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX"),
@@ -192,6 +193,23 @@ class Renderer:
         empty = (hi1 <= lo1) | (hi2 <= lo2)
         return np.stack([lo1, np.where(empty, lo1, hi1), lo2, np.where(empty, lo2, hi2)], axis=1)
 
+    def _block_list(self, cells: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """The 8x8-voxel blocks (the compute shaders' work groups) of each slice that hold a cell of
+        ``cells`` (slices, cells1, cells2): (offsets (slices + 1,) into blocks, blocks (count, 2) int32
+        voxel origins), into the block buffer."""
+        f1, f2 = 8 // size[0], 8 // size[1]
+        count, c1, c2 = cells.shape
+        t1, t2 = -(-c1 // f1), -(-c2 // f2)
+        padded = np.zeros((count, t1 * f1, t2 * f2), bool)
+        padded[:, :c1, :c2] = cells
+        k, b1, b2 = np.nonzero(padded.reshape(count, t1, f1, t2, f2).any(axis=(2, 4)))
+        blocks = (np.stack([b1, b2], axis=1) * 8).astype("i4")
+        if 8 * max(len(blocks), 1) > self._blocks.size:
+            self._blocks.orphan(8 * max(len(blocks), 1))
+        if len(blocks):
+            self._blocks.write(blocks.tobytes())
+        return np.searchsorted(k, np.arange(count + 1)), blocks
+
     def reach(self) -> np.ndarray:
         """Voxels (nz, ny, nx) whose lit texel can reach an image: the occupied bricks and their
         neighbours.  A skipping light pass computes these exactly and leaves the others (0, 0, 0, 0)."""
@@ -219,10 +237,10 @@ class Renderer:
             self._lit_fbo.use()
             self._lit_fbo.clear(0.0, 0.0, 0.0, 0.0)
             occupied = self.occupancy > 0
-            draw_rects = self._rects(*self._cells(occupied, g.axis), g.axis)
+            draw_vao, draw_vbo, draw_offsets = self._draw_blocks(g, *self._cells(occupied, g.axis))
             reach = _dilate(occupied)
-            gather_rects = self._rects(*self._cells(reach, g.axis), g.axis)
-        fbo.scissor = None
+            block_offsets, _ = self._block_list(*self._cells(reach, g.axis))
+            self._blocks.bind_to_storage_buffer(0)
         fbo.use()
         fbo.viewport = (0, 0, *g.size)
         fbo.clear(1.0, 1.0, 1.0, 1.0)                      # CreateAndFillBuffer(b, c): transmittance 1
@@ -257,7 +275,7 @@ class Renderer:
         self.octaves.bind_to_image(1, read=False, write=True)
         n1, n2 = ((lay.nx, lay.ny, lay.nz)[a] for a in g.others)
         groups = (math.ceil(n1 / 8), math.ceil(n2 / 8), 1)
-        _set(gather, "u_origin", (0, 0))
+        _set(gather, "u_block_offset", -1)
         ctx.blend_func = moderngl.ZERO, moderngl.ONE_MINUS_SRC_ALPHA
         drawn = 0
         for s in range(g.count):
@@ -269,22 +287,25 @@ class Renderer:
                 gather.run(*groups)                         # lines 4-10: gather and SetPixelColor
                 ctx.memory_barrier()
             else:       # only where the lit texel can reach an image (the transmittance read is the same)
-                lo1, hi1, lo2, hi2 = (int(x) for x in gather_rects[k])
-                if hi1 > lo1:
-                    _set(gather, "u_origin", (lo1, lo2))
-                    gather.run(math.ceil((hi1 - lo1) / 8), math.ceil((hi2 - lo2) / 8), 1)
+                first, end = int(block_offsets[k]), int(block_offsets[k + 1])
+                if end > first:
+                    _set(gather, "u_block_offset", first)
+                    gather.run(end - first, 1, 1)
                     ctx.memory_barrier()
-                lo1, hi1, lo2, hi2 = (int(x) for x in draw_rects[k])
-                if hi1 <= lo1:
+                first, end = int(draw_offsets[k]), int(draw_offsets[k + 1])
+                if end == first:
                     continue                                # an empty slice attenuates nothing
-            if skip:    # the buffer texels whose bilinear density can be > 0 (outside: alpha exactly 0)
-                fbo.scissor = self._draw_scissor(g, s, (lo1, hi1), (lo2, hi2))
             fbo.use()
             ctx.enable(moderngl.BLEND)
-            self._quad.render()                             # line 11: DrawSlice(b, s)
+            if not skip:
+                self._quad.render()                         # line 11: DrawSlice(b, s)
+            else:       # over the buffer texels whose bilinear density can be > 0 (elsewhere alpha is exactly 0)
+                draw_vao.render(moderngl.TRIANGLES, vertices=6 * (end - first), first=6 * first)
             ctx.disable(moderngl.BLEND)
             drawn += 1
-        fbo.scissor = None
+        if skip:
+            draw_vao.release()
+            draw_vbo.release()
         ctx.memory_barrier()
         if ms:
             self._sky_pass(settings, ms_extinction, ms_scattering, reach if skip else None)
@@ -293,18 +314,28 @@ class Renderer:
         self.lit_valid = True
         self._partial = settings if skip else None
 
-    @staticmethod
-    def _draw_scissor(g: LightGeometry, s: int, r1: tuple[int, int], r2: tuple[int, int]) -> tuple[int, int, int, int]:
-        """Buffer texels of slice s whose centre maps into voxel coordinates (lo - 1/2, hi + 1/2) (where a
-        bilinear fetch can touch an occupied voxel), one texel wider each side for rounding."""
-        box = []
-        for j, (lo, hi) in enumerate((r1, r2)):
-            offset = s * g.shift[j] - g.lo[j]
-            a = math.floor((lo - 0.5 + offset) * g.scale) - 1
-            b = math.ceil((hi + 0.5 + offset) * g.scale) + 1
-            a, b = max(a, 0), min(b, g.size[j])
-            box.append((a, max(b - a, 0)))
-        return box[0][0], box[1][0], box[0][1], box[1][1]
+    def _draw_blocks(self, g: LightGeometry, cells: np.ndarray, size: tuple[int, int]):
+        """DrawSlice's geometry when skipping: for each slice k, one buffer-space quad per 8x8-voxel block
+        next to (or holding) an occupied cell, blocks on one grid per slice so that neighbours share their
+        corners exactly (no texel drawn twice or missed).  (vertex array, its buffer,
+        offsets (n_m + 1,) in quads by k)."""
+        f1, f2 = 8 // size[0], 8 // size[1]
+        count, c1, c2 = cells.shape
+        t1, t2 = -(-c1 // f1), -(-c2 // f2)
+        padded = np.zeros((count, t1 * f1, t2 * f2), bool)
+        padded[:, :c1, :c2] = cells
+        blocks = np.pad(padded.reshape(count, t1, f1, t2, f2).any(axis=(2, 4)), ((0, 0), (1, 1), (1, 1)))
+        k, b1, b2 = np.nonzero(_dilate(blocks, axes=(1, 2)))        # a block past each edge of the slice too
+        b1, b2 = b1 - 1, b2 - 1
+        steps = (k - g.first) * g.step                     # s: slices between slice k and the light
+        corners = np.zeros((len(k), 6, 2))
+        for v, (e1, e2) in enumerate([(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]):
+            for j, (b, e) in enumerate(((b1, e1), (b2, e2))):
+                texel = (8.0 * (b + e) - g.lo[j] + steps * g.shift[j]) * g.scale
+                corners[:, v, j] = texel / g.size[j] * 2 - 1
+        vbo = self.ctx.buffer(corners.astype("f4").tobytes() if len(k) else bytes(8))
+        vao = self.ctx.vertex_array(self._draw_slice, [(vbo, "2f", "in_corner")])
+        return vao, vbo, np.searchsorted(k, np.arange(count + 1))
 
     def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering, reach=None) -> None:
         """The ms mode's sky light into the lit atlas: one column march per axis (kernels/light_sky.glsl)."""
@@ -326,14 +357,17 @@ class Renderer:
             for k, v in (("u_axis", axis), ("u_others", others), ("u_weights", (w[2 * axis], w[2 * axis + 1])),
                          ("u_first", axis == axes[0]), ("u_last", axis == 2)):
                 _set(sky, k, v)
-            lo1, hi1, lo2, hi2 = 0, n[others[0]], 0, n[others[1]]
-            if reach is not None:   # only the columns through a voxel whose lit texel can reach an image
+            if reach is None:
+                _set(sky, "u_block_offset", -1)
+                sky.run(math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
+            else:                   # only the columns through a voxel whose lit texel can reach an image
                 cells, size = self._cells(reach, axis)
-                lo1, hi1, lo2, hi2 = (int(x) for x in self._rects(cells.any(axis=0)[None], size, axis)[0])
-                if hi1 <= lo1:
+                _, blocks = self._block_list(cells.any(axis=0)[None], size)
+                if not len(blocks):
                     continue
-            _set(sky, "u_origin", (lo1, lo2))
-            sky.run(math.ceil((hi1 - lo1) / 8), math.ceil((hi2 - lo2) / 8), 1)
+                self._blocks.bind_to_storage_buffer(0)
+                _set(sky, "u_block_offset", 0)
+                sky.run(len(blocks), 1, 1)
             self.ctx.memory_barrier()
 
     def _volume(self, tex) -> np.ndarray:

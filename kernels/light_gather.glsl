@@ -17,7 +17,10 @@ layout(rgba32f) uniform writeonly image2D u_octaves;
 uniform int u_axis;                 // m
 uniform ivec2 u_others;             // the other two axes, increasing
 uniform int u_slice;                // index along m
-uniform ivec2 u_origin;             // first voxel of the dispatched rectangle (skipping empty bricks; else 0)
+// skipping empty bricks: the work groups are the 8x8 blocks of voxels listed from u_block_offset
+// (the others are empty: nothing to compute there); u_block_offset < 0: the whole plane
+layout(std430, binding = 0) readonly buffer Blocks { ivec2 blocks[]; };
+uniform int u_block_offset;
 uniform float u_step;               // s: slices between this one and the light
 uniform vec2 u_shift;               // t_a
 uniform vec2 u_lo;                  // buffer origin (voxels)
@@ -42,7 +45,8 @@ float transmittance(ivec2 b)
 
 void main()
 {
-    ivec2 a = u_origin + ivec2(gl_GlobalInvocationID.xy);
+    ivec2 a = u_block_offset < 0 ? ivec2(gl_GlobalInvocationID.xy)
+            : blocks[u_block_offset + int(gl_WorkGroupID.x)] + ivec2(gl_LocalInvocationID.xy);
     ivec2 n = ivec2(u_grid[u_others.x], u_grid[u_others.y]);
     if (a.x >= n.x || a.y >= n.y)
         return;

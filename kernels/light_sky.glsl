@@ -14,7 +14,10 @@ uniform sampler2D u_density;
 layout(rgba32f) uniform image2D u_lit;
 uniform int u_axis;                 // this dispatch's axis
 uniform ivec2 u_others;             // the other two, increasing
-uniform ivec2 u_origin;             // first column of the dispatched rectangle (skipping empty bricks; else 0)
+// skipping empty bricks: the work groups are the 8x8 blocks of columns listed from u_block_offset
+// (the others are empty: nothing to compute there); u_block_offset < 0: the whole plane
+layout(std430, binding = 0) readonly buffer Blocks { ivec2 blocks[]; };
+uniform int u_block_offset;
 uniform vec2 u_weights;             // w for the -axis and +axis directions
 uniform vec4 u_ms_extinction;       // a_ms^i (0 past N)
 uniform vec4 u_ms_scattering;       // b_ms^i (0 past N)
@@ -48,7 +51,8 @@ float octaves(float tau)
 
 void main()
 {
-    ivec2 a = u_origin + ivec2(gl_GlobalInvocationID.xy);
+    ivec2 a = u_block_offset < 0 ? ivec2(gl_GlobalInvocationID.xy)
+            : blocks[u_block_offset + int(gl_WorkGroupID.x)] + ivec2(gl_LocalInvocationID.xy);
     if (a.x >= u_grid[u_others.x] || a.y >= u_grid[u_others.y])
         return;
     int n = u_grid[u_axis];
