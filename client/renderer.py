@@ -248,8 +248,8 @@ class Renderer:
         common = dict(u_axis=g.axis, u_others=g.others, u_shift=g.shift, u_lo=g.lo, u_scale=g.scale,
                       u_extinction=settings.extinction)
         for prog in (gather, draw):
-            for k, v in common.items():
-                _set(prog, k, v)
+            for key, v in common.items():
+                _set(prog, key, v)
         _set(gather, "u_buffer_size", g.size)
         _set(gather, "u_radius", settings.radius)
         _set(gather, "u_factor", settings.scale_factor())

@@ -15,6 +15,7 @@ import json
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
 from flatcloud.bench.sim import _print_table, scaled
 from flatcloud.files import atomic_write
@@ -91,7 +92,7 @@ def run(args) -> int:
         camera = Camera.orbit(centre, 1.6 * sum(x * x for x in size) ** 0.5, -60, 20)
         for base in (settings, ms):
             for res in (int(s) for s in args.resolutions.split(",")):
-                row = {"volume": name, "slices": slices, "resolution": res, "mode": base.mode, "occupied_bricks": occupied}
+                row: dict[str, Any] = {"volume": name, "slices": slices, "resolution": res, "mode": base.mode, "occupied_bricks": occupied}
                 # without and with skipping, alternating run by run (a shared machine's load drifts)
                 times: dict[str, list[float]] = {}
                 for _ in range(args.repeats):
