@@ -288,7 +288,11 @@ class Renderer:
                 ctx.memory_barrier()
             else:       # only where the lit texel can reach an image (the transmittance read is the same)
                 first, end = int(block_offsets[k]), int(block_offsets[k + 1])
-                if end > first:
+                if 2 * (end - first) > groups[0] * groups[1]:     # mostly occupied: the whole plane costs less
+                    _set(gather, "u_block_offset", -1)
+                    gather.run(*groups)
+                    ctx.memory_barrier()
+                elif end > first:
                     _set(gather, "u_block_offset", first)
                     gather.run(end - first, 1, 1)
                     ctx.memory_barrier()
@@ -297,7 +301,7 @@ class Renderer:
                     continue                                # an empty slice attenuates nothing
             fbo.use()
             ctx.enable(moderngl.BLEND)
-            if not skip:
+            if not skip or 2 * (end - first) > groups[0] * groups[1]:
                 self._quad.render()                         # line 11: DrawSlice(b, s)
             else:       # over the buffer texels whose bilinear density can be > 0 (elsewhere alpha is exactly 0)
                 draw_vao.render(moderngl.TRIANGLES, vertices=6 * (end - first), first=6 * first)
