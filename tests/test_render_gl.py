@@ -89,6 +89,22 @@ def test_view_pass_matches_reference(gl, cam, mode, slices):
     assert want[..., 3].max() > 0.05          # the cloud is in the picture
 
 
+@pytest.mark.parametrize("cam", range(len(CAMERAS)))
+@pytest.mark.parametrize("mode", ["forward", "unlit", "ms"])
+def test_view_pass_skipping_empty_bricks_matches_reference(gl, cam, mode):
+    """A blob in one corner of a larger volume: most slices and bricks empty, skipped (the default)."""
+    vol = np.zeros((14, 13, 20), np.uint8)
+    vol[1:8, 3:12, 7:19] = volume((7, 9, 12), seed=cam, kind="blob")
+    r, d = setup(gl, vol)
+    st = LightSettings(extinction=1.5, mode=mode, **({"sky": SKY} if mode == "ms" else {}))
+    assert st.skip_empty and 0 < (r.occupancy > 0).mean() < 0.5
+    camera = CAMERAS[cam]
+    img = r.view_pass(camera, (40, 30), 13, st, background=(0.2, 0.3, 0.5))
+    lit, octaves = ref.light_passes(d, st) if st.lit else (d, None)
+    want = ref.view_pass(lit, camera, (40, 30), 13, st, background=(0.2, 0.3, 0.5), octaves=octaves)
+    np.testing.assert_allclose(img, want, atol=VIEW_TOL * max(1.0, float(want.max())), rtol=0)
+
+
 def test_camera_exactly_on_a_slice_plane(gl):
     r, d = setup(gl, volume((8, 8, 8), kind="blob"))
     st = LightSettings(extinction=2.0)
