@@ -45,7 +45,7 @@ class RenderStats:
     uploads: int = 0            # full atlas uploads
     tile_uploads: int = 0       # tiles uploaded after deltas
     light_passes: int = 0
-    light_slices: int = 0
+    light_slices: int = 0       # slices drawn into the light buffer (skipping leaves out the empty ones)
     view_passes: int = 0
     gl_calls: dict = field(default_factory=dict)
 
