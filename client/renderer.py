@@ -361,14 +361,17 @@ class Renderer:
             for k, v in (("u_axis", axis), ("u_others", others), ("u_weights", (w[2 * axis], w[2 * axis + 1])),
                          ("u_first", axis == axes[0]), ("u_last", axis == 2)):
                 _set(sky, k, v)
-            if reach is None:
-                _set(sky, "u_block_offset", -1)
-                sky.run(math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
-            else:                   # only the columns through a voxel whose lit texel can reach an image
+            groups = (math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
+            blocks = None
+            if reach is not None:   # only the columns through a voxel whose lit texel can reach an image
                 cells, size = self._cells(reach, axis)
                 _, blocks = self._block_list(cells.any(axis=0)[None], size)
                 if not len(blocks):
                     continue
+            if blocks is None or 2 * len(blocks) > groups[0] * groups[1]:     # mostly occupied: the whole plane
+                _set(sky, "u_block_offset", -1)
+                sky.run(*groups)
+            else:
                 self._blocks.bind_to_storage_buffer(0)
                 _set(sky, "u_block_offset", 0)
                 sky.run(len(blocks), 1, 1)
