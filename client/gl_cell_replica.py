@@ -143,15 +143,10 @@ class GLCellReplica(CellReplica):
         return self.gls
 
     def _tell_renderer(self, tiles: tuple[int, ...]) -> None:
-        """Slices of the density texture written on the GPU: a renderer that keeps state derived from the density
-        (``tiles_changed``: occupancy for skipping empty bricks) updates it; any other just relights."""
-        if not tiles:
-            return
-        hook = getattr(self.renderer, "tiles_changed", None)
-        if hook is not None:
-            hook(tiles)
-        else:
-            self.renderer.lit_valid = False
+        """Slices of the density texture written on the GPU: the renderer recomputes their occupancy (for
+        skipping empty bricks) and relights."""
+        if tiles:
+            self.renderer.tiles_changed(tiles)
 
     def _restore(self) -> None:
         """The density of the last good atlas (zeros before any), drawn until a keyframe applies (which rewrites
