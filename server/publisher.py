@@ -16,6 +16,7 @@ Subjects and the stream (one stream per weather, ``FLATCLOUD_<WEATHER>``)::
     flatcloud.<weather>.meta                 SceneUpdate(tick, summary) bytes: the Welcome's scene; header epoch
     flatcloud.<weather>.<codec>.key          the newest keyframe (a last value)
     flatcloud.<weather>.<codec>.delta.<T>    the delta T-1 -> T (short retention)
+    flatcloud.<weather>.cells.meta           SceneUpdate(tick, summary with the cell settings): what cell viewers are told
 
 The stream keeps one message per subject (``max_msgs_per_subject=1``), so the
 ``key`` and ``meta`` subjects are last values, and everything for
@@ -24,9 +25,21 @@ the meta are republished every ``keyframe_every`` ticks, well inside that.
 Every message carries the headers ``Flatcloud-Epoch``, ``Flatcloud-Tick`` and
 (deltas) ``Flatcloud-Base``, so a relay routes frames without decoding them.
 
-``<codec>`` is ``atlas`` (the DeltaEncoder's frames).  A second codec is
-published the same way: one more entry in :attr:`FramePublisher.codecs`,
-mapping its name to the object that has ``frame_for(baseline)``.
+``<codec>`` is ``atlas`` (the DeltaEncoder's frames) and, when the origin
+offers the cell codec for its scene, ``cells`` (the CellEncoder's frames):
+:attr:`FramePublisher.codecs` maps a codec's name to the object that has
+``frame_for(baseline)``.  While it publishes, the origin keeps its cell
+encoder running as if a cell viewer were connected
+(``WeatherService.publish_cells``), so each tick's cell step is encoded once
+whether the viewers are the origin's or the relays'.
+
+A meta (both flavours, ``meta`` then ``cells.meta``) goes out with every
+keyframe and at every weather change, before the frames of its tick; its
+``SceneUpdate.tick`` is then the first tick of the new weather, which a
+cell viewer must be told before the frame of that tick (proto/README.md
+"Cell codec stream").  A cell keyframe the cell encoder cannot make yet (its
+ring does not hold the smoothing window: just after a start or a resume) is
+tried again every tick until one is published.
 
 Nothing here waits on NATS in the tick thread.  The hand-off queue is
 bounded: when NATS is slow or gone, the oldest unpublished frames are dropped
@@ -194,6 +207,7 @@ class PublisherStats:
     bytes: int = 0
     keyframes: int = 0
     dropped: int = 0
+    codec_bytes: dict = field(default_factory=dict)      # codec -> bytes published (its meta included; "meta" is atlas's)
     failures: int = 0
     last_error: str | None = None
     per_tick_bytes: deque = field(default_factory=lambda: deque(maxlen=1024))
@@ -210,7 +224,9 @@ class FramePublisher:
         self.keyframe_every, self.retention_s = keyframe_every, retention_s
         #: codec name -> a callable giving the object with ``frame_for(baseline)`` (the encoder exists only once started)
         self.codecs: dict[str, Callable[[], Any]] = {"atlas": lambda: service.encoder}
-        self.stats = PublisherStats()
+        if getattr(service, "cells", None) is not None:      # the origin offers the cell codec for this scene
+            self.codecs["cells"] = lambda: service.cells
+        self._key_missing: set[str] = set()                  # codecs whose keyframe is still to publish        self.stats = PublisherStats()
         self._pending: deque = deque()
         self._force_key = True
         self._wake = asyncio.Event()
@@ -241,12 +257,16 @@ class FramePublisher:
         self._js = self._nc.jetstream(timeout=PUBLISH_TIMEOUT_S)
         await ensure_stream(self._js, self.weather, self.retention_s)
         self._stream_ok = True
+        if "cells" in self.codecs:           # the cell encoder runs from now on, as if a cell viewer were connected
+            self.service.publish_cells = True
+            await asyncio.to_thread(self.service._prime_cells)
         self._take(self.service.tick, None, force_key=True)
         self._task = asyncio.create_task(self._run(), name="flatcloud-publish")
         log.info("publishing weather %r to NATS %s (stream %s, keyframe every %d ticks)", self.weather, ",".join(self.opts.servers),
                  stream_name(self.weather), self.keyframe_every)
 
     async def stop(self) -> None:
+        self.service.publish_cells = False
         if self._task is not None:
             deadline = asyncio.get_running_loop().time() + 2.0
             while self._pending and asyncio.get_running_loop().time() < deadline:
@@ -272,16 +292,23 @@ class FramePublisher:
         key = force_key or self._force_key or changed is not None or tick % self.keyframe_every == 0
         self._force_key = False
         if key or changed is not None:
-            items.append(("meta", tick, None, m.encode(m.SceneUpdate(tick, svc.summary()))))
+            items.append(("meta", ("meta",), tick, None, m.encode(m.SceneUpdate(tick, svc.summary()))))
+            if "cells" in self.codecs:
+                items.append(("cells", ("cells", "meta"), tick, None, m.encode(m.SceneUpdate(tick, svc.summary(cells=True)))))
         for codec, encoder_of in self.codecs.items():
             encoder = encoder_of()
+            if encoder is None:
+                continue
             delta = encoder.frame_for(tick - 1)        # the tick's shared delta (cached by the encoder)
             if delta is not None and delta.base_tick is not None and delta.tick == tick:
-                items.append((codec, tick, delta.base_tick, delta.data))
-            if key:
+                items.append((codec, (codec, "delta", tick), tick, delta.base_tick, delta.data))
+            if key or codec in self._key_missing:
                 frame = encoder.frame_for(None)
                 if frame is not None and frame.tick == tick:
-                    items.append((codec, tick, None, frame.data))
+                    items.append((codec, (codec, "key"), tick, None, frame.data))
+                    self._key_missing.discard(codec)
+                else:                                   # not ready (the cell ring lacks the window): next tick
+                    self._key_missing.add(codec)
         if self._loop is not None:
             self._loop.call_soon_threadsafe(self._enqueue, items)
 
@@ -307,13 +334,8 @@ class FramePublisher:
             self._wake.clear()
             tick_bytes: dict[int, int] = {}
             while self._pending:
-                kind, tick, base, data = self._pending[0]
-                if kind == "meta":
-                    subj = subject(self.weather, "meta")
-                elif base is None:
-                    subj = subject(self.weather, kind, "key")
-                else:
-                    subj = subject(self.weather, kind, "delta", tick)
+                kind, parts, tick, base, data = self._pending[0]
+                subj = subject(self.weather, *parts)
                 headers = {H_EPOCH: epoch, H_TICK: str(tick)}
                 if base is not None:
                     headers[H_BASE] = str(base)
@@ -325,7 +347,7 @@ class FramePublisher:
                 except (NatsError, OSError, asyncio.TimeoutError) as exc:
                     self.stats.failures += 1
                     self.stats.last_error = f"{type(exc).__name__}: {exc}"
-                    if self._pending and self._pending[0][3] is data:
+                    if self._pending and self._pending[0][4] is data:
                         self._pending.popleft()
                         self.stats.dropped += 1
                     self._force_key = True
@@ -333,13 +355,15 @@ class FramePublisher:
                     log.warning("NATS publish of %s failed (%s); a keyframe follows once NATS is back", subj, self.stats.last_error)
                     await asyncio.sleep(RECONNECT_WAIT_S)
                     continue
-                if self._pending and self._pending[0][3] is data:
+                if self._pending and self._pending[0][4] is data:
                     self._pending.popleft()
                 self.stats.last_error = None
                 self.stats.published += 1
                 self.stats.bytes += len(data)
                 tick_bytes[tick] = tick_bytes.get(tick, 0) + len(data)
-                if kind != "meta" and base is None:
+                codec = "atlas" if kind == "meta" else kind
+                self.stats.codec_bytes[codec] = self.stats.codec_bytes.get(codec, 0) + len(data)
+                if parts[-1] == "key":
                     self.stats.keyframes += 1
             self.stats.per_tick_bytes.extend(tick_bytes.values())
 

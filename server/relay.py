@@ -36,7 +36,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,8 +59,10 @@ from flatcloud.server.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.relay")
 
-RING_TICKS = 256            # deltas held (a viewer further behind gets the keyframe)
-CODEC = "atlas"
+RING_TICKS = 256            # deltas held per codec (a viewer further behind gets the keyframe)
+ATLAS, CELLS = "atlas", "cells"
+CODECS = (ATLAS, CELLS)
+SCENE_TIMELINE = 256        # weathers remembered per codec (as the origin's service does)
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,150 @@ class Frame:
     tick: int
     base_tick: int | None
     data: bytes
+
+
+@dataclass(frozen=True)
+class SceneEntry:
+    """A weather as a codec's viewers are told it: in force from ``tick``; ``data`` the origin's SceneUpdate bytes."""
+
+    tick: int
+    summary: m.SceneSummary
+    data: bytes
+
+
+class CodecRing:
+    """One codec's frames as published: the deltas, the joinable keyframe, and the weather timeline.
+
+    ``scenes`` holds the weathers published for this codec (its meta subject), oldest first; the
+    timeline is known from ``known_from`` on (the first meta this relay read, or the one read back
+    after a NATS reconnect: a change during the outage is not known).  With ``strict`` (the cell
+    codec, whose viewers must know the weather of every step) a keyframe is served only at a tick
+    whose weather is known and that the viewer's told weather covers (``min_key``).
+    """
+
+    def __init__(self, codec: str, ring_ticks: int, strict: bool, stats: "RelayStats") -> None:
+        self.codec, self.ring_ticks, self.strict, self.relay_stats = codec, ring_ticks, strict, stats
+        self.deltas: OrderedDict[int, Frame] = OrderedDict()
+        self.key: Frame | None = None
+        self.newest: int | None = None
+        self.scenes: deque[SceneEntry] = deque(maxlen=SCENE_TIMELINE)
+        self.known_from: int | None = None
+        self.missed = False                 # NATS was away: the next meta starts the timeline over
+
+    def clear(self) -> None:
+        self.deltas.clear()
+        self.key = self.newest = None
+        self.scenes.clear()
+        self.known_from = None
+        self.missed = False
+
+    # -- the weather timeline ----------------------------------------------------------------
+    def take_scene(self, tick: int, summary: m.SceneSummary, data: bytes) -> bool:
+        """A published meta; True when it is a new weather.
+
+        The first meta after a NATS outage (``missed``) starts the timeline over at its tick: a change
+        published while the relay was away is not known, so nothing older is trusted for the cell codec.
+        """
+        last = self.scenes[-1] if self.scenes else None
+        if self.missed or last is None:
+            self.missed = False
+            self.scenes.clear()
+            self.scenes.append(SceneEntry(tick, summary, data))
+            self.known_from = tick
+            return last is None or summary != last.summary
+        if summary == last.summary or tick <= last.tick:
+            return False                           # republished with a keyframe, or older than what is held
+        self.scenes.append(SceneEntry(tick, summary, data))
+        return True
+
+    def scene_at(self, tick: int | None) -> SceneEntry | None:
+        """The weather in force at ``tick`` (the newest if None; the oldest held if ``tick`` is older)."""
+        if not self.scenes:
+            return None
+        if tick is None:
+            return self.scenes[-1]
+        held = [e for e in self.scenes if e.tick <= tick]
+        return held[-1] if held else self.scenes[0]
+
+    def updates(self, after: int, upto: int, baseline: int | None) -> tuple[list[SceneEntry], bool]:
+        """Weathers with first tick in (after, upto], oldest first, and whether a viewer at ``baseline`` may have
+        missed one this relay does not know (it then needs a keyframe)."""
+        if baseline is None:
+            forgotten = False
+        elif self.known_from is None or baseline < self.known_from:
+            forgotten = True
+        else:
+            forgotten = len(self.scenes) == self.scenes.maxlen and self.scenes[0].tick > after
+        return [e for e in self.scenes if after < e.tick <= upto], forgotten
+
+    def joinable_key(self, min_key: int | None = None) -> Frame | None:
+        key = self.key
+        if key is None or not self.strict:
+            return key
+        if self.known_from is None or key.tick < self.known_from or (min_key is not None and key.tick < min_key):
+            return None                            # its weather is not known (or older than what the viewer was told)
+        return key
+
+    def join_tick(self) -> int | None:
+        """The tick a joiner will most likely start from (the weather its Welcome describes)."""
+        key = self.joinable_key()
+        return key.tick if key is not None else self.newest
+
+    # -- frames ------------------------------------------------------------------------------
+    def take_frame(self, f: Frame) -> bool:
+        """Hold a published frame; True when viewers have something new."""
+        st = self.relay_stats
+        st.received += 1
+        st.received_bytes += len(f.data)
+        st.last_frame_at = time.monotonic()
+        if f.base_tick is None:
+            if self.newest is None or f.tick > self.newest:
+                if self.newest is not None:
+                    st.gaps += 1
+                self.deltas.clear()
+                self.newest = f.tick
+                self.key = f
+            elif self.key is None or f.tick > self.key.tick:
+                if f.tick == self.newest or (f.tick + 1) in self.deltas:
+                    self.key = f
+            return True
+        if self.newest is not None and f.tick <= self.newest:
+            return False                            # already held (a recovery read it first)
+        if self.newest is None or f.base_tick != self.newest or f.tick != f.base_tick + 1:
+            if self.newest is not None:
+                st.gaps += 1
+                log.info("%s delta %d -> %d does not follow tick %d: waiting for the next keyframe", self.codec, f.base_tick,
+                         f.tick, self.newest)
+            self.deltas.clear()
+            self.key = self.newest = None
+            return False
+        self.deltas[f.tick] = f
+        self.newest = f.tick
+        while len(self.deltas) > self.ring_ticks:
+            dropped, _ = self.deltas.popitem(last=False)
+            if self.key is not None and self.key.tick < dropped:
+                self.key = None                     # no longer joinable: the next keyframe is
+        return True
+
+    def next_frame(self, baseline: int | None, min_key: int | None = None) -> Frame | None:
+        """The frame to send a viewer at ``baseline`` next (None: nothing it can use yet)."""
+        newest, key = self.newest, self.joinable_key(min_key)
+        if newest is None or baseline == newest:
+            return None
+        if baseline is not None and baseline < newest and (baseline + 1) in self.deltas:
+            if key is None or key.tick <= baseline or newest - baseline <= newest - key.tick + 1:
+                return self.deltas[baseline + 1]
+        if key is not None and (baseline is None or key.tick > baseline):
+            return key                              # never back in time: a viewer ahead of the key waits for the chain
+        return None
+
+
+@dataclass(frozen=True)
+class Scenes:
+    """What ``RelayService.scene_at`` gives a joiner: the weather in force for each codec's viewers."""
+
+    atlas: SceneEntry | None
+    cells: SceneEntry | None
 
 
 @dataclass
@@ -99,11 +245,8 @@ class RelayService:
         self._per_ip: dict[str, int] = {}
         self.failure: str | None = None
         self.epoch: int | None = None
-        self.meta: bytes | None = None          # the published SceneUpdate bytes
-        self.scene: m.SceneSummary | None = None
-        self.deltas: OrderedDict[int, Frame] = OrderedDict()
-        self.key: Frame | None = None
-        self.newest: int | None = None
+        #: codec name -> its frames and weather timeline (the cell codec's once the origin publishes it)
+        self.rings: dict[str, CodecRing] = {c: CodecRing(c, ring_ticks, c == CELLS, self.relay_stats) for c in CODECS}
         self.nats_connected = False
         self._nc: Any = None
         self._js: Any = None
@@ -112,30 +255,51 @@ class RelayService:
         self._buffer: list | None = None        # live messages held while a recovery reads the stream
         self.finished = asyncio.Event()
 
-    # -- what ViewerConnection asks of its service ----------------------------------------
-    #: A relay forwards the atlas codec's frames; a viewer that offers cells too is picked atlas
-    #: (the cell codec's frames are not published to NATS yet).
-    codecs = (m.Codec.ATLAS,)
-    cells = None
-    cell_viewers = 0
-
-    def summary(self, scene: m.SceneSummary | None = None, cells: bool = False) -> m.SceneSummary:
-        """The origin's scene summary as published (a relay holds no Scene of its own)."""
-        summary = scene if scene is not None else self.scene
-        assert summary is not None and not cells
-        return summary
-
-    def newest_for(self, codec: m.Codec) -> int | None:
-        return self.newest
-
-    def scene_at(self, tick: int | None) -> tuple[int, m.SceneSummary]:
-        """The weather in force: the newest published summary (SceneUpdates come through the origin's frames)."""
-        assert self.scene is not None
-        return (tick or 0, self.scene)
+    # -- the atlas codec's ring, as before there were two ----------------------------------
+    @property
+    def deltas(self) -> OrderedDict[int, Frame]:
+        return self.rings[ATLAS].deltas
 
     @property
-    def tick(self) -> int | None:
-        return self.newest
+    def key(self) -> Frame | None:
+        return self.rings[ATLAS].key
+
+    @property
+    def newest(self) -> int | None:
+        return self.rings[ATLAS].newest
+
+    @property
+    def scene(self) -> m.SceneSummary | None:
+        """The newest published scene summary (atlas flavour: what v1 viewers are told)."""
+        entry = self.rings[ATLAS].scene_at(None)
+        return entry.summary if entry is not None else None
+
+    def next_frame(self, baseline: int | None) -> Frame | None:
+        return self.rings[ATLAS].next_frame(baseline)
+
+    # -- what ViewerConnection asks of its service ----------------------------------------
+    cells = None                   # no cell encoder here: the origin's cell frames are forwarded
+    cell_viewers = 0
+
+    @property
+    def codecs(self) -> tuple[m.Codec, ...]:
+        """Both codecs once the origin publishes the cell codec's weather in this epoch, else the atlas codec."""
+        return (m.Codec.CELLS, m.Codec.ATLAS) if self.rings[CELLS].scenes else (m.Codec.ATLAS,)
+
+    def summary(self, scene: "Scenes | None" = None, cells: bool = False) -> m.SceneSummary:
+        """The origin's scene summary as published for the codec (a relay holds no Scene of its own)."""
+        entry = (scene.cells if cells else scene.atlas) if scene is not None else self.rings[CELLS if cells else ATLAS].scene_at(None)
+        assert entry is not None
+        return entry.summary
+
+    def newest_for(self, codec: m.Codec) -> int | None:
+        return self.rings[CELLS if codec is m.Codec.CELLS else ATLAS].join_tick()
+
+    def scene_at(self, tick: int | None) -> tuple[int, Scenes]:
+        """(first tick, weathers) in force at ``tick``: the Welcome's scene and where the viewer's timeline starts."""
+        atlas, cells = self.rings[ATLAS].scene_at(tick), self.rings[CELLS].scene_at(tick)
+        assert atlas is not None
+        return (max(atlas.tick, cells.tick if cells is not None else atlas.tick), Scenes(atlas, cells))
 
     @property
     def url(self) -> str:
@@ -147,6 +311,8 @@ class RelayService:
 
         async def disconnected() -> None:
             self.nats_connected = False
+            for ring in self.rings.values():
+                ring.missed = True
             log.warning("NATS: relay disconnected; viewers keep their frames and wait")
 
         async def reconnected() -> None:
@@ -227,21 +393,33 @@ class RelayService:
             self.relay_stats.stale += 1
             self._recover()
             return
-        if parts[2] != CODEC:
-            return                                 # another codec: not served by this relay (yet)
-        if parts[3:4] == ["key"] and base is None:
-            self._take_frame(Frame(tick, None, data))
+        ring = self.rings.get(parts[2])
+        if ring is None:
+            return                                 # a codec this relay does not know
+        if parts[3:] == ["meta"]:
+            update = self._scene_update(tick, data)
+            if update is not None:
+                ring.take_scene(update.tick, update.scene, data)
+        elif parts[3:4] == ["key"] and base is None:
+            self._take_frame(ring, Frame(tick, None, data))
         elif parts[3:4] == ["delta"] and base is not None:
-            self._take_frame(Frame(tick, base, data))
+            self._take_frame(ring, Frame(tick, base, data))
 
-    def _take_meta(self, epoch: int, tick: int, data: bytes) -> None:
+    @staticmethod
+    def _scene_update(tick: int, data: bytes) -> m.SceneUpdate | None:
         try:
             update = m.decode(data)
         except m.ProtocolError as exc:
             log.warning("meta message for tick %d is not a SceneUpdate (%s): ignored", tick, exc)
-            return
+            return None
         if not isinstance(update, m.SceneUpdate):
             log.warning("meta message for tick %d is a %s, not a SceneUpdate: ignored", tick, type(update).__name__)
+            return None
+        return update
+
+    def _take_meta(self, epoch: int, tick: int, data: bytes) -> None:
+        update = self._scene_update(tick, data)
+        if update is None:
             return
         if epoch != self.epoch:
             if self.epoch is not None:
@@ -250,66 +428,19 @@ class RelayService:
                 for v in list(self.viewers):
                     v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "the origin restarted (new epoch); reconnect")
                     v.wake.set()
-            self.epoch, self.meta, self.scene = epoch, data, update.scene
-            self.deltas.clear()
-            self.key = self.newest = None
-            return
-        if data != self.meta and update.scene != self.scene:
-            self.meta, self.scene = data, update.scene
-            for v in list(self.viewers):          # the origin's SceneUpdate, forwarded as it was encoded
-                if not v.session.closed and v.baseline is not None:
-                    v.session.send_encoded(data)
-                    v.wake.set()
-        self.meta = data
+            self.epoch = epoch
+            for ring in self.rings.values():
+                ring.clear()
+        if self.rings[ATLAS].take_scene(update.tick, update.scene, data):
+            for v in self.viewers:       # its SceneUpdate goes out before the next frame (the sender)
+                v.wake.set()
 
-    def _take_frame(self, f: Frame) -> None:
-        st = self.relay_stats
-        st.received += 1
-        st.received_bytes += len(f.data)
-        st.last_frame_at = time.monotonic()
-        if f.base_tick is None:
-            if self.newest is None or f.tick > self.newest:
-                if self.newest is not None:
-                    st.gaps += 1
-                self.deltas.clear()
-                self.newest = f.tick
-                self.key = f
-            elif self.key is None or f.tick > self.key.tick:
-                if f.tick == self.newest or (f.tick + 1) in self.deltas:
-                    self.key = f
+    def _take_frame(self, ring: CodecRing, f: Frame) -> None:
+        if ring.take_frame(f):
+            if ring.codec == ATLAS and f.base_tick is not None:
+                self.stats.record_tick(0.0)
             for v in self.viewers:
                 v.wake.set()
-            return
-        if self.newest is not None and f.tick <= self.newest:
-            return                                  # already held (a recovery read it first)
-        if self.newest is None or f.base_tick != self.newest or f.tick != f.base_tick + 1:
-            if self.newest is not None:
-                st.gaps += 1
-                log.info("delta %d -> %d does not follow tick %d: waiting for the next keyframe", f.base_tick, f.tick, self.newest)
-            self.deltas.clear()
-            self.key = self.newest = None
-            return
-        self.deltas[f.tick] = f
-        self.newest = f.tick
-        while len(self.deltas) > self.ring_ticks:
-            dropped, _ = self.deltas.popitem(last=False)
-            if self.key is not None and self.key.tick < dropped:
-                self.key = None                     # no longer joinable: the next keyframe is
-        self.stats.record_tick(0.0)
-        for v in self.viewers:
-            v.wake.set()
-
-    def next_frame(self, baseline: int | None) -> Frame | None:
-        """The frame to send a viewer at ``baseline`` next (None: nothing it can use yet)."""
-        newest, key = self.newest, self.key
-        if newest is None or baseline == newest:
-            return None
-        if baseline is not None and baseline < newest and (baseline + 1) in self.deltas:
-            if key is None or key.tick <= baseline or newest - baseline <= newest - key.tick + 1:
-                return self.deltas[baseline + 1]
-        if key is not None and (baseline is None or key.tick > baseline):
-            return key                              # never back in time: a viewer ahead of the key waits for the chain
-        return None
 
     def _recover(self) -> None:
         """Read the stream's last values (meta, keyframe, the deltas after it), unless a recovery is under way."""
@@ -327,16 +458,24 @@ class RelayService:
             got = []
             try:
                 meta = await self._js.get_last_msg(stream, subject(self.weather, "meta"))
-                got.append(meta)
-                key = await self._js.get_last_msg(stream, subject(self.weather, CODEC, "key"))
-                got.append(key)
-                if str((meta.headers or {}).get(H_EPOCH)) == str((key.headers or {}).get(H_EPOCH)):
-                    t = int(key.headers[H_TICK])
-                    while True:
-                        t += 1
-                        got.append(await self._js.get_last_msg(stream, subject(self.weather, CODEC, "delta", t)))
             except NotFoundError:
-                pass
+                meta = None
+            if meta is not None:
+                got.append(meta)
+                epoch = str((meta.headers or {}).get(H_EPOCH))
+                for codec in CODECS:
+                    try:
+                        if codec != ATLAS:
+                            got.append(await self._js.get_last_msg(stream, subject(self.weather, codec, "meta")))
+                        key = await self._js.get_last_msg(stream, subject(self.weather, codec, "key"))
+                        got.append(key)
+                        if epoch == str((key.headers or {}).get(H_EPOCH)):
+                            t = int(key.headers[H_TICK])
+                            while True:
+                                t += 1
+                                got.append(await self._js.get_last_msg(stream, subject(self.weather, codec, "delta", t)))
+                    except NotFoundError:
+                        pass
             for msg in got:
                 self._take(msg.subject, msg.headers or {}, msg.data)
         except (NatsError, OSError, asyncio.TimeoutError) as exc:
@@ -375,6 +514,8 @@ class RelayConnection(ViewerConnection):
         ws, viewer, relay = self.ws, self.viewer, self.service
         assert viewer is not None                  # the sender starts once the viewer is welcomed
         session = viewer.session
+        cells = viewer.codec is m.Codec.CELLS
+        ring = relay.rings[CELLS if cells else ATLAS]
         try:
             while True:
                 await viewer.wake.wait()
@@ -385,9 +526,18 @@ class RelayConnection(ViewerConnection):
                     await ws.close()
                     return
                 while not session.closed:
-                    f = relay.next_frame(viewer.baseline)
+                    f = ring.next_frame(viewer.baseline, viewer.scene_tick)
                     if f is None:
                         break
+                    # Every weather with first tick in (told, f.tick] goes out before the frame (proto/README.md
+                    # "Cell codec stream"); a cell viewer that may have missed one the relay does not know gets a keyframe.
+                    updates, forgotten = ring.updates(viewer.scene_tick, f.tick, viewer.baseline)
+                    if forgotten and cells and f.base_tick is not None:
+                        viewer.baseline = None
+                        continue
+                    for entry in updates:
+                        session.send_encoded(entry.data)
+                        viewer.scene_tick = entry.tick
                     if f.base_tick is None:
                         viewer.keyframes_sent += 1
                         if viewer.baseline is not None:

@@ -104,6 +104,7 @@ class WeatherService:
         self.wait_viewers, self.wait_timeout_s = wait_viewers, wait_timeout_s   # start ticking once that many are welcomed
         self.cells: CellEncoder | None = None
         self.cell_viewers = 0                          # welcomed viewers of the cell codec (the tick thread reads it)
+        self.publish_cells = False                     # serve --nats: the cell encoder runs for the relays too
         self._scenes: deque[tuple[int, Scene]] = deque(maxlen=SCENE_TIMELINE)   # (first tick, scene) of each weather
         self._restart_tick: int | None = None          # last smoothing-history restart (None: unknown, after a resume)
         self.checkpoint_dir = checkpoint_dir
@@ -280,7 +281,7 @@ class WeatherService:
         t0 = time.perf_counter()
         with self._pending_lock:
             changed, self._pending_scene = self._pending_scene, None
-        cells = self.cells is not None and self.cell_viewers > 0
+        cells = self.cells is not None and (self.cell_viewers > 0 or self.publish_cells)
         with self._lock:
             if changed is not None:
                 old = self.scene

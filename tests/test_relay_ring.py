@@ -126,16 +126,108 @@ def test_a_changed_scene_is_forwarded_as_published_and_a_repeated_meta_is_not():
     r = relay()
     meta(r, 5)
     key(r, 5, 0)
-    session = ServerSession()
-    session.receive(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "v")))
-    session.accept(m.Welcome(summary(), 5))
-    session.data_to_send()
-    r.viewers.add(Viewer("v", "?", session, baseline=0))
     meta(r, 5, 10)                                      # republished with a keyframe: same scene
-    assert session.data_to_send() == []
+    ring = r.rings["atlas"]
+    assert ring.updates(0, 10, 0) == ([], False)
     meta(r, 5, 11, seed=2)
-    sent = session.data_to_send()
-    assert len(sent) == 1 and m.decode(sent[0]) == m.SceneUpdate(11, summary(2)) and r.scene == summary(2)
+    updates, forgotten = ring.updates(0, 11, 0)
+    assert not forgotten and [m.decode(e.data) for e in updates] == [m.SceneUpdate(11, summary(2))] and r.scene == summary(2)
+    assert ring.updates(11, 12, 11) == ([], False)      # told already
+
+
+def cell_summary(seed=1, wind=(1.0,)):
+    return m.SceneSummary(AtlasLayout(8, 8, 4), 10.0, ("wind",), m.Light(), seed, "<ring>",
+                          m.CellSettings(1, 1, "box", 1, tuple(wind)))
+
+
+def cell_meta(r, epoch, tick, wind=(1.0,)):
+    r._take(subject(W, "cells", "meta"), {H_EPOCH: str(epoch), H_TICK: str(tick)}, m.encode(m.SceneUpdate(tick, cell_summary(wind=wind))))
+
+
+def cell_frame(r, epoch, tick, keyframe=False):
+    headers = {H_EPOCH: str(epoch), H_TICK: str(tick)}
+    if not keyframe:
+        headers[H_BASE] = str(tick - 1)
+    r._take(subject(W, "cells", *(("key",) if keyframe else ("delta", tick))), headers, b"%s%d" % (b"CK" if keyframe else b"CD", tick))
+
+
+def cell_path(r, baseline, told):
+    """What a cell viewer at ``baseline``, told the weather of tick ``told``, is sent: (scene update ticks, frame) pairs."""
+    ring, out = r.rings["cells"], []
+    for _ in range(1000):
+        f = ring.next_frame(baseline, told)
+        if f is None:
+            return out
+        updates, forgotten = ring.updates(told, f.tick, baseline)
+        if forgotten and f.base_tick is not None:
+            baseline = None
+            continue
+        for e in updates:
+            out.append(f"U{e.tick}")
+            told = e.tick
+        out.append(f.data.decode())
+        baseline = f.tick
+    raise AssertionError("no end")
+
+
+def test_cells_have_their_own_ring_and_timeline_and_are_offered_once_published():
+    r = relay()
+    meta(r, 5)
+    assert r.codecs == (m.Codec.ATLAS,)                 # the origin publishes no cell codec (yet)
+    cell_meta(r, 5, 0)
+    assert r.codecs == (m.Codec.CELLS, m.Codec.ATLAS)
+    key(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    for t in range(1, 4):
+        delta(r, 5, t)
+        cell_frame(r, 5, t)
+    assert path(r, None) == ["K0", "D1", "D2", "D3"] and cell_path(r, None, 0) == ["CK0", "CD1", "CD2", "CD3"]
+    tick, scenes = r.scene_at(r.newest_for(m.Codec.CELLS))
+    assert tick == 0 and r.summary(scenes, cells=True) == cell_summary() and r.summary(scenes) == summary()
+
+
+def test_a_cell_viewer_is_told_each_weather_before_the_frame_of_its_tick():
+    r = relay()
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    for t in range(1, 7):
+        if t in (3, 5):
+            cell_meta(r, 5, t, wind=(float(t),))        # a weather change: its meta comes before its tick's frames
+        cell_frame(r, 5, t)
+    assert cell_path(r, None, 0) == ["CK0", "CD1", "CD2", "U3", "CD3", "CD4", "U5", "CD5", "CD6"]
+    assert cell_path(r, 3, 3) == ["CD4", "U5", "CD5", "CD6"]
+
+
+def test_a_cell_keyframe_whose_weather_is_not_known_is_not_served():
+    """After a NATS outage the relay does not know what changed meanwhile: cell keyframes before the first meta read
+    afterwards are not served, and a cell viewer whose baseline is older than that meta gets the next keyframe."""
+    r = relay()
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    cell_frame(r, 5, 1)
+    r.rings["cells"].missed = True                      # NATS went away ...
+    cell_frame(r, 5, 2)
+    cell_meta(r, 5, 4, wind=(2.0,))                     # ... the first meta after it
+    assert r.rings["cells"].known_from == 4
+    assert cell_path(r, 1, 0) == [] and cell_path(r, None, 0) == []   # CK0's weather at 2..4 unknown: wait
+    cell_frame(r, 5, 4, keyframe=True)
+    assert cell_path(r, 1, 0) == ["U4", "CK4"] and cell_path(r, None, 0) == ["U4", "CK4"]
+    cell_frame(r, 5, 5)
+    assert cell_path(r, 4, 4) == ["CD5"]
+    # the atlas ring is not held back: atlas viewers take whatever weather comes
+    key(r, 5, 0)
+    assert path(r, None) == ["K0"]
+
+
+def test_a_cell_keyframe_older_than_the_weather_a_viewer_was_told_is_not_served():
+    r = relay()
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    assert cell_path(r, None, 3) == []                  # welcomed with the weather of tick 3: CK0 would be read with it
+    assert cell_path(r, None, 0) == ["CK0"]
 
 
 def test_the_ring_is_bounded_and_an_unjoinable_key_is_forgotten():
