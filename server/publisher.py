@@ -226,7 +226,8 @@ class FramePublisher:
         self.codecs: dict[str, Callable[[], Any]] = {"atlas": lambda: service.encoder}
         if getattr(service, "cells", None) is not None:      # the origin offers the cell codec for this scene
             self.codecs["cells"] = lambda: service.cells
-        self._key_missing: set[str] = set()                  # codecs whose keyframe is still to publish        self.stats = PublisherStats()
+        self._key_missing: set[str] = set()                  # codecs whose keyframe is still to publish
+        self.stats = PublisherStats()
         self._pending: deque = deque()
         self._force_key = True
         self._wake = asyncio.Event()
