@@ -223,9 +223,9 @@ class FramePublisher:
         self.service, self.opts, self.weather = service, opts, check_weather(weather)
         self.keyframe_every, self.retention_s = keyframe_every, retention_s
         #: codec name -> a callable giving the object with ``frame_for(baseline)`` (the encoder exists only once started)
-        self.codecs: dict[str, Callable[[], Any]] = {"atlas": lambda: service.encoder}
-        if getattr(service, "cells", None) is not None:      # the origin offers the cell codec for this scene
-            self.codecs["cells"] = lambda: service.cells
+        #: (None: not offered; the cell encoder exists only when the origin offers the cell codec for its scene)
+        self.codecs: dict[str, Callable[[], Any]] = {"atlas": lambda: service.encoder,
+                                                     "cells": lambda: getattr(service, "cells", None)}
         self._key_missing: set[str] = set()                  # codecs whose keyframe is still to publish
         self.stats = PublisherStats()
         self._pending: deque = deque()
@@ -258,13 +258,16 @@ class FramePublisher:
         self._js = self._nc.jetstream(timeout=PUBLISH_TIMEOUT_S)
         await ensure_stream(self._js, self.weather, self.retention_s)
         self._stream_ok = True
-        if "cells" in self.codecs:           # the cell encoder runs from now on, as if a cell viewer were connected
+        if self._cells_offered():            # the cell encoder runs from now on, as if a cell viewer were connected
             self.service.publish_cells = True
             await asyncio.to_thread(self.service._prime_cells)
         self._take(self.service.tick, None, force_key=True)
         self._task = asyncio.create_task(self._run(), name="flatcloud-publish")
         log.info("publishing weather %r to NATS %s (stream %s, keyframe every %d ticks)", self.weather, ",".join(self.opts.servers),
                  stream_name(self.weather), self.keyframe_every)
+
+    def _cells_offered(self) -> bool:
+        return "cells" in self.codecs and self.codecs["cells"]() is not None
 
     async def stop(self) -> None:
         self.service.publish_cells = False
@@ -289,12 +292,12 @@ class FramePublisher:
 
     def _take(self, tick: int, changed, force_key: bool = False) -> None:
         svc = self.service
-        items = []
+        items: list[tuple[str, tuple[str | int, ...], int, int | None, bytes]] = []   # (codec or meta, subject parts, tick, base, bytes)
         key = force_key or self._force_key or changed is not None or tick % self.keyframe_every == 0
         self._force_key = False
         if key or changed is not None:
             items.append(("meta", ("meta",), tick, None, m.encode(m.SceneUpdate(tick, svc.summary()))))
-            if "cells" in self.codecs:
+            if self._cells_offered():
                 items.append(("cells", ("cells", "meta"), tick, None, m.encode(m.SceneUpdate(tick, svc.summary(cells=True)))))
         for codec, encoder_of in self.codecs.items():
             encoder = encoder_of()

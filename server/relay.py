@@ -3,32 +3,51 @@
 Theory of operation
 -------------------
 The origin (``serve --nats``, :mod:`flatcloud.server.publisher`) publishes
-each tick's delta, a keyframe every few ticks and the scene summary to one
-stream per weather.  A :class:`RelayService` subscribes to the stream's
-subjects and keeps, per the origin's epoch:
+each tick's delta, a keyframe every few ticks and the scene summary, for
+each codec it offers (``atlas`` and, for every scene the cell codec serves,
+``cells``), to one stream per weather.  A :class:`RelayService` subscribes
+to the stream's subjects and keeps, per the origin's epoch and per codec, a
+:class:`CodecRing`:
 
-* ``deltas``: the recent deltas, contiguous, the last one at :attr:`newest`
+* ``deltas``: the recent deltas, contiguous, the last one at ``newest``
   (each delta's ``Flatcloud-Base`` header is the tick before it);
 * ``key``: the newest keyframe, kept only while every delta from it to
   ``newest`` is held, so a joiner can always be brought to ``newest``;
-* ``meta``: the scene summary (the Welcome's), and the epoch.
+* ``scenes``: the weather timeline, the codec's published SceneUpdates
+  (``meta`` for the atlas codec, ``cells.meta`` with the cell settings),
+  each in force from its tick.
 
 A delta that does not chain onto ``newest`` (a frame lost while NATS was
-away, a relay that started late) empties the ring: viewers wait for the next
-keyframe, so a viewer is never sent a delta that does not start at its
-baseline.  On start and after every NATS reconnect the relay reads the
-stream's last values (meta, keyframe, the deltas after it) from JetStream,
-so joiners are answered at once.
+away, a relay that started late) empties that codec's ring: its viewers wait
+for the next keyframe, so a viewer is never sent a delta that does not start
+at its baseline.  On start and after every NATS reconnect the relay reads
+the stream's last values (meta, and per codec its meta, keyframe and the
+deltas after it) from JetStream, so joiners are answered at once.
 
 Viewers speak the same WebSocket protocol as with the daemon: the handshake,
-token checks, budgets and the receive loop are the daemon's
+token checks, budgets, the codec pick (cells when the viewer accepts it and
+the origin publishes it) and the receive loop are the daemon's
 (:class:`~flatcloud.server.connection.ViewerConnection`); only the sender
 differs.  Its mailbox is still latest-only (a wake flag and a baseline): it
 sends the deltas from the viewer's baseline to ``newest``, or the keyframe
 and the deltas after it when that is fewer frames, forwarding the bytes the
-origin encoded.  A WeatherChange is refused with a ChangeResult that says to
-send it to the origin.  A new epoch (the origin restarted) closes every
-viewer with SHUTTING_DOWN; they reconnect and get the new Welcome.
+origin encoded, and before each frame the origin's SceneUpdate of every
+weather with first tick in (last told, frame's tick] (what a cell viewer
+needs to apply each step; proto/README.md "Cell codec stream").
+
+The cell codec asks more of the timeline than the atlas codec: a cell
+keyframe is served only at a tick whose weather the relay knows, and never
+older than the weather the viewer was already told.  After a NATS outage
+the relay cannot know what changed while it was away, so the first meta
+afterwards starts the timeline over: cell viewers whose baseline is older
+get the next cell keyframe from that tick on (atlas viewers are not held
+back).  Nothing falls back to the atlas codec: a cell viewer that cannot be
+brought forward exactly waits for a keyframe (at most ``keyframe_every``
+ticks), as after any gap.
+
+A WeatherChange is refused with a ChangeResult that says to send it to the
+origin.  A new epoch (the origin restarted) closes every viewer with
+SHUTTING_DOWN; they reconnect and get the new Welcome.
 """
 
 from __future__ import annotations
@@ -37,7 +56,7 @@ import asyncio
 import logging
 import time
 from collections import OrderedDict, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import websockets
@@ -167,6 +186,7 @@ class CodecRing:
         st = self.relay_stats
         st.received += 1
         st.received_bytes += len(f.data)
+        st.codec_bytes[self.codec] = st.codec_bytes.get(self.codec, 0) + len(f.data)
         st.last_frame_at = time.monotonic()
         if f.base_tick is None:
             if self.newest is None or f.tick > self.newest:
@@ -227,6 +247,7 @@ class RelayStats:
     recoveries: int = 0
     stale: int = 0
     last_frame_at: float = 0.0
+    codec_bytes: dict = field(default_factory=dict)     # codec -> frame bytes received
 
 
 class RelayService:
@@ -573,6 +594,11 @@ class RelayCollector:
         yield GaugeMetricFamily("flatcloud_relay_nats_connected", "1 while connected to NATS", value=int(r.nats_connected))
         yield CounterMetricFamily("flatcloud_relay_frames_received", "Frames received from NATS", value=rs.received)
         yield CounterMetricFamily("flatcloud_relay_bytes_received", "Frame bytes received from NATS", value=rs.received_bytes)
+        per_codec = CounterMetricFamily("flatcloud_relay_codec_bytes_received", "Frame bytes received from NATS per codec",
+                                        labels=["codec"])
+        for codec in CODECS:
+            per_codec.add_metric([codec], rs.codec_bytes.get(codec, 0))
+        yield per_codec
         yield CounterMetricFamily("flatcloud_relay_gaps", "Times the chain of deltas broke (waited for a keyframe)", value=rs.gaps)
         yield CounterMetricFamily("flatcloud_relay_epochs", "Origin restarts seen", value=rs.epochs)
         yield CounterMetricFamily("flatcloud_relay_recoveries", "Reads of the stream's last values", value=rs.recoveries)

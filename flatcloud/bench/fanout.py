@@ -111,6 +111,16 @@ def _metric(ops_port: int, name: str) -> float:
     raise RuntimeError(f"{name} not in /metrics of port {ops_port}")
 
 
+def _codec_bytes(ops_port: int) -> dict[str, float]:
+    """A relay's frame bytes received per codec (``flatcloud_relay_codec_bytes_received_total{codec=...}``)."""
+    import re
+    import urllib.request
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/metrics", timeout=10).read().decode()
+    pattern = re.compile(r'^flatcloud_relay_codec_bytes_received_total\{codec="(\w+)"\} (\S+)$')
+    return {hit[1]: float(hit[2]) for hit in map(pattern.match, text.splitlines()) if hit}
+
+
 def _cpu(pid: int) -> float:
     import psutil
 
@@ -151,11 +161,13 @@ def _measure(origin, relays, n: int, seconds: float, tick_hz: float) -> dict:
         t0, ticks0, cpu0 = time.monotonic(), _metric(oports[1], "flatcloud_ticks_total"), _cpu(opid)
         rcpu0 = [_cpu(pid) for pid, _ in rpids]
         rbytes0 = _metric(rpids[0][1][1], "flatcloud_relay_bytes_received_total")
+        cbytes0 = _codec_bytes(rpids[0][1][1])
         out = json.loads(sink.stdout.readline())
         ticks = _metric(oports[1], "flatcloud_ticks_total") - ticks0
         cpu = _cpu(opid) - cpu0
         rcpu = [_cpu(pid) - c for (pid, _), c in zip(rpids, rcpu0)]
         rbytes = _metric(rpids[0][1][1], "flatcloud_relay_bytes_received_total") - rbytes0
+        cbytes = {c: b - cbytes0.get(c, 0.0) for c, b in _codec_bytes(rpids[0][1][1]).items()}
         wall = time.monotonic() - t0
     finally:
         sink.wait(60)
@@ -165,6 +177,7 @@ def _measure(origin, relays, n: int, seconds: float, tick_hz: float) -> dict:
         "relays": len(rpids), "viewers": n, "ticks": int(ticks), "tick_hz_measured": ticks / wall,
         "origin_cpu_ms_per_tick": cpu / ticks * 1e3,
         "published_bytes_per_tick": rbytes / ticks,
+        "published_bytes_per_tick_by_codec": {c: b / ticks for c, b in sorted(cbytes.items())},
         "relay_cpu_ms_per_tick": [c / ticks * 1e3 for c in rcpu],
         "relay_cpu_us_per_viewer_tick": statistics.mean(c / ticks / per_relay * 1e6 for c in rcpu),
         "latency_p50_ms": out["latency_p50_s"] * 1e3, "latency_p99_ms": out["latency_p99_s"] * 1e3,
@@ -211,10 +224,13 @@ def run(args) -> int:
             finally:
                 _stop(origin)
     print()
-    _print_table(["relays", "viewers", "ticks", "Hz", "origin CPU ms/tick", "published B/tick", "relay CPU ms/tick (each)",
+    _print_table(["relays", "viewers", "ticks", "Hz", "origin CPU ms/tick", "published B/tick", "of it atlas/cells",
+                  "relay CPU ms/tick (each)",
                   "relay CPU us/viewer/tick", "latency p50 ms", "p99 ms", "delivered"],
                  [[r["relays"], r["viewers"], r["ticks"], f"{r['tick_hz_measured']:.1f}", f"{r['origin_cpu_ms_per_tick']:.2f}",
-                   f"{r['published_bytes_per_tick']:.0f}", "/".join(f"{c:.1f}" for c in r["relay_cpu_ms_per_tick"]),
+                   f"{r['published_bytes_per_tick']:.0f}",
+                   "/".join(f"{r['published_bytes_per_tick_by_codec'].get(c, 0):.0f}" for c in ("atlas", "cells")),
+                   "/".join(f"{c:.1f}" for c in r["relay_cpu_ms_per_tick"]),
                    f"{r['relay_cpu_us_per_viewer_tick']:.1f}", f"{r['latency_p50_ms']:.1f}", f"{r['latency_p99_ms']:.1f}",
                    f"{r['delivered'] * 100:.0f} %"] for r in results])
     report = {"benchmark": "fanout", "scene": scene.source, "tick_hz": scene.tick_hz, "seconds": args.seconds, "results": results}
