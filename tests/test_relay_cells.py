@@ -127,3 +127,31 @@ def test_weather_changes_mid_stream_through_a_relay_stay_exact_for_cell_viewers(
     by_tick = {u.tick: a for u, a in atlas}
     common = [(u, a) for u, a in cells if u.tick in by_tick]
     assert len(common) > 10 and all(np.array_equal(a, by_tick[u.tick]) for u, a in common)
+
+
+def test_an_origin_without_the_cell_codec_gives_relay_viewers_the_atlas_codec(nats_server):
+    """``serve --codecs atlas``: nothing is published on cells.*, and a relay offers (and picks) the atlas codec only."""
+    from flatcloud.server.publisher import FramePublisher
+    from flatcloud.server.service import WeatherService
+
+    scene = small_scene(tick_hz=20.0, size=(16, 12, 6))
+    truth = offline_atlases(scene, 400)
+
+    async def main():
+        svc = WeatherService(scene, port=0, codecs=ATLAS)
+        await svc.start()
+        pub = FramePublisher(svc, NatsOptions((nats_server.url,)), WEATHER, keyframe_every=5)
+        await pub.start()
+        svc.frame_sinks.append(pub)
+        try:
+            async with relay(nats_server.url) as r:
+                await wait_for(lambda: r.scene is not None, 30)
+                sink: list = []
+                await asyncio.wait_for(follow(r.url, "both", svc.tick + 5, sink, BOTH), 60)
+                return sink, r.codecs, pub.stats
+        finally:
+            await stop_origin(svc, pub)
+
+    sink, offered, published = asyncio.run(main())
+    assert offered == ATLAS and "cells" not in published.codec_bytes
+    assert sink and all(u.codec == "atlas" and u.hash_ok and np.array_equal(a, truth[u.tick]) for u, a in sink)
