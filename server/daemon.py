@@ -16,6 +16,7 @@ import ssl
 
 from flatcloud.errors import BadInput, CannotListen
 from flatcloud.server.access import Tokens
+from flatcloud.server.ops import OpsServer
 from flatcloud.server.scene import Scene
 from flatcloud.server.service import WeatherService
 
@@ -53,32 +54,9 @@ async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max
             sink = publisher(service)
             await sink.start()
             service.frame_sinks.append(sink)
-        if ops_port is not None:
-            from flatcloud.server.ops import OpsServer
-
-            ops = OpsServer(service, ops_host, ops_port)
-            try:
-                await ops.start()
-            except OSError as exc:
-                ops = None
-                raise CannotListen(f"cannot serve the operations endpoints on {ops_host}:{ops_port}: {exc}") from None
-        if port_file:
-            from pathlib import Path
-
-            from flatcloud.files import atomic_write
-
-            ports = f"{service.port}\n" + (f"{ops.port}\n" if ops else "")
-            atomic_write(port_file, lambda tmp: Path(tmp).write_text(ports))
-        loop = asyncio.get_running_loop()
-        stop = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
-        waiters = [asyncio.create_task(stop.wait()), asyncio.create_task(service.finished.wait())]
-        await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
-        for w in waiters:
-            w.cancel()
-        await asyncio.gather(*waiters, return_exceptions=True)
-        if stop.is_set():
+        ops = await start_ops(OpsServer(service, ops_host, ops_port) if ops_port is not None else None, ops_host, ops_port)
+        write_port_file(port_file, service.port, ops)
+        if await until_stopped(service.finished):
             log.info("signal received: shutting down")
     finally:
         await service.stop()
@@ -95,6 +73,44 @@ async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max
         log.error("stopped because %s", service.failure)
         return 1
     return 0
+
+
+async def start_ops(ops, host: str, port: int | None):
+    """Start the operations endpoints ``ops`` (None: there are none) and return them.
+
+    Raises :class:`CannotListen` when ``host:port`` cannot be bound."""
+    if ops is None:
+        return None
+    try:
+        await ops.start()
+    except OSError as exc:
+        raise CannotListen(f"cannot serve the operations endpoints on {host}:{port}: {exc}") from None
+    return ops
+
+
+def write_port_file(path: str | None, port: int, ops) -> None:
+    """Once serving: the WebSocket port, and on a second line the operations port, written atomically."""
+    if path:
+        from pathlib import Path
+
+        from flatcloud.files import atomic_write
+
+        ports = f"{port}\n" + (f"{ops.port}\n" if ops else "")
+        atomic_write(path, lambda tmp: Path(tmp).write_text(ports))
+
+
+async def until_stopped(finished: asyncio.Event | None = None) -> bool:
+    """Wait for SIGINT/SIGTERM (or ``finished``); True when a signal ended the wait."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    waiters = [asyncio.create_task(stop.wait())] + ([asyncio.create_task(finished.wait())] if finished is not None else [])
+    await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+    for w in waiters:
+        w.cancel()
+    await asyncio.gather(*waiters, return_exceptions=True)
+    return stop.is_set()
 
 
 class JsonFormatter(logging.Formatter):

@@ -63,7 +63,7 @@ import websockets
 from websockets.asyncio.server import ServerConnection, serve
 
 import flatcloud
-from flatcloud.errors import Unreachable
+from flatcloud.errors import CannotListen, Unreachable
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.limits import (
@@ -72,6 +72,7 @@ from flatcloud.proto.limits import (
 )
 from flatcloud.server.access import Tokens
 from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection
+from flatcloud.server.daemon import start_ops, until_stopped, write_port_file
 from flatcloud.server.ops import OpsServer
 from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, NatsOptions, connect, stream_name, subject
 from flatcloud.server.stats import ServiceStats
@@ -642,10 +643,6 @@ class RelayOps(OpsServer):
 async def run_relay(nats: NatsOptions, weather: str, *, host: str, port: int, tokens: Tokens | None, max_viewers: int,
                     max_per_ip: int, ssl_context, ops_host: str, ops_port: int | None, port_file: str | None) -> int:
     """``flatcloud relay``: serve until SIGINT/SIGTERM."""
-    import signal
-
-    from flatcloud.errors import CannotListen
-
     relay = RelayService(nats, weather, host, port, tokens=tokens, max_viewers=max_viewers, max_per_ip=max_per_ip, ssl=ssl_context)
     try:
         await relay.start()
@@ -657,25 +654,9 @@ async def run_relay(nats: NatsOptions, weather: str, *, host: str, port: int, to
         raise
     ops = None
     try:
-        if ops_port is not None:
-            ops = RelayOps(relay, ops_host, ops_port)
-            try:
-                await ops.start()
-            except OSError as exc:
-                ops = None
-                raise CannotListen(f"cannot serve the operations endpoints on {ops_host}:{ops_port}: {exc}") from None
-        if port_file:
-            from pathlib import Path
-
-            from flatcloud.files import atomic_write
-
-            ports = f"{relay.port}\n" + (f"{ops.port}\n" if ops else "")
-            atomic_write(port_file, lambda tmp: Path(tmp).write_text(ports))
-        loop = asyncio.get_running_loop()
-        stop = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
-        await stop.wait()
+        ops = await start_ops(RelayOps(relay, ops_host, ops_port) if ops_port is not None else None, ops_host, ops_port)
+        write_port_file(port_file, relay.port, ops)
+        await until_stopped()
         log.info("signal received: shutting down")
     finally:
         await relay.stop()
