@@ -202,6 +202,7 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
         try:
             watchers = [Watcher(urls(procs, i % 2), offline, f"w{i}").start() for i in range(10)]
             await wait_for(lambda: all(w.tick >= 5 for w in watchers), 60)
+            before = [w.viewer.reconnects for w in watchers]      # a viewer may have been refused before its relay had the stream
             await asyncio.to_thread(nats_server.kill)             # SIGKILL; away longer than a publish waits for its ack,
             await asyncio.sleep(3.0)                              # so the origin drops frames and the relays see gaps
             await asyncio.to_thread(nats_server.start)            # the same port and store
@@ -209,17 +210,17 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
             await wait_for(lambda: all(w.tick >= restarted_at + 20 for w in watchers), 90)
             for w in watchers:
                 await w.stop()
-            return watchers, pub.stats
+            return watchers, pub.stats, before
         finally:
             await stop_origin(svc, pub)
 
     with relays(tmp_path, nats_server.url, 2, "--ops-port", "0") as procs:
-        watchers, published = asyncio.run(main(procs))
+        watchers, published, before = asyncio.run(main(procs))
         recoveries = [_metric(ports[1], "flatcloud_relay_recoveries_total") for _, ports in procs]
     assert published.failures > 0                                   # the outage outlasted a publish's wait for its ack
     assert all(r >= 2 for r in recoveries)                          # each relay read the last values again on reconnecting
     assert all(not w.wrong and w.viewer.resyncs == 0 for w in watchers), [w.wrong for w in watchers if w.wrong][:3]
-    assert all(w.viewer.reconnects == 0 for w in watchers)          # the relays kept their viewers through the outage
+    assert [w.viewer.reconnects for w in watchers] == before        # the relays kept their viewers through the outage
     assert all(len({u[2] for u in w.updates}) == 1 for w in watchers)
 
 
