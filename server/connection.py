@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
 
@@ -275,14 +276,20 @@ class ViewerConnection:
                     viewer.keyframes_sent += 1
                     if viewer.baseline is not None:
                         log.info("viewer %r fell %d ticks behind its baseline: keyframe", viewer.name, enc.tick - viewer.baseline)
-                session.send_encoded(enc.data)
-                for data in session.data_to_send():
-                    await ws.send(data)
-                viewer.baseline = enc.tick
-                viewer.frames_sent += 1
-                viewer.bytes_sent += len(enc.data)
+                await self._deliver(enc.data, enc.tick)
         except websockets.ConnectionClosed:
             pass
+
+    async def _deliver(self, data: bytes, tick: int) -> None:
+        """Send one encoded frame (and whatever the session queued before it); the viewer's baseline is then ``tick``."""
+        viewer = self.viewer
+        assert viewer is not None
+        self.session.send_encoded(data)
+        for out in self.session.data_to_send():
+            await self.ws.send(out)
+        viewer.baseline = tick
+        viewer.frames_sent += 1
+        viewer.bytes_sent += len(data)
 
     def _weather_change(self, req: m.WeatherChange) -> m.ChangeResult:
         """A WeatherChange from the protocol: admin token first, then the same table as the API (``changes.py``)."""
@@ -310,3 +317,18 @@ def _feed(session: ServerSession, data: bytes | str) -> list:
     if isinstance(data, str):
         return [session.close_with(m.ErrorCode.BAD_FRAME, "text messages are not part of the protocol; frames are binary")]
     return session.receive(data)
+
+
+async def close_viewers(viewers: set[Viewer], server, why: str) -> None:
+    """Send every viewer ``Error{SHUTTING_DOWN, why}``, give the senders ``SHUTDOWN_GRACE_S`` to deliver it,
+    then close the listener ``server`` (None: there is none)."""
+    for v in list(viewers):
+        v.session.close_with(m.ErrorCode.SHUTTING_DOWN, why)
+        v.wake.set()
+    if server is None:
+        return
+    deadline = time.monotonic() + SHUTDOWN_GRACE_S
+    while viewers and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    server.close()
+    await server.wait_closed()

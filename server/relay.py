@@ -62,16 +62,14 @@ from typing import Any
 import websockets
 from websockets.asyncio.server import ServerConnection, serve
 
-import flatcloud
 from flatcloud.errors import CannotListen, Unreachable
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.limits import (
-    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S, SHUTDOWN_GRACE_S,
-    WRITE_LIMIT_BYTES,
+    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S, WRITE_LIMIT_BYTES,
 )
 from flatcloud.server.access import Tokens
-from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection
+from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection, close_viewers
 from flatcloud.server.daemon import start_ops, until_stopped, write_port_file
 from flatcloud.server.ops import OpsServer
 from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, NatsOptions, connect, stream_name, subject
@@ -359,16 +357,8 @@ class RelayService:
         log.info("relaying weather %r from NATS %s on %s", self.weather, ",".join(self.nats.servers), self.url)
 
     async def stop(self) -> None:
-        for v in list(self.viewers):
-            v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "relay is shutting down")
-            v.wake.set()
-        if self._server is not None:
-            deadline = time.monotonic() + SHUTDOWN_GRACE_S
-            while self.viewers and time.monotonic() < deadline:
-                await asyncio.sleep(0.02)
-            self._server.close()
-            await self._server.wait_closed()
-            self._server = None
+        await close_viewers(self.viewers, self._server, "relay is shutting down")
+        self._server = None
         if self._recovering is not None:
             self._recovering.cancel()
             await asyncio.gather(self._recovering, return_exceptions=True)
@@ -564,12 +554,7 @@ class RelayConnection(ViewerConnection):
                         viewer.keyframes_sent += 1
                         if viewer.baseline is not None:
                             viewer.skipped += max(0, f.tick - viewer.baseline - 1)
-                    session.send_encoded(f.data)
-                    for data in session.data_to_send():
-                        await ws.send(data)
-                    viewer.baseline = f.tick
-                    viewer.frames_sent += 1
-                    viewer.bytes_sent += len(f.data)
+                    await self._deliver(f.data, f.tick)
         except websockets.ConnectionClosed:
             pass
 

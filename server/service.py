@@ -48,7 +48,7 @@ from flatcloud.server import changes
 from flatcloud.server.access import Tokens
 from flatcloud.server.cell_encoder import CellEncoder
 from flatcloud.server.checkpoint import CheckpointError, CheckpointWriter
-from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection
+from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection, close_viewers
 from flatcloud.server.encoder import DeltaEncoder
 from flatcloud.server.page import process_request as serve_page
 from flatcloud.server.pipeline import Pipeline
@@ -190,16 +190,9 @@ class WeatherService:
         deadline = time.monotonic() + SHUTDOWN_GRACE_S
         while any(v.baseline != self.newest_for(v.codec) for v in self.viewers) and time.monotonic() < deadline:
             await asyncio.sleep(0.01)          # let viewers receive the last tick first
-        for v in list(self.viewers):
-            v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "server is shutting down")
-            v.wake.set()
-        if self._server is not None:
-            deadline = time.monotonic() + SHUTDOWN_GRACE_S
-            while self.viewers and time.monotonic() < deadline:
-                await asyncio.sleep(0.02)
-            self._server.close()
-            await self._server.wait_closed()
-            self._server = None
+        server, self._server = self._server, None
+        await close_viewers(self.viewers, server, "server is shutting down")
+        if server is not None:
             if self.checkpoint_dir and self.failure is None:
                 path = await asyncio.to_thread(self._try_checkpoint)
                 if path is not None:
