@@ -245,19 +245,12 @@ class ViewerConnection:
 
     async def _send_loop(self) -> None:
         """The sender task: the only writer to the socket once the viewer is welcomed."""
-        svc, ws, viewer = self.service, self.ws, self.viewer
+        svc, viewer = self.service, self.viewer
         cells = viewer.codec is m.Codec.CELLS
         encoder = svc.cells if cells else svc.encoder
         session = viewer.session
         try:
-            while True:
-                await viewer.wake.wait()
-                viewer.wake.clear()
-                for data in session.data_to_send():
-                    await ws.send(data)
-                if session.closed:
-                    await ws.close()
-                    return
+            while await self._woken():
                 enc = encoder.frame_for(viewer.baseline)
                 if enc is None:
                     continue
@@ -279,6 +272,18 @@ class ViewerConnection:
                 await self._deliver(enc.data, enc.tick)
         except websockets.ConnectionClosed:
             pass
+
+    async def _woken(self) -> bool:
+        """Wait for the mailbox, then send what the session queued; False (the socket closed) once the session is."""
+        assert self.viewer is not None
+        await self.viewer.wake.wait()
+        self.viewer.wake.clear()
+        for data in self.session.data_to_send():
+            await self.ws.send(data)
+        if self.session.closed:
+            await self.ws.close()
+            return False
+        return True
 
     async def _deliver(self, data: bytes, tick: int) -> None:
         """Send one encoded frame (and whatever the session queued before it); the viewer's baseline is then ``tick``."""

@@ -523,20 +523,13 @@ class RelayConnection(ViewerConnection):
         await super().serve()
 
     async def _send_loop(self) -> None:
-        ws, viewer, relay = self.ws, self.viewer, self.service
+        viewer, relay = self.viewer, self.service
         assert viewer is not None                  # the sender starts once the viewer is welcomed
         session = viewer.session
         cells = viewer.codec is m.Codec.CELLS
         ring = relay.rings[CELLS if cells else ATLAS]
         try:
-            while True:
-                await viewer.wake.wait()
-                viewer.wake.clear()
-                for data in session.data_to_send():
-                    await ws.send(data)
-                if session.closed:
-                    await ws.close()
-                    return
+            while await self._woken():
                 while not session.closed:
                     f = ring.next_frame(viewer.baseline, viewer.scene_tick)
                     if f is None:
