@@ -129,6 +129,10 @@ class WeatherService:
         self.stats = ServiceStats()
         self._lock = threading.Lock()                  # the pipeline: tick thread vs density reads
         self._pending_scene: Scene | None = None
+        #: The scene the next change builds on: ``self.scene`` with every queued change.  The tick thread takes
+        #: ``_pending_scene`` a moment before it sets ``self.scene``; a change based on ``self.scene`` in between
+        #: would undo the one just taken.
+        self._queued_scene: Scene = scene
         self._pending_lock = threading.Lock()          # the loop queues changes, the tick thread takes them
         self._ellipsoids = changes.EllipsoidIds(scene.ellipsoids)   # the API's ids; changed with the pending scene
         self._density: tuple[int, np.ndarray] | None = None
@@ -154,7 +158,7 @@ class WeatherService:
             self._checkpoints = CheckpointWriter(self.checkpoint_dir, self.checkpoint_key)
             resumed = await asyncio.to_thread(self._checkpoints.resume_point, self.scene, self.scene_was_given)
         if resumed is not None:
-            self.scene = resumed.scene
+            self.scene = self._queued_scene = resumed.scene
             self._ellipsoids = changes.EllipsoidIds(self.scene.ellipsoids)
             self.epoch = max(self.epoch, resumed.epoch + 1)
         self.pipeline = await asyncio.to_thread(Pipeline, self.scene, None, self._runtime)
@@ -381,8 +385,8 @@ class WeatherService:
         Returns the new ellipsoid's id (-1 for other kinds); a refused change raises and queues nothing.
         """
         with self._pending_lock:
-            base = self._pending_scene or self.scene
-            self._pending_scene, new_id = changes.apply(kind, base, self._ellipsoids, arg)
+            self._pending_scene, new_id = changes.apply(kind, self._queued_scene, self._ellipsoids, arg)
+            self._queued_scene = self._pending_scene
         return new_id
 
     def set_wind(self, speeds) -> None:
@@ -399,11 +403,11 @@ class WeatherService:
 
         from flatcloud.server.scene import SmoothingKernel, revalidated
         with self._pending_lock:
-            base = self._pending_scene or self.scene
+            base = self._queued_scene
             sm = base.smoothing
             new = replace(sm, radius=sm.radius if radius is None else int(radius), frames=sm.frames if frames is None else int(frames),
                           kernel=sm.kernel if kernel is None else SmoothingKernel(kernel), spread=sm.spread if spread is None else int(spread))
-            self._pending_scene = revalidated(replace(base, smoothing=new), "change (smoothing)")
+            self._pending_scene = self._queued_scene = revalidated(replace(base, smoothing=new), "change (smoothing)")
 
     def set_effects(self, effects) -> None:
         self._queue_change("effects", effects)

@@ -106,3 +106,25 @@ def test_serve_refuses_bad_access_settings(tmp_path, capsys):
     assert "shorter than 16" in capsys.readouterr().err
     assert main(["serve", "--port", "0", "--tls-cert", str(tmp_path / "c.pem")]) == 2
     assert "go together" in capsys.readouterr().err
+
+
+def test_a_change_queued_while_a_tick_applies_the_last_one_is_not_lost():
+    """The tick thread takes the pending scene a moment before it sets ``scene``; a change queued in that moment
+    used to build on the old scene and undo the one being applied (seen as a flaky admin test in CI)."""
+    async def main():
+        async with WeatherService(small_scene(), port=0, max_ticks=0) as svc:
+            await svc.finished.wait()
+            svc.set_wind([0, 2])
+            set_scene = svc.pipeline.set_scene
+
+            def set_scene_while_a_change_comes(scene):
+                svc.set_probabilities(p_hum=0.05)       # the event loop's change, in the tick thread's window
+                set_scene(scene)
+            svc.pipeline.set_scene = set_scene_while_a_change_comes
+            await asyncio.to_thread(svc._advance)
+            svc.pipeline.set_scene = set_scene
+            await asyncio.to_thread(svc._advance)
+            return svc.scene
+
+    scene = asyncio.run(main())
+    assert scene.wind == (0.0, 2.0) and scene.p_hum == 0.05
