@@ -195,21 +195,26 @@ export class AtlasReplica {
 
   /** Density in [0, 1] as float32, the whole atlas image (rows·ny × cols·nx) or one tile. */
   density(tile = null) {
-    const { nx, ny, cols } = this.layout;
-    const { width, height, bpt, max } = this.sizes;
-    const src = bpt === 1 ? this.atlas : new Uint16Array(this.atlas.buffer, this.atlas.byteOffset, this.atlas.length / 2);
-    if (tile === null) {
-      const out = new Float32Array(width * height);
-      for (let i = 0; i < out.length; i++) out[i] = src[i] / max;
-      return out;
-    }
-    const out = new Float32Array(nx * ny);
-    const r0 = Math.floor(tile / cols) * ny;
-    const c0 = (tile % cols) * nx;
-    for (let j = 0; j < ny; j++) {
-      const q = (r0 + j) * width + c0;
-      for (let i = 0; i < nx; i++) out[j * nx + i] = src[q + i] / max;
-    }
+    return densityOf(this.layout, this.sizes, this.atlas, tile);
+  }
+}
+
+/** Density in [0, 1] as float32 of raw atlas bytes: the whole atlas image (rows·ny × cols·nx) or one tile. */
+export function densityOf(layout, sizes, atlas, tile = null) {
+  const { nx, ny, cols } = layout;
+  const { width, height, bpt, max } = sizes;
+  const src = bpt === 1 ? atlas : new Uint16Array(atlas.buffer, atlas.byteOffset, atlas.length / 2);
+  if (tile === null) {
+    const out = new Float32Array(width * height);
+    for (let i = 0; i < out.length; i++) out[i] = src[i] / max;
     return out;
   }
+  const out = new Float32Array(nx * ny);
+  const r0 = Math.floor(tile / cols) * ny;
+  const c0 = (tile % cols) * nx;
+  for (let j = 0; j < ny; j++) {
+    const q = (r0 + j) * width + c0;
+    for (let i = 0; i < nx; i++) out[j * nx + i] = src[q + i] / max;
+  }
+  return out;
 }
