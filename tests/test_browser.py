@@ -176,7 +176,7 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, mode, nor
     scene = parse_scene(scene_file.read_text(), str(scene_file))
     server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
     try:
-        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&mode={mode}&normalisation={normalisation}")
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&mode={mode}&normalisation={normalisation}&codec=atlas")
         state = _wait(page, "s.shownTick !== null && s.shownTick >= 3 && s.frames > 2", "a shown replica at tick 3 or later", errors)
         page.evaluate("() => { window.flatcloud.hold = true; }")
         frames = page.evaluate("() => window.flatcloud.frames")
@@ -186,7 +186,7 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, mode, nor
         page.screenshot(path=str(tmp_path / "page.png"))       # with the HUD, for people
         if os.environ.get("FLATCLOUD_BROWSER_SHOTS"):
             shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / f"page-{mode}-{normalisation}.png")
-        assert state["hashOk"] is True and state["mismatches"] == 0
+        assert state["hashOk"] is True and state["mismatches"] == 0 and state["codec"] == "CODEC_ATLAS"
         assert not state["error"], state["error"]
     finally:
         server.terminate()
@@ -270,3 +270,138 @@ def test_page_over_tls(tmp_path, browser, scene_file):
         context.close()
         server.terminate()
         server.wait(timeout=30)
+
+
+def _control(port: int, token_file: Path, change: str) -> str:
+    done = subprocess.run([sys.executable, "-m", "flatcloud", "control", f"ws://127.0.0.1:{port}", change, "--token-file", str(token_file)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, f"control {change}: {done.stdout}{done.stderr}"
+    return done.stdout
+
+
+def test_page_cell_codec_replica_picture_and_scene_updates(tmp_path, browser, scene_file):
+    """With the cell codec the page rebuilds the atlas itself (its integer smoothing in JS): its hash at its
+    tick is the simulated atlas's, its picture is ``flatcloud render``'s, and admin changes mid-stream (the
+    wind, then the effects without smoothing: a history restart) keep every frame's hash right, no keyframe asked."""
+    scene = parse_scene(scene_file.read_text(), str(scene_file))
+    tokens, admin = tmp_path / "tokens.toml", tmp_path / "admin.txt"
+    tokens.write_text('viewer = ["viewer-token-0123456789abcdef"]\nadmin = ["admin-token-0123456789abcdef"]\n')
+    admin.write_text("admin-token-0123456789abcdef\n")
+    server, (port,) = start_daemon(tmp_path, "--port", "0", "--token-file", str(tokens), str(scene_file))
+    try:
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#token=viewer-token-0123456789abcdef&camera={CAMERA}&codec=cells")
+        _wait(page, "s.shownTick !== null && s.shownTick >= 3 && s.frames > 2", "a shown cell replica at tick 3 or later", errors)
+        page.evaluate("() => { window.flatcloud.hold = true; }")
+        frames = page.evaluate("() => window.flatcloud.frames")
+        state = _wait(page, f"s.frames >= {frames + 2}", "two frames drawn while holding", errors)
+        tick, shown = state["shownTick"], state["shownHash"]
+        image = _canvas_srgb(page, tmp_path / "canvas-cells.png")
+        assert state["codec"] == "CODEC_CELLS" and state["hashOk"] is True and state["mismatches"] == 0, state
+        assert state["hashes"][str(tick)] == shown and not state["error"]
+
+        page.evaluate("() => { window.flatcloud.hold = false; }")
+        _control(port, admin, '{"wind": [1, 0.5, -0.25]}')
+        _control(port, admin, '{"effects": ["growth", "extinction", "supply", "wind"]}')
+        after = _wait(page, "s.sceneUpdates >= 2", "the two scene updates", errors)["tick"]
+        state = _wait(page, f"s.shownTick !== null && s.shownTick >= {after + 3} && s.hashOk === true",
+                      "cell frames shown after the scene updates", errors)
+        counts = state["counts"]
+        assert state["mismatches"] == 0 and counts["keyframes"] == 1 and counts["refusedFrames"] == 0, counts
+        assert counts["deltas"] >= after + 3 - tick, counts
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert shown == _hash(offline_atlases(scene, tick)[tick]), f"the page's cell replica at tick {tick} is not the simulated atlas"
+    ref = _render(tmp_path, scene_file, tick, "forward", "normalised")
+    cloud = np.abs(ref - ref[0, 0]).max(axis=-1) > 0.02
+    assert cloud.mean() > 0.05, "the reference picture shows little cloud: the test would prove little"
+    rmse = float(np.sqrt(np.mean((image - ref)[cloud] ** 2)))
+    print(f"page (cell codec) vs flatcloud render at tick {tick}: RMSE {rmse:.4f} over the cloud's pixels")
+    assert rmse <= MAX_RMSE
+
+
+class _VectorServer:
+    """A stand-in server on one port (the page by HTTP, the stream by WebSocket) that plays proto/vectors' 8-bit
+    cell stream: Welcome, the keyframe at 7, then on request a SceneUpdate with another light or a delta with a
+    wrong hash; it answers a KeyframeRequest with the keyframe again.  The daemon's light is fixed for its run."""
+
+    def __init__(self) -> None:
+        import asyncio
+        import json
+        import threading
+
+        from flatcloud.proto import messages as m
+
+        vectors = json.loads((ROOT / "proto" / "vectors" / "frames.json").read_text())
+        self.hex = {f["name"]: bytes.fromhex(f["hex"]) for f in vectors["frames"]}
+        self.welcome = m.decode(self.hex["welcome_cells_8bit"])
+        self.m, self.asyncio = m, asyncio
+        self.loop = asyncio.new_event_loop()
+        self.outbox: asyncio.Queue | None = None
+        self.received: list = []
+        self.port: int | None = None
+        started = threading.Event()
+        self.thread = threading.Thread(target=self._run, args=(started,), daemon=True)
+        self.thread.start()
+        assert started.wait(30), "the vector server did not start"
+
+    def _run(self, started) -> None:
+        from websockets.asyncio.server import serve
+
+        async def handler(ws):
+            self.outbox = self.asyncio.Queue()
+            self.received.append(self.m.decode(await ws.recv()))          # Hello
+            await ws.send(self.hex["welcome_cells_8bit"])
+            await ws.send(self.hex["cell_keyframe_8bit"])
+
+            async def answer():
+                async for data in ws:
+                    msg = self.m.decode(data)
+                    self.received.append(msg)
+                    if isinstance(msg, self.m.KeyframeRequest):
+                        await ws.send(self.hex["cell_keyframe_8bit"])
+            reader = self.asyncio.ensure_future(answer())
+            while not reader.done():
+                await ws.send(await self.outbox.get())
+
+        async def main():
+            async with serve(handler, "127.0.0.1", 0, process_request=page_module.process_request, compression=None) as srv:
+                self.port = srv.sockets[0].getsockname()[1]
+                started.set()
+                await self.asyncio.Future()
+        self.loop.run_until_complete(main())
+
+    def send(self, msg) -> None:
+        data = self.m.encode(msg)
+        self.loop.call_soon_threadsafe(lambda: self.outbox.put_nowait(data))
+
+
+def test_page_follows_scene_update_light_and_never_shows_a_failed_replica(tmp_path, built_page, browser):
+    """A SceneUpdate with another light relights the picture (the fragment sets none); a cell delta whose hash
+    is wrong is never shown: the page asks for a keyframe and shows the weather again once it comes."""
+    from dataclasses import replace
+
+    srv = _VectorServer()
+    m = srv.m
+    page, errors = _open(browser, f"http://127.0.0.1:{srv.port}/#camera=orbit:-60,20")
+    _wait(page, "s.shownTick === 7 && s.hashOk === true && s.frames > 2", "the vectors' keyframe shown", errors)
+    hello = srv.received[0]
+    assert tuple(hello.codecs) == (m.Codec.CELLS, m.Codec.ATLAS)
+    first = _canvas_srgb(page, tmp_path / "light-before.png")
+    scene = srv.welcome.scene
+    light = m.Light((-0.8, 0.0, -0.6), 0.5, 3.0)
+    srv.send(m.SceneUpdate(8, replace(scene, light=light)))
+    frames = page.evaluate("() => window.flatcloud.frames")
+    state = _wait(page, f"s.sceneUpdates === 1 && s.frames >= {frames + 2}", "frames drawn after the scene update", errors)
+    assert state["light"]["albedo"] == pytest.approx(0.5) and state["light"]["extinction"] == pytest.approx(3.0)
+    second = _canvas_srgb(page, tmp_path / "light-after.png")
+    change = float(np.abs(second - first).mean())
+    assert change > 0.01, f"the light change left the picture as it was (mean change {change:.4f})"
+
+    delta = m.decode(srv.hex["cell_delta_8bit"])
+    srv.send(replace(delta, atlas_hash=bytes(16)))
+    state = _wait(page, "s.mismatches === 1 && s.counts.keyframes === 2 && s.hashOk === true",
+                  "the failed delta refused and the keyframe asked for again", errors)
+    assert state["shownTick"] == 7 and 8 not in [int(t) for t in state["hashes"]]
+    assert any(isinstance(x, m.KeyframeRequest) for x in srv.received)
+    page.close()

@@ -1,13 +1,15 @@
 // The page: the weather of the server it was loaded from, in a WebGL2 canvas.
 //
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
-// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B
+// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas
+// (codec: force one; by default the page asks for the cell codec, then the atlas codec).
+// The weather's light (Welcome and SceneUpdate) is followed unless light/albedo/extinction are given.
 // Without a token the page connects without one and asks for it if the server refuses.
 // State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
 import schema from '../../../proto/flatcloud.proto';
 import { frameCodec } from './wire.js';
 import { ready, toHex } from './codec.js';
-import { Stream } from './stream.js';
+import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
 import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
 
@@ -31,6 +33,7 @@ const state = {
   tick: null, epoch: null, hash: null, hashOk: null, shownTick: null, shownHash: null,
   hashes: {}, fps: 0, bytesPerS: 0, ratio: 0, decodeMs: { keyframe: [], delta: [] },
   frames: 0, mismatches: 0, settings: null, slices: null, error: null, stats: null, counts: null,
+  codec: null, light: null, sceneUpdates: 0, cellMs: null,   // the Welcome's codec, the weather's light, cell decode parts
   hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
 };
 window.flatcloud = state;
@@ -52,6 +55,27 @@ let renderer = null;
 let dirty = null;                                       // null: nothing; 'all'; or a Set of tiles
 const traffic = [];                                     // [time ms, wire bytes, raw bytes]
 
+function codecsWanted() {
+  const forced = params.get('codec');
+  if (forced === null) return [CODECS.cells, CODECS.atlas];
+  if (CODECS[forced]) return [CODECS[forced]];
+  state.error = `fragment settings: codec must be ${Object.keys(CODECS).join(' or ')}, got ${forced}`;
+  return [CODECS.cells, CODECS.atlas];
+}
+
+/** The weather's light (Welcome or SceneUpdate), where the fragment does not set its own. */
+function followLight(light) {
+  state.light = light ?? null;
+  if (!light || !state.settings) return;
+  const s = { ...state.settings };
+  if (!params.get('light')) s.direction = unit([light.dir_x, light.dir_y, light.dir_z]);
+  if (!params.get('albedo')) s.albedo = light.albedo;
+  if (!params.get('extinction')) s.extinction = light.extinction;
+  if (checkSettings(s)) return;                       // a light the renderer cannot use: keep the last good one
+  state.settings = s;
+  if (renderer) renderer.litValid = false;
+}
+
 const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
   status: (text, kind) => show(text, kind),
   welcome: (welcome) => {
@@ -67,7 +91,14 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
       return;
     }
     if (!state.settings) state.settings = initialSettings(welcome.scene.light);
+    else followLight(welcome.scene.light);
+    state.light = welcome.scene.light ?? null;
+    state.codec = welcome.codec === 'CODEC_UNSPECIFIED' ? CODECS.atlas : welcome.codec;
     show('connected, waiting for the keyframe', 'wait');
+  },
+  scene: (scene) => {
+    state.sceneUpdates++;
+    followLight(scene.light);
   },
   frame: (f) => {
     state.tick = f.tick;
@@ -78,6 +109,7 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
     traffic.push([performance.now(), f.wireBytes, raw]);
     const ms = state.decodeMs[f.kind];
     ms.push(f.decodeMs);
+    if (f.replica.times) state.cellMs = { ...f.replica.times };
     if (ms.length > 100) ms.shift();
     if (!f.hashOk) {
       state.mismatches++;
@@ -93,7 +125,7 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
     }
     if (state.status !== 'ok') show('', 'ok');
   },
-});
+}, 'browser', codecsWanted());
 
 function initialSettings(light) {
   const dir = numbers(params.get('light'), 3) ?? (light ? [light.dir_x, light.dir_y, light.dir_z] : [0.4, 0.3, 0.87]);
@@ -226,7 +258,7 @@ function updateHud(now) {
   const hash = state.hashOk === null ? 'waiting' : state.hashOk ? 'ok' : 'MISMATCH (keyframe asked)';
   const cls = state.hashOk === false ? ' class="bad"' : '';
   const lines = [
-    `tick ${state.tick}   epoch ${state.epoch}`,
+    `tick ${state.tick}   epoch ${state.epoch}   ${state.codec === CODECS.cells ? 'cell' : 'atlas'} codec`,
     `${(state.bytesPerS / 1024).toFixed(1)} KiB/s   compression ${state.ratio.toFixed(1)}x`,
     `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
     `${state.fps.toFixed(1)} fps   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe`,

@@ -3,20 +3,28 @@
 // for when one fails; reconnects with backoff; a refused token is final until the
 // user gives another.  The browser answers WebSocket pings by itself.
 import { AtlasReplica, CodecError } from './codec.js';
+import { CellReplica } from './cell_replica.js';
 import { PROTOCOL_VERSION } from './wire.js';
 
 export const BACKOFF_FIRST_MS = 250;
 export const BACKOFF_MAX_MS = 8000;
 const FATAL = new Set(['UNAUTHORIZED', 'UNSUPPORTED_VERSION']);
+/** Codecs by the names the page uses (`#codec=`), preferred first when none is forced. */
+export const CODECS = { cells: 'CODEC_CELLS', atlas: 'CODEC_ATLAS' };
+/** The frames of each codec: keyframe and delta bodies of Frame. */
+const FRAMES = { CODEC_ATLAS: { keyframe: 'keyframe', delta: 'delta' }, CODEC_CELLS: { cell_keyframe: 'keyframe', cell_delta: 'delta' } };
 
 /**
  * Events go to `handlers`: status(text, kind) with kind 'ok' | 'wait' | 'down' | 'refused',
- * welcome(welcome), scene(scene), frame({kind, tick, tiles, wireBytes, decodeMs, hashOk, replica}).
+ * welcome(welcome), scene(scene, tick), frame({kind, tick, tiles, wireBytes, decodeMs, hashOk, replica}).
+ * `codecs` lists the atlas codecs the page accepts, preferred first (Hello.codecs); the Welcome says which it got.
  */
 export class Stream {
-  constructor(url, codec, token, handlers, name = 'browser') {
+  constructor(url, codec, token, handlers, name = 'browser', codecs = [CODECS.cells, CODECS.atlas]) {
     this.url = url;
     this.codec = codec;
+    this.codecs = codecs;
+    this.atlasCodec = null;                             // the Welcome's pick
     this.token = token;
     this.handlers = handlers;
     this.name = name;
@@ -62,7 +70,7 @@ export class Stream {
     this.session = { state: 'hello', refused: null, gotFrame: false };
     ws.onopen = () => {
       this._status('connected, waiting for the weather', 'wait');
-      this._send('hello', { protocol_version: PROTOCOL_VERSION, token: this.token, viewer_name: this.name });
+      this._send('hello', { protocol_version: PROTOCOL_VERSION, token: this.token, viewer_name: this.name, codecs: this.codecs });
     };
     ws.onmessage = (ev) => this._receive(ev.data);
     ws.onclose = (ev) => this._closed(ev);
@@ -116,11 +124,20 @@ export class Stream {
       if (body !== 'welcome') return this._violation('UNEXPECTED_MESSAGE', `expected Welcome, got ${body}`);
       if (message.protocol_version !== PROTOCOL_VERSION) return this._violation('UNSUPPORTED_VERSION', `server speaks version ${message.protocol_version}`);
       const layout = message.scene.atlas;
+      // a Welcome without a codec is a server from before codecs: the atlas codec
+      const picked = message.codec === 'CODEC_UNSPECIFIED' ? CODECS.atlas : message.codec;
+      if (!this.codecs.includes(picked)) {
+        return this._violation('UNEXPECTED_MESSAGE', `the server picked ${message.codec}, this page listed ${this.codecs.join(', ')}`);
+      }
       try {
-        if (!this.replica || JSON.stringify(this.replica.layout) !== JSON.stringify(layout)) this.replica = new AtlasReplica(layout);
+        if (picked === CODECS.cells) this.replica = new CellReplica(layout, message.scene);    // a new weather timeline
+        else if (!(this.replica instanceof AtlasReplica) || JSON.stringify(this.replica.layout) !== JSON.stringify(layout)) {
+          this.replica = new AtlasReplica(layout);
+        }
       } catch (e) {
         return this._violation('BAD_FRAME', e.message);
       }
+      this.atlasCodec = picked;
       this.replica.valid = false;
       this.welcome = message;
       s.state = 'keyframe';
@@ -128,16 +145,25 @@ export class Stream {
       return;
     }
     if (body === 'scene_update') {
-      this.handlers.scene?.(message.scene);
+      if (this.replica instanceof CellReplica) {
+        try {
+          this.replica.sceneUpdate(message.tick, message.scene);    // governs the steps from message.tick on
+        } catch (e) {
+          if (!(e instanceof CodecError)) throw e;
+          return this._violation(e.code, e.message);
+        }
+      }
+      this.handlers.scene?.(message.scene, message.tick);
       return;
     }
-    if (body !== 'keyframe' && body !== 'delta') return this._violation('UNEXPECTED_MESSAGE', `unexpected ${body}`);
-    if (s.state === 'keyframe' && body !== 'keyframe') return;   // waiting for the keyframe: deltas are dropped
+    const kind = FRAMES[this.atlasCodec][body];
+    if (!kind) return this._violation('UNEXPECTED_MESSAGE', `unexpected ${body} (codec ${this.atlasCodec})`);
+    if (s.state === 'keyframe' && kind !== 'keyframe') return;   // waiting for the keyframe: deltas are dropped
     s.gotFrame = true;
     const t0 = performance.now();
     let applied;
     try {
-      applied = this.replica.apply(message, body);
+      applied = this.replica.apply(message, kind);
     } catch (e) {
       if (!(e instanceof CodecError)) throw e;
       this.counts.refusedFrames++;
@@ -145,7 +171,7 @@ export class Stream {
       return;
     }
     const decodeMs = performance.now() - t0;
-    this.counts[body === 'keyframe' ? 'keyframes' : 'deltas']++;
+    this.counts[kind === 'keyframe' ? 'keyframes' : 'deltas']++;
     if (applied.hashOk) {
       s.state = 'streaming';
       this.backoff = BACKOFF_FIRST_MS;
