@@ -1,44 +1,50 @@
-"""Frames for ``decode.mjs``: a keyframe and the deltas after it, as a live server streams them.
+"""Frames for ``decode.mjs``: the Welcome, a keyframe and the deltas after it, as a live server streams them.
 
     .venv/bin/flatcloud serve server/scenes/sky.toml --port 8765 &
-    .venv/bin/python client/web/bench/capture_frames.py ws://127.0.0.1:8765 out/bench/sky.frames --deltas 10
+    .venv/bin/python client/web/bench/capture_frames.py ws://127.0.0.1:8765 out/bench/sky-cells.frames --codec cells --deltas 20
 
-Writes each Frame as u32 length (little-endian) + its bytes, and prints the layout JSON decode.mjs wants.
+Writes each Frame as u32 length (little-endian) + its bytes, the Welcome first (decode.mjs reads the
+layout, the codec and the cell settings from it), then the keyframe and the deltas of the codec asked for.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import struct
 
 from websockets.asyncio.client import connect
 
+from flatcloud.client.cell_replica import max_frame_bytes as cell_max_frame
 from flatcloud.proto import limits
+from flatcloud.proto.delta import atlas_bytes
 from flatcloud.proto import messages as m
 from flatcloud.proto.session import Closed, ViewerSession, Violation
 
+CODECS = {"atlas": m.Codec.ATLAS, "cells": m.Codec.CELLS}
 
-async def capture(url: str, token: str, deltas: int) -> tuple[dict, list[bytes]]:
-    session = ViewerSession(token, "capture")
+
+async def capture(url: str, token: str, deltas: int, codec: str) -> list[bytes]:
+    session = ViewerSession(token, "capture", codecs=(CODECS[codec],))
     frames: list[bytes] = []
-    layout: dict | None = None
-    async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES) as ws:
+    async with connect(url, compression=None, max_size=None) as ws:
         for out in session.data_to_send():
             await ws.send(out)
         async for message in ws:
             data = message if isinstance(message, bytes) else b""      # text is not the protocol: the session says so
             for event in session.receive(data):
                 if isinstance(event, m.Welcome):
-                    lay = event.scene.layout
-                    layout = {"nx": lay.nx, "ny": lay.ny, "nz": lay.nz, "bits": lay.bits, "cols": lay.cols, "rows": lay.rows}
-                elif isinstance(event, m.Keyframe) or (isinstance(event, m.Delta) and frames):
+                    frames.append(data)
+                    lay = event.scene.layout          # as client/session.py: the frames this atlas may need
+                    session.max_frame = max(limits.max_frame_bytes(atlas_bytes(lay)), cell_max_frame((lay.nz, lay.ny, lay.nx)))
+                elif isinstance(event, (m.Keyframe, m.CellKeyframe)) and len(frames) == 1:
+                    frames.append(data)
+                elif isinstance(event, (m.Delta, m.CellDelta, m.SceneUpdate)) and len(frames) > 1:
                     frames.append(data)
                 elif isinstance(event, (Closed, Violation)):
                     raise SystemExit(f"capture: the server closed the stream: {event.code.name}: {event.message}")
-            if len(frames) > deltas and layout is not None:
-                return layout, frames
+            if len(frames) > deltas + 1:
+                return frames
     raise SystemExit("capture: the stream ended early")
 
 
@@ -48,12 +54,13 @@ def main() -> None:
     p.add_argument("out")
     p.add_argument("--token", default="")
     p.add_argument("--deltas", type=int, default=10)
+    p.add_argument("--codec", choices=sorted(CODECS), default="atlas")
     a = p.parse_args()
-    layout, frames = asyncio.run(capture(a.url, a.token, a.deltas))
+    frames = asyncio.run(capture(a.url, a.token, a.deltas, a.codec))
     with open(a.out, "wb") as f:
         for data in frames:
             f.write(struct.pack("<I", len(data)) + data)
-    print(json.dumps(layout))
+    print(f"{len(frames)} frames ({sum(map(len, frames[2:])) / max(1, len(frames) - 2):.0f} B per delta) -> {a.out}")
 
 
 if __name__ == "__main__":

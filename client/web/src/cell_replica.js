@@ -7,7 +7,7 @@
 // BLAKE2b-128 checked.  The replica changes only when the whole frame applied and hashed
 // right: a failed frame leaves the last good atlas, and `valid` false (never shown).
 import { CodecError, atlasHash, densityOf, layoutSizes } from './codec.js';
-import { MAX_SMOOTHING_FRAMES, MAX_SMOOTHING_SPREAD, applyDelta, decodeKeyframe, gridOf, unpack } from './cells.js';
+import { MAX_SMOOTHING_FRAMES, MAX_SMOOTHING_SPREAD, applyDelta, decodeKeyframe, gridOf } from './cells.js';
 import { Smoothing, SmoothingHistory, smoothingSums } from './smoothing.js';
 import { layerFractions, shiftsFor } from './wind.js';
 
@@ -73,7 +73,7 @@ export function keyframeBound(g, frames, spread) {
 
 /** The viewer's smoothing history at `tick` from a decoded keyframe (proto/cell_stream.py history_from_keyframe). */
 export function historyFromKeyframe(rule, key, tick, g) {
-  const planes = key.planes.map((p) => unpack(p, g));
+  const planes = key.planes;
   const history = new SmoothingHistory(rule.smoothing, null, tick, g);
   const keep = history.keep;
   const padded = planes.slice(0, keep);
@@ -213,8 +213,8 @@ export class CellReplica {
       const t = frame.base_tick + n;
       const before = this.ruleAt(t), rule = this.ruleAt(t + 1);
       const next = applyDelta(plane, this.grid, rule.shifts(t), step);
-      if (before.key !== rule.key) history = new SmoothingHistory(rule.smoothing, unpack(plane, this.grid), t, this.grid);
-      history.push(unpack(next, this.grid), t + 1);
+      if (before.key !== rule.key) history = new SmoothingHistory(rule.smoothing, plane, t, this.grid);
+      history.push(next, t + 1);
       plane = next;
     });
     return [plane, history];

@@ -103,10 +103,10 @@ for (const bits of ['8bit', '16bit']) {
     const r = new CellReplica(layout, welcome.scene);
     const g = r.grid;
     const plane = (t) => new Uint32Array(fromHex(run.planes_hex[t]).buffer);
-    const h = new SmoothingHistory(r.rule.smoothing, unpack(plane(0), g), 0, g);
+    const h = new SmoothingHistory(r.rule.smoothing, plane(0), 0, g);
     assert.equal(toHex(h.atlas(layout, r.sizes)), run.atlases_hex[0]);
     for (let t = 1; t < run.planes_hex.length; t++) {
-      h.push(unpack(plane(t), g), t);
+      h.push(plane(t), t);
       assert.equal(toHex(h.atlas(layout, r.sizes)), run.atlases_hex[t], `tick ${t}`);
     }
   });
@@ -170,9 +170,9 @@ test('a smoothing change restarts the history at U - 1 (as the server and client
   r.sceneUpdate(9, scene);
   const g = r.grid;
   const plane = (t) => new Uint32Array(fromHex(run.planes_hex[t]).buffer);
-  const expect = new SmoothingHistory(new Smoothing(1, 3, 'gaussian', 1), unpack(plane(8), g), 8, g);
-  expect.push(unpack(plane(9), g), 9);
-  expect.push(unpack(plane(10), g), 10);
+  const expect = new SmoothingHistory(new Smoothing(1, 3, 'gaussian', 1), plane(8), 8, g);
+  expect.push(plane(9), 9);
+  expect.push(plane(10), 10);
   const atlas = expect.atlas(welcome.scene.atlas, r.sizes);
   const frame = decode('cell_delta_8bit_two_steps');
   const wrongHash = r.apply(frame, 'delta');              // the frame's hash is of the old smoothing
