@@ -1,7 +1,8 @@
-"""The browser viewer's numbers in one run: fps in headless Chromium (SwiftShader WebGL2) and
-decode ms per tick, for each scene, beside ``flatcloud bench render`` (moderngl on llvmpipe).
+"""The browser viewer's numbers in one run: fps in headless Chromium (SwiftShader WebGL2),
+decode ms per tick and bytes/s, for each scene and codec (the page's ``#codec=``), beside
+``flatcloud bench render`` (moderngl on llvmpipe).
 
-    .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--seconds 15]
+    .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--codecs atlas,cells] [--seconds 15]
 
 Prints a table and writes out/bench/page.json.  Needs Debian's chromium and a built page (make web).
 """
@@ -36,12 +37,10 @@ def sample(page, seconds: float) -> list[float]:
     return fps
 
 
-def measure(browser, folder: Path, scene: str, seconds: float, size: int) -> dict:
-    args = ["--port", "0"] + ([] if scene == "default" else [scene])
-    server, (port,) = start_daemon(folder, *args)
+def measure(browser, port: int, scene: str, codec: str, seconds: float, size: int) -> dict:
+    page = browser.new_page(viewport={"width": size, "height": size})
     try:
-        page = browser.new_page(viewport={"width": size, "height": size})
-        page.goto(f"http://127.0.0.1:{port}/")
+        page.goto(f"http://127.0.0.1:{port}/#codec={codec}")
         deadline = time.monotonic() + 120
         while not page.evaluate("() => window.flatcloud && window.flatcloud.shownTick !== null && window.flatcloud.frames > 3"):
             if time.monotonic() > deadline:
@@ -52,11 +51,9 @@ def measure(browser, folder: Path, scene: str, seconds: float, size: int) -> dic
         sample(page, 1.0)
         held = sample(page, seconds / 2)            # the view pass only
         st = page.evaluate("() => window.flatcloud")
-        page.close()
     finally:
-        server.terminate()
-        server.wait(timeout=30)
-    return {"scene": scene, "image": size, "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:]),
+        page.close()
+    return {"scene": scene, "codec": st["codec"], "image": size, "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:]),
             "fps_view_only": statistics.median(held[1:]), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
             "decode_ms_keyframe": statistics.median(st["decodeMs"]["keyframe"] or [float("nan")]),
             "compression": st["ratio"], "kib_per_s": st["bytesPerS"] / 1024, "ticks_seen": st["counts"]["deltas"] + st["counts"]["keyframes"]}
@@ -65,6 +62,7 @@ def measure(browser, folder: Path, scene: str, seconds: float, size: int) -> dic
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", default="default,server/scenes/sky.toml")
+    p.add_argument("--codecs", default="atlas,cells")
     p.add_argument("--seconds", type=float, default=15.0)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--out", default="out/bench/page.json")
@@ -75,17 +73,24 @@ def main() -> int:
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=ARGS)
         for scene in a.scenes.split(","):
-            rows.append(measure(browser, folder, scene, a.seconds, a.size))
-            print(json.dumps(rows[-1]), flush=True)
+            server, (port,) = start_daemon(folder, "--port", "0", *([] if scene == "default" else [scene]))
+            try:
+                for codec in a.codecs.split(","):
+                    rows.append(measure(browser, port, scene, codec, a.seconds, a.size))
+                    print(json.dumps(rows[-1]), flush=True)
+            finally:
+                server.terminate()
+                server.wait(timeout=30)
         browser.close()
     render = subprocess.run([sys.executable, "-m", "flatcloud", "bench", "render", "--sizes", "64", "--resolutions", str(a.size),
                              "--repeats", "3", "--out", str(folder / "render-beside-page.json")], capture_output=True, text=True)
     print(render.stdout[-3000:])
     Path(a.out).write_text(json.dumps({"page": rows, "render_stdout": render.stdout}, indent=1))
-    print(f"{'scene':32} {'fps stream':>10} {'fps view':>9} {'decode delta ms':>16} {'keyframe ms':>12} {'ratio':>6}")
+    print(f"{'scene':32} {'codec':12} {'fps stream':>10} {'fps view':>9} {'decode delta ms':>16} {'keyframe ms':>12} "
+          f"{'KiB/s':>8} {'ratio':>7}")
     for r in rows:
-        print(f"{r['scene']:32} {r['fps_streaming']:10.1f} {r['fps_view_only']:9.1f} {r['decode_ms_delta']:16.2f} "
-              f"{r['decode_ms_keyframe']:12.2f} {r['compression']:6.1f}")
+        print(f"{r['scene']:32} {r['codec']:12} {r['fps_streaming']:10.1f} {r['fps_view_only']:9.1f} {r['decode_ms_delta']:16.2f} "
+              f"{r['decode_ms_keyframe']:12.2f} {r['kib_per_s']:8.1f} {r['compression']:7.1f}")
     return 0
 
 
