@@ -248,3 +248,21 @@ test('cell delta methods: XOR, POSITIONS, RUNS and SPLIT of the same changes giv
   refuse([0, ...zstdCompress(new Uint8Array(pad.buffer))], /padding bits/);
   refuse([0, ...zstdCompress(new Uint8Array(4))], /declares 4 bytes/);
 });
+
+test('without the smoothing effect the atlas is the cld plane itself (0 or max), and a keyframe must carry one plane', () => {
+  const welcome = decode('welcome_cells_16bit');
+  const scene = { ...welcome.scene, effects: ['growth', 'wind'] };
+  const r = new CellReplica(scene.atlas, scene);
+  const run = vectors.cells['16bit'];
+  const plane = new Uint32Array(fromHex(run.planes_hex[3]).buffer);
+  const h = new SmoothingHistory(null, plane, 3, r.grid);
+  const texels = new Uint16Array(h.atlas(scene.atlas, r.sizes).buffer);
+  const cells = unpack(plane, r.grid);
+  const { nx, ny, cols } = scene.atlas;
+  for (let z = 0; z < scene.atlas.nz; z++) for (let j = 0; j < ny; j++) for (let i = 0; i < nx; i++) {
+    const q = (Math.floor(z / cols) * ny + j) * cols * nx + (z % cols) * nx + i;
+    assert.equal(texels[q], cells[(z * ny + j) * nx + i] * 65535);
+  }
+  assert.throws(() => r.apply(decode('cell_keyframe_16bit'), 'keyframe'), /spread state|planes/);   // a window of the smoothing's
+  assert.equal(r.valid, false);
+});
