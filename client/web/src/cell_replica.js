@@ -90,16 +90,20 @@ export function historyFromKeyframe(rule, key, tick, g) {
   return history;
 }
 
-function changedTiles(layout, sizes, a, b) {
+/** Slices whose texels differ between raw atlases `a` and `b` (for the GPU upload), compared a word at a time where rows allow. */
+export function changedTiles(layout, sizes, a, b) {
   const { nx, ny, nz, cols } = layout;
   const { width, bpt } = sizes;
+  const rowBytes = nx * bpt, stride = width * bpt;
+  const words = rowBytes % 4 === 0 && a.byteOffset % 4 === 0 && b.byteOffset % 4 === 0;
+  const [x, y, unit] = words ? [new Uint32Array(a.buffer, a.byteOffset, a.length >> 2), new Uint32Array(b.buffer, b.byteOffset, b.length >> 2), 4] : [a, b, 1];
   const out = [];
   for (let z = 0; z < nz; z++) {
-    const r0 = Math.floor(z / cols) * ny, c0 = (z % cols) * nx * bpt;
+    const r0 = Math.floor(z / cols) * ny, c0 = (z % cols) * rowBytes;
     let differ = false;
     for (let j = 0; j < ny && !differ; j++) {
-      const p = ((r0 + j) * width) * bpt + c0;
-      for (let i = 0; i < nx * bpt; i++) if (a[p + i] !== b[p + i]) { differ = true; break; }
+      const p = ((r0 + j) * stride + c0) / unit;
+      for (let i = 0, n = rowBytes / unit; i < n; i++) if (x[p + i] !== y[p + i]) { differ = true; break; }
     }
     if (differ) out.push(z);
   }

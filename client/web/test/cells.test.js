@@ -6,7 +6,7 @@ import assert from 'node:assert/strict';
 import { readFileSync } from 'node:fs';
 import { CodecError, atlasHash, ready, toHex } from '../src/codec.js';
 import { frameCodec } from '../src/wire.js';
-import { CellReplica, checkCellSettings } from '../src/cell_replica.js';
+import { CellReplica, changedTiles, checkCellSettings } from '../src/cell_replica.js';
 import { decodeChanges, gridOf, pack, shiftPlane, unpack } from '../src/cells.js';
 import { Smoothing, SmoothingHistory, weights } from '../src/smoothing.js';
 import { exactFraction, limitDenominator, speedFraction, windShifts } from '../src/wind.js';
@@ -94,7 +94,20 @@ for (const bits of ['8bit', '16bit']) {
       assert.equal(toHex(r.hash), toHex(frame.atlas_hash));
       assert.equal(toHex(r.atlas), run.atlases_hex[tick], `${name}: atlas at ${tick}`);
       assert.equal(planeHex(r.plane), run.planes_hex[tick], `${name}: plane at ${tick}`);
-      if (kind === 'delta') assert.ok(Array.isArray(a.tiles));
+      if (kind === 'delta') {                           // the tiles listed for upload are exactly those that changed
+        const before = fromHex(run.atlases_hex[tick === 8 ? 7 : 8]), after = fromHex(run.atlases_hex[tick]);
+        const { nx, ny, cols, bits } = welcome.scene.atlas, b = bits / 8, width = cols * nx * b;
+        const want = [];
+        for (let z = 0; z < welcome.scene.atlas.nz; z++) {
+          let d = false;
+          for (let j = 0; j < ny; j++) for (let i = 0; i < nx * b; i++) {
+            const q = (Math.floor(z / cols) * ny + j) * width + (z % cols) * nx * b + i;
+            d ||= before[q] !== after[q];
+          }
+          if (d) want.push(z);
+        }
+        assert.deepEqual(a.tiles, want, `${name}: changed tiles`);
+      }
     }
   });
 
@@ -265,4 +278,18 @@ test('without the smoothing effect the atlas is the cld plane itself (0 or max),
   }
   assert.throws(() => r.apply(decode('cell_keyframe_16bit'), 'keyframe'), /spread state|planes/);   // a window of the smoothing's
   assert.equal(r.valid, false);
+});
+
+test('changed tiles: word-wise and byte-wise comparison agree (nx a multiple of 4 bytes or not)', () => {
+  for (const [nx, bits] of [[8, 8], [5, 8], [3, 16], [4, 16]]) {
+    const layout = { nx, ny: 2, nz: 5, bits, cols: 3, rows: 2 };
+    const r = new CellReplica(layout, { atlas: layout, effects: [], cells: { radius: 1, frames: 1, kernel: 'KERNEL_BOX', spread: 1, wind: [0] } });
+    const a = new Uint8Array(r.sizes.atlasBytes);
+    for (const z of [0, 3, 4]) {
+      const b = a.slice();
+      const q = (Math.floor(z / 3) * 2 + 1) * r.sizes.width * (bits / 8) + (z % 3) * nx * (bits / 8) + nx * (bits / 8) - 1;
+      b[q] = 1;                                            // the last byte of the tile's last row
+      assert.deepEqual(changedTiles(layout, r.sizes, a, b), [z], `nx ${nx}, ${bits}-bit, tile ${z}`);
+    }
+  }
 });
