@@ -17,7 +17,7 @@ const FRAMES = { CODEC_ATLAS: { keyframe: 'keyframe', delta: 'delta' }, CODEC_CE
 /**
  * Events go to `handlers`: status(text, kind) with kind 'ok' | 'wait' | 'down' | 'refused',
  * welcome(welcome), scene(scene, tick), frame({kind, tick, tiles, wireBytes, decodeMs, hashOk, replica}).
- * `codecs` lists the atlas codecs the page accepts, preferred first (Hello.codecs); the Welcome says which it got.
+ * `codecs` lists the codecs the page accepts, preferred first (Hello.codecs); the Welcome says which it got.
  */
 export class Stream {
   constructor(url, codec, token, handlers, name = 'browser', codecs = [CODECS.cells, CODECS.atlas]) {
