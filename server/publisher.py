@@ -150,8 +150,9 @@ def add_nats_arguments(p, required: bool) -> None:
     p.add_argument("--nats-token-file", metavar="FILE", help="file holding a NATS authentication token")
 
 
-async def connect(opts: NatsOptions, name: str, **callbacks: Any):
-    """A nats-py client that reconnects for ever (a restarted nats-server is found again)."""
+async def connect(opts: NatsOptions, name: str, error_hook: Callable[[Exception], None] | None = None, **callbacks: Any):
+    """A nats-py client that reconnects for ever (a restarted nats-server is found again); ``error_hook`` sees every
+    asynchronous error (a slow consumer's dropped messages among them) before it is logged."""
     import nats
 
     kw: dict[str, Any] = {"reconnect_time_wait": RECONNECT_WAIT_S}
@@ -167,6 +168,8 @@ async def connect(opts: NatsOptions, name: str, **callbacks: Any):
     async def on_error(exc: Exception) -> None:      # while NATS is away this fires at every retry: one line per 10 s
         import time
 
+        if error_hook is not None:
+            error_hook(exc)
         now = time.monotonic()
         if now - last["logged"] < ERROR_LOG_EVERY_S:
             last["quiet"] += 1

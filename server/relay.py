@@ -18,11 +18,15 @@ to the stream's subjects and keeps, per the origin's epoch and per codec, a
   each in force from its tick.
 
 A delta that does not chain onto ``newest`` (a frame lost while NATS was
-away, a relay that started late) empties that codec's ring: its viewers wait
-for the next keyframe, so a viewer is never sent a delta that does not start
-at its baseline.  On start and after every NATS reconnect the relay reads
-the stream's last values (meta, and per codec its meta, keyframe and the
-deltas after it) from JetStream, so joiners are answered at once.
+away, messages nats-py dropped for a slow consumer, a relay that started
+late) empties that codec's ring, so a viewer is never sent a delta that does
+not start at its baseline.  On start, after every NATS reconnect, at such a
+gap and when nats-py reports a slow consumer, the relay reads the stream's
+last values (meta, and per codec its meta, keyframe and the deltas after it)
+from JetStream, so joiners are answered at once and a gap the stream still
+holds is filled at once, not at the origin's next keyframe (a hole the
+stream lacks too, frames the origin dropped, waits for the keyframe the
+origin publishes after it).
 
 Viewers speak the same WebSocket protocol as with the daemon: the handshake,
 token checks, budgets, the codec pick (cells when the viewer accepts it and
@@ -39,11 +43,14 @@ The cell codec asks more of the timeline than the atlas codec: a cell
 keyframe is served only at a tick whose weather the relay knows, and never
 older than the weather the viewer was already told.  After a NATS outage
 the relay cannot know what changed while it was away, so the first meta
-afterwards starts the timeline over: cell viewers whose baseline is older
-get the next cell keyframe from that tick on (atlas viewers are not held
-back).  Nothing falls back to the atlas codec: a cell viewer that cannot be
+afterwards starts the timeline over, and so does a gap (a weather change
+may have been lost with its frames): cell viewers whose baseline is older
+than that meta get a cell keyframe from its tick on (atlas viewers are not
+held back).  The meta is republished with every keyframe, so the meta read
+back is normally the retained keyframe's and that keyframe is served at
+once.  Nothing falls back to the atlas codec: a cell viewer that cannot be
 brought forward exactly waits for a keyframe (at most ``keyframe_every``
-ticks), as after any gap.
+ticks).
 
 A WeatherChange is refused with a ChangeResult that says to send it to the
 origin.  A new epoch (the origin restarted) closes every viewer with
@@ -119,13 +126,14 @@ class CodecRing:
         self.scenes: deque[SceneEntry] = deque(maxlen=SCENE_TIMELINE)
         self.known_from: int | None = None
         self.missed = False                 # NATS was away: the next meta starts the timeline over
+        self.broken = False                 # the chain just broke (a gap): the service reads the retained keyframe
 
     def clear(self) -> None:
         self.deltas.clear()
         self.key = self.newest = None
         self.scenes.clear()
         self.known_from = None
-        self.missed = False
+        self.missed = self.broken = False
 
     # -- the weather timeline ----------------------------------------------------------------
     def take_scene(self, tick: int, summary: m.SceneSummary, data: bytes) -> bool:
@@ -203,7 +211,8 @@ class CodecRing:
         if self.newest is None or f.base_tick != self.newest or f.tick != f.base_tick + 1:
             if self.newest is not None:
                 st.gaps += 1
-                log.info("%s delta %d -> %d does not follow tick %d: waiting for the next keyframe", self.codec, f.base_tick,
+                self.broken = True
+                log.info("%s delta %d -> %d does not follow tick %d: reading the retained keyframe", self.codec, f.base_tick,
                          f.tick, self.newest)
             self.deltas.clear()
             self.key = self.newest = None
@@ -272,6 +281,8 @@ class RelayService:
         self._js: Any = None
         self._server: Any = None
         self._recovering: asyncio.Task | None = None
+        self._recover_again = False             # a gap came while a recovery was under way: read once more after it
+        self._gap_read: set[str] = set()        # codecs whose gap was answered by a read (again only after a live keyframe)
         self._buffer: list | None = None        # live messages held while a recovery reads the stream
         self.finished = asyncio.Event()
 
@@ -342,7 +353,7 @@ class RelayService:
 
         try:
             self._nc = await connect(self.nats, f"flatcloud-relay-{self.weather}", disconnected_cb=disconnected,
-                                     reconnected_cb=reconnected)
+                                     reconnected_cb=reconnected, error_hook=self._nats_error)
         except (OSError, NatsError, asyncio.TimeoutError) as exc:
             raise Unreachable(f"cannot reach NATS at {','.join(self.nats.servers)}: {exc or type(exc).__name__}") from None
         self.nats_connected = True
@@ -384,7 +395,7 @@ class RelayService:
             return
         self._take(msg.subject, msg.headers or {}, msg.data)
 
-    def _take(self, subj: str, headers: dict, data: bytes) -> None:
+    def _take(self, subj: str, headers: dict, data: bytes, live: bool = True) -> None:
         try:
             epoch, tick = int(headers[H_EPOCH]), int(headers[H_TICK])
             base = int(headers[H_BASE]) if H_BASE in headers else None
@@ -413,9 +424,9 @@ class RelayService:
             if update is not None:
                 ring.take_scene(update.tick, update.scene, data)
         elif parts[3:4] == ["key"] and base is None:
-            self._take_frame(ring, Frame(tick, None, data))
+            self._take_frame(ring, Frame(tick, None, data), live)
         elif parts[3:4] == ["delta"] and base is not None:
-            self._take_frame(ring, Frame(tick, base, data))
+            self._take_frame(ring, Frame(tick, base, data), live)
 
     @staticmethod
     def _scene_update(tick: int, data: bytes) -> m.SceneUpdate | None:
@@ -447,17 +458,46 @@ class RelayService:
             for v in self.viewers:       # its SceneUpdate goes out before the next frame (the sender)
                 v.wake.set()
 
-    def _take_frame(self, ring: CodecRing, f: Frame) -> None:
+    def _take_frame(self, ring: CodecRing, f: Frame, live: bool = True) -> None:
         if ring.take_frame(f):
             if ring.codec == ATLAS and f.base_tick is not None:
                 self.stats.record_tick(0.0)
             for v in self.viewers:
                 v.wake.set()
+        if f.base_tick is None and live:
+            self._gap_read.discard(ring.codec)     # the origin's keyframe came live: a later gap may read again
+        if ring.broken:
+            ring.broken = False
+            self._gap(ring)
 
-    def _recover(self) -> None:
-        """Read the stream's last values (meta, keyframe, the deltas after it), unless a recovery is under way."""
+    def _gap(self, ring: CodecRing) -> None:
+        """The chain broke: read the retained keyframe and the deltas after it now rather than wait for the next one.
+
+        A weather change may have been lost with the frames, so the codec's timeline starts over at the meta read back
+        (``missed``): a cell keyframe older than it is not served.  One read per codec until a keyframe comes live, so a
+        hole the stream does not fill either (the origin dropped those frames) costs one read, not one per delta.
+        """
+        ring.missed = True
+        if ring.codec not in self._gap_read:
+            self._gap_read.add(ring.codec)
+            self._recover(again=True)
+
+    def _nats_error(self, exc: Exception) -> None:
+        """nats-py dropped messages of ours (a slow consumer): treat it as a gap in every codec."""
+        from nats.errors import SlowConsumerError
+
+        if isinstance(exc, SlowConsumerError):
+            for ring in self.rings.values():
+                ring.missed = True
+            self._recover(again=True)
+
+    def _recover(self, again: bool = False) -> None:
+        """Read the stream's last values (meta, keyframe, the deltas after it); if one read is under way, none, or with
+        ``again`` one more after it (what it reads may predate the gap that asks)."""
         if self._recovering is None or self._recovering.done():
             self._recovering = asyncio.get_running_loop().create_task(self._read_last_values(), name="flatcloud-relay-recover")
+        elif again:
+            self._recover_again = True
 
     async def _read_last_values(self) -> None:
         from nats.errors import Error as NatsError
@@ -489,7 +529,7 @@ class RelayService:
                     except NotFoundError:
                         pass
             for msg in got:
-                self._take(msg.subject, msg.headers or {}, msg.data)
+                self._take(msg.subject, msg.headers or {}, msg.data, live=False)
         except (NatsError, OSError, asyncio.TimeoutError) as exc:
             log.warning("could not read the stream's last values (%s: %s); live frames only", type(exc).__name__, exc)
         finally:
@@ -498,6 +538,9 @@ class RelayService:
                 self._take(subj, headers, data)
             for v in self.viewers:
                 v.wake.set()
+        if self._recover_again:
+            self._recover_again = False
+            self._recovering = asyncio.get_running_loop().create_task(self._read_last_values(), name="flatcloud-relay-recover")
 
     # -- viewers ---------------------------------------------------------------------------
     async def _handler(self, ws: ServerConnection) -> None:

@@ -24,6 +24,7 @@ from helpers import offline_atlases, small_scene, wait_for
 pytest.importorskip("nats")
 
 from flatcloud.client.session import StreamViewer  # noqa: E402
+from flatcloud.proto import messages as m  # noqa: E402
 from flatcloud.ports import wait_for_port_file  # noqa: E402
 from flatcloud.server.publisher import FramePublisher, LocalNatsServer, NatsOptions  # noqa: E402
 from flatcloud.server.service import WeatherService  # noqa: E402
@@ -32,6 +33,7 @@ WEATHER = "test"
 TICK_HZ = 10.0
 KEYFRAME_EVERY = 5
 START_TIMEOUT_S = 60.0
+CELLS, ATLAS = m.Codec.CELLS, m.Codec.ATLAS
 
 
 @pytest.fixture
@@ -85,8 +87,8 @@ async def stop_origin(svc, pub):
 class Watcher:
     """A viewer that checks every frame against the offline run and remembers where each came from."""
 
-    def __init__(self, urls, offline, name):
-        self.viewer = StreamViewer(urls, name)
+    def __init__(self, urls, offline, name, codecs=None):
+        self.viewer = StreamViewer(urls, name) if codecs is None else StreamViewer(urls, name, codecs=codecs)
         self.offline = offline
         self.updates: list[tuple[int, str, int, float]] = []      # (tick, url, epoch, received at)
         self.wrong: list[str] = []
@@ -200,16 +202,22 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
     async def main(procs):
         svc, pub = await start_origin(scene, nats_server.url)
         try:
-            watchers = [Watcher(urls(procs, i % 2), offline, f"w{i}").start() for i in range(10)]
+            watchers = [Watcher(urls(procs, i % 2), offline, f"w{i}", (CELLS,) if i % 4 < 2 else (ATLAS,)).start()
+                        for i in range(10)]
             await wait_for(lambda: all(w.tick >= 5 for w in watchers), 60)
             before = [w.viewer.reconnects for w in watchers]      # a viewer may have been refused before its relay had the stream
             await asyncio.to_thread(nats_server.kill)             # SIGKILL; away longer than a publish waits for its ack,
             await asyncio.sleep(3.0)                              # so the origin drops frames and the relays see gaps
             await asyncio.to_thread(nats_server.start)            # the same port and store
-            restarted_at = svc.tick
+            restarted_at, t0 = svc.tick, time.monotonic()
             await wait_for(lambda: all(w.tick >= restarted_at + 20 for w in watchers), 90)
             for w in watchers:
                 await w.stop()
+            for codec in (CELLS, ATLAS):         # resync: from the restart to the first frame at the tick the origin was at
+                mine = [w for w in watchers if w.viewer.codecs == (codec,)]
+                back = [min(u[3] for u in w.updates if u[0] >= restarted_at) - t0 for w in mine]
+                print(f"nats-server restart: {codec.name.lower()} viewers back at the origin's tick after "
+                      f"{min(back):.2f}..{max(back):.2f} s")
             return watchers, pub.stats, before
         finally:
             await stop_origin(svc, pub)
@@ -222,6 +230,7 @@ def test_restarting_nats_server_relays_resume_and_no_viewer_gets_a_wrong_frame(t
     assert all(not w.wrong and w.viewer.resyncs == 0 for w in watchers), [w.wrong for w in watchers if w.wrong][:3]
     assert [w.viewer.reconnects for w in watchers] == before        # the relays kept their viewers through the outage
     assert all(len({u[2] for u in w.updates}) == 1 for w in watchers)
+    assert sorted(w.viewer.welcome.codec.name for w in watchers) == ["ATLAS"] * 4 + ["CELLS"] * 6    # both codecs went through
 
 
 @pytest.mark.slow

@@ -25,7 +25,7 @@ def summary(seed=1):
 
 def relay(ring_ticks=256):
     r = RelayService(NatsOptions(("nats://127.0.0.1:1",)), W, ring_ticks=ring_ticks)
-    r._recover = lambda: None          # no NATS to read last values from
+    r._recover = lambda again=False: None          # no NATS to read last values from
     return r
 
 
@@ -292,3 +292,40 @@ def test_compose_file_runs_nats_and_two_relays_behind_the_server():
         assert args.nats == "nats://nats:4222" and args.host == "0.0.0.0"
     watch = services["viewer-a"]["command"]
     assert [u for u in watch if u.startswith("ws://relay-")]       # a viewer that fails over between the relays
+
+
+def test_a_gap_reads_the_retained_values_once_until_a_keyframe_comes_live():
+    r = relay()
+    reads = []
+    r._recover = lambda again=False: reads.append(again)
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    key(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    delta(r, 5, 1)
+    cell_frame(r, 5, 1)
+    assert reads == []
+    delta(r, 5, 3)                                      # 2 was lost: read JetStream now, once more after a read under way
+    cell_frame(r, 5, 3)
+    assert reads == [True, True] and r.rings["atlas"].missed and r.rings["cells"].missed
+    delta(r, 5, 5)                                      # another hole before the next keyframe: no second read
+    assert reads == [True, True]
+    key(r, 5, 6)                                        # the origin's keyframe, live: a later gap reads again
+    delta(r, 5, 7)
+    delta(r, 5, 9)
+    assert reads == [True, True, True]
+    # what a read brings back is taken like any frame, but it does not re-arm the gap read (it is not live)
+    r._take(subject(W, "atlas", "key"), {H_EPOCH: "5", H_TICK: "9"}, b"K9", live=False)
+    delta(r, 5, 11)
+    assert reads == [True, True, True] and path(r, 9) == []
+
+
+def test_a_slow_consumer_counts_as_a_gap_in_every_codec():
+    nats_errors = pytest.importorskip("nats.errors")
+    r = relay()
+    reads = []
+    r._recover = lambda again=False: reads.append(again)
+    r._nats_error(nats_errors.UnexpectedEOF())          # other errors are only logged
+    assert reads == [] and not r.rings["cells"].missed
+    r._nats_error(nats_errors.SlowConsumerError(subject=subject(W, "atlas", "delta", 3), reply="", sid=1, sub=None))
+    assert reads == [True] and all(ring.missed for ring in r.rings.values())
