@@ -86,3 +86,62 @@ def test_a_gap_in_a_relays_stream_is_filled_from_jetstream_without_waiting_for_a
         after = ticks[next(i for i, t in enumerate(ticks) if t >= gap[0] - 1):]
         assert after == list(range(after[0], after[-1] + 1)), f"{codec}: ticks skipped after the gap: {after}"
         assert viewer.resyncs == 0
+
+
+@pytest.mark.slow
+def test_a_stalled_cell_viewer_through_a_relay_skips_to_a_keyframe_and_equals_the_offline_sim(nats_server):
+    """A cell viewer with a tiny socket buffer stops reading on a noisy sky whose steps are tens of KB, for 30 ticks once
+    the relay's socket to it is full:
+    its latest-only mailbox at the relay drops the deltas it cannot take (no queue builds up), brings it back with a
+    keyframe, and its replica equals the offline simulation at its tick; another cell viewer is not held back."""
+    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.scene import Ellipsoid
+
+    noisy = Ellipsoid((63.5, 63.5, 15.5), (200.0, 200.0, 100.0), 0.3, 0.5, 0.5)
+    scene = small_scene(tick_hz=20.0, size=(128, 128, 32), ellipsoids=(noisy,))
+
+    async def main():
+        svc, pub = await origin(scene, nats_server.url, keyframe_every=10)
+        try:
+            async with RelayService(NatsOptions((nats_server.url,)), WEATHER, port=0) as r:
+                await wait_for(lambda: m.Codec.CELLS in r.codecs and r.newest is not None, 30)
+                async with BareViewer(r.url, "stalled", rcvbuf=4096, codecs=CELLS) as stalled:
+                    while stalled.replica is None or stalled.replica.tick is None:
+                        await stalled.read_one()
+                    other: list = []
+                    task = asyncio.create_task(follow(r.url, "other", 10**9, other, CELLS))
+                    await wait_for(lambda: len(other) > 2, 60)
+                    relay_side = next(v for v in r.viewers if v.name == "stalled")
+                    cells, buffered = r.rings["cells"], []
+
+                    def blocked(ticks):                         # the kernel's buffers are full, then ``ticks`` more ticks
+                        buffered.append(relay_side.ws.transport.get_write_buffer_size())
+                        return buffered[-1] > 0 if ticks is None else cells.newest > ticks
+
+                    await wait_for(lambda: blocked(None), 60)  # it reads nothing from here on
+                    tick0, seen0 = cells.newest, len(other)
+                    await wait_for(lambda: blocked(tick0 + 30), 60)
+                    ticks_during, seen = cells.newest - tick0, len(other) - seen0
+                    stuck = relay_side.baseline
+                    while stalled.replica.tick < r.rings["cells"].newest - 2:
+                        await stalled.read_one()
+                    task.cancel()
+                    await asyncio.gather(task, return_exceptions=True)
+                    return stalled, relay_side, (tick0, ticks_during, seen, stuck, max(buffered)), other
+        finally:
+            await stop_origin(svc, pub)
+
+    stalled, relay_side, (tick0, ticks_during, seen, stuck, max_buffered), other = asyncio.run(main())
+    assert ticks_during >= 30 and stuck < tick0 + ticks_during - 10          # it really stalled while the stream went on
+    assert seen >= ticks_during // 2, f"the other viewer was held back: {seen} frames in {ticks_during} ticks"
+    from flatcloud.proto.limits import WRITE_LIMIT_BYTES
+
+    assert max_buffered <= WRITE_LIMIT_BYTES + 2 * scene.layout.shape[0] * scene.layout.shape[1]   # no queue of frames
+    assert relay_side.skipped > 0 and relay_side.keyframes_sent >= 2          # deltas dropped, back with a keyframe
+    after = [(k, t) for k, _, t in stalled.frames if t > stuck + 1]       # stuck + 1: the frame its sender was blocked on
+    assert after and after[0][0] == "keyframe" and after[0][1] > stuck + 10, stalled.frames[-40:]
+    assert all(ok for _, ok in stalled.applied) and all(u.hash_ok for u, _ in other)
+    p = Pipeline(scene)
+    for _ in range(stalled.replica.tick):
+        p.step()
+    assert np.array_equal(stalled.replica.atlas, p.atlas()), f"replica differs from the offline sim at tick {stalled.replica.tick}"
