@@ -4,13 +4,16 @@ A nats-server (JetStream, a temporary store, a free loopback port), one
 origin (``serve --nats``) and R relays run as processes; V sink viewers, in
 one separate process, say hello to the relays (spread evenly) and read
 frames without applying them (each frame is parsed for its send stamp).
-For each R in ``--relays`` and V in ``--viewers``, over ``--seconds``:
+For each codec in ``--codec`` (``atlas``, ``cells`` or ``both``: what the
+sinks ask for; the origin publishes both codecs whichever the sinks take),
+each R in ``--relays`` and V in ``--viewers``, over ``--seconds``:
 
 * the origin's CPU per tick (user + system, from /proc) and the bytes it
   published per tick (what every relay received from NATS);
 * each relay's CPU per tick and per viewer;
 * end-to-end latency, origin tick stamp to frame read by the sink (same-host
   clocks), p50 and p99;
+* the bytes each sink viewer read per tick (the codec's frames, as the relay forwards them);
 * the frames the sinks read per second against what full delivery would be.
 
 Prints a table and writes JSON.  Everything shares this machine's cores, so
@@ -34,6 +37,7 @@ from flatcloud.files import atomic_write
 
 WEATHER = "bench"
 START_TIMEOUT_S = 60.0
+CODECS = ("atlas", "cells")
 
 
 def add_arguments(p) -> None:
@@ -45,6 +49,8 @@ def add_arguments(p) -> None:
     p.add_argument("--relays", type=a.integers(1, 16), default="1,2,4", help="relay counts to measure (default 1,2,4)")
     p.add_argument("--viewers", type=a.integers(1, 4096), default="64,256,1024", help="sink viewer counts (default 64,256,1024)")
     p.add_argument("--seconds", type=a.real(0, 600, lo_open=True), default=4.0, help="seconds measured per point (default 4)")
+    p.add_argument("--codec", choices=(*CODECS, "both"), default="both",
+                   help="the codec the sink viewers ask for (default both: each point once per codec)")
     p.add_argument("--out", default="out/bench/fanout.json", help="JSON output (default out/bench/fanout.json)")
     p.add_argument("--sink", nargs=3, metavar=("URLS", "N", "SECONDS"), help=argparse.SUPPRESS)
     p.set_defaults(run=run)
@@ -52,8 +58,8 @@ def add_arguments(p) -> None:
 
 # -- the sink process -----------------------------------------------------------------------
 
-async def _sink(urls: list[str], n: int, seconds: float) -> None:
-    """N viewers over ``urls`` (round robin): hello, then read frames; the latencies of the measured window as JSON."""
+async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
+    """N viewers of ``codec`` over ``urls`` (round robin): hello, then read frames; the latencies of the measured window as JSON."""
     from websockets.asyncio.client import connect
 
     from flatcloud.proto import limits
@@ -64,9 +70,11 @@ async def _sink(urls: list[str], n: int, seconds: float) -> None:
     counts = {"frames": 0, "bytes": 0}
     ready = [asyncio.Event() for _ in range(n)]
     window = {"on": False}
+    frames = (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)
+    wanted = m.Codec.CELLS if codec == "cells" else m.Codec.ATLAS
 
     async def one(i):
-        session = ViewerSession(viewer_name=f"sink{i}")
+        session = ViewerSession(viewer_name=f"sink{i}", codecs=(wanted,))
         async with connect(urls[i % len(urls)], compression=None, max_size=limits.MAX_FRAME_BYTES, ping_interval=None,
                            open_timeout=60, max_queue=4) as ws:
             for d in session.data_to_send():
@@ -74,7 +82,9 @@ async def _sink(urls: list[str], n: int, seconds: float) -> None:
             async for data in ws:
                 now = time.time()
                 for e in session.receive(data):
-                    if isinstance(e, (m.Keyframe, m.Delta)):
+                    if isinstance(e, m.Welcome) and e.codec is not wanted:
+                        raise RuntimeError(f"asked for the {codec} codec, welcomed with {e.codec.name}")
+                    if isinstance(e, frames):
                         ready[i].set()
                         if window["on"]:
                             counts["frames"] += 1
@@ -148,10 +158,10 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def _measure(origin, relays, n: int, seconds: float, tick_hz: float) -> dict:
+def _measure(origin, relays, n: int, seconds: float, codec: str) -> dict:
     (opid, oports), rpids = origin, [(p.pid, ports) for p, ports in relays]
     urls = ",".join(f"ws://127.0.0.1:{ports[0]}" for _, ports in rpids)
-    sink = subprocess.Popen([sys.executable, "-m", "flatcloud", "bench", "fanout", "--sink", urls, str(n), str(seconds)],
+    sink = subprocess.Popen([sys.executable, "-m", "flatcloud", "bench", "fanout", "--codec", codec, "--sink", urls, str(n), str(seconds)],
                             stdout=subprocess.PIPE, text=True)
     assert sink.stdout is not None
     try:
@@ -174,7 +184,7 @@ def _measure(origin, relays, n: int, seconds: float, tick_hz: float) -> dict:
     ticks = max(ticks, 1)
     per_relay = n / len(rpids)
     return {
-        "relays": len(rpids), "viewers": n, "ticks": int(ticks), "tick_hz_measured": ticks / wall,
+        "codec": codec, "relays": len(rpids), "viewers": n, "ticks": int(ticks), "tick_hz_measured": ticks / wall,
         "origin_cpu_ms_per_tick": cpu / ticks * 1e3,
         "published_bytes_per_tick": rbytes / ticks,
         "published_bytes_per_tick_by_codec": {c: b / ticks for c, b in sorted(cbytes.items())},
@@ -189,7 +199,7 @@ def _measure(origin, relays, n: int, seconds: float, tick_hz: float) -> dict:
 def run(args) -> int:
     if args.sink:
         urls, n, seconds = args.sink
-        asyncio.run(_sink(urls.split(","), int(n), float(seconds)))
+        asyncio.run(_sink(urls.split(","), int(n), float(seconds), args.codec))
         return 0
     from flatcloud.errors import require_extra
 
@@ -200,6 +210,7 @@ def run(args) -> int:
     scene = load_scene(args.scene)
     relay_counts = [int(x) for x in args.relays.split(",")]
     viewer_counts = [int(x) for x in args.viewers.split(",")]
+    codecs = CODECS if args.codec == "both" else (args.codec,)
     results = []
     with tempfile.TemporaryDirectory(prefix="flatcloud-fanout-") as tmp:
         folder = Path(tmp)
@@ -213,27 +224,30 @@ def run(args) -> int:
                     relays = [_start(folder, f"relay{i}-{r}", "relay", "--nats", nats.url, "--weather", WEATHER,
                                      "--max-viewers", "100000", "--max-per-ip", "100000") for i in range(r)]
                     try:
-                        for n in viewer_counts:
-                            res = _measure((origin.pid, oports), relays, n, args.seconds, scene.tick_hz)
-                            results.append(res)
-                            print(f"  {r} relays, {n} viewers: origin {res['origin_cpu_ms_per_tick']:.2f} ms/tick, "
-                                  f"delivered {res['delivered'] * 100:.0f} %", flush=True)
+                        for codec in codecs:
+                            for n in viewer_counts:
+                                res = _measure((origin.pid, oports), relays, n, args.seconds, codec)
+                                results.append(res)
+                                print(f"  {codec}: {r} relays, {n} viewers: origin {res['origin_cpu_ms_per_tick']:.2f} ms/tick, "
+                                      f"delivered {res['delivered'] * 100:.0f} %", flush=True)
                     finally:
                         for p, _ in relays:
                             _stop(p)
             finally:
                 _stop(origin)
     print()
-    _print_table(["relays", "viewers", "ticks", "Hz", "origin CPU ms/tick", "published B/tick", "of it atlas/cells",
+    results.sort(key=lambda r: (CODECS.index(r["codec"]), r["relays"], r["viewers"]))
+    _print_table(["codec", "relays", "viewers", "ticks", "Hz", "origin CPU ms/tick", "published B/tick", "of it atlas/cells",
                   "relay CPU ms/tick (each)",
-                  "relay CPU us/viewer/tick", "latency p50 ms", "p99 ms", "delivered"],
-                 [[r["relays"], r["viewers"], r["ticks"], f"{r['tick_hz_measured']:.1f}", f"{r['origin_cpu_ms_per_tick']:.2f}",
+                  "relay CPU us/viewer/tick", "sent B/viewer/tick", "latency p50 ms", "p99 ms", "delivered"],
+                 [[r["codec"], r["relays"], r["viewers"], r["ticks"], f"{r['tick_hz_measured']:.1f}", f"{r['origin_cpu_ms_per_tick']:.2f}",
                    f"{r['published_bytes_per_tick']:.0f}",
                    "/".join(f"{r['published_bytes_per_tick_by_codec'].get(c, 0):.0f}" for c in ("atlas", "cells")),
                    "/".join(f"{c:.1f}" for c in r["relay_cpu_ms_per_tick"]),
-                   f"{r['relay_cpu_us_per_viewer_tick']:.1f}", f"{r['latency_p50_ms']:.1f}", f"{r['latency_p99_ms']:.1f}",
+                   f"{r['relay_cpu_us_per_viewer_tick']:.1f}", f"{r['sink_bytes_per_tick'] / r['viewers']:.0f}", f"{r['latency_p50_ms']:.1f}", f"{r['latency_p99_ms']:.1f}",
                    f"{r['delivered'] * 100:.0f} %"] for r in results])
-    report = {"benchmark": "fanout", "scene": scene.source, "tick_hz": scene.tick_hz, "seconds": args.seconds, "results": results}
+    report = {"benchmark": "fanout", "scene": scene.source, "tick_hz": scene.tick_hz, "seconds": args.seconds, "codecs": list(codecs),
+              "results": results}
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
     print(f"\nwrote {args.out}")
     return 0
