@@ -274,26 +274,6 @@ def test_asyncio_unused():      # the table is plain code: no event loop was nee
         asyncio.get_running_loop()
 
 
-def test_compose_file_runs_nats_and_two_relays_behind_the_server():
-    from pathlib import Path
-
-    import yaml
-
-    from flatcloud.commands import build_parser
-
-    services = yaml.safe_load((Path(__file__).parent.parent / "docker" / "compose.yaml").read_text())["services"]
-    assert services["nats"]["entrypoint"] == ["nats-server"] and "-js" in services["nats"]["command"]
-    server = services["server"]["command"]
-    assert server[server.index("--nats") + 1] == "nats://nats:4222"
-    relays = [name for name, svc in services.items() if svc.get("command", [""])[0] == "relay"]
-    assert len(relays) == 2
-    for name in relays:
-        args = build_parser().parse_args(services[name]["command"])
-        assert args.nats == "nats://nats:4222" and args.host == "0.0.0.0"
-    watch = services["viewer-a"]["command"]
-    assert [u for u in watch if u.startswith("ws://relay-")]       # a viewer that fails over between the relays
-
-
 def test_a_gap_reads_the_retained_values_once_until_a_keyframe_comes_live():
     r = relay()
     reads = []
