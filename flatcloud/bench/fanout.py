@@ -101,6 +101,7 @@ async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
     print("ready", flush=True)
     await asyncio.sleep(seconds)
     window["on"] = False
+    print("done", flush=True)          # the driver's figures cover the window, not the slow cancelling of many viewers
     for t in tasks:
         t.cancel()
     await asyncio.gather(*tasks, return_exceptions=True)
@@ -172,13 +173,16 @@ def _measure(origin, relays, n: int, seconds: float, codec: str) -> dict:
         rcpu0 = [_cpu(pid) for pid, _ in rpids]
         rbytes0 = _metric(rpids[0][1][1], "flatcloud_relay_bytes_received_total")
         cbytes0 = _codec_bytes(rpids[0][1][1])
-        out = json.loads(sink.stdout.readline())
+        line = sink.stdout.readline()
+        if line.strip() != "done":
+            raise RuntimeError(f"the sink viewers did not finish ({n} viewers): {line.strip()!r}")
         ticks = _metric(oports[1], "flatcloud_ticks_total") - ticks0
         cpu = _cpu(opid) - cpu0
         rcpu = [_cpu(pid) - c for (pid, _), c in zip(rpids, rcpu0)]
         rbytes = _metric(rpids[0][1][1], "flatcloud_relay_bytes_received_total") - rbytes0
         cbytes = {c: b - cbytes0.get(c, 0.0) for c, b in _codec_bytes(rpids[0][1][1]).items()}
         wall = time.monotonic() - t0
+        out = json.loads(sink.stdout.readline())
     finally:
         sink.wait(60)
     ticks = max(ticks, 1)
