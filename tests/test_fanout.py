@@ -33,3 +33,11 @@ def test_bench_fanout_refuses_an_unknown_codec(capsys):
 
     assert main(["bench", "fanout", "--codec", "v1"]) == 2
     assert "--codec" in capsys.readouterr().err
+
+
+def test_the_sink_reports_viewers_it_could_not_keep_instead_of_hanging(capsys):
+    from flatcloud.commands import main
+
+    assert main(["bench", "fanout", "--codec", "cells", "--sink", "ws://127.0.0.1:1", "2", "0.1"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report == {"failed": "2 of 2 viewers lost before the window opened"}

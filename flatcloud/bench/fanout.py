@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from flatcloud.bench.sim import _print_table
 from flatcloud.files import atomic_write
@@ -60,6 +61,7 @@ def add_arguments(p) -> None:
 
 async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
     """N viewers of ``codec`` over ``urls`` (round robin): hello, then read frames; the latencies of the measured window as JSON."""
+    import websockets
     from websockets.asyncio.client import connect
 
     from flatcloud.proto import limits
@@ -67,7 +69,7 @@ async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
     from flatcloud.proto.session import ViewerSession
 
     latencies: list[float] = []
-    counts = {"frames": 0, "bytes": 0}
+    counts = {"frames": 0, "bytes": 0, "lost": 0}
     ready = [asyncio.Event() for _ in range(n)]
     window = {"on": False}
     frames = (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)
@@ -75,36 +77,51 @@ async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
 
     async def one(i):
         session = ViewerSession(viewer_name=f"sink{i}", codecs=(wanted,))
-        async with connect(urls[i % len(urls)], compression=None, max_size=limits.MAX_FRAME_BYTES, ping_interval=None,
-                           open_timeout=60, max_queue=4) as ws:
-            for d in session.data_to_send():
-                await ws.send(d)
-            async for data in ws:
-                now = time.time()
-                for e in session.receive(data):
-                    if isinstance(e, m.Welcome) and e.codec is not wanted:
-                        raise RuntimeError(f"asked for the {codec} codec, welcomed with {e.codec.name}")
-                    if isinstance(e, frames):
-                        ready[i].set()
-                        if window["on"]:
-                            counts["frames"] += 1
-                            counts["bytes"] += len(data)
-                            if e.sent_at_us:
-                                latencies.append(now - e.sent_at_us * 1e-6)
-                if session.closed:
-                    return
+        try:
+            async with connect(urls[i % len(urls)], compression=None, max_size=limits.MAX_FRAME_BYTES, ping_interval=None,
+                               open_timeout=60, max_queue=4) as ws:
+                for d in session.data_to_send():
+                    await ws.send(d)
+                async for data in ws:
+                    now = time.time()
+                    for e in session.receive(data):
+                        if isinstance(e, m.Welcome) and e.codec is not wanted:
+                            raise RuntimeError(f"asked for the {codec} codec, welcomed with {e.codec.name}")
+                        if isinstance(e, frames):
+                            ready[i].set()
+                            if window["on"]:
+                                counts["frames"] += 1
+                                counts["bytes"] += len(data)
+                                if e.sent_at_us:
+                                    latencies.append(now - e.sent_at_us * 1e-6)
+                    if session.closed:
+                        break
+        except (OSError, TimeoutError, websockets.ConnectionClosed, websockets.InvalidHandshake):
+            pass                      # the relay dropped it (keep-alive timeout of a starved sink) or never let it in
+        counts["lost"] += 1
+        ready[i].set()
 
     tasks = [asyncio.create_task(one(i)) for i in range(n)]
-    await asyncio.wait_for(asyncio.gather(*(r.wait() for r in ready)), START_TIMEOUT_S)
+    try:
+        await asyncio.wait_for(asyncio.gather(*(r.wait() for r in ready)), START_TIMEOUT_S)
+    except TimeoutError:
+        late = sum(not r.is_set() for r in ready)
+        print(json.dumps({"failed": f"{late} of {n} viewers had no frame after {START_TIMEOUT_S:g} s"}), flush=True)
+        return
+    if counts["lost"]:
+        print(json.dumps({"failed": f"{counts['lost']} of {n} viewers lost before the window opened"}), flush=True)
+        return
     await asyncio.sleep(0.5)
     window["on"] = True
     print("ready", flush=True)
     await asyncio.sleep(seconds)
     window["on"] = False
+    lost = counts["lost"]               # during the window (cancelling below counts none: they are cancelled)
     print("done", flush=True)          # the driver's figures cover the window, not the slow cancelling of many viewers
     for t in tasks:
         t.cancel()
     await asyncio.gather(*tasks, return_exceptions=True)
+    counts["lost"] = lost
     lat = sorted(latencies)
     pick = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] if lat else float("nan"))
     print(json.dumps({**counts, "latency_p50_s": pick(0.5), "latency_p99_s": pick(0.99)}), flush=True)
@@ -168,7 +185,8 @@ def _measure(origin, relays, n: int, seconds: float, codec: str) -> dict:
     try:
         line = sink.stdout.readline()
         if line.strip() != "ready":
-            raise RuntimeError(f"the sink viewers did not start ({n} viewers): {line.strip()!r}")
+            why = json.loads(line).get("failed", line.strip()) if line.startswith("{") else f"the sink process ended ({line.strip()!r})"
+            raise RuntimeError(f"{n} viewers did not start: {why}")
         t0, ticks0, cpu0 = time.monotonic(), _metric(oports[1], "flatcloud_ticks_total"), _cpu(opid)
         rcpu0 = [_cpu(pid) for pid, _ in rpids]
         rbytes0 = _metric(rpids[0][1][1], "flatcloud_relay_bytes_received_total")
@@ -184,7 +202,7 @@ def _measure(origin, relays, n: int, seconds: float, codec: str) -> dict:
         wall = time.monotonic() - t0
         out = json.loads(sink.stdout.readline())
     finally:
-        sink.wait(60)
+        _stop(sink)
     ticks = max(ticks, 1)
     per_relay = n / len(rpids)
     return {
@@ -196,7 +214,7 @@ def _measure(origin, relays, n: int, seconds: float, codec: str) -> dict:
         "relay_cpu_us_per_viewer_tick": statistics.mean(c / ticks / per_relay * 1e6 for c in rcpu),
         "latency_p50_ms": out["latency_p50_s"] * 1e3, "latency_p99_ms": out["latency_p99_s"] * 1e3,
         "delivered": out["frames"] / max(1.0, n * ticks),
-        "sink_bytes_per_tick": out["bytes"] / ticks,
+        "sink_bytes_per_tick": out["bytes"] / ticks, "viewers_lost": out["lost"],
     }
 
 
@@ -215,7 +233,7 @@ def run(args) -> int:
     relay_counts = [int(x) for x in args.relays.split(",")]
     viewer_counts = [int(x) for x in args.viewers.split(",")]
     codecs = CODECS if args.codec == "both" else (args.codec,)
-    results = []
+    results: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="flatcloud-fanout-") as tmp:
         folder = Path(tmp)
         with LocalNatsServer(folder / "nats") as nats:
@@ -230,7 +248,12 @@ def run(args) -> int:
                     try:
                         for codec in codecs:
                             for n in viewer_counts:
-                                res = _measure((origin.pid, oports), relays, n, args.seconds, codec)
+                                try:
+                                    res = _measure((origin.pid, oports), relays, n, args.seconds, codec)
+                                except RuntimeError as exc:     # one point the machine could not hold: say so, go on
+                                    results.append({"codec": codec, "relays": r, "viewers": n, "failed": str(exc)})
+                                    print(f"  {codec}: {r} relays, {n} viewers: failed: {exc}", flush=True)
+                                    continue
                                 results.append(res)
                                 print(f"  {codec}: {r} relays, {n} viewers: origin {res['origin_cpu_ms_per_tick']:.2f} ms/tick, "
                                       f"delivered {res['delivered'] * 100:.0f} %", flush=True)
@@ -249,7 +272,9 @@ def run(args) -> int:
                    "/".join(f"{r['published_bytes_per_tick_by_codec'].get(c, 0):.0f}" for c in ("atlas", "cells")),
                    "/".join(f"{c:.1f}" for c in r["relay_cpu_ms_per_tick"]),
                    f"{r['relay_cpu_us_per_viewer_tick']:.1f}", f"{r['sink_bytes_per_tick'] / r['viewers']:.0f}", f"{r['latency_p50_ms']:.1f}", f"{r['latency_p99_ms']:.1f}",
-                   f"{r['delivered'] * 100:.0f} %"] for r in results])
+                   f"{r['delivered'] * 100:.0f} %" + (f" ({r['viewers_lost']} lost)" if r["viewers_lost"] else "")]
+                  if "failed" not in r else [r["codec"], r["relays"], r["viewers"], *["-"] * 10, f"failed: {r['failed']}"]
+                  for r in results])
     report = {"benchmark": "fanout", "scene": scene.source, "tick_hz": scene.tick_hz, "seconds": args.seconds, "codecs": list(codecs),
               "results": results}
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
