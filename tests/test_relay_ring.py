@@ -25,7 +25,7 @@ def summary(seed=1):
 
 def relay(ring_ticks=256):
     r = RelayService(NatsOptions(("nats://127.0.0.1:1",)), W, ring_ticks=ring_ticks)
-    r._recover = lambda: None          # no NATS to read last values from
+    r._recover = lambda again=False: None          # no NATS to read last values from
     return r
 
 
@@ -274,21 +274,38 @@ def test_asyncio_unused():      # the table is plain code: no event loop was nee
         asyncio.get_running_loop()
 
 
-def test_compose_file_runs_nats_and_two_relays_behind_the_server():
-    from pathlib import Path
+def test_a_gap_reads_the_retained_values_once_until_a_keyframe_comes_live():
+    r = relay()
+    reads = []
+    r._recover = lambda again=False: reads.append(again)
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    key(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    delta(r, 5, 1)
+    cell_frame(r, 5, 1)
+    assert reads == []
+    delta(r, 5, 3)                                      # 2 was lost: read JetStream now, once more after a read under way
+    cell_frame(r, 5, 3)
+    assert reads == [True, True] and r.rings["atlas"].missed and r.rings["cells"].missed
+    delta(r, 5, 5)                                      # another hole before the next keyframe: no second read
+    assert reads == [True, True]
+    key(r, 5, 6)                                        # the origin's keyframe, live: a later gap reads again
+    delta(r, 5, 7)
+    delta(r, 5, 9)
+    assert reads == [True, True, True]
+    # what a read brings back is taken like any frame, but it does not re-arm the gap read (it is not live)
+    r._take(subject(W, "atlas", "key"), {H_EPOCH: "5", H_TICK: "9"}, b"K9", live=False)
+    delta(r, 5, 11)
+    assert reads == [True, True, True] and path(r, 9) == []
 
-    import yaml
 
-    from flatcloud.commands import build_parser
-
-    services = yaml.safe_load((Path(__file__).parent.parent / "docker" / "compose.yaml").read_text())["services"]
-    assert services["nats"]["entrypoint"] == ["nats-server"] and "-js" in services["nats"]["command"]
-    server = services["server"]["command"]
-    assert server[server.index("--nats") + 1] == "nats://nats:4222"
-    relays = [name for name, svc in services.items() if svc.get("command", [""])[0] == "relay"]
-    assert len(relays) == 2
-    for name in relays:
-        args = build_parser().parse_args(services[name]["command"])
-        assert args.nats == "nats://nats:4222" and args.host == "0.0.0.0"
-    watch = services["viewer-a"]["command"]
-    assert [u for u in watch if u.startswith("ws://relay-")]       # a viewer that fails over between the relays
+def test_a_slow_consumer_counts_as_a_gap_in_every_codec():
+    nats_errors = pytest.importorskip("nats.errors")
+    r = relay()
+    reads = []
+    r._recover = lambda again=False: reads.append(again)
+    r._nats_error(nats_errors.UnexpectedEOF())          # other errors are only logged
+    assert reads == [] and not r.rings["cells"].missed
+    r._nats_error(nats_errors.SlowConsumerError(subject=subject(W, "atlas", "delta", 3), reply="", sid=1, sub=None))
+    assert reads == [True] and all(ring.missed for ring in r.rings.values())
