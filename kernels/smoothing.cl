@@ -14,6 +14,9 @@
  *   SNAP_T                the same for TOTAL_WEIGHT * SPREAD: a finished snapshot
  *   ATLAS_T, ATLAS_MAX    uchar/255 or ushort/65535
  *   COLS                  atlas tile columns: slice k at column k % COLS, row k / COLS
+ *   LANES                 sums per 32-bit word in smooth_t_swar (2 or 4; 1: not built); NX is a multiple of LANES
+ *   QUANT_MUL, QUANT_ADD, QUANT_SHIFT   optional: the quantisation as (s·MUL + ADD) >> SHIFT in
+ *                         32 bits, which the host checked equals the division for every s in [0, TOTAL_WEIGHT]
  */
 #include "flatcloud.h"
 
@@ -80,12 +83,22 @@ inline uint z_sum(__global const SUM_T *sy, int i, int j, int k)
     return sum;
 }
 
-/* z pass, quantised straight into the atlas: round(sum / TOTAL * MAX) in integers. */
+/* round(sum / TOTAL * MAX) in integers, (s·MAX + TOTAL/2) // TOTAL. */
+inline ATLAS_T quantise(uint sum)
+{
+#ifdef QUANT_MUL
+    return (ATLAS_T)((sum * QUANT_MUL + QUANT_ADD) >> QUANT_SHIFT);
+#else
+    const QUANT_T s = sum;
+    return (ATLAS_T)((s * ATLAS_MAX + (QUANT_T)(TOTAL_WEIGHT / 2)) / (QUANT_T)TOTAL_WEIGHT);
+#endif
+}
+
+/* z pass, quantised straight into the atlas. */
 __kernel void smooth_z_atlas(__global const SUM_T *sy, __global ATLAS_T *atlas)
 {
     const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
-    const QUANT_T s = z_sum(sy, i, j, k);
-    atlas[ATLAS_INDEX(i, j, k)] = (ATLAS_T)((s * ATLAS_MAX + (QUANT_T)(TOTAL_WEIGHT / 2)) / (QUANT_T)TOTAL_WEIGHT);
+    atlas[ATLAS_INDEX(i, j, k)] = quantise(z_sum(sy, i, j, k));
 }
 
 /* z pass kept as integer sums: a finished snapshot when the smoothing is spread. */
@@ -122,6 +135,45 @@ __kernel void smooth_z_density(__global const SUM_T *sy, __global float *density
     const int i = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     density[CELL(i, j, k)] = (float)z_sum(sy, i, j, k) * inv_total;
 }
+
+#if defined LANES && LANES > 1
+/* The temporal pass, LANES cells per work-item (SIMD within a register): the
+ * sums of LANES neighbouring cells along x sit in one uint, lane l in bits
+ * [l·LANE_BITS, (l+1)·LANE_BITS), which on a little-endian device is the
+ * SUM_T array's own layout, so the x pass reads it as it reads smooth_t's.
+ * Every sum is at most TOTAL_WEIGHT, which fits a lane, and the weights are
+ * non-negative, so lanes never carry into each other.  A work-item spreads
+ * LANES bits of its bit-plane word into lanes with a few shifts and stores 4
+ * bytes (PoCL: half the time of smooth_t at 256³; the x, y and z passes in this
+ * form measured slower than per cell, see README "Simulation"). */
+#define LANE_BITS (32 / LANES)
+#define XW (NX / LANES)                                   /* sum words per row */
+#define ROW_WORD(j, k) (((size_t)(k) * NY + (j)) * XW)
+
+/* LANES consecutive bits, one per lane. */
+inline uint spread_bits(uint b)
+{
+#if LANES == 4
+    return (b & 1u) | ((b & 2u) << 7) | ((b & 4u) << 14) | ((b & 8u) << 21);
+#else
+    return (b & 1u) | ((b & 2u) << 15);
+#endif
+}
+
+__kernel void smooth_t_swar(__global const uint *ring, __global uint *st, uint newest)
+{
+    const int w = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    const size_t word = WORD_INDEX(w / (32 / LANES), j, k);
+    const uint shift = (w % (32 / LANES)) * LANES;
+    uint sum = 0;
+#pragma unroll
+    for (int tau = 0; tau < FRAMES; ++tau) {
+        const uint slot = newest >= (uint)tau ? newest - tau : newest + RING - tau;
+        sum += WT[tau] * spread_bits((ring[slot * PLANE_WORDS + word] >> shift) & ((1u << LANES) - 1u));
+    }
+    st[ROW_WORD(j, k) + w] = sum;
+}
+#endif
 #endif
 
 /* Without smoothing the density is cld itself. */

@@ -28,6 +28,7 @@ Pure NumPy, no I/O: both ``flatcloud.server`` and ``flatcloud.client`` import it
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -151,8 +152,35 @@ def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
 QUANTISE_TABLE_MAX = 1 << 20
 
 
+@functools.lru_cache(maxsize=64)
+def quantise_multiplier(total_weight: int, max_value: int) -> tuple[int, int, int] | None:
+    """(mul, add, shift) with ``(s·mul + add) >> shift == (s·max + total/2) // total`` for every
+    sum s in [0, total] and every ``s·mul + add`` below 2**32, or None if there is none: the
+    quantisation as one 32-bit multiply (checked here for every s, not assumed)."""
+    if total_weight > QUANTISE_TABLE_MAX:
+        return None
+    s = np.arange(total_weight + 1, dtype=np.uint64)
+    want = (s * np.uint64(max_value) + np.uint64(total_weight // 2)) // np.uint64(total_weight)
+    for shift in range(31, -1, -1):
+        m = -(-(1 << shift) // total_weight)          # ceil(2**shift / total)
+        mul, add = max_value * m, (total_weight // 2) * m
+        if total_weight * mul + add >= 1 << 32:
+            continue
+        if np.array_equal((s * np.uint64(mul) + np.uint64(add)) >> np.uint64(shift), want):
+            return mul, add, shift
+    return None
+
+
 def quantise(sums: np.ndarray, total_weight: int, layout: AtlasLayout) -> np.ndarray:
     """Round-to-nearest ``sums / total * max`` in integers: (sums·max + total/2) // total."""
+    magic = quantise_multiplier(total_weight, layout.max_value)
+    if magic is not None:
+        # one 32-bit multiply-add and shift per texel, exact for every possible sum
+        mul, add, shift = (np.uint32(v) for v in magic)
+        q = sums.astype(np.uint32, copy=False) * mul
+        q += add
+        q >>= shift
+        return q.astype(layout.dtype)
     if total_weight <= QUANTISE_TABLE_MAX:
         # the same formula, evaluated once per possible sum (0..total) and looked up
         table = ((np.arange(total_weight + 1, dtype=np.uint64) * np.uint64(layout.max_value) + np.uint64(total_weight // 2))

@@ -14,6 +14,12 @@ of N and smooths that tick's snapshot one slab of layers per tick
 (:meth:`DeviceSmoothing._advance_spread`); the atlas blends the last two
 finished snapshots.  Without the smoothing effect the atlas is the cld bits.
 
+The temporal pass runs as a "swar" kernel (the default) where it can: 2 or 4
+cells' sums in one 32-bit word per work-item, in the layout of the per-cell
+sums the x pass reads (:func:`swar_lanes` says when); ``FLATCLOUD_SMOOTHING=cell``
+picks the per-cell kernel and the quantisation by division (the benchmark
+compares both in one run).
+
 NumPy twin: :mod:`flatcloud.proto.smoothing` (``smoothing_sums``, ``quantise``,
 ``density_from_sums``, ``SmoothingHistory``), the very code a viewer runs;
 tested bit for bit in tests/test_kernels.py.
@@ -21,15 +27,39 @@ tested bit for bit in tests/test_kernels.py.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import pyopencl as cl
 
-from flatcloud.proto.smoothing import Smoothing
+from flatcloud.proto.smoothing import Smoothing, quantise_multiplier
 from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime
 from flatcloud.server.scene import Effect, Scene
+
+
+#: The smoothing's kernel variants, the first the default; ``FLATCLOUD_SMOOTHING`` picks one.
+SMOOTHING_VARIANTS = ("swar", "cell")
+SMOOTHING_VARIANT_ENV = "FLATCLOUD_SMOOTHING"
+
+
+def smoothing_variant() -> str:
+    """The kernel variant named by ``FLATCLOUD_SMOOTHING`` (default: the first of :data:`SMOOTHING_VARIANTS`)."""
+    name = os.environ.get(SMOOTHING_VARIANT_ENV, "").strip() or SMOOTHING_VARIANTS[0]
+    if name not in SMOOTHING_VARIANTS:
+        raise ValueError(f"{SMOOTHING_VARIANT_ENV}={name!r} is not a smoothing variant (known: {', '.join(SMOOTHING_VARIANTS)})")
+    return name
+
+
+def swar_lanes(nx: int, sum_size: int, little_endian: bool, variant: str = "swar") -> int:
+    """Cells per 32-bit word in the swar temporal pass, or 1 for the per-cell kernel: a word holds
+    4 // sum_size sums, rows must be whole words (nx a multiple of the lanes), and the word's
+    lanes are the sums array's elements only on a little-endian device."""
+    lanes = 4 // sum_size if sum_size in (1, 2) else 1
+    if variant != "swar" or lanes == 1 or nx % lanes or not little_endian:
+        return 1
+    return lanes
 
 
 @dataclass
@@ -56,6 +86,7 @@ class DeviceSmoothing:
         self.ring_len = self.spread = 1
         self.snap_size = 0                              # bytes per cell of a finished spread snapshot
         self.sum_size = 0                               # bytes per cell of the sums between passes
+        self.lanes = 1                                  # sums per word of the swar passes (1: per-cell kernels)
         self.ring: cl.Buffer | None = None
         self.sums: tuple[cl.Buffer, cl.Buffer] | None = None
         self.snapshots: list[cl.Buffer] | None = None   # spread: older, newer, in progress
@@ -75,6 +106,7 @@ class DeviceSmoothing:
         atlas_defines = dict(self.grid, COLS=layout.cols, ATLAS_T="uchar" if layout.bits == 8 else "ushort", ATLAS_MAX=f"{layout.max_value}u")
         self.window = scene.smoothing if scene.wants(Effect.SMOOTHING) else None
         self.total_weight, self.ring_len, self.spread, self.snap_size, self.sum_size = 1, 1, 1, 0, 0
+        self.lanes = 1
         self.ring = self.sums = self.snapshots = None
         self.job = None
         if self.window is not None:
@@ -85,8 +117,14 @@ class DeviceSmoothing:
             # most of the smoothing's cost); a spread job's sums are checkpointed, so they keep 16 bits
             sum_t, sum_size = ("uchar", 1) if total < 1 << 8 and sm.spread == 1 else ("ushort", 2) if total < 1 << 16 else ("uint", 4)
             snap_t, self.snap_size = ("ushort", 2) if total * sm.spread < 1 << 16 else ("uint", 4)
+            variant = smoothing_variant()
+            self.lanes = swar_lanes(scene.nx, sum_size, bool(rt.device.endian_little), variant)
+            fast = {} if self.lanes == 1 else dict(LANES=self.lanes)
+            magic = quantise_multiplier(total, layout.max_value) if variant == "swar" else None
+            if magic is not None:   # the atlas's quantisation as one 32-bit multiply (exact: checked for every sum)
+                fast.update(QUANT_MUL=f"{magic[0]}u", QUANT_ADD=f"{magic[1]}u", QUANT_SHIFT=magic[2])
             self.kernels = rt.kernels("smoothing.cl", dict(
-                atlas_defines, RADIUS=sm.radius, FRAMES=sm.frames, RING=sm.history, SPREAD=sm.spread,
+                atlas_defines, **fast, RADIUS=sm.radius, FRAMES=sm.frames, RING=sm.history, SPREAD=sm.spread,
                 SUM_T=sum_t, SNAP_T=snap_t, TOTAL_WEIGHT=f"{total}UL",
                 QUANT_T="uint" if total * layout.max_value + total // 2 < 1 << 32 else "ulong",
                 WS_INIT="{" + ",".join(map(str, sm.spatial_weights())) + "}",
@@ -159,8 +197,13 @@ class DeviceSmoothing:
         launch, stage, k = self.log.launch, "smoothing", self.kernels
         a, b = self.sums
         if k1 > k0:
+            # the swar kernels: one work-item per word of `lanes` sums along x
             slab, offset = (nx, ny, k1 - k0), (0, 0, k0)
-            launch(stage, k["smooth_t"], slab, self.ring, a, np.uint32(snapshot_tick % self.ring_len), offset=offset)
+            newest = np.uint32(snapshot_tick % self.ring_len)
+            if self.lanes > 1:    # one work-item per word of `lanes` sums along x
+                launch(stage, k["smooth_t_swar"], (nx // self.lanes, ny, k1 - k0), self.ring, a, newest, offset=offset)
+            else:
+                launch(stage, k["smooth_t"], slab, self.ring, a, newest, offset=offset)
             launch(stage, k["smooth_x"], slab, a, b, offset=offset)
             launch(stage, k["smooth_y"], slab, b, a, offset=offset)
         if z_range is not None and z_range[1] > z_range[0]:
