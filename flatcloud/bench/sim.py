@@ -7,6 +7,9 @@ until clouds exist, then measures in one run, side by side:
   on OpenCL, and its per-stage device time from profiling events;
 * the same tick in the NumPy reference, from the same state;
 * the tick with each effect switched off in turn (what that effect costs);
+* the tick with each smoothing kernel variant (``--smoothing-variants``, see
+  :data:`flatcloud.server.smoothing.SMOOTHING_VARIANTS`), from the same state,
+  alternated a few ticks at a time so the machine's load falls on each alike;
 * the device's buffer-copy bandwidth, and two floors it puts under a tick:
   the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
   a model of the pipeline's stages as built), and the fewest bytes any tick
@@ -20,6 +23,7 @@ writes JSON.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -34,6 +38,7 @@ from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Scene, load_scene
 from flatcloud.server.sim_twin import ReferenceSimulation
+from flatcloud.server.smoothing import SMOOTHING_VARIANT_ENV, SMOOTHING_VARIANTS
 
 
 def add_arguments(p) -> None:
@@ -46,8 +51,22 @@ def add_arguments(p) -> None:
     p.add_argument("--warmup", type=a.ticks, default=40, help="ticks run first so clouds exist (default 40)")
     p.add_argument("--reference-ticks", type=a.integer(1, a.MAX_TICKS), default=3, help="measured NumPy ticks per size (default 3)")
     p.add_argument("--spread", type=a.integer(1, limits.MAX_SMOOTHING_SPREAD), default=4, help="also measure the tick with smoothing spread over this many ticks (default 4; 1: skip)")
+    p.add_argument("--smoothing-variants", type=_variant_list, default=list(SMOOTHING_VARIANTS),
+                   help=f"smoothing kernel variants to compare, alternated in one run (default {','.join(SMOOTHING_VARIANTS)}; the first is the default)")
+    p.add_argument("--rounds", type=a.integer(1, 100), default=5, help="alternations of the variants, --ticks split among them (default 5)")
     p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
     p.set_defaults(run=run)
+
+
+def _variant_list(text: str) -> list[str]:
+    """An argparse type: comma-separated smoothing variants, each known, none twice."""
+    import argparse
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in SMOOTHING_VARIANTS]
+    if not names or unknown or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"expected distinct variants among {', '.join(SMOOTHING_VARIANTS)}, got {text[:60]!r}")
+    return names
 
 
 def scaled(scene: Scene, size: tuple[int, int, int]) -> Scene:
@@ -132,6 +151,34 @@ def _timed_ticks(sim, ticks: int) -> tuple[list[float], list[dict[str, float]]]:
     return walls, stages
 
 
+def _alternated_variants(scene: Scene, warm, args) -> dict[str, dict]:
+    """Median tick and stage times of each smoothing variant from ``warm``, the variants taking
+    turns ``args.rounds`` times (the same ticks for each: the runs are deterministic)."""
+    pipes = {}
+    before = os.environ.get(SMOOTHING_VARIANT_ENV)
+    try:
+        for name in args.smoothing_variants:
+            os.environ[SMOOTHING_VARIANT_ENV] = name
+            pipes[name] = Pipeline(scene, warm)
+            _timed_ticks(pipes[name], 2)
+    finally:
+        if before is None:
+            os.environ.pop(SMOOTHING_VARIANT_ENV, None)
+        else:
+            os.environ[SMOOTHING_VARIANT_ENV] = before
+    walls: dict[str, list[float]] = {n: [] for n in pipes}
+    stages: dict[str, list[dict[str, float]]] = {n: [] for n in pipes}
+    chunk = max(1, -(-args.ticks // args.rounds))
+    for _ in range(args.rounds):
+        for name, p in pipes.items():
+            w, st = _timed_ticks(p, chunk)
+            walls[name] += w
+            stages[name] += st
+    return {name: {"tick_ms": statistics.median(walls[name]) * 1e3, "lanes": pipes[name].smoothing.lanes,
+                   "stage_device_ms": {k: statistics.median(t[k] for t in stages[name]) * 1e3 for k in stages[name][0]}}
+            for name in pipes}
+
+
 def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     pipe = Pipeline(scene)
     _timed_ticks(pipe, args.warmup)
@@ -152,6 +199,8 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
         off_ms = statistics.median(off_walls) * 1e3
         effects_off[effect.value] = {"tick_ms": off_ms, "saved_ms": full_ms - off_ms}
 
+    variants = _alternated_variants(scene, warm, args) if scene.wants(Effect.SMOOTHING) else {}
+
     spread = None
     if args.spread > 1 and scene.wants(Effect.SMOOTHING):
         sm = replace(scene.smoothing, spread=args.spread)
@@ -166,11 +215,13 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
     minimal = minimal_traffic(pipe)
     minimal_ms = sum(minimal.values()) / bandwidth * 1e3
+    for v in variants.values():
+        v.update(times_floor=v["tick_ms"] / floor_ms, times_minimal_floor=v["tick_ms"] / minimal_ms)
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
         "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
         "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
-        "effects_off": effects_off, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
+        "effects_off": effects_off, "smoothing_variants": variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
         "times_floor": full_ms / floor_ms,
         "minimal_bytes": minimal, "minimal_floor_ms": minimal_ms, "times_minimal_floor": full_ms / minimal_ms,
     }
@@ -199,6 +250,13 @@ def run(args) -> int:
     effects = sorted(results[0]["effects_off"])
     _print_table(["size", *[f"no {e}" for e in effects]],
                  [[f"{r['size'][0]}³", *[f"{r['effects_off'][e]['tick_ms']:.2f} (saves {r['effects_off'][e]['saved_ms']:+.2f})" for e in effects]] for r in results])
+
+    if any(r["smoothing_variants"] for r in results):
+        print(f"\nsmoothing kernel variants, alternated {args.rounds} times from the same state (FLATCLOUD_SMOOTHING):")
+        _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "smoothing ms", "atlas ms"],
+                     [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
+                       f"{v['stage_device_ms'].get('smoothing', 0):.3f}", f"{v['stage_device_ms'].get('atlas', 0):.3f}"]
+                      for r in results for name, v in r["smoothing_variants"].items()])
 
     if any(r["spread"] for r in results):
         print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
