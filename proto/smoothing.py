@@ -114,6 +114,8 @@ def _axis_pass(s: np.ndarray, axis: int, weights: np.ndarray) -> np.ndarray:
     r = len(weights) // 2
     n = s.shape[axis]
     out = s * s.dtype.type(weights[r]) if weights[r] != 1 else s.copy()
+    if axis == s.ndim - 1 and s.flags.c_contiguous:
+        return _last_axis_pass(s, out, weights)
     for o in range(1, r + 1):
         if o >= n:
             break
@@ -127,6 +129,23 @@ def _axis_pass(s: np.ndarray, axis: int, weights: np.ndarray) -> np.ndarray:
     return out
 
 
+def _last_axis_pass(s: np.ndarray, out: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """:func:`_axis_pass` along the contiguous last axis, as shifts of the flat array (NumPy runs
+    those as one long loop, not one short loop per row) minus what crossed into the next row."""
+    r, n = len(weights) // 2, s.shape[-1]
+    flat, out_flat = s.reshape(-1), out.reshape(-1)
+    rows, out_rows = s.reshape(-1, n), out.reshape(-1, n)
+    for o in range(1, min(r, n - 1) + 1):
+        w_plus, w_minus = s.dtype.type(weights[r + o]), s.dtype.type(weights[r - o])
+        # + o: cell c gets s[c + o]; the last o cells of a row got the next row's first o (taken back out,
+        # exactly: unsigned sums wrap and unwrap)
+        out_flat[:-o] += flat[o:] if w_plus == 1 else flat[o:] * w_plus
+        out_rows[:-1, n - o:] -= rows[1:, :o] if w_plus == 1 else rows[1:, :o] * w_plus
+        out_flat[o:] += flat[:-o] if w_minus == 1 else flat[:-o] * w_minus
+        out_rows[1:, :o] -= rows[:-1, n - o:] if w_minus == 1 else rows[:-1, n - o:] * w_minus
+    return out
+
+
 def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
     """Integer space-time weighted sum of cld; ``history`` is newest first, ``frames`` long.
 
@@ -137,15 +156,23 @@ def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
     passes run in the narrowest integer type that holds it (as the device's
     sums do) and the result is returned as uint32.
     """
+    return narrow_sums(history, smoothing).astype(np.uint32, copy=False)
+
+
+def narrow_sums(history, smoothing: Smoothing) -> np.ndarray:
+    """:func:`smoothing_sums` in the narrowest type that holds them (:func:`sums_dtype`), as the passes leave them."""
     wt, ws = smoothing.temporal_weights(), smoothing.spatial_weights()
     dtype = sums_dtype(smoothing.total_weight())
     s = np.zeros(history[0].shape, dtype=dtype)
     for w, cld in zip(wt, history):
         plane = np.asarray(cld).view(np.uint8) if np.asarray(cld).dtype == np.bool_ else np.asarray(cld, dtype=np.uint8)
-        s += plane if w == 1 else plane * dtype.type(w)
+        if w == 1:
+            s += plane
+        else:
+            s += np.multiply(plane, dtype.type(w), dtype=dtype)
     for axis in (_X, _Y, _Z):
         s = _axis_pass(s, axis, ws)
-    return s.astype(np.uint32, copy=False)
+    return s
 
 
 #: Largest total weight quantised through a lookup table (one entry per possible sum) instead of 64-bit arithmetic.
@@ -177,7 +204,7 @@ def quantise(sums: np.ndarray, total_weight: int, layout: AtlasLayout) -> np.nda
     if magic is not None:
         # one 32-bit multiply-add and shift per texel, exact for every possible sum
         mul, add, shift = (np.uint32(v) for v in magic)
-        q = sums.astype(np.uint32, copy=False) * mul
+        q = np.multiply(sums, mul, dtype=np.uint32)      # sums of any unsigned width, widened once
         q += add
         q >>= shift
         return q.astype(layout.dtype)
@@ -241,8 +268,9 @@ class SmoothingHistory:
             self.snapshots = [self.snapshots[1], smoothing_sums(history, sm)]
             self.published_tick = tick
 
-    def sums(self) -> tuple[np.ndarray, int]:
-        """Integer sums of the current tick's density and the total they are out of."""
+    def sums(self, narrow: bool = False) -> tuple[np.ndarray, int]:
+        """Integer sums of the current tick's density and the total they are out of: uint32, or with
+        ``narrow`` unspread sums in the narrowest type that holds them (what :meth:`atlas` quantises)."""
         sm = self.smoothing
         if sm is None:
             return self.history[0].astype(np.uint32), 1
@@ -252,11 +280,12 @@ class SmoothingHistory:
             older, newer = self.snapshots
             blended = older * np.uint32(sm.spread - 1 - m) + newer * np.uint32(m + 1)
             return blended, sm.total_weight() * sm.spread
-        return smoothing_sums(list(self.history)[: sm.frames], sm), sm.total_weight()
+        window = list(self.history)[: sm.frames]
+        return (narrow_sums(window, sm) if narrow else smoothing_sums(window, sm)), sm.total_weight()
 
     def atlas(self, layout: AtlasLayout) -> np.ndarray:
         """The flat 3D texture of the current tick, exactly as the server's kernels write it."""
-        sums, total = self.sums()
+        sums, total = self.sums(narrow=True)
         return layout.pack(quantise(sums, total, layout))
 
     def density(self) -> np.ndarray:

@@ -12,6 +12,7 @@ BENCHMARKS = (
     ("accuracy", "accuracy", "accuracy against time: slicing and ray marching against ground truth"),
     ("soak", "soak", "a long run with viewers: tick percentiles, skipped frames, RSS over time"),
     ("abuse", "abuse", "one flooding connection per kind: the tick rate and a good viewer's missed ticks"),
+    ("smoothing", "smoothing", "a viewer's exact NumPy smoothing ms per tick (sums, quantisation, packing) on the built-in scene and the sky"),
     ("gl-smoothing", "gl_smoothing", "a cell-codec viewer's smoothing ms per tick, GL against NumPy, next to the light pass"),
     ("fanout", "fanout", "origin, relays on NATS JetStream and sink viewers: origin and relay CPU, bytes published, latency"),
 )
