@@ -70,7 +70,7 @@ def run(args) -> int:
                 times["tick"].append(t1 - t0)
                 # the parts, once more on the same history (the tick above is what a viewer runs)
                 t2 = time.perf_counter()
-                sums, total = history.sums()
+                sums, total = history.sums(narrow=True)
                 t3 = time.perf_counter()
                 q = quantise(sums, total, layout)
                 t4 = time.perf_counter()
