@@ -163,13 +163,17 @@ def narrow_sums(history, smoothing: Smoothing) -> np.ndarray:
     """:func:`smoothing_sums` in the narrowest type that holds them (:func:`sums_dtype`), as the passes leave them."""
     wt, ws = smoothing.temporal_weights(), smoothing.spatial_weights()
     dtype = sums_dtype(smoothing.total_weight())
-    s = np.zeros(history[0].shape, dtype=dtype)
+    s = None
     for w, cld in zip(wt, history):
         plane = np.asarray(cld).view(np.uint8) if np.asarray(cld).dtype == np.bool_ else np.asarray(cld, dtype=np.uint8)
-        if w == 1:
+        if s is None:           # the first plane starts the sums (no zeros to add to)
+            s = np.multiply(plane, dtype.type(w), dtype=dtype)
+        elif w == 1:
             s += plane
         else:
             s += np.multiply(plane, dtype.type(w), dtype=dtype)
+    if s is None:
+        raise ValueError("the smoothing sums need at least one cld plane")
     for axis in (_X, _Y, _Z):
         s = _axis_pass(s, axis, ws)
     return s

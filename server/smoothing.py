@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyopencl as cl
 
+from flatcloud.errors import BadInput
 from flatcloud.proto.smoothing import Smoothing, quantise_multiplier
 from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime
@@ -48,7 +49,7 @@ def smoothing_variant() -> str:
     """The kernel variant named by ``FLATCLOUD_SMOOTHING`` (default: the first of :data:`SMOOTHING_VARIANTS`)."""
     name = os.environ.get(SMOOTHING_VARIANT_ENV, "").strip() or SMOOTHING_VARIANTS[0]
     if name not in SMOOTHING_VARIANTS:
-        raise ValueError(f"{SMOOTHING_VARIANT_ENV}={name!r} is not a smoothing variant (known: {', '.join(SMOOTHING_VARIANTS)})")
+        raise BadInput(f"{SMOOTHING_VARIANT_ENV}={name!r} is not a smoothing variant (known: {', '.join(SMOOTHING_VARIANTS)})")
     return name
 
 
@@ -86,7 +87,7 @@ class DeviceSmoothing:
         self.ring_len = self.spread = 1
         self.snap_size = 0                              # bytes per cell of a finished spread snapshot
         self.sum_size = 0                               # bytes per cell of the sums between passes
-        self.lanes = 1                                  # sums per word of the swar passes (1: per-cell kernels)
+        self.lanes = 1                                  # sums per word of the swar temporal pass (1: per-cell kernel)
         self.ring: cl.Buffer | None = None
         self.sums: tuple[cl.Buffer, cl.Buffer] | None = None
         self.snapshots: list[cl.Buffer] | None = None   # spread: older, newer, in progress
