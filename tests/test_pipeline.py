@@ -151,20 +151,23 @@ def test_spread_smoothing_does_a_slab_per_tick():
     n = 4
     scene = make_scene((16, 8, 12), spread=n)
     p = Pipeline(scene)
-    assert p.stats["smoothing"].work_items == 4 * scene.cells   # reset smooths the initial state whole: t, x, y, z
+    passes = scene.cells // p.smoothing.lanes + 3 * scene.cells   # t (a work-item per word of lanes), x, y, z
+    assert p.smoothing.lanes == 2                                   # spread sums are uint16: two to a word
+    assert p.stats["smoothing"].work_items == passes               # reset smooths the initial state whole
     p.step(n - 1)                                   # jobs start on multiples of n: ticks 1..3 only keep history
     p.sync()
-    assert p.stats["smoothing"].work_items == 4 * scene.cells
+    assert p.stats["smoothing"].work_items == passes
     before = p.stats["smoothing"].work_items
     for _ in range(2 * n):                          # two whole jobs, ticks 4..11
         p.step()
         p.enqueue_atlas()
     p.sync()
     per_tick = (p.stats["smoothing"].work_items - before) / (2 * n)
-    assert per_tick == 4 * scene.cells / n          # t, x, y and z passes over one slab of 12/4 layers
+    assert per_tick == passes / n                   # t, x, y and z passes over one slab of 12/4 layers
     assert p.stats["atlas"].launches == 2 * n and p.stats["atlas"].work_items == 2 * n * scene.cells   # one blend per tick
     unspread = Pipeline(make_scene((16, 8, 12)))
     unspread.step()
     unspread.enqueue_atlas()
     unspread.sync()
-    assert unspread.stats["smoothing"].work_items == 3 * scene.cells    # t, x, y; z is the atlas pass
+    assert unspread.smoothing.lanes == 4
+    assert unspread.stats["smoothing"].work_items == scene.cells // 4 + 2 * scene.cells    # t, x, y; z is the atlas pass
