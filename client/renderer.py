@@ -226,6 +226,18 @@ class Renderer:
             self._blocks.write(blocks.tobytes())
         return np.searchsorted(k, np.arange(count + 1)), blocks
 
+    def _cell_list(self, cells: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """The cells of ``cells`` (slices, cells1, cells2) that are set, slice by slice, as int32 voxel
+        origins into the block buffer (the gather's work when skipping: exactly the occupied cells,
+        ``64 // (size[0] * size[1])`` of them a work group); returns the offsets (slices + 1,) into it."""
+        k, c1, c2 = np.nonzero(cells)
+        origins = np.stack([c1 * size[0], c2 * size[1]], axis=1).astype("i4")
+        if 8 * max(len(origins), 1) > self._blocks.size:
+            self._blocks.orphan(8 * max(len(origins), 1))
+        if len(origins):
+            self._blocks.write(origins.tobytes())
+        return np.searchsorted(k, np.arange(cells.shape[0] + 1))
+
     def reach(self) -> np.ndarray:
         """Voxels (nz, ny, nx) whose lit texel can reach an image: the occupied bricks and their
         neighbours.  A skipping light pass computes these exactly and leaves the others (0, 0, 0, 0)."""
@@ -253,10 +265,14 @@ class Renderer:
             self._lit_fbo.use()
             self._lit_fbo.clear(0.0, 0.0, 0.0, 0.0)
             occupied = self.occupancy > 0
-            draw_vao, draw_vbo, draw_offsets = self._draw_blocks(g, *self._cells(occupied, g.axis))
+            draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, *self._cells(occupied, g.axis))
             reach = _dilate(occupied)
-            block_offsets, _ = self._block_list(*self._cells(reach, g.axis))
+            reach_cells, cell_size = self._cells(reach, g.axis)
+            cell_offsets = self._cell_list(reach_cells, cell_size)
+            per_group = 64 // (cell_size[0] * cell_size[1])
+            plane_cells = reach_cells.shape[1] * reach_cells.shape[2]
             self._blocks.bind_to_storage_buffer(0)
+            _set(self._gather, "u_cell", cell_size)
         fbo.use()
         fbo.viewport = (0, 0, *g.size)
         fbo.clear(1.0, 1.0, 1.0, 1.0)                      # CreateAndFillBuffer(b, c): transmittance 1
@@ -303,21 +319,22 @@ class Renderer:
                 gather.run(*groups)                         # lines 4-10: gather and SetPixelColor
                 ctx.memory_barrier()
             else:       # only where the lit texel can reach an image (the transmittance read is the same)
-                first, end = int(block_offsets[k]), int(block_offsets[k + 1])
-                if 2 * (end - first) > groups[0] * groups[1]:     # mostly occupied: the whole plane costs less
+                first, end = int(cell_offsets[k]), int(cell_offsets[k + 1])
+                if end - first == plane_cells:              # all of it: the plane, without the list
                     _set(gather, "u_block_offset", -1)
                     gather.run(*groups)
                     ctx.memory_barrier()
                 elif end > first:
                     _set(gather, "u_block_offset", first)
-                    gather.run(end - first, 1, 1)
+                    _set(gather, "u_block_end", end)
+                    gather.run(-(-(end - first) // per_group), 1, 1)
                     ctx.memory_barrier()
                 first, end = int(draw_offsets[k]), int(draw_offsets[k + 1])
                 if end == first:
                     continue                                # an empty slice attenuates nothing
             fbo.use()
             ctx.enable(moderngl.BLEND)
-            if not skip or 2 * (end - first) > groups[0] * groups[1]:
+            if not skip:
                 self._quad.render()                         # line 11: DrawSlice(b, s)
             else:       # over the buffer texels whose bilinear density can be > 0 (elsewhere alpha is exactly 0)
                 draw_vao.render(moderngl.TRIANGLES, vertices=6 * (end - first), first=6 * first)
@@ -334,28 +351,29 @@ class Renderer:
         self.lit_valid = True
         self._partial = settings if skip else None
 
-    def _draw_blocks(self, g: LightGeometry, cells: np.ndarray, size: tuple[int, int]):
-        """DrawSlice's geometry when skipping: for each slice k, one buffer-space quad per 8x8-voxel block
-        next to (or holding) an occupied cell, blocks on one grid per slice so that neighbours share their
-        corners exactly (no texel drawn twice or missed).  (vertex array, its buffer,
-        offsets (n_m + 1,) in quads by k)."""
-        f1, f2 = 8 // size[0], 8 // size[1]
-        count, c1, c2 = cells.shape
-        t1, t2 = -(-c1 // f1), -(-c2 // f2)
-        padded = np.zeros((count, t1 * f1, t2 * f2), bool)
-        padded[:, :c1, :c2] = cells
-        blocks = np.pad(padded.reshape(count, t1, f1, t2, f2).any(axis=(2, 4)), ((0, 0), (1, 1), (1, 1)))
-        k, b1, b2 = np.nonzero(_dilate(blocks, axes=(1, 2)))        # a block past each edge of the slice too
-        b1, b2 = b1 - 1, b2 - 1
+    def _draw_cells(self, g: LightGeometry, cells: np.ndarray, size: tuple[int, int]):
+        """DrawSlice's geometry when skipping: for each slice k, buffer-space quads over the occupied
+        cells grown by one cell (a cell past each edge of the slice too): a buffer texel whose bilinear
+        density can be > 0 is within one voxel of an occupied one.  One quad per run of such cells along
+        the first axis in each row: all edges are axis-aligned on the cell grid of the slice, computed
+        from the same integers where quads meet, so no texel is drawn twice or missed.  (vertex array,
+        its buffer, offsets (n_m + 1,) in quads by k)."""
+        grown = _dilate(np.pad(cells, ((0, 0), (1, 1), (1, 1))), axes=(1, 2)).transpose(0, 2, 1)   # (k, row, run axis)
+        edge = np.zeros(grown.shape[:2] + (1,), bool)
+        starts = grown & ~np.concatenate([edge, grown[:, :, :-1]], axis=2)
+        ends = grown & ~np.concatenate([grown[:, :, 1:], edge], axis=2)
+        k, b2, b1 = np.nonzero(starts)
+        _, _, e1 = np.nonzero(ends)             # the same rows in the same order: run i is starts[i]..ends[i]
+        lo1, hi1, lo2, hi2 = b1 - 1, e1, b2 - 1, b2        # in cells of the unpadded slice: [lo, hi)
         steps = (k - g.first) * g.step                     # s: slices between slice k and the light
         corners = np.zeros((len(k), 6, 2))
-        for v, (e1, e2) in enumerate([(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]):
-            for j, (b, e) in enumerate(((b1, e1), (b2, e2))):
-                texel = (8.0 * (b + e) - g.lo[j] + steps * g.shift[j]) * g.scale
+        for v, (c1, c2) in enumerate([(lo1, lo2), (hi1, lo2), (lo1, hi2), (lo1, hi2), (hi1, lo2), (hi1, hi2)]):
+            for j, c in enumerate((c1, c2)):
+                texel = (size[j] * c - g.lo[j] + steps * g.shift[j]) * g.scale
                 corners[:, v, j] = texel / g.size[j] * 2 - 1
         vbo = self.ctx.buffer(corners.astype("f4").tobytes() if len(k) else bytes(8))
         vao = self.ctx.vertex_array(self._draw_slice, [(vbo, "2f", "in_corner")])
-        return vao, vbo, np.searchsorted(k, np.arange(count + 1))
+        return vao, vbo, np.searchsorted(k, np.arange(cells.shape[0] + 1))
 
     def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering, reach=None) -> None:
         """The ms mode's sky light into the lit atlas: one column march per axis (kernels/light_sky.glsl)."""

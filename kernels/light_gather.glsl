@@ -17,10 +17,13 @@ layout(rgba32f) uniform writeonly image2D u_octaves;
 uniform int u_axis;                 // m
 uniform ivec2 u_others;             // the other two axes, increasing
 uniform int u_slice;                // index along m
-// skipping empty bricks: the work groups are the 8x8 blocks of voxels listed from u_block_offset
+// skipping empty bricks: the voxels are those of the cells (u_cell voxels each, u_cell.x * u_cell.y
+// dividing 64) listed in [u_block_offset, u_block_end), 64 / (u_cell.x * u_cell.y) cells a work group
 // (the others are empty: nothing to compute there); u_block_offset < 0: the whole plane
 layout(std430, binding = 0) readonly buffer Blocks { ivec2 blocks[]; };
 uniform int u_block_offset;
+uniform int u_block_end;
+uniform ivec2 u_cell;
 uniform float u_step;               // s: slices between this one and the light
 uniform vec2 u_shift;               // t_a
 uniform vec2 u_lo;                  // buffer origin (voxels)
@@ -45,8 +48,16 @@ float transmittance(ivec2 b)
 
 void main()
 {
-    ivec2 a = u_block_offset < 0 ? ivec2(gl_GlobalInvocationID.xy)
-            : blocks[u_block_offset + int(gl_WorkGroupID.x)] + ivec2(gl_LocalInvocationID.xy);
+    ivec2 a = ivec2(gl_GlobalInvocationID.xy);
+    if (u_block_offset >= 0) {
+        int per_cell = u_cell.x * u_cell.y;
+        int local = int(gl_LocalInvocationIndex);
+        int cell = u_block_offset + int(gl_WorkGroupID.x) * (64 / per_cell) + local / per_cell;
+        if (cell >= u_block_end)
+            return;
+        local %= per_cell;
+        a = blocks[cell] + ivec2(local % u_cell.x, local / u_cell.x);
+    }
     ivec2 n = ivec2(u_grid[u_others.x], u_grid[u_others.y]);
     if (a.x >= n.x || a.y >= n.y)
         return;
