@@ -117,20 +117,22 @@ class Renderer:
         self._partial: LightSettings | None = None     # the settings of the last light pass, when it skipped
         self._blocks = ctx.buffer(reserve=8)              # the 8x8 blocks a skipping dispatch computes
         grid = (layout.nx, layout.ny, layout.nz)
-        self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE"))
-        self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX"),
-                                       fragment_shader=shaders.source("light_draw_slice.glsl", "FRAGMENT"))
+        atlas = {"ATLAS_COLS": layout.cols}         # kernels/flat3d.glsl: the tile lookup's divisor a constant
+        self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE", atlas))
+        self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX", atlas),
+                                       fragment_shader=shaders.source("light_draw_slice.glsl", "FRAGMENT", atlas))
         self._views = {}
-        self._sky = ctx.compute_shader(shaders.source("light_sky.glsl", "COMPUTE"))
+        self._sky = ctx.compute_shader(shaders.source("light_sky.glsl", "COMPUTE", atlas))
         for mode, defines in (("lit", {}), ("unlit", {"UNLIT": 1}), ("single", {"SINGLE_SCATTERING": 1}),
                               ("ms", {"MULTIPLE_SCATTERING": 1})):
+            defines = {**defines, **atlas}
             self._views[mode] = ctx.program(vertex_shader=shaders.source("view_pass.glsl", "VERTEX", defines),
                                             fragment_shader=shaders.source("view_pass.glsl", "FRAGMENT", defines))
         for prog in (self._gather, self._draw_slice, self._sky, *self._views.values()):
             _set(prog, "u_grid", grid)
             _set(prog, "u_cols", layout.cols)
-        self._raymarch = ctx.program(vertex_shader=shaders.source("raymarch.glsl", "VERTEX"),
-                                     fragment_shader=shaders.source("raymarch.glsl", "FRAGMENT"))
+        self._raymarch = ctx.program(vertex_shader=shaders.source("raymarch.glsl", "VERTEX", atlas),
+                                     fragment_shader=shaders.source("raymarch.glsl", "FRAGMENT", atlas))
         _set(self._raymarch, "u_grid", grid)
         _set(self._raymarch, "u_cols", layout.cols)
         quad = np.array([-1, -1, 1, -1, -1, 1, -1, 1, 1, -1, 1, 1], dtype="f4")

@@ -2,7 +2,13 @@
 // column k % COLS, row k / COLS; texel (x, y) of the atlas is array [y][x]
 // (proto/atlas.py).  Volume coordinates: voxel (i, j, k) centred at (i, j, k) + 0.5.
 uniform ivec3 u_grid;   // nx, ny, nz
+#if defined ATLAS_COLS
+// the layout's column count compiled in (client/renderer.py): a division by a constant is a multiply
+// and a shift, where one by a uniform is a scalar divide per lane on a SIMD rasteriser (llvmpipe)
+#define u_cols ATLAS_COLS
+#else
 uniform int u_cols;
+#endif
 
 ivec2 atlas_texel(ivec3 v)
 {
