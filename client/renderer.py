@@ -114,6 +114,7 @@ class Renderer:
         self.occupancy = np.zeros((layout.nz, -(-layout.ny // BRICK), -(-layout.nx // BRICK)), np.float32)
         self._density_fbo = ctx.framebuffer(color_attachments=[self.density])
         self._lit_fbo = ctx.framebuffer(color_attachments=[self.lit, self.octaves])
+        self._lit_only_fbo = ctx.framebuffer(color_attachments=[self.lit])     # what a skipping pass outside ms clears
         self._partial: LightSettings | None = None     # the settings of the last light pass, when it skipped
         self._blocks = ctx.buffer(reserve=8)              # the 8x8 blocks a skipping dispatch computes
         grid = (layout.nx, layout.ny, layout.nz)
@@ -264,8 +265,9 @@ class Renderer:
         buffer, fbo = self._light_buffer(g.size)
         skip = settings.skip_empty
         if skip:        # what is not gathered stays (0, 0, 0, 0): alpha 0 is every empty voxel's
-            self._lit_fbo.use()
-            self._lit_fbo.clear(0.0, 0.0, 0.0, 0.0)
+            cleared = self._lit_fbo if settings.mode == "ms" else self._lit_only_fbo     # only ms writes octaves
+            cleared.use()
+            cleared.clear(0.0, 0.0, 0.0, 0.0)
             occupied = self.occupancy > 0
             draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, *self._cells(occupied, g.axis))
             reach = _dilate(occupied)
