@@ -273,9 +273,9 @@ class Renderer:
             draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, *self._cells(occupied, g.axis))
             reach = _dilate(occupied)
             reach_cells, cell_size = self._cells(reach, g.axis)
-            cell_offsets = self._cell_list(reach_cells, cell_size)
+            whole = reach_cells.all(axis=(1, 2))          # slices gathered whole: no list to build and upload
+            cell_offsets = self._cell_list(reach_cells & ~whole[:, None, None], cell_size)
             per_group = 64 // (cell_size[0] * cell_size[1])
-            plane_cells = reach_cells.shape[1] * reach_cells.shape[2]
             self._blocks.bind_to_storage_buffer(0)
             _set(self._gather, "u_cell", cell_size)
         fbo.use()
@@ -325,7 +325,7 @@ class Renderer:
                 ctx.memory_barrier()
             else:       # only where the lit texel can reach an image (the transmittance read is the same)
                 first, end = int(cell_offsets[k]), int(cell_offsets[k + 1])
-                if end - first == plane_cells:              # all of it: the plane, without the list
+                if whole[k]:                                # all of it: the plane, without the list
                     _set(gather, "u_block_offset", -1)
                     gather.run(*groups)
                     ctx.memory_barrier()
