@@ -26,6 +26,7 @@ MAX_SLICES = 4096
 #: Occupancy bricks: BRICK x BRICK voxels in x and y, one voxel (one tile) in z (2 rather than 4: the
 #: grown bricks hug the cloud closer, ~10% less light and view work on the built-in scene, measured).
 BRICK = 2
+assert BRICK & (BRICK - 1) == 0 and BRICK <= 8, "the gather indexes a brick's voxels by shifts (kernels/light_gather.glsl)"
 
 
 def check_view(size: tuple[int, int], slices: int) -> None:
@@ -277,7 +278,7 @@ class Renderer:
             cell_offsets = self._cell_list(reach_cells & ~whole[:, None, None], cell_size)
             per_group = 64 // (cell_size[0] * cell_size[1])
             self._blocks.bind_to_storage_buffer(0)
-            _set(self._gather, "u_cell", cell_size)
+            _set(self._gather, "u_cell_shift", tuple(int(c).bit_length() - 1 for c in cell_size))
         fbo.use()
         fbo.viewport = (0, 0, *g.size)
         fbo.clear(1.0, 1.0, 1.0, 1.0)                      # CreateAndFillBuffer(b, c): transmittance 1

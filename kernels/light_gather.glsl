@@ -17,13 +17,14 @@ layout(rgba32f) uniform writeonly image2D u_octaves;
 uniform int u_axis;                 // m
 uniform ivec2 u_others;             // the other two axes, increasing
 uniform int u_slice;                // index along m
-// skipping empty bricks: the voxels are those of the cells (u_cell voxels each, u_cell.x * u_cell.y
-// dividing 64) listed in [u_block_offset, u_block_end), 64 / (u_cell.x * u_cell.y) cells a work group
-// (the others are empty: nothing to compute there); u_block_offset < 0: the whole plane
+// skipping empty bricks: the voxels are those of the cells (2^u_cell_shift voxels along each axis,
+// at most 64 in all) listed in [u_block_offset, u_block_end), as many cells a work group as fill its
+// 64 invocations (the others are empty: nothing to compute there); u_block_offset < 0: the whole
+// plane.  Shifts, not divisions: llvmpipe divides by a uniform lane by lane.
 layout(std430, binding = 0) readonly buffer Blocks { ivec2 blocks[]; };
 uniform int u_block_offset;
 uniform int u_block_end;
-uniform ivec2 u_cell;
+uniform ivec2 u_cell_shift;
 uniform float u_step;               // s: slices between this one and the light
 uniform vec2 u_shift;               // t_a
 uniform vec2 u_lo;                  // buffer origin (voxels)
@@ -50,13 +51,13 @@ void main()
 {
     ivec2 a = ivec2(gl_GlobalInvocationID.xy);
     if (u_block_offset >= 0) {
-        int per_cell = u_cell.x * u_cell.y;
+        int cell_bits = u_cell_shift.x + u_cell_shift.y;
         int local = int(gl_LocalInvocationIndex);
-        int cell = u_block_offset + int(gl_WorkGroupID.x) * (64 / per_cell) + local / per_cell;
+        int cell = u_block_offset + (int(gl_WorkGroupID.x) << (6 - cell_bits)) + (local >> cell_bits);
         if (cell >= u_block_end)
             return;
-        local %= per_cell;
-        a = blocks[cell] + ivec2(local % u_cell.x, local / u_cell.x);
+        local &= (1 << cell_bits) - 1;
+        a = blocks[cell] + ivec2(local & ((1 << u_cell_shift.x) - 1), local >> u_cell_shift.x);
     }
     ivec2 n = ivec2(u_grid[u_others.x], u_grid[u_others.y]);
     if (a.x >= n.x || a.y >= n.y)
