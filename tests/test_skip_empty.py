@@ -172,3 +172,10 @@ def test_tiles_written_on_the_gpu_update_the_occupancy(gl):
 def test_skip_empty_must_be_a_bool():
     with pytest.raises(SettingsError, match="skip_empty"):
         LightSettings(skip_empty="no")
+
+
+def test_readme_quotes_the_brick_size():
+    """README's account of skipping names the brick the renderer uses (a number quoted twice drifts)."""
+    from pathlib import Path
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert f"(`BRICK`² = {BRICK}×{BRICK} voxels of a tile" in readme
