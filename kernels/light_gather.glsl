@@ -17,10 +17,14 @@ layout(rgba32f) uniform writeonly image2D u_octaves;
 uniform int u_axis;                 // m
 uniform ivec2 u_others;             // the other two axes, increasing
 uniform int u_slice;                // index along m
-// skipping empty bricks: the work groups are the 8x8 blocks of voxels listed from u_block_offset
-// (the others are empty: nothing to compute there); u_block_offset < 0: the whole plane
+// skipping empty bricks: the voxels are those of the cells (2^u_cell_shift voxels along each axis,
+// at most 64 in all) listed in [u_block_offset, u_block_end), as many cells a work group as fill its
+// 64 invocations (the others are empty: nothing to compute there); u_block_offset < 0: the whole
+// plane.  Shifts, not divisions: llvmpipe divides by a uniform lane by lane.
 layout(std430, binding = 0) readonly buffer Blocks { ivec2 blocks[]; };
 uniform int u_block_offset;
+uniform int u_block_end;
+uniform ivec2 u_cell_shift;
 uniform float u_step;               // s: slices between this one and the light
 uniform vec2 u_shift;               // t_a
 uniform vec2 u_lo;                  // buffer origin (voxels)
@@ -45,8 +49,16 @@ float transmittance(ivec2 b)
 
 void main()
 {
-    ivec2 a = u_block_offset < 0 ? ivec2(gl_GlobalInvocationID.xy)
-            : blocks[u_block_offset + int(gl_WorkGroupID.x)] + ivec2(gl_LocalInvocationID.xy);
+    ivec2 a = ivec2(gl_GlobalInvocationID.xy);
+    if (u_block_offset >= 0) {
+        int cell_bits = u_cell_shift.x + u_cell_shift.y;
+        int local = int(gl_LocalInvocationIndex);
+        int cell = u_block_offset + (int(gl_WorkGroupID.x) << (6 - cell_bits)) + (local >> cell_bits);
+        if (cell >= u_block_end)
+            return;
+        local &= (1 << cell_bits) - 1;
+        a = blocks[cell] + ivec2(local & ((1 << u_cell_shift.x) - 1), local >> u_cell_shift.x);
+    }
     ivec2 n = ivec2(u_grid[u_others.x], u_grid[u_others.y]);
     if (a.x >= n.x || a.y >= n.y)
         return;
