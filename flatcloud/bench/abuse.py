@@ -81,6 +81,7 @@ async def _flood(url: str, kind: str, seconds: float) -> dict:
 
     sent = received = 0
     closed_by_server = None
+    error: dict | None = None                       # the last Error frame the server sent
     async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES, open_timeout=10) as ws:
         await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, VIEWER_TOKEN, f"flood-{kind}")))
         print("ready", flush=True)
@@ -88,10 +89,13 @@ async def _flood(url: str, kind: str, seconds: float) -> dict:
         t0 = time.monotonic()
 
         async def reader():
-            nonlocal received
+            nonlocal received, error
             try:
-                async for _ in ws:
+                async for data in ws:
                     received += 1
+                    msg = m.decode(data)
+                    if isinstance(msg, m.Error):
+                        error = {"code": msg.code.name, "message": msg.message}
             except websockets.ConnectionClosed:
                 pass
 
@@ -107,9 +111,10 @@ async def _flood(url: str, kind: str, seconds: float) -> dict:
                     await asyncio.sleep(0)      # let the reader run
         except websockets.ConnectionClosed as exc:
             closed_by_server = f"{exc.rcvd.code} {exc.rcvd.reason}" if exc.rcvd else "no close frame"
+            await asyncio.wait([reading], timeout=10)   # what the server sent before it closed: its Error
         reading.cancel()
         await asyncio.gather(reading, return_exceptions=True)
-    return {"sent": sent, "received": received, "closed_by_server": closed_by_server,
+    return {"sent": sent, "received": received, "closed_by_server": closed_by_server, "error": error,
             "closed_after_s": round(time.monotonic() - t0, 3) if closed_by_server else None}
 
 
