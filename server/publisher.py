@@ -22,8 +22,19 @@ The stream keeps one message per subject (``max_msgs_per_subject=1``), so the
 ``key`` and ``meta`` subjects are last values, and everything for
 ``retention_s`` seconds (``max_age``), so deltas age out; the keyframe and
 the meta are republished every ``keyframe_every`` ticks, well inside that.
-Every message carries the headers ``Flatcloud-Epoch``, ``Flatcloud-Tick`` and
-(deltas) ``Flatcloud-Base``, so a relay routes frames without decoding them.
+Every message carries the headers ``Flatcloud-Epoch``, ``Flatcloud-Tick``,
+``Flatcloud-Weather`` and (deltas) ``Flatcloud-Base``, so a relay routes
+frames without decoding them.
+
+Frames and weathers are paired explicitly: ``Flatcloud-Weather`` is the first
+tick of the weather in force at the message's tick (``service.scene_at``),
+and a meta is ``SceneUpdate(that first tick, summary)``, the same bytes
+whether it announces a change or is republished with a keyframe.  A relay
+serves a frame only after the meta whose tick the frame names (see
+server/relay.py), so a meta whose publish failed (or that was dropped while
+NATS was behind) cannot pair the frames of its tick with the weather
+before: the failure forces a keyframe, and with it the meta again, at the
+next tick, and until then the relay holds those frames back.
 
 ``<codec>`` is ``atlas`` (the DeltaEncoder's frames) and, when the origin
 offers the cell codec for its scene, ``cells`` (the CellEncoder's frames):
@@ -74,6 +85,7 @@ ERROR_LOG_EVERY_S = 10.0
 WEATHER_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 H_EPOCH, H_TICK, H_BASE, H_SENT = "Flatcloud-Epoch", "Flatcloud-Tick", "Flatcloud-Base", "Flatcloud-Sent"
+H_WEATHER = "Flatcloud-Weather"     # first tick of the weather a frame was encoded under (a meta's SceneUpdate.tick)
 
 
 def check_weather(name: str) -> str:
@@ -295,24 +307,27 @@ class FramePublisher:
 
     def _take(self, tick: int, changed, force_key: bool = False) -> None:
         svc = self.service
-        items: list[tuple[str, tuple[str | int, ...], int, int | None, bytes]] = []   # (codec or meta, subject parts, tick, base, bytes)
+        # (codec or meta, subject parts, tick, base, bytes, first tick of the weather in force at tick)
+        items: list[tuple[str, tuple[str | int, ...], int, int | None, bytes, int]] = []
         key = force_key or self._force_key or changed is not None or tick % self.keyframe_every == 0
         self._force_key = False
+        weather, scene = svc.scene_at(tick)          # the step tick - 1 -> tick used it (service._advance)
         if key or changed is not None:
-            items.append(("meta", ("meta",), tick, None, m.encode(m.SceneUpdate(tick, svc.summary()))))
+            items.append(("meta", ("meta",), tick, None, m.encode(m.SceneUpdate(weather, svc.summary(scene))), weather))
             if self._cells_offered():
-                items.append(("cells", ("cells", "meta"), tick, None, m.encode(m.SceneUpdate(tick, svc.summary(cells=True)))))
+                items.append(("cells", ("cells", "meta"), tick, None,
+                              m.encode(m.SceneUpdate(weather, svc.summary(scene, cells=True))), weather))
         for codec, encoder_of in self.codecs.items():
             encoder = encoder_of()
             if encoder is None:
                 continue
             delta = encoder.frame_for(tick - 1)        # the tick's shared delta (cached by the encoder)
             if delta is not None and delta.base_tick is not None and delta.tick == tick:
-                items.append((codec, (codec, "delta", tick), tick, delta.base_tick, delta.data))
+                items.append((codec, (codec, "delta", tick), tick, delta.base_tick, delta.data, weather))
             if key or codec in self._key_missing:
                 frame = encoder.frame_for(None)
                 if frame is not None and frame.tick == tick:
-                    items.append((codec, (codec, "key"), tick, None, frame.data))
+                    items.append((codec, (codec, "key"), tick, None, frame.data, weather))
                     self._key_missing.discard(codec)
                 else:                                   # not ready (the cell ring lacks the window): next tick
                     self._key_missing.add(codec)
@@ -341,9 +356,9 @@ class FramePublisher:
             self._wake.clear()
             tick_bytes: dict[int, int] = {}
             while self._pending:
-                kind, parts, tick, base, data = self._pending[0]
+                kind, parts, tick, base, data, weather = self._pending[0]
                 subj = subject(self.weather, *parts)
-                headers = {H_EPOCH: epoch, H_TICK: str(tick)}
+                headers = {H_EPOCH: epoch, H_TICK: str(tick), H_WEATHER: str(weather)}
                 if base is not None:
                     headers[H_BASE] = str(base)
                 try:

@@ -17,6 +17,19 @@ to the stream's subjects and keeps, per the origin's epoch and per codec, a
   (``meta`` for the atlas codec, ``cells.meta`` with the cell settings),
   each in force from its tick.
 
+Frames are paired with their weather explicitly: each carries, in its
+``Flatcloud-Weather`` header, the first tick of the weather the origin
+encoded it under, and a meta's SceneUpdate tick is that first tick.  A frame
+is served only when the codec's timeline has that weather in force at the
+frame's tick (:meth:`CodecRing.paired`); until then it waits in the ring
+(the relay reads the retained meta once, in case the live one was lost on
+the way), and the meta republished with the origin's next keyframe releases
+it.  So a meta whose publish failed at the origin never lets a keyframe or
+delta go out with the weather before it: viewers wait a tick instead.  A
+frame whose weather never comes (the timeline moved on, or started over
+after an outage) is never served; the next paired keyframe brings viewers
+past it.
+
 A delta that does not chain onto ``newest`` (a frame lost while NATS was
 away, messages nats-py dropped for a slow consumer, a relay that started
 late) empties that codec's ring, so a viewer is never sent a delta that does
@@ -79,7 +92,7 @@ from flatcloud.server.access import Tokens
 from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection, close_viewers
 from flatcloud.server.daemon import start_ops, until_stopped, write_port_file
 from flatcloud.server.ops import OpsServer
-from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, NatsOptions, connect, stream_name, subject
+from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, H_WEATHER, NatsOptions, connect, stream_name, subject
 from flatcloud.server.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.relay")
@@ -92,11 +105,13 @@ SCENE_TIMELINE = 256        # weathers remembered per codec (as the origin's ser
 
 @dataclass(frozen=True)
 class Frame:
-    """One frame as published: its tick, its base tick (None: a keyframe), the bytes the origin encoded."""
+    """One frame as published: its tick, its base tick (None: a keyframe), the bytes the origin encoded, and the first
+    tick of the weather it was encoded under (its ``Flatcloud-Weather`` header)."""
 
     tick: int
     base_tick: int | None
     data: bytes
+    weather: int
 
 
 @dataclass(frozen=True)
@@ -149,10 +164,24 @@ class CodecRing:
             self.scenes.append(SceneEntry(tick, summary, data))
             self.known_from = tick
             return last is None or summary != last.summary
-        if summary == last.summary or tick <= last.tick:
-            return False                           # republished with a keyframe, or older than what is held
+        if tick <= last.tick:
+            return False                           # republished with a keyframe (same first tick), or older
+        # A change whose summary equals the last one still gets its entry: frames name their weather by first tick.
         self.scenes.append(SceneEntry(tick, summary, data))
         return True
+
+    def weather_of(self, tick: int) -> SceneEntry | None:
+        """The weather this relay knows to be in force at ``tick`` (None: older than the known timeline)."""
+        held = [e for e in self.scenes if e.tick <= tick]
+        return held[-1] if held else None
+
+    def paired(self, f: Frame) -> bool:
+        """Whether ``f`` may be served: the weather known in force at its tick is the one it was encoded under.
+
+        A frame whose meta was lost or has not come yet (it names a first tick the timeline lacks), or one older than
+        a timeline that started over, is held in the ring but not served until (unless) its meta is taken."""
+        entry = self.weather_of(f.tick)
+        return entry is not None and entry.tick == f.weather
 
     def scene_at(self, tick: int | None) -> SceneEntry | None:
         """The weather in force at ``tick`` (the newest if None; the oldest held if ``tick`` is older)."""
@@ -176,7 +205,9 @@ class CodecRing:
 
     def joinable_key(self, min_key: int | None = None) -> Frame | None:
         key = self.key
-        if key is None or not self.strict:
+        if key is None or not self.paired(key):
+            return None                            # its weather is not known (yet)
+        if not self.strict:
             return key
         if self.known_from is None or key.tick < self.known_from or (min_key is not None and key.tick < min_key):
             return None                            # its weather is not known (or older than what the viewer was told)
@@ -230,7 +261,7 @@ class CodecRing:
         newest, key = self.newest, self.joinable_key(min_key)
         if newest is None or baseline == newest:
             return None
-        if baseline is not None and baseline < newest and (baseline + 1) in self.deltas:
+        if baseline is not None and baseline < newest and (baseline + 1) in self.deltas and self.paired(self.deltas[baseline + 1]):
             if key is None or key.tick <= baseline or newest - baseline <= newest - key.tick + 1:
                 return self.deltas[baseline + 1]
         if key is not None and (baseline is None or key.tick > baseline):
@@ -283,6 +314,7 @@ class RelayService:
         self._recovering: asyncio.Task | None = None
         self._recover_again = False             # a gap came while a recovery was under way: read once more after it
         self._gap_read: set[str] = set()        # codecs whose gap was answered by a read (again only after a live keyframe)
+        self._weather_read: set[tuple[str, int | None, int]] = set()   # (codec, epoch, first tick) metas read for a frame
         self._buffer: list | None = None        # live messages held while a recovery reads the stream
         self.finished = asyncio.Event()
 
@@ -330,7 +362,9 @@ class RelayService:
         """(first tick, weathers) in force at ``tick``: the Welcome's scene and where the viewer's timeline starts."""
         atlas, cells = self.rings[ATLAS].scene_at(tick), self.rings[CELLS].scene_at(tick)
         assert atlas is not None
-        return (max(atlas.tick, cells.tick if cells is not None else atlas.tick), Scenes(atlas, cells))
+        # The older of the two: when one flavour's meta has not come yet, a viewer of the other is told its own entry
+        # again before its next frame (harmless) rather than never (a frame paired with the weather before).
+        return (min(atlas.tick, cells.tick if cells is not None else atlas.tick), Scenes(atlas, cells))
 
     @property
     def url(self) -> str:
@@ -399,6 +433,7 @@ class RelayService:
         try:
             epoch, tick = int(headers[H_EPOCH]), int(headers[H_TICK])
             base = int(headers[H_BASE]) if H_BASE in headers else None
+            weather = int(headers[H_WEATHER]) if not subj.endswith(".meta") else tick
         except (KeyError, ValueError):
             self.relay_stats.stale += 1
             log.warning("NATS message on %s without the Flatcloud headers: ignored", subj)
@@ -421,12 +456,13 @@ class RelayService:
             return                                 # a codec this relay does not know
         if parts[3:] == ["meta"]:
             update = self._scene_update(tick, data)
-            if update is not None:
-                ring.take_scene(update.tick, update.scene, data)
+            if update is not None and ring.take_scene(update.tick, update.scene, data):
+                for v in self.viewers:       # its SceneUpdate (and the frames it pairs) go out next (the sender)
+                    v.wake.set()
         elif parts[3:4] == ["key"] and base is None:
-            self._take_frame(ring, Frame(tick, None, data), live)
+            self._take_frame(ring, Frame(tick, None, data, weather), live)
         elif parts[3:4] == ["delta"] and base is not None:
-            self._take_frame(ring, Frame(tick, base, data), live)
+            self._take_frame(ring, Frame(tick, base, data, weather), live)
 
     @staticmethod
     def _scene_update(tick: int, data: bytes) -> m.SceneUpdate | None:
@@ -459,6 +495,14 @@ class RelayService:
                 v.wake.set()
 
     def _take_frame(self, ring: CodecRing, f: Frame, live: bool = True) -> None:
+        newest = ring.scenes[-1].tick if ring.scenes else None
+        if (newest is None or f.weather > newest) and (ring.codec, self.epoch, f.weather) not in self._weather_read:
+            # a weather whose meta has not come: it may have been lost on the way (a slow consumer) while the stream
+            # holds it; read it once (the frame is held, not served, until its meta is taken)
+            if len(self._weather_read) > 4 * SCENE_TIMELINE:
+                self._weather_read.clear()
+            self._weather_read.add((ring.codec, self.epoch, f.weather))
+            self._recover(again=True)
         if ring.take_frame(f):
             if ring.codec == ATLAS and f.base_tick is not None:
                 self.stats.record_tick(0.0)
@@ -586,6 +630,11 @@ class RelayConnection(ViewerConnection):
                     for entry in updates:
                         session.send_encoded(entry.data)
                         viewer.scene_tick = entry.tick
+                    weather = ring.weather_of(f.tick)          # next_frame serves paired frames only: f.weather's entry
+                    assert weather is not None and weather.tick == f.weather
+                    if not updates and viewer.scene_tick != weather.tick:
+                        session.send_encoded(weather.data)     # told another first tick (a flavour's meta came late)
+                        viewer.scene_tick = weather.tick
                     if f.base_tick is None:
                         viewer.keyframes_sent += 1
                         if viewer.baseline is not None:

@@ -13,7 +13,7 @@ from flatcloud.proto import messages as m
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.session import ServerSession
 from flatcloud.server.connection import Viewer
-from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, NatsOptions, check_weather, stream_name, subject
+from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, H_WEATHER, NatsOptions, check_weather, stream_name, subject
 from flatcloud.server.relay import RelayService
 
 W = "test"
@@ -33,13 +33,23 @@ def meta(r, epoch, tick=0, seed=1):
     r._take(subject(W, "meta"), {H_EPOCH: str(epoch), H_TICK: str(tick)}, m.encode(m.SceneUpdate(tick, summary(seed))))
 
 
-def key(r, epoch, tick):
-    r._take(subject(W, "atlas", "key"), {H_EPOCH: str(epoch), H_TICK: str(tick)}, b"K%d" % tick)
+def current(r, codec, weather):
+    """The ``Flatcloud-Weather`` header the origin would give a frame: the newest meta's first tick unless told."""
+    if weather is None:
+        scenes = r.rings[codec].scenes
+        weather = scenes[-1].tick if scenes else 0
+    return str(weather)
 
 
-def delta(r, epoch, tick, base=None):
+def key(r, epoch, tick, weather=None):
+    r._take(subject(W, "atlas", "key"), {H_EPOCH: str(epoch), H_TICK: str(tick), H_WEATHER: current(r, "atlas", weather)},
+            b"K%d" % tick)
+
+
+def delta(r, epoch, tick, base=None, weather=None):
     base = tick - 1 if base is None else base
-    r._take(subject(W, "atlas", "delta", tick), {H_EPOCH: str(epoch), H_TICK: str(tick), H_BASE: str(base)}, b"D%d" % tick)
+    r._take(subject(W, "atlas", "delta", tick), {H_EPOCH: str(epoch), H_TICK: str(tick), H_BASE: str(base),
+                                                 H_WEATHER: current(r, "atlas", weather)}, b"D%d" % tick)
 
 
 def path(r, baseline):
@@ -126,13 +136,73 @@ def test_a_changed_scene_is_forwarded_as_published_and_a_repeated_meta_is_not():
     r = relay()
     meta(r, 5)
     key(r, 5, 0)
-    meta(r, 5, 10)                                      # republished with a keyframe: same scene
+    meta(r, 5, 0)                                       # republished with a keyframe: the same first tick
     ring = r.rings["atlas"]
     assert ring.updates(0, 10, 0) == ([], False)
     meta(r, 5, 11, seed=2)
     updates, forgotten = ring.updates(0, 11, 0)
     assert not forgotten and [m.decode(e.data) for e in updates] == [m.SceneUpdate(11, summary(2))] and r.scene == summary(2)
     assert ring.updates(11, 12, 11) == ([], False)      # told already
+
+
+def test_a_frame_whose_meta_was_lost_is_held_until_the_meta_comes_and_never_paired_with_the_weather_before():
+    """The origin's publish of the meta at a weather change failed: the frames of that tick name the new weather's
+    first tick, so no viewer (following or joining) is sent them until the meta republished with the next keyframe."""
+    r = relay()
+    asked = []
+    r._recover = lambda again=False: asked.append(again)
+    meta(r, 5)
+    key(r, 5, 0)
+    delta(r, 5, 1)
+    delta(r, 5, 2, weather=2)                           # the change at 2; its meta was lost
+    key(r, 5, 2, weather=2)
+    assert path(r, 1) == [] and path(r, None) == []     # neither D2 nor K2 goes out with the weather of tick 0
+    assert asked == [True]                              # the retained meta is read once for that weather
+    delta(r, 5, 3, weather=2)
+    assert asked == [True] and path(r, 1) == []
+    meta(r, 5, 2, seed=2)                               # republished with the next keyframe: SceneUpdate(2, ...)
+    assert path(r, 1) == ["D2", "D3"] and path(r, None) == ["K2", "D3"]
+    updates, _ = r.rings["atlas"].updates(0, 2, 1)
+    assert [m.decode(e.data) for e in updates] == [m.SceneUpdate(2, summary(2))]
+
+
+def test_a_frame_whose_weather_never_comes_is_never_served_and_the_next_paired_keyframe_goes_past_it():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    delta(r, 5, 1)
+    delta(r, 5, 2, weather=2)                           # a change at 2 whose meta is lost for good ...
+    meta(r, 5, 3, seed=3)                               # ... and another at 3
+    delta(r, 5, 3)
+    assert path(r, 1) == [] and path(r, None) == ["K0", "D1"]
+    key(r, 5, 4)
+    assert path(r, 1) == ["K4"] and path(r, 3) == ["K4"] and path(r, None) == ["K4"]
+
+
+def test_a_weather_change_with_an_unchanged_summary_still_pairs_its_frames():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    meta(r, 5, 1)                                       # the same summary, a new first tick (e.g. a change undone)
+    delta(r, 5, 1)
+    assert path(r, 0) == ["D1"] and r.rings["atlas"].weather_of(1).tick == 1
+
+
+def test_a_viewer_welcomed_while_one_flavours_meta_is_late_is_told_its_own_weather():
+    """The cells meta of a change came, the atlas one not yet: the Welcome's first tick is the older one, so the atlas
+    viewer is still told the atlas meta of the change before the frame of its tick."""
+    r = relay()
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    key(r, 5, 0)
+    cell_meta(r, 5, 2, wind=(2.0,))
+    delta(r, 5, 1)
+    delta(r, 5, 2, weather=2)
+    tick, scenes = r.scene_at(2)
+    assert tick == 0 and scenes.atlas.tick == 0 and scenes.cells.tick == 2
+    meta(r, 5, 2, seed=2)
+    updates, _ = r.rings["atlas"].updates(tick, 2, 1)
+    assert [e.tick for e in updates] == [2] and path(r, 1) == ["D2"]
 
 
 def cell_summary(seed=1, wind=(1.0,)):
@@ -144,8 +214,8 @@ def cell_meta(r, epoch, tick, wind=(1.0,)):
     r._take(subject(W, "cells", "meta"), {H_EPOCH: str(epoch), H_TICK: str(tick)}, m.encode(m.SceneUpdate(tick, cell_summary(wind=wind))))
 
 
-def cell_frame(r, epoch, tick, keyframe=False):
-    headers = {H_EPOCH: str(epoch), H_TICK: str(tick)}
+def cell_frame(r, epoch, tick, keyframe=False, weather=None):
+    headers = {H_EPOCH: str(epoch), H_TICK: str(tick), H_WEATHER: current(r, "cells", weather)}
     if not keyframe:
         headers[H_BASE] = str(tick - 1)
     r._take(subject(W, "cells", *(("key",) if keyframe else ("delta", tick))), headers, b"%s%d" % (b"CK" if keyframe else b"CD", tick))
@@ -197,6 +267,18 @@ def test_a_cell_viewer_is_told_each_weather_before_the_frame_of_its_tick():
         cell_frame(r, 5, t)
     assert cell_path(r, None, 0) == ["CK0", "CD1", "CD2", "U3", "CD3", "CD4", "U5", "CD5", "CD6"]
     assert cell_path(r, 3, 3) == ["CD4", "U5", "CD5", "CD6"]
+
+
+def test_a_cell_frame_whose_meta_was_lost_waits_for_it_and_then_gets_it_first():
+    r = relay()
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    cell_frame(r, 5, 0, keyframe=True)
+    cell_frame(r, 5, 1)
+    cell_frame(r, 5, 2, weather=2)                      # the wind changed at 2; the cells meta was lost
+    assert cell_path(r, 1, 0) == []                     # never CD2 with the wind of tick 0
+    cell_meta(r, 5, 2, wind=(2.0,))
+    assert cell_path(r, 1, 0) == ["U2", "CD2"]
 
 
 def test_a_cell_keyframe_whose_weather_is_not_known_is_not_served():
