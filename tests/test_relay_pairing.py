@@ -1,0 +1,108 @@
+"""A meta whose publish fails at a weather change: no viewer through a relay is sent a frame with the weather before.
+
+The origin's JetStream client is wrapped so that the first publish of each meta subject (atlas and cells flavours)
+carrying the new weather fails, as a timed-out publish would; the frames of that tick still go out.  Relays must
+hold them until the meta republished with the origin's next keyframe, so every replica equals the offline run with
+that change and every frame came after the SceneUpdate of its own weather.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from helpers import small_scene, wait_for
+
+pytest.importorskip("nats")
+
+from flatcloud.proto import messages as m  # noqa: E402
+from flatcloud.server.pipeline import Pipeline  # noqa: E402
+from test_relay import WEATHER, nats_server, start_origin, stop_origin  # noqa: E402,F401  (the fixture, too)
+from test_relay_cells import ATLAS, CELLS, relay  # noqa: E402
+
+
+def failing_meta_publishes(pub, old_summaries):
+    """Make the first publish of each meta subject with a summary not in ``old_summaries`` fail; returns what failed."""
+    from nats.errors import TimeoutError as NatsTimeout
+
+    publish, failed = pub._js.publish, []
+
+    async def flaky(subj, data, *args, **kw):
+        if subj.endswith(".meta") and subj not in failed and m.decode(data).scene not in old_summaries:
+            failed.append(subj)
+            raise NatsTimeout
+        return await publish(subj, data, *args, **kw)
+
+    pub._js.publish = flaky
+    return failed
+
+
+async def watch(url, name, codecs, sink):
+    from flatcloud.client.session import StreamViewer
+
+    viewer = StreamViewer(url, name, reconnect=False, codecs=codecs)
+    async for u in viewer.updates():
+        assert viewer.resyncs == 0, f"{name}: a frame did not apply (hash mismatch): asked for a keyframe"
+        sink.append((u, viewer.replica.atlas.copy(), viewer.scene))
+
+
+def offline_with_change(scene, changed, at, ticks):
+    """The offline run with the weather ``changed`` from tick ``at`` on (the origin's order: set_scene, then step)."""
+    p = Pipeline(scene)
+    out = {0: p.atlas()}
+    for t in range(1, ticks + 1):
+        if t == at:
+            p.set_scene(changed)
+        p.step()
+        out[t] = p.atlas()
+    return out
+
+
+def test_a_failed_meta_publish_at_a_weather_change_pairs_no_frame_with_the_weather_before(nats_server):
+    scene = small_scene(tick_hz=20.0, size=(16, 12, 6))
+
+    async def main():
+        svc, pub = await start_origin(scene, nats_server.url)
+        try:
+            async with relay(nats_server.url) as r:
+                await wait_for(lambda: m.Codec.CELLS in r.codecs, 30)
+                sinks = [[], []]
+                tasks = [asyncio.create_task(watch(r.url, "cells", CELLS, sinks[0])),
+                         asyncio.create_task(watch(r.url, "atlas", ATLAS, sinks[1]))]
+                await wait_for(lambda: all(len(s) > 2 for s in sinks), 60)
+                failed = failing_meta_publishes(pub, {svc.summary(), svc.summary(cells=True)})
+                # no vapour supply from the next tick: both flavours' summaries change (the effects), and the cell step
+                svc.set_effects([e.value for e in svc.scene.effects if e.value != "supply"])
+                await wait_for(lambda: len(svc._scenes) > 1, 30)
+                at = svc._scenes[-1][0]
+                late = []                       # a viewer that joins after the change, from the retained keyframe
+                await wait_for(lambda: all(s and s[-1][0].tick > at + 6 for s in sinks), 60)
+                tasks.append(asyncio.create_task(watch(r.url, "late", CELLS, late)))
+                await wait_for(lambda: late and late[-1][0].tick > at + 10, 60)
+                for task in tasks:
+                    task.cancel()
+                for failure in await asyncio.gather(*tasks, return_exceptions=True):
+                    assert isinstance(failure, asyncio.CancelledError), failure
+                summaries = {t: (svc.summary(s), svc.summary(s, cells=True)) for t, s in svc._scenes}
+                return sinks + [late], failed, at, svc._scenes[-1][1], summaries, pub.stats
+        finally:
+            await stop_origin(svc, pub)
+
+    (cells, atlas, late), failed, at, changed, summaries, stats = asyncio.run(main())
+    assert sorted(failed) == [f"flatcloud.{WEATHER}.cells.meta", f"flatcloud.{WEATHER}.meta"] and stats.failures == 2
+    newest = max(u.tick for u, _, _ in cells + atlas + late)
+    truth = offline_with_change(scene, changed, at, newest)
+    weathers = sorted(summaries)
+
+    def weather(tick, codec):
+        first = max(t for t in weathers if t <= tick)
+        return summaries[first][codec == "cells"]
+
+    for sink, codec in ((cells, "cells"), (atlas, "atlas"), (late, "cells")):
+        assert sink and all(u.codec == codec for u, _, _ in sink)
+        assert all(u.hash_ok and np.array_equal(a, truth[u.tick]) for u, a, _ in sink), codec
+        assert all(scene == weather(u.tick, codec) for u, _, scene in sink), f"a {codec} frame with the wrong weather"
+        assert any(u.tick >= at for u, _, _ in sink)
+    assert cells[0][0].tick < at and atlas[0][0].tick < at                       # they followed across the change
