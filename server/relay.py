@@ -58,10 +58,10 @@ older than the weather the viewer was already told.  After a NATS outage
 the relay cannot know what changed while it was away, so the first meta
 afterwards starts the timeline over, and so does a gap (a weather change
 may have been lost with its frames): cell viewers whose baseline is older
-than that meta get a cell keyframe from its tick on (atlas viewers are not
-held back).  The meta is republished with every keyframe, so the meta read
-back is normally the retained keyframe's and that keyframe is served at
-once.  Nothing falls back to the atlas codec: a cell viewer that cannot be
+than that meta get a cell keyframe from its tick on (atlas viewers are held
+back only by the pairing above).  The meta is republished with every
+keyframe and names the weather's first tick, so the retained keyframe is
+normally paired with the meta read back and served at once.  Nothing falls back to the atlas codec: a cell viewer that cannot be
 brought forward exactly waits for a keyframe (at most ``keyframe_every``
 ticks).
 

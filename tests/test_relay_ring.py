@@ -298,7 +298,7 @@ def test_a_cell_keyframe_whose_weather_is_not_known_is_not_served():
     assert cell_path(r, 1, 0) == ["U4", "CK4"] and cell_path(r, None, 0) == ["U4", "CK4"]
     cell_frame(r, 5, 5)
     assert cell_path(r, 4, 4) == ["CD5"]
-    # the atlas ring is not held back: atlas viewers take whatever weather comes
+    # the atlas ring kept its timeline (no outage there): its keyframe of a known weather is served
     key(r, 5, 0)
     assert path(r, None) == ["K0"]
 
