@@ -101,6 +101,7 @@ RING_TICKS = 256            # deltas held per codec (a viewer further behind get
 ATLAS, CELLS = "atlas", "cells"
 CODECS = (ATLAS, CELLS)
 SCENE_TIMELINE = 256        # weathers remembered per codec (as the origin's service does)
+SUB_PENDING_BYTES = 256 << 20   # bytes nats-py holds for the subscription before it drops messages (a slow consumer)
 
 
 @dataclass(frozen=True)
@@ -285,6 +286,7 @@ class RelayStats:
     epochs: int = 0
     recoveries: int = 0
     stale: int = 0
+    slow_consumer: int = 0              # messages nats-py dropped because the relay was behind
     last_frame_at: float = 0.0
     codec_bytes: dict = field(default_factory=dict)     # codec -> frame bytes received
 
@@ -294,11 +296,15 @@ class RelayService:
 
     def __init__(self, nats: NatsOptions, weather: str = "default", host: str = "127.0.0.1", port: int = 8765, *,
                  tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS, max_per_ip: int = MAX_PER_IP, ssl=None,
-                 ring_ticks: int = RING_TICKS) -> None:
+                 ring_ticks: int = RING_TICKS, pending_msgs_limit: int | None = None,
+                 pending_bytes_limit: int = SUB_PENDING_BYTES) -> None:
         self.nats, self.weather = nats, weather
         self.host, self.port, self.ssl = host, port, ssl
         self.tokens, self.max_viewers, self.max_per_ip = tokens, max_viewers, max_per_ip
         self.ring_ticks = ring_ticks
+        #: nats-py's limits on the subscription's queue (messages past them are dropped: a slow-consumer report)
+        self.pending = {"pending_bytes_limit": pending_bytes_limit,
+                        **({"pending_msgs_limit": pending_msgs_limit} if pending_msgs_limit is not None else {})}
         self.viewers: set[Viewer] = set()
         self.stats = ServiceStats()            # what ViewerConnection counts (connects, refusals, resyncs, traffic)
         self.relay_stats = RelayStats()
@@ -392,7 +398,7 @@ class RelayService:
             raise Unreachable(f"cannot reach NATS at {','.join(self.nats.servers)}: {exc or type(exc).__name__}") from None
         self.nats_connected = True
         self._js = self._nc.jetstream(timeout=2.0)
-        await self._nc.subscribe(subject(self.weather, ">"), cb=self._on_msg, pending_bytes_limit=256 << 20)
+        await self._nc.subscribe(subject(self.weather, ">"), cb=self._on_msg, **self.pending)
         self._recover()
         self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
@@ -531,6 +537,7 @@ class RelayService:
         from nats.errors import SlowConsumerError
 
         if isinstance(exc, SlowConsumerError):
+            self.relay_stats.slow_consumer += 1
             for ring in self.rings.values():
                 ring.missed = True
             self._recover(again=True)
@@ -672,6 +679,8 @@ class RelayCollector:
         yield per_codec
         yield CounterMetricFamily("flatcloud_relay_gaps", "Times the chain of deltas broke (waited for a keyframe)", value=rs.gaps)
         yield CounterMetricFamily("flatcloud_relay_epochs", "Origin restarts seen", value=rs.epochs)
+        yield CounterMetricFamily("flatcloud_relay_slow_consumer_drops", "Messages nats-py dropped while the relay was behind",
+                                  value=rs.slow_consumer)
         yield CounterMetricFamily("flatcloud_relay_recoveries", "Reads of the stream's last values", value=rs.recoveries)
         yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
         yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in r.viewers))

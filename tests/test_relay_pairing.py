@@ -106,3 +106,57 @@ def test_a_failed_meta_publish_at_a_weather_change_pairs_no_frame_with_the_weath
         assert all(scene == weather(u.tick, codec) for u, _, scene in sink), f"a {codec} frame with the wrong weather"
         assert any(u.tick >= at for u, _, _ in sink)
     assert cells[0][0].tick < at and atlas[0][0].tick < at                       # they followed across the change
+
+
+def test_a_relay_too_slow_for_its_subscription_loses_real_messages_and_no_viewer_gets_a_wrong_frame(nats_server):
+    """nats-py's pending limit set tiny and the relay's message handler stalled now and then: nats-py really drops
+    messages (slow-consumer reports), a weather change among them; every viewer still equals the offline run with the
+    change, is told each frame's own weather, and never fails a hash."""
+    from flatcloud.server.publisher import NatsOptions
+    from flatcloud.server.relay import RelayService
+
+    scene = small_scene(tick_hz=20.0, size=(16, 12, 6))
+
+    async def main():
+        svc, pub = await start_origin(scene, nats_server.url)
+        r = RelayService(NatsOptions((nats_server.url,)), WEATHER, port=0, pending_msgs_limit=3)
+        handle, seen = r._on_msg, [0]
+
+        async def stalling(msg):            # the subscription's callback: every 15th message holds it up 0.4 s
+            seen[0] += 1
+            if seen[0] % 15 == 0:
+                await asyncio.sleep(0.4)
+            await handle(msg)
+
+        r._on_msg = stalling
+        try:
+            async with r:
+                await wait_for(lambda: m.Codec.CELLS in r.codecs, 30)
+                sinks = [[], []]
+                tasks = [asyncio.create_task(watch(r.url, "cells", CELLS, sinks[0])),
+                         asyncio.create_task(watch(r.url, "atlas", ATLAS, sinks[1]))]
+                await wait_for(lambda: all(len(s) > 2 for s in sinks), 60)
+                await wait_for(lambda: r.relay_stats.slow_consumer > 0, 60)
+                svc.set_effects([e.value for e in svc.scene.effects if e.value != "supply"])
+                await wait_for(lambda: len(svc._scenes) > 1, 30)
+                at = svc._scenes[-1][0]
+                await wait_for(lambda: r.relay_stats.slow_consumer > 10, 60)
+                await wait_for(lambda: all(s and s[-1][0].tick > at + 20 for s in sinks), 60)
+                for task in tasks:
+                    task.cancel()
+                for failure in await asyncio.gather(*tasks, return_exceptions=True):
+                    assert isinstance(failure, asyncio.CancelledError), failure
+                summaries = {t: (svc.summary(s), svc.summary(s, cells=True)) for t, s in svc._scenes}
+                return sinks, at, svc._scenes[-1][1], summaries, r.relay_stats
+        finally:
+            await stop_origin(svc, pub)
+
+    (cells, atlas), at, changed, summaries, stats = asyncio.run(main())
+    assert stats.slow_consumer > 10 and stats.gaps > 0 and stats.recoveries > 1
+    truth = offline_with_change(scene, changed, at, max(u.tick for u, _, _ in cells + atlas))
+    weathers = sorted(summaries)
+    for sink, codec in ((cells, "cells"), (atlas, "atlas")):
+        assert all(u.codec == codec and u.hash_ok and np.array_equal(a, truth[u.tick]) for u, a, _ in sink), codec
+        for u, _, scene in sink:
+            assert scene == summaries[max(t for t in weathers if t <= u.tick)][codec == "cells"], (codec, u.tick)
+        assert sink[0][0].tick < at < sink[-1][0].tick
