@@ -123,7 +123,8 @@ def test_a_stalled_cell_viewer_through_a_relay_skips_to_a_keyframe_and_equals_th
                     await wait_for(lambda: blocked(tick0 + 30), 60)
                     ticks_during, seen = cells.newest - tick0, len(other) - seen0
                     stuck = relay_side.baseline
-                    while stalled.replica.tick < r.rings["cells"].newest - 2:
+                    # (newest is None for a moment if a frame the loaded origin failed to publish broke the chain)
+                    while r.rings["cells"].newest is None or stalled.replica.tick < r.rings["cells"].newest - 2:
                         await stalled.read_one()
                     task.cancel()
                     await asyncio.gather(task, return_exceptions=True)
