@@ -61,9 +61,9 @@ may have been lost with its frames): cell viewers whose baseline is older
 than that meta get a cell keyframe from its tick on (atlas viewers are held
 back only by the pairing above).  The meta is republished with every
 keyframe and names the weather's first tick, so the retained keyframe is
-normally paired with the meta read back and served at once.  Nothing falls back to the atlas codec: a cell viewer that cannot be
-brought forward exactly waits for a keyframe (at most ``keyframe_every``
-ticks).
+normally paired with the meta read back and served at once.  Nothing falls
+back to the atlas codec: a cell viewer that cannot be brought forward
+exactly waits for a keyframe (at most ``keyframe_every`` ticks).
 
 A WeatherChange is refused with a ChangeResult that says to send it to the
 origin.  A new epoch (the origin restarted) closes every viewer with
