@@ -54,7 +54,7 @@ def test_admin_changes_over_the_protocol_and_viewers_cannot():
             async with WeatherControl(svc.url, VIEWER) as viewer:
                 with pytest.raises(ChangeRefused, match="wrong admin token"):
                     await viewer.change({"wind": [5]})
-            await wait_for(lambda: svc._pending_scene is None and svc.scene.wind == (0.0, 2.0))
+            await wait_for(lambda: svc.scene.changes == 3)       # add, wind, remove: all applied by a tick
             return r, svc.scene
 
     result, scene = asyncio.run(main())
