@@ -188,7 +188,7 @@ def service(scene: Scene | None = None) -> WeatherService:
 
 
 def queued(svc: WeatherService) -> Scene:
-    return svc._pending_scene or svc.scene
+    return svc._queued_scene
 
 
 @pytest.mark.parametrize("speeds", [[1e300], [0, 3e9], [17], [float("nan")], [float("inf")]])
