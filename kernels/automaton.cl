@@ -151,3 +151,161 @@ __kernel void wind(__global const uint *hum, __global const uint *act, __global 
     act_out[idx] = shifted_word(act, row, w, q, r) & keep;
     cld_out[idx] = shifted_word(cld, row, w, q, r) & keep;
 }
+
+/* The whole transition of a row in one pass (FLATCLOUD_AUTOMATON=fused, the default):
+ * growth, extinction, supply and wind as the separate kernels above compute
+ * them, with the same draws, but each plane read once and written once per
+ * tick.  One work-item per row (j, k): it walks the row's words in order,
+ * computes the post-supply words of each source word once (growth reads act
+ * of the neighbouring words and rows, which the cache holds) and shifts them
+ * by the layer's wind as it writes the row to the spare planes.  Built with
+ * the effects the scene asks for as defines (FUSE_GROWTH, FUSE_EXTINCTION,
+ * FUSE_SUPPLY_HUM, FUSE_SUPPLY_ACT, FUSE_WIND), so an effect that is off costs
+ * nothing, not even an argument.
+ */
+#ifdef FUSED
+
+/* Cells of word idx below thr (32 cells from base; n valid), as a bit mask. */
+inline uint below32(uint base, int n, __global const uint *thr, uint k1, uint k2)
+{
+    if (n == 32) {
+        const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
+        return mask16(draws16(iota + base, k1, k2), thr + base) | mask16(draws16(iota + (base + 16), k1, k2), thr + base + 16) << 16;
+    }
+    uint m = 0;
+    for (int b = 0; b < n; ++b)
+        m |= (uint)(cell_draw(k1, k2, base + b) < thr[base + b]) << b;
+    return m;
+}
+
+/* Supply of one word v (skip-sampled, exactly as the supply kernel). */
+inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *thr_word, __global const uint *thr_first,
+                     __global const uint *thr, uint k1, uint k2, uint wk1, uint wk2)
+{
+    const uint tw = thr_word[idx];
+    if (tw == 0 || cell_draw(wk1, wk2, (uint)idx) >= tw)
+        return v;
+    uint first, later;
+    if (n == 32) {
+        const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
+        const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
+        first = mask16(d0, thr_first + base) | mask16(d1, thr_first + base + 16) << 16;
+        later = mask16(d0, thr + base) | mask16(d1, thr + base + 16) << 16;
+    } else {
+        first = later = 0;
+        for (int b = 0; b < n; ++b) {
+            const uint d = cell_draw(k1, k2, base + b);
+            first |= (uint)(d < thr_first[base + b]) << b;
+            later |= (uint)(d < thr[base + b]) << b;
+        }
+    }
+    if (first) {
+        const uint f = lowest_bit(first);
+        const uint after = f == 31 ? 0u : ~0u << (f + 1);
+        v |= (1u << f) | (later & after);
+    }
+    return v;
+}
+
+__kernel void fused(__global const uint *hum, __global const uint *act, __global const uint *cld,
+                    __global uint *hum_out, __global uint *act_out, __global uint *cld_out
+#ifdef FUSE_GROWTH
+                    , __global int *act_any, int tag, int grow
+#endif
+#ifdef FUSE_EXTINCTION
+                    , __global const uint *thr_ext, uint ek1, uint ek2
+#endif
+#ifdef FUSE_SUPPLY_HUM
+                    , __global const uint *hw_thr, __global const uint *hf_thr, __global const uint *h_thr, uint hk1, uint hk2, uint hwk1, uint hwk2
+#endif
+#ifdef FUSE_SUPPLY_ACT
+                    , __global const uint *aw_thr, __global const uint *af_thr, __global const uint *a_thr, uint ak1, uint ak2, uint awk1, uint awk2
+#endif
+#ifdef FUSE_WIND
+                    , __global const int *shifts
+#endif
+                    )
+{
+    const int j = get_global_id(0), k = get_global_id(1);
+    const size_t row = WORD_INDEX(0, j, k);
+    const size_t sy = NXW, sz = (size_t)NXW * NY;
+#ifdef FUSE_WIND
+    const int s = shifts[k];
+    const int q = s >> 5;            /* floor(s / 32) */
+    const uint r = (uint)s & 31u;
+#else
+    const int q = 0;
+    const uint r = 0;
+#endif
+#ifdef FUSE_GROWTH
+    int any = 0;
+#endif
+    uint ph = 0, pa = 0, pc = 0;     /* post-supply words of source word w - q - 1 */
+    for (int w = -1; w < NXW; ++w) {
+        const int src = w - q;       /* source word of output word w (w = -1: only primes ph, pa, pc) */
+        uint h = 0, a = 0, c = 0;
+        if (src >= 0 && src < NXW) {
+            const size_t idx = row + src;
+            const uint base = CELL_INDEX(32 * src, j, k);
+            const int n = min(32, NX - 32 * src);
+            h = hum[idx]; a = act[idx]; c = cld[idx];
+#ifdef FUSE_GROWTH
+            if (grow) {
+                const uint lo = ROW_WORD(act, row, src - 1), hi = ROW_WORD(act, row, src + 1);
+                uint f = (a << 1) | (lo >> 31);
+                f |= (a >> 1) | (hi << 31);
+                f |= (a << 2) | (lo >> 30);
+                f |= (a >> 2) | (hi << 30);
+                if (j >= 1) f |= act[idx - sy];
+                if (j + 1 < NY) f |= act[idx + sy];
+                if (j >= 2) f |= act[idx - 2 * sy];
+                if (j + 2 < NY) f |= act[idx + 2 * sy];
+                if (k >= 1) f |= act[idx - sz];
+                if (k + 1 < NZ) f |= act[idx + sz];
+                if (k >= 2) f |= act[idx - 2 * sz];
+                const uint a_next = ~a & h & f;
+                h &= ~a;
+                c |= a;
+                a = a_next;
+                any |= a_next != 0;
+            }
+#endif
+#ifdef FUSE_EXTINCTION
+            if (c) {
+                if (popcount(c) > 6) {
+                    c &= ~below32(base, n, thr_ext, ek1, ek2);
+                } else {
+                    for (uint todo = c; todo; todo &= todo - 1) {
+                        const uint b = lowest_bit(todo);
+                        if (cell_draw(ek1, ek2, base + b) < thr_ext[base + b])
+                            c &= ~(1u << b);
+                    }
+                }
+            }
+#endif
+#ifdef FUSE_SUPPLY_HUM
+            h = supplied(h, idx, base, n, hw_thr, hf_thr, h_thr, hk1, hk2, hwk1, hwk2);
+#endif
+#ifdef FUSE_SUPPLY_ACT
+            a = supplied(a, idx, base, n, aw_thr, af_thr, a_thr, ak1, ak2, awk1, awk2);
+#endif
+        }
+        if (w >= 0) {
+            const uint keep = (w == NXW - 1) ? LAST_MASK : 0xffffffffu;
+            const size_t out = row + w;
+            if (r == 0) {
+                hum_out[out] = h & keep; act_out[out] = a & keep; cld_out[out] = c & keep;
+            } else {
+                hum_out[out] = ((h << r) | (ph >> (32u - r))) & keep;
+                act_out[out] = ((a << r) | (pa >> (32u - r))) & keep;
+                cld_out[out] = ((c << r) | (pc >> (32u - r))) & keep;
+            }
+        }
+        ph = h; pa = a; pc = c;
+    }
+#ifdef FUSE_GROWTH
+    if (any)
+        *act_any = tag;
+#endif
+}
+#endif

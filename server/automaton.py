@@ -22,9 +22,12 @@ NumPy twin: :mod:`flatcloud.server.sim_twin` (``growth``, ``extinction``,
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pyopencl as cl
 
+from flatcloud.errors import BadInput
 from flatcloud.server import bitplanes
 from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime
@@ -32,6 +35,21 @@ from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
 from flatcloud.server.sim_twin import supply_tables, word_keys
 from flatcloud.server.state import CloudState
+
+
+#: How a tick runs the automaton, the first the default; ``FLATCLOUD_AUTOMATON`` picks one.
+#: "fused": one pass over the rows does growth, extinction, supply and wind;
+#: "separate": a kernel per effect, as before (kept to measure against).
+AUTOMATON_VARIANTS = ("fused", "separate")
+AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
+
+
+def automaton_variant() -> str:
+    """The variant named by ``FLATCLOUD_AUTOMATON`` (default: the first of :data:`AUTOMATON_VARIANTS`)."""
+    name = os.environ.get(AUTOMATON_VARIANT_ENV, "").strip() or AUTOMATON_VARIANTS[0]
+    if name not in AUTOMATON_VARIANTS:
+        raise BadInput(f"{AUTOMATON_VARIANT_ENV}={name!r} is not an automaton variant (known: {', '.join(AUTOMATON_VARIANTS)})")
+    return name
 
 
 def _nonzero_box(thr: np.ndarray):
@@ -72,6 +90,9 @@ class Automaton:
         self.supplies: list = []   # (plane index, (word, first, cell) thresholds, purpose, cell range, word range) per supplied variable
         self.shifts: cl.Buffer | None = None
         self.growth_active = False
+        self.variant = automaton_variant()
+        #: fused kernels, without and with wind (None: separate kernels, or nothing to fuse)
+        self.fused: dict[bool, cl.Kernel | None] = {False: None, True: None}
         self.build(scene)
 
     @property
@@ -86,7 +107,8 @@ class Automaton:
         thr_ext, thr_hum, thr_act = scene.thresholds()
         self.growth = self.extinction = self.supply = self.wind = None
         self.act_any = self.thr_ext = self.shifts = None
-        if (scene.wants(Effect.GROWTH) or scene.wind_moves()) and self.spare is None:
+        double = scene.wants(Effect.GROWTH) or scene.wind_moves() or (self.variant == "fused" and scene.wants(Effect.EXTINCTION))
+        if double and self.spare is None:
             self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
         automaton = None
         if scene.wants(Effect.GROWTH) or scene.wants(Effect.EXTINCTION) or scene.wants(Effect.SUPPLY) or scene.wind_moves():
@@ -111,6 +133,16 @@ class Automaton:
         if scene.wind_moves():
             self.wind = automaton["wind"]
             self.shifts = rt.buffer(4 * scene.nz)
+        self.fused = {False: None, True: None}
+        if self.variant == "fused" and (self.growth is not None or self.extinction is not None or self.wind is not None):
+            flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction), ("WIND", self.wind)) if on is not None}
+            flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
+            for moves in (False, True) if self.wind is not None else (False,):
+                defines = {**self.grid, "FUSED": 1, **flags}
+                if not moves:
+                    defines.pop("FUSE_WIND", None)
+                self.fused[moves] = rt.kernels("automaton.cl", defines)["fused"]
+            self.log.stage("automaton")
         for name, built in (("growth", self.growth), ("extinction", self.extinction), ("supply", self.supply), ("wind", self.wind)):
             if built is not None:
                 self.log.stage(name)
@@ -156,6 +188,65 @@ class Automaton:
 
     def step(self, t: int) -> None:
         """Enqueue the transition from tick ``t`` to ``t + 1``: growth, extinction, supply, wind."""
+        if self.fused[False] is not None:
+            self._step_fused(t)
+        else:
+            self._step_separate(t)
+
+    def _supply_args(self, t: int, plane: int) -> list:
+        for p, thr, purpose, *_ in self.supplies:
+            if p == plane:
+                keys = tick_keys(self.scene.seed, t, purpose)
+                return [*thr, *map(np.uint32, (*keys, *word_keys(keys)))]
+        return []
+
+    def _step_fused(self, t: int) -> None:
+        """One launch for every effect this tick does; supply alone (growth at its fixed point, no
+        extinction, no wind this tick) runs the separate supply kernel over its box, in place."""
+        sc, log = self.scene, self.log
+        self._check_fixed_point()
+        grow = self.growth is not None and self.growth_active
+        if self.growth is not None and not grow:
+            log.stats["growth"].skipped += 1
+        shifts = sc.wind_shifts(t) if self.wind is not None else None
+        moves = shifts is not None and bool(shifts.any())
+        if self.wind is not None and not moves:
+            log.stats["wind"].skipped += 1
+        if not (grow or self.extinction is not None or moves):
+            self._supply_separately(t)
+            return
+        args: list = [*self.planes, *self.spare]
+        applied = []
+        tag = t % ((1 << 31) - 1) + 1   # never 0, the flag's initial value
+        if self.growth is not None:
+            args += [self.act_any, np.int32(tag), np.int32(grow)]
+            if grow:
+                applied.append("growth")
+        if self.extinction is not None:
+            args += [self.thr_ext, *map(np.uint32, tick_keys(sc.seed, t, Purpose.EXTINCTION))]
+            applied.append("extinction")
+        for plane in (0, 1):
+            args += self._supply_args(t, plane)
+        if self.supplies:
+            applied.append("supply")
+        if moves:
+            log.keep.append(shifts)
+            log.copy("wind", self.shifts, shifts, is_blocking=False)
+            args.append(self.shifts)
+            applied.append("wind")
+        log.launch("automaton", self.fused[moves], self.word_shape[1::-1], *args, also=applied)
+        self._swap()
+        if grow and not sc.act_supply_possible():
+            ev = cl.enqueue_copy(self.queue, self._act_any_host, self.act_any, is_blocking=False)
+            self._act_any_read = (ev, tag)
+
+    def _supply_separately(self, t: int) -> None:
+        for plane, thr, purpose, (cell_offset, cell_size), (word_offset, word_size) in self.supplies:
+            keys = tick_keys(self.scene.seed, t, purpose)
+            self.log.launch("supply", self.supply, word_size, self.planes[plane], *thr,
+                            *map(np.uint32, (*keys, *word_keys(keys))), offset=word_offset)
+
+    def _step_separate(self, t: int) -> None:
         sc, launch = self.scene, self.log.launch
         words = self.word_shape[::-1]   # global size (nxw, ny, nz)
         self._check_fixed_point()
@@ -172,10 +263,7 @@ class Automaton:
         if self.extinction is not None:
             launch("extinction", self.extinction, words, self.planes[2], self.thr_ext,
                    *map(np.uint32, tick_keys(sc.seed, t, Purpose.EXTINCTION)))
-        for plane, thr, purpose, (cell_offset, cell_size), (word_offset, word_size) in self.supplies:
-            keys = tick_keys(sc.seed, t, purpose)
-            launch("supply", self.supply, word_size, self.planes[plane], *thr,
-                   *map(np.uint32, (*keys, *word_keys(keys))), offset=word_offset)
+        self._supply_separately(t)
         if self.wind is not None:
             shifts = sc.wind_shifts(t)
             if shifts.any():

@@ -16,7 +16,7 @@ import pyopencl as cl
 
 @dataclass
 class StageStats:
-    launches: int = 0   # kernels and copies enqueued
+    launches: int = 0   # kernels and copies enqueued that perform the stage (a fused kernel counts in each of its stages)
     skipped: int = 0    # ticks on which the stage was built but had nothing to do
     work_items: int = 0  # kernel work-items launched (cells or words): the work, independent of timing
     device_s: float = 0.0
@@ -38,11 +38,15 @@ class LaunchLog:
         """The stats of a stage, created (zero) the first time a stage is built."""
         return self.stats.setdefault(name, StageStats())
 
-    def launch(self, stage: str, kernel, global_size, *args, offset=None) -> None:
+    def launch(self, stage: str, kernel, global_size, *args, offset=None, also=()) -> None:
+        """Enqueue ``kernel`` for ``stage``; a fused kernel names in ``also`` the stages it performs
+        besides, each of which counts the launch too (its device time and work-items go to ``stage``)."""
         ev = kernel(self.queue, global_size, None, *args, global_offset=offset)
         self.pending.append((stage, ev))
         self.stats[stage].launches += 1
         self.stats[stage].work_items += int(np.prod(global_size))
+        for other in also:
+            self.stats[other].launches += 1
 
     def copy(self, stage: str, dst, src, **kw) -> None:
         ev = cl.enqueue_copy(self.queue, dst, src, **kw)

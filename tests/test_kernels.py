@@ -14,6 +14,7 @@ from helpers import make_scene, random_state
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Ellipsoid
 from flatcloud.server.sim_twin import ReferenceSimulation
+from flatcloud.server.state import CloudState
 
 DENSITY_TOLERANCE = 1e-6
 
@@ -159,3 +160,31 @@ def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx):
         got, want = bitplanes.unpack(words, nx), supply_variable(start, thr, 99, tick, Purpose.SUPPLY_ACT)
         assert np.array_equal(got, want), f"tick {tick}: {np.count_nonzero(got != want)} cells differ"
         assert not (want[0] & ~start[0]).any() and (want | ~(p == 1.0)).all()
+
+
+# -- the fused automaton (one pass a tick) against the twin: every subset of the effects ----------------
+_AUTOMATON_EFFECTS = ("growth", "extinction", "supply", "wind")
+
+
+@pytest.mark.parametrize("mask", range(1, 16), ids=lambda m: "+".join(e for b, e in enumerate(_AUTOMATON_EFFECTS) if m >> b & 1))
+@pytest.mark.parametrize("size, wind", [((70, 9, 6), (0.5, -33, 1 / 3, 2.5, 0, 40)), ((33, 5, 4), (1,)), ((5, 7, 3), (-1, 0.25))],
+                         ids=["70", "33", "5"])
+@pytest.mark.parametrize("variant", ["fused", "separate"])
+def test_every_subset_of_the_automaton_matches_reference(runtime, monkeypatch, mask, size, wind, variant):
+    monkeypatch.setenv("FLATCLOUD_AUTOMATON", variant)
+    effects = [e for b, e in enumerate(_AUTOMATON_EFFECTS) if mask >> b & 1]
+    e = Ellipsoid(center=(size[0] - 3, 2, 1), radii=(6, 3, 2), p_ext=0.3, p_hum=0.7, p_act=0.2)
+    scene = make_scene(size, effects=effects, wind=wind, p_ext=0.2, p_hum=0.05, p_act=0.01, ellipsoids=(e,))
+    dev, _ = run_both(scene, random_state(scene.shape, seed=mask, density=(0.3, 0.1, 0.5)), ticks=5, runtime=runtime)
+    fused = dev.automaton.fused[False] is not None
+    assert fused == (variant == "fused" and effects != ["supply"])
+
+
+def test_fused_growth_reaches_its_fixed_point_as_the_twin(runtime):
+    # vapour everywhere, one act cell, extinction and wind on: growth drops out of the fused launch mid-run
+    scene = make_scene((45, 12, 6), effects=["growth", "extinction", "wind"], wind=(1, 0.5), p_ext=0.05, ellipsoids=())
+    state = CloudState.empty(scene.shape)
+    state.hum[:] = True
+    state.act[3, 6, 40] = True
+    dev, _ = run_both(scene, state, ticks=40, runtime=runtime, check_every_tick=False)
+    assert dev.stats["growth"].skipped > 0 and dev.stats["automaton"].launches == 40

@@ -7,8 +7,10 @@ import pytest
 
 from helpers import make_scene, random_state
 from flatcloud.bench.sim import minimal_traffic, tick_traffic
+from flatcloud.errors import BadInput
+from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV
 from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
-from flatcloud.server.scene import Effect
+from flatcloud.server.scene import Effect, Ellipsoid
 from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.state import CloudState
 
@@ -28,9 +30,40 @@ def launches_after(scene, ticks=TICKS, state=None, atlas_every_tick=True):
 def test_all_effects_each_launch_every_tick():
     _, counts = launches_after(make_scene())
     assert counts["growth"] == TICKS and counts["extinction"] == TICKS and counts["atlas"] == TICKS
-    assert counts["supply"] == 2 * TICKS          # one skip-sampling launch for hum, one for act
+    assert counts["automaton"] == TICKS           # one fused launch a tick does growth, extinction, supply and wind
+    assert counts["supply"] == TICKS              # hum and act both inside it
     assert counts["smoothing"] == 4 * TICKS       # ring copy + t, x, y passes
     assert counts["wind"] > 0
+
+
+def test_separate_automaton_kernels_each_launch_every_tick(monkeypatch):
+    monkeypatch.setenv(AUTOMATON_VARIANT_ENV, "separate")
+    _, counts = launches_after(make_scene())
+    assert "automaton" not in counts
+    assert counts["growth"] == TICKS and counts["extinction"] == TICKS
+    assert counts["supply"] == 2 * TICKS          # one skip-sampling launch for hum, one for act
+
+
+def test_an_unknown_automaton_variant_is_refused(monkeypatch):
+    monkeypatch.setenv(AUTOMATON_VARIANT_ENV, "fast")
+    with pytest.raises(BadInput, match="FLATCLOUD_AUTOMATON='fast' is not an automaton variant"):
+        Pipeline(make_scene((8, 8, 4)))
+
+
+def test_supply_alone_runs_only_over_its_box():
+    # no growth, extinction or wind: nothing to fuse, the supply kernel works in place over its words
+    e = Ellipsoid(center=(60, 17, 4), radii=(9, 3, 2), p_ext=0.0, p_hum=0.6, p_act=0.3)
+    p, counts = launches_after(make_scene((65, 19, 6), effects=["supply"], p_hum=0.0, p_act=0.0, ellipsoids=(e,)))
+    assert "automaton" not in counts and p.automaton.spare is None
+    assert counts["supply"] == 2 * TICKS
+    assert p.stats["supply"].work_items < 2 * TICKS * 3 * 19 * 6
+
+
+def test_growth_at_its_fixed_point_leaves_the_fused_launch_to_the_other_effects():
+    scene = make_scene((24, 16, 6), effects=["growth", "extinction"])
+    p, counts = launches_after(scene, ticks=6, atlas_every_tick=False)   # empty state: act' never has a bit
+    assert counts["automaton"] == 6 and counts["extinction"] == 6
+    assert p.stats["growth"].skipped > 0 and counts["growth"] + p.stats["growth"].skipped == 6
 
 
 @pytest.mark.parametrize("off", list(Effect), ids=lambda e: e.value)

@@ -10,6 +10,9 @@ until clouds exist, then measures in one run, side by side:
 * the tick with each smoothing kernel variant (``--smoothing-variants``, see
   :data:`flatcloud.server.smoothing.SMOOTHING_VARIANTS`), from the same state,
   alternated a few ticks at a time so the machine's load falls on each alike;
+* the same for the automaton's variants (``--automaton-variants``, see
+  :data:`flatcloud.server.automaton.AUTOMATON_VARIANTS`: one fused pass or a
+  kernel per effect);
 * the device's buffer-copy bandwidth, and two floors it puts under a tick:
   the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
   a model of the pipeline's stages as built), and the fewest bytes any tick
@@ -34,11 +37,16 @@ import numpy as np
 import pyopencl as cl
 
 from flatcloud.files import atomic_write
+from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS
 from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Scene, load_scene
 from flatcloud.server.sim_twin import ReferenceSimulation
 from flatcloud.server.smoothing import SMOOTHING_VARIANT_ENV, SMOOTHING_VARIANTS
+
+
+#: Stages whose device time is the automaton's, fused or not.
+AUTOMATON_STAGES = ("automaton", "growth", "extinction", "supply", "wind")
 
 
 def add_arguments(p) -> None:
@@ -53,20 +61,27 @@ def add_arguments(p) -> None:
     p.add_argument("--spread", type=a.integer(1, limits.MAX_SMOOTHING_SPREAD), default=4, help="also measure the tick with smoothing spread over this many ticks (default 4; 1: skip)")
     p.add_argument("--smoothing-variants", type=_variant_list, default=list(SMOOTHING_VARIANTS),
                    help=f"smoothing kernel variants to compare, alternated in one run (default {','.join(SMOOTHING_VARIANTS)}; the first is the default)")
+    p.add_argument("--automaton-variants", type=_automaton_variant_list, default=list(AUTOMATON_VARIANTS),
+                   help=f"automaton variants to compare, alternated in one run (default {','.join(AUTOMATON_VARIANTS)}; the first is the default)")
     p.add_argument("--rounds", type=a.integer(1, 100), default=5, help="alternations of the variants, --ticks split among them (default 5)")
     p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
     p.set_defaults(run=run)
 
 
-def _variant_list(text: str) -> list[str]:
+def _variant_list(text: str, known=SMOOTHING_VARIANTS) -> list[str]:
     """An argparse type: comma-separated smoothing variants, each known, none twice."""
     import argparse
 
     names = [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in SMOOTHING_VARIANTS]
+    unknown = [n for n in names if n not in known]
     if not names or unknown or len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError(f"expected distinct variants among {', '.join(SMOOTHING_VARIANTS)}, got {text[:60]!r}")
+        raise argparse.ArgumentTypeError(f"expected distinct variants among {', '.join(known)}, got {text[:60]!r}")
     return names
+
+
+def _automaton_variant_list(text: str) -> list[str]:
+    """An argparse type: comma-separated automaton variants, each known, none twice."""
+    return _variant_list(text, AUTOMATON_VARIANTS)
 
 
 def scaled(scene: Scene, size: tuple[int, int, int]) -> Scene:
@@ -98,14 +113,17 @@ def tick_traffic(pipe: Pipeline, cloud_cells: int) -> dict[str, int]:
     sc, auto, sm = pipe.scene, pipe.automaton, pipe.smoothing
     P = auto.plane_bytes
     traffic = {}
-    if auto.growth is not None and auto.growth_active:
+    if auto.fused[False] is not None:   # one pass: the planes in and out once, the thresholds it reads
+        supply = sum(P + 8 * 32 * fired for fired in auto.fired_words)   # word thresholds of every word, two per cell of a fired word
+        traffic["automaton"] = int(6 * P + (4 * cloud_cells if auto.extinction is not None else 0) + supply)
+    elif auto.growth is not None and auto.growth_active:
         traffic["growth"] = 6 * P                       # read hum, act, cld; write all three
-    if auto.extinction is not None:
+    if auto.extinction is not None and auto.fused[False] is None:
         traffic["extinction"] = 2 * P + 4 * cloud_cells  # cld in place; thresholds where clouds are
-    if auto.supplies:   # per word of the box: its threshold and the plane word in and out; per cell of a fired word: two thresholds
+    if auto.supplies and auto.fused[False] is None:   # per word of the box: its threshold and the plane word in and out; per cell of a fired word: two thresholds
         traffic["supply"] = int(sum(12 * int(np.prod(words)) + 8 * 32 * fired
                                     for (_, _, _, _, (_, words)), fired in zip(auto.supplies, auto.fired_words)))
-    if auto.wind is not None:
+    if auto.wind is not None and auto.fused[False] is None:
         traffic["wind"] = 6 * P
     atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
     if sm.enabled:
@@ -151,21 +169,21 @@ def _timed_ticks(sim, ticks: int) -> tuple[list[float], list[dict[str, float]]]:
     return walls, stages
 
 
-def _alternated_variants(scene: Scene, warm, args) -> dict[str, dict]:
-    """Median tick and stage times of each smoothing variant from ``warm``, the variants taking
-    turns ``args.rounds`` times (the same ticks for each: the runs are deterministic)."""
+def _alternated_variants(scene: Scene, warm, args, env=SMOOTHING_VARIANT_ENV, names=None) -> dict[str, dict]:
+    """Median tick and stage times of each variant (of the smoothing, or of what ``env`` selects) from
+    ``warm``, the variants taking turns ``args.rounds`` times (the same ticks for each: the runs are deterministic)."""
     pipes = {}
-    before = os.environ.get(SMOOTHING_VARIANT_ENV)
+    before = os.environ.get(env)
     try:
-        for name in args.smoothing_variants:
-            os.environ[SMOOTHING_VARIANT_ENV] = name
+        for name in names if names is not None else args.smoothing_variants:
+            os.environ[env] = name
             pipes[name] = Pipeline(scene, warm)
             _timed_ticks(pipes[name], 2)
     finally:
         if before is None:
-            os.environ.pop(SMOOTHING_VARIANT_ENV, None)
+            os.environ.pop(env, None)
         else:
-            os.environ[SMOOTHING_VARIANT_ENV] = before
+            os.environ[env] = before
     walls: dict[str, list[float]] = {n: [] for n in pipes}
     stages: dict[str, list[dict[str, float]]] = {n: [] for n in pipes}
     chunk = max(1, -(-args.ticks // args.rounds))
@@ -175,6 +193,7 @@ def _alternated_variants(scene: Scene, warm, args) -> dict[str, dict]:
             walls[name] += w
             stages[name] += st
     return {name: {"tick_ms": statistics.median(walls[name]) * 1e3, "lanes": pipes[name].smoothing.lanes,
+                   "automaton_device_ms": statistics.median(sum(t.get(k, 0.0) for k in AUTOMATON_STAGES) for t in stages[name]) * 1e3,
                    "stage_device_ms": {k: statistics.median(t[k] for t in stages[name]) * 1e3 for k in stages[name][0]}}
             for name in pipes}
 
@@ -200,6 +219,7 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
         effects_off[effect.value] = {"tick_ms": off_ms, "saved_ms": full_ms - off_ms}
 
     variants = _alternated_variants(scene, warm, args) if scene.wants(Effect.SMOOTHING) else {}
+    automaton_variants = _alternated_variants(scene, warm, args, AUTOMATON_VARIANT_ENV, args.automaton_variants)
 
     spread = None
     if args.spread > 1 and scene.wants(Effect.SMOOTHING):
@@ -215,13 +235,13 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
     minimal = minimal_traffic(pipe)
     minimal_ms = sum(minimal.values()) / bandwidth * 1e3
-    for v in variants.values():
+    for v in (*variants.values(), *automaton_variants.values()):
         v.update(times_floor=v["tick_ms"] / floor_ms, times_minimal_floor=v["tick_ms"] / minimal_ms)
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
         "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
         "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
-        "effects_off": effects_off, "smoothing_variants": variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
+        "effects_off": effects_off, "smoothing_variants": variants, "automaton_variants": automaton_variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
         "times_floor": full_ms / floor_ms,
         "minimal_bytes": minimal, "minimal_floor_ms": minimal_ms, "times_minimal_floor": full_ms / minimal_ms,
     }
@@ -239,7 +259,7 @@ def run(args) -> int:
         print(f"measuring {n}³ ...", flush=True)
         results.append(measure_size(scene, args, bandwidth))
 
-    stage_names = sorted({k for r in results for k in r["stage_device_ms"]}, key=lambda k: ["growth", "extinction", "supply", "wind", "smoothing", "atlas"].index(k))
+    stage_names = sorted({k for r in results for k in r["stage_device_ms"]}, key=[*AUTOMATON_STAGES, "smoothing", "atlas"].index)
     header = ["size", "OpenCL ms", "NumPy ms", "speedup", "floor ms", "x floor", "min floor ms", "x min floor", *[f"{s} ms" for s in stage_names]]
     rows = [[f"{r['size'][0]}³", f"{r['opencl_tick_ms']:.2f}", f"{r['numpy_tick_ms']:.1f}", f"{r['speedup']:.0f}x",
              f"{r['bandwidth_floor_ms']:.2f}", f"{r['times_floor']:.1f}", f"{r['minimal_floor_ms']:.2f}", f"{r['times_minimal_floor']:.1f}",
@@ -257,6 +277,12 @@ def run(args) -> int:
                      [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
                        f"{v['stage_device_ms'].get('smoothing', 0):.3f}", f"{v['stage_device_ms'].get('atlas', 0):.3f}"]
                       for r in results for name, v in r["smoothing_variants"].items()])
+
+    print(f"\nautomaton variants, alternated {args.rounds} times from the same state (FLATCLOUD_AUTOMATON; floors of the default):")
+    _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "automaton total ms", *[f"{s} ms" for s in AUTOMATON_STAGES]],
+                 [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
+                   f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
+                  for r in results for name, v in r["automaton_variants"].items()])
 
     if any(r["spread"] for r in results):
         print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
