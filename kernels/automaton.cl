@@ -161,7 +161,9 @@ __kernel void wind(__global const uint *hum, __global const uint *act, __global 
  * by the layer's wind as it writes the row to the spare planes.  Built with
  * the effects the scene asks for as defines (FUSE_GROWTH, FUSE_EXTINCTION,
  * FUSE_SUPPLY_HUM, FUSE_SUPPLY_ACT, FUSE_WIND), so an effect that is off costs
- * nothing, not even an argument.
+ * nothing, not even an argument.  With FUSED_WORD (FLATCLOUD_AUTOMATON=words)
+ * the same kernel runs a work-item per word instead, without wind (the host
+ * then runs the wind kernel after it).
  */
 #ifdef FUSED
 
@@ -178,31 +180,49 @@ inline uint below32(uint base, int n, __global const uint *thr, uint k1, uint k2
     return m;
 }
 
-/* Supply of one word v (skip-sampled, exactly as the supply kernel). */
-inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *thr_word, __global const uint *thr_first,
-                     __global const uint *thr, uint k1, uint k2, uint wk1, uint wk2)
+inline uint maskbelow16(uint16 d, uint16 t)
+{
+    const uint16 lane = (uint16)(1u, 2u, 4u, 8u, 16u, 32u, 64u, 128u, 256u, 512u, 1024u, 2048u, 4096u, 8192u, 16384u, 32768u);
+    const uint16 m = select((uint16)0u, lane, d < t);
+    const uint8 m8 = m.lo | m.hi;
+    const uint4 m4 = m8.lo | m8.hi;
+    const uint2 m2 = m4.lo | m4.hi;
+    return m2.lo | m2.hi;
+}
+
+/* Supply of one word v: the same draws and outcome as the supply kernel, fewer threshold loads.
+ * The 32 cell draws are computed at once (no loads); the first hit is the
+ * lowest cell below its first-hit threshold, found in order (loads until it);
+ * after it, only cells whose draw is below the word's largest threshold
+ * (thr_max, one per word) can fire, and only those load their own.  Where p
+ * is small that is a handful of loads a fired word instead of 64.
+ */
+inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *thr_word, __global const uint *thr_max,
+                     __global const uint *thr_first, __global const uint *thr, uint k1, uint k2, uint wk1, uint wk2)
 {
     const uint tw = thr_word[idx];
     if (tw == 0 || cell_draw(wk1, wk2, (uint)idx) >= tw)
         return v;
-    uint first, later;
+    const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
+    const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
+    const uint valid = n == 32 ? ~0u : (1u << n) - 1u;
+    uint first = 0;
     if (n == 32) {
-        const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
-        const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
         first = mask16(d0, thr_first + base) | mask16(d1, thr_first + base + 16) << 16;
-        later = mask16(d0, thr + base) | mask16(d1, thr + base + 16) << 16;
-    } else {
-        first = later = 0;
-        for (int b = 0; b < n; ++b) {
-            const uint d = cell_draw(k1, k2, base + b);
-            first |= (uint)(d < thr_first[base + b]) << b;
-            later |= (uint)(d < thr[base + b]) << b;
-        }
+    } else {                         /* a row's last word: no vector load past its cells */
+        for (int b = 0; b < n; ++b)
+            first |= (uint)(cell_draw(k1, k2, base + b) < thr_first[base + b]) << b;
     }
-    if (first) {
-        const uint f = lowest_bit(first);
-        const uint after = f == 31 ? 0u : ~0u << (f + 1);
-        v |= (1u << f) | (later & after);
+    if (!first)
+        return v;
+    const uint f = lowest_bit(first);
+    const uint16 mx = (uint16)thr_max[idx];
+    uint cand = (maskbelow16(d0, mx) | maskbelow16(d1, mx) << 16) & valid & (f == 31 ? 0u : ~0u << (f + 1));
+    v |= 1u << f;
+    for (; cand; cand &= cand - 1) {
+        const uint c = lowest_bit(cand);
+        if (cell_draw(k1, k2, base + c) < thr[base + c])
+            v |= 1u << c;
     }
     return v;
 }
@@ -216,17 +236,21 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
                     , __global const uint *thr_ext, uint ek1, uint ek2
 #endif
 #ifdef FUSE_SUPPLY_HUM
-                    , __global const uint *hw_thr, __global const uint *hf_thr, __global const uint *h_thr, uint hk1, uint hk2, uint hwk1, uint hwk2
+                    , __global const uint *hw_thr, __global const uint *hm_thr, __global const uint *hf_thr, __global const uint *h_thr, uint hk1, uint hk2, uint hwk1, uint hwk2
 #endif
 #ifdef FUSE_SUPPLY_ACT
-                    , __global const uint *aw_thr, __global const uint *af_thr, __global const uint *a_thr, uint ak1, uint ak2, uint awk1, uint awk2
+                    , __global const uint *aw_thr, __global const uint *am_thr, __global const uint *af_thr, __global const uint *a_thr, uint ak1, uint ak2, uint awk1, uint awk2
 #endif
 #ifdef FUSE_WIND
                     , __global const int *shifts
 #endif
                     )
 {
+#ifdef FUSED_WORD                    /* a work-item per word (w, j, k), no wind: no loop for PoCL to keep scalar */
+    const int w0 = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+#else                                /* a work-item per row (j, k) */
     const int j = get_global_id(0), k = get_global_id(1);
+#endif
     const size_t row = WORD_INDEX(0, j, k);
     const size_t sy = NXW, sz = (size_t)NXW * NY;
 #ifdef FUSE_WIND
@@ -241,7 +265,11 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
     int any = 0;
 #endif
     uint ph = 0, pa = 0, pc = 0;     /* post-supply words of source word w - q - 1 */
+#ifdef FUSED_WORD
+    for (int w = w0; w == w0; ++w) {
+#else
     for (int w = -1; w < NXW; ++w) {
+#endif
         const int src = w - q;       /* source word of output word w (w = -1: only primes ph, pa, pc) */
         uint h = 0, a = 0, c = 0;
         if (src >= 0 && src < NXW) {
@@ -284,10 +312,10 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
             }
 #endif
 #ifdef FUSE_SUPPLY_HUM
-            h = supplied(h, idx, base, n, hw_thr, hf_thr, h_thr, hk1, hk2, hwk1, hwk2);
+            h = supplied(h, idx, base, n, hw_thr, hm_thr, hf_thr, h_thr, hk1, hk2, hwk1, hwk2);
 #endif
 #ifdef FUSE_SUPPLY_ACT
-            a = supplied(a, idx, base, n, aw_thr, af_thr, a_thr, ak1, ak2, awk1, awk2);
+            a = supplied(a, idx, base, n, aw_thr, am_thr, af_thr, a_thr, ak1, ak2, awk1, awk2);
 #endif
         }
         if (w >= 0) {

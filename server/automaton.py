@@ -39,8 +39,9 @@ from flatcloud.server.state import CloudState
 
 #: How a tick runs the automaton, the first the default; ``FLATCLOUD_AUTOMATON`` picks one.
 #: "fused": one pass over the rows does growth, extinction, supply and wind;
+#: "words": growth, extinction and supply in one pass of a work-item per word, then wind;
 #: "separate": a kernel per effect, as before (kept to measure against).
-AUTOMATON_VARIANTS = ("fused", "separate")
+AUTOMATON_VARIANTS = ("fused", "words", "separate")
 AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
 
 
@@ -65,6 +66,15 @@ def _nonzero_box(thr: np.ndarray):
     w0, w1 = i0 // 32, -(-i1 // 32)
     i0, i1 = 32 * w0, min(thr.shape[2], 32 * w1)
     return ((i0, j0, k0), (i1 - i0, j1 - j0, k1 - k0)), ((w0, j0, k0), (w1 - w0, j1 - j0, k1 - k0))
+
+
+def _word_max(thr: np.ndarray) -> np.ndarray:
+    """The largest threshold of each bit-plane word's cells, (nz, ny, nxw) uint32."""
+    nz, ny, nx = thr.shape
+    nxw = bitplanes.words_per_row(nx)
+    padded = np.zeros((nz, ny, nxw * 32), np.uint32)
+    padded[:, :, :nx] = thr
+    return padded.reshape(nz, ny, nxw, 32).max(axis=-1)
 
 
 class Automaton:
@@ -107,7 +117,7 @@ class Automaton:
         thr_ext, thr_hum, thr_act = scene.thresholds()
         self.growth = self.extinction = self.supply = self.wind = None
         self.act_any = self.thr_ext = self.shifts = None
-        double = scene.wants(Effect.GROWTH) or scene.wind_moves() or (self.variant == "fused" and scene.wants(Effect.EXTINCTION))
+        double = scene.wants(Effect.GROWTH) or scene.wind_moves() or (self.variant != "separate" and scene.wants(Effect.EXTINCTION))
         if double and self.spare is None:
             self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
         automaton = None
@@ -120,6 +130,7 @@ class Automaton:
             self.extinction = automaton["extinction"]
             self.thr_ext = rt.upload(thr_ext)
         self.supplies = []
+        self.supply_max: dict[int, cl.Buffer] = {}   # per supplied plane: each word's largest cell threshold (fused path)
         self.fired_words = []      # per supplied variable: words expected to draw their cells each tick
         if scene.wants(Effect.SUPPLY):
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
@@ -127,6 +138,7 @@ class Automaton:
                 if box is not None:
                     word_thr, first_thr = supply_tables(thr)
                     self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
+                    self.supply_max[plane] = rt.upload(_word_max(thr))
                     self.fired_words.append(float(word_thr.sum(dtype=np.float64)) / (1 << 24))
             if self.supplies:
                 self.supply = automaton["supply"]
@@ -134,6 +146,11 @@ class Automaton:
             self.wind = automaton["wind"]
             self.shifts = rt.buffer(4 * scene.nz)
         self.fused = {False: None, True: None}
+        if self.variant == "words" and (self.growth is not None or self.extinction is not None):
+            flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction)) if on is not None}
+            flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
+            self.fused[False] = rt.kernels("automaton.cl", {**self.grid, "FUSED": 1, "FUSED_WORD": 1, **flags})["fused"]
+            self.log.stage("automaton")
         if self.variant == "fused" and (self.growth is not None or self.extinction is not None or self.wind is not None):
             flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction), ("WIND", self.wind)) if on is not None}
             flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
@@ -197,7 +214,8 @@ class Automaton:
         for p, thr, purpose, *_ in self.supplies:
             if p == plane:
                 keys = tick_keys(self.scene.seed, t, purpose)
-                return [*thr, *map(np.uint32, (*keys, *word_keys(keys)))]
+                word_thr, first_thr, cell_thr = thr
+                return [word_thr, self.supply_max[plane], first_thr, cell_thr, *map(np.uint32, (*keys, *word_keys(keys)))]
         return []
 
     def _step_fused(self, t: int) -> None:
@@ -212,9 +230,19 @@ class Automaton:
         moves = shifts is not None and bool(shifts.any())
         if self.wind is not None and not moves:
             log.stats["wind"].skipped += 1
-        if not (grow or self.extinction is not None or moves):
+        by_word = self.variant == "words"
+        if not (grow or self.extinction is not None or (moves and not by_word)):
             self._supply_separately(t)
-            return
+        else:
+            self._launch_fused(t, grow, moves and not by_word, shifts)
+        if moves and by_word:
+            log.keep.append(shifts)
+            log.copy("wind", self.shifts, shifts, is_blocking=False)
+            log.launch("wind", self.wind, self.word_shape[::-1], *self.planes, *self.spare, self.shifts)
+            self._swap()
+
+    def _launch_fused(self, t: int, grow: bool, moves: bool, shifts) -> None:
+        sc, log = self.scene, self.log
         args: list = [*self.planes, *self.spare]
         applied = []
         tag = t % ((1 << 31) - 1) + 1   # never 0, the flag's initial value
@@ -234,7 +262,8 @@ class Automaton:
             log.copy("wind", self.shifts, shifts, is_blocking=False)
             args.append(self.shifts)
             applied.append("wind")
-        log.launch("automaton", self.fused[moves], self.word_shape[1::-1], *args, also=applied)
+        size = self.word_shape[::-1] if self.variant == "words" else self.word_shape[1::-1]   # words, or rows
+        log.launch("automaton", self.fused[moves], size, *args, also=applied)
         self._swap()
         if grow and not sc.act_supply_possible():
             ev = cl.enqueue_copy(self.queue, self._act_any_host, self.act_any, is_blocking=False)

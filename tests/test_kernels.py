@@ -169,7 +169,7 @@ _AUTOMATON_EFFECTS = ("growth", "extinction", "supply", "wind")
 @pytest.mark.parametrize("mask", range(1, 16), ids=lambda m: "+".join(e for b, e in enumerate(_AUTOMATON_EFFECTS) if m >> b & 1))
 @pytest.mark.parametrize("size, wind", [((70, 9, 6), (0.5, -33, 1 / 3, 2.5, 0, 40)), ((33, 5, 4), (1,)), ((5, 7, 3), (-1, 0.25))],
                          ids=["70", "33", "5"])
-@pytest.mark.parametrize("variant", ["fused", "separate"])
+@pytest.mark.parametrize("variant", ["fused", "words", "separate"])
 def test_every_subset_of_the_automaton_matches_reference(runtime, monkeypatch, mask, size, wind, variant):
     monkeypatch.setenv("FLATCLOUD_AUTOMATON", variant)
     effects = [e for b, e in enumerate(_AUTOMATON_EFFECTS) if mask >> b & 1]
@@ -177,10 +177,13 @@ def test_every_subset_of_the_automaton_matches_reference(runtime, monkeypatch, m
     scene = make_scene(size, effects=effects, wind=wind, p_ext=0.2, p_hum=0.05, p_act=0.01, ellipsoids=(e,))
     dev, _ = run_both(scene, random_state(scene.shape, seed=mask, density=(0.3, 0.1, 0.5)), ticks=5, runtime=runtime)
     fused = dev.automaton.fused[False] is not None
-    assert fused == (variant == "fused" and effects != ["supply"])
+    fusable = {"fused": {"growth", "extinction", "wind"}, "words": {"growth", "extinction"}, "separate": set()}[variant]
+    assert fused == bool(fusable & set(effects))
 
 
-def test_fused_growth_reaches_its_fixed_point_as_the_twin(runtime):
+@pytest.mark.parametrize("variant", ["fused", "words"])
+def test_fused_growth_reaches_its_fixed_point_as_the_twin(runtime, monkeypatch, variant):
+    monkeypatch.setenv("FLATCLOUD_AUTOMATON", variant)
     # vapour everywhere, one act cell, extinction and wind on: growth drops out of the fused launch mid-run
     scene = make_scene((45, 12, 6), effects=["growth", "extinction", "wind"], wind=(1, 0.5), p_ext=0.05, ellipsoids=())
     state = CloudState.empty(scene.shape)
