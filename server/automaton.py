@@ -11,6 +11,12 @@ with every speed 0), builds nothing and enqueues nothing.  Growth and wind are
 double-buffered (``planes`` at t, ``spare`` for t + 1); extinction and supply
 work in place.
 
+By default (``FLATCLOUD_AUTOMATON=fused``) the effects a tick does run as one
+kernel, ``fused``, a work-item per row: each plane is read once and written
+once (into ``spare``); ``words`` runs it a work-item per word without wind,
+then the wind kernel; ``separate`` enqueues a kernel per effect as described
+above.  All three make the same draws with the same outcome.
+
 Growth stops paying once the automaton reaches its fixed point: with no act
 bit left and no act supply possible, growth is the identity (hum' = hum,
 cld' = cld, act' = 0), so the kernel flags whether any act' bit was produced
