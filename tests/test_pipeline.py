@@ -162,11 +162,16 @@ def test_reset_refuses_a_state_of_another_grid():
         p.reset(random_state((8, 8, 4)))
 
 
-def test_traffic_model_counts_only_built_stages():
+def test_traffic_model_counts_only_built_stages(monkeypatch):
     p = Pipeline(make_scene(effects=["growth", "smoothing"]))
     traffic = tick_traffic(p, cloud_cells=0)
-    assert set(traffic) == {"growth", "smoothing", "atlas"}
-    assert traffic["growth"] == 6 * p.automaton.plane_bytes
+    assert set(traffic) == {"automaton", "smoothing", "atlas"}       # the fused pass: planes in and out once
+    assert traffic["automaton"] == 6 * p.automaton.plane_bytes
+    monkeypatch.setenv(AUTOMATON_VARIANT_ENV, "separate")
+    p = Pipeline(make_scene(effects=["growth", "extinction", "smoothing"]))
+    traffic = tick_traffic(p, cloud_cells=10)
+    assert set(traffic) == {"growth", "extinction", "smoothing", "atlas"}
+    assert traffic["growth"] == 6 * p.automaton.plane_bytes and traffic["extinction"] == 2 * p.automaton.plane_bytes + 40
 
 
 def test_minimal_traffic_is_the_planes_the_window_and_the_atlas():
@@ -204,3 +209,13 @@ def test_spread_smoothing_does_a_slab_per_tick():
     unspread.sync()
     assert unspread.smoothing.lanes == 4
     assert unspread.stats["smoothing"].work_items == scene.cells // 4 + 2 * scene.cells    # t, x, y; z is the atlas pass
+
+
+def test_the_fused_kernel_takes_only_the_effects_the_scene_asks_for():
+    # planes in and out (6); growth: flag, tag, on (3); extinction: thresholds, keys (3); a supplied variable: 4 tables, 4 keys; wind: shifts
+    p = Pipeline(make_scene(effects=["growth", "smoothing"]))
+    assert p.automaton.fused[False].num_args == 6 + 3 and p.automaton.fused[True] is None
+    p = Pipeline(make_scene(effects=["extinction", "wind"], wind=(1,)))
+    assert p.automaton.fused[False].num_args == 6 + 3 and p.automaton.fused[True].num_args == 6 + 3 + 1
+    p = Pipeline(make_scene(effects=["growth", "extinction", "supply", "wind"]))
+    assert len(p.automaton.supplies) == 2 and p.automaton.fused[True].num_args == 6 + 3 + 3 + 2 * 8 + 1
