@@ -188,12 +188,28 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, mode, nor
             shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / f"page-{mode}-{normalisation}.png")
         assert state["hashOk"] is True and state["mismatches"] == 0 and state["codec"] == "CODEC_ATLAS"
         assert not state["error"], state["error"]
+        skipped = state["stats"]["last"]
+        # the same tick drawn without skipping what is empty (#skip=0's path): the same picture, more work
+        page.evaluate("() => { window.flatcloud.skip = false; }")
+        frames = page.evaluate("() => window.flatcloud.frames")
+        whole = _wait(page, f"s.frames >= {frames + 2}", "two frames drawn without skipping", errors)
+        unskipped = _canvas_srgb(page, tmp_path / "canvas-whole.png")
+        assert whole["shownTick"] == tick
     finally:
         server.terminate()
         server.wait(timeout=30)
     atlas = offline_atlases(scene, tick)[tick]
     assert shown == _hash(atlas), f"the page's replica at tick {tick} is not the simulated atlas"
     assert state["hashes"][str(tick)] == shown
+    full = whole["stats"]["last"]
+    diff = float(np.abs(image - unskipped).max())
+    print(f"{mode}: skipping drew {skipped['viewQuads']} view quads, gathered {skipped.get('gatherPoints')} points over "
+          f"{skipped.get('lightSlices')} slices; whole: {full['viewQuads']}, {full.get('gatherPoints')}, {full.get('lightSlices')}; "
+          f"max difference {diff:.4f}")
+    where = np.argwhere(np.abs(image - unskipped).max(axis=-1) > 2 / 255)
+    assert diff <= 2 / 255, f"skipping what is empty changed the picture by up to {diff:.4f} at {where[:20].tolist()} of {image.shape}"
+    if mode != "unlit":
+        assert skipped["gatherPoints"] < full["gatherPoints"] and skipped["lightSlices"] <= full["lightSlices"]
 
     ref = _render(tmp_path, scene_file, tick, mode, normalisation)
     assert image.shape == ref.shape

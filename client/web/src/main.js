@@ -1,8 +1,9 @@
 // The page: the weather of the server it was loaded from, in a WebGL2 canvas.
 //
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
-// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas
-// (codec: force one; by default the page asks for the cell codec, then the atlas codec).
+// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0
+// (codec: force one; by default the page asks for the cell codec, then the atlas codec; skip=0:
+// draw every slice whole, as before empty space was skipped, for comparisons).
 // The weather's light (Welcome and SceneUpdate) is followed unless light/albedo/extinction are given.
 // Without a token the page connects without one and asks for it if the server refuses.
 // State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
@@ -35,6 +36,7 @@ const state = {
   frames: 0, mismatches: 0, settings: null, slices: null, error: null, stats: null, counts: null,
   codec: null, light: null, sceneUpdates: 0, cellMs: null,   // the Welcome's codec, the weather's light, cell decode parts
   hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
+  skip: params.get('skip') !== '0',                     // skip what is empty (client/web/src/skip.js)
 };
 window.flatcloud = state;
 
@@ -84,6 +86,7 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
     try {
       if (!gl) throw new Error('this browser has no WebGL2');
       if (!renderer || JSON.stringify(renderer.layout) !== JSON.stringify(welcome.scene.atlas)) renderer = new Renderer(gl, welcome.scene.atlas);
+      renderer.skip = state.skip;
     } catch (e) {
       state.error = e.message;
       show(`cannot draw the weather here: ${e.message}`, 'down');
@@ -229,6 +232,7 @@ function draw(now) {
     state.shownHash = toHex(replica.hash);
   }
   if (state.shownTick === null) return;
+  if (renderer.skip !== state.skip) { renderer.skip = state.skip; renderer.litValid = false; }
   if (!orbit) startOrbit([renderer.layout.nx, renderer.layout.ny, renderer.layout.nz]);
   const w = Math.max(1, Math.round(canvas.clientWidth * devicePixelRatio));
   const h = Math.max(1, Math.round(canvas.clientHeight * devicePixelRatio));

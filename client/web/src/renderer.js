@@ -8,12 +8,15 @@
 // * View pass (kernels/view_pass.glsl, again the same shader): the object-aligned stack most
 //   aligned with the view, back to front, opacity corrected for the spacing, clipped at the
 //   near plane by the projection; then the image over the sky colour, sRGB (present.glsl).
+// * Skipping what is empty (src/skip.js, as client/renderer.py skip_empty): per-brick occupancy
+//   kept for the uploaded tiles; both passes leave out what contributes exactly nothing.
 import flat3d from '../../../kernels/flat3d.glsl';
 import viewPass from '../../../kernels/view_pass.glsl';
 import drawSlice from '../../../kernels/light_draw_slice.glsl';
 import gatherRtt from './glsl/light_gather_rtt.glsl';
 import present from './glsl/present.glsl';
 import { lightGeometry, majorAxis, scaleFactor } from './camera.js';
+import { Occupancy, lightPlan, viewQuads } from './skip.js';
 
 const FILES = { 'flat3d.glsl': flat3d, 'view_pass.glsl': viewPass, 'light_draw_slice.glsl': drawSlice,
   'light_gather_rtt.glsl': gatherRtt, 'present.glsl': present };
@@ -61,7 +64,7 @@ function set(gl, program, name, value) {
     case gl.FLOAT_VEC2: gl.uniform2fv(u.loc, v); break;
     case gl.FLOAT_VEC3: gl.uniform3fv(u.loc, v); break;
     case gl.FLOAT_MAT4: gl.uniformMatrix4fv(u.loc, false, v); break;
-    case gl.INT: case gl.BOOL: case gl.SAMPLER_2D: gl.uniform1i(u.loc, v); break;
+    case gl.INT: case gl.BOOL: case gl.SAMPLER_2D: case gl.INT_SAMPLER_2D: gl.uniform1i(u.loc, v); break;
     case gl.INT_VEC2: gl.uniform2iv(u.loc, v); break;
     case gl.INT_VEC3: gl.uniform3iv(u.loc, v); break;
     default: throw new RendererError(`uniform ${name} of unhandled type 0x${u.type.toString(16)}`);
@@ -114,7 +117,35 @@ export class Renderer {
     this.sliceVao = new Map();
     this.buffer = null;                                  // light buffer {size, tex, fbo}
     this.target = null;                                  // view target {w, h, tex, fbo}
-    this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0 };
+    this.skip = true;                                    // skip what is empty (false: every slice whole)
+    this.occupancy = new Occupancy(layout);
+    this.plan = null;                                    // the light pass's skipping work {key, ...}
+    this.views_ = null;                                  // the view pass's quads {key, rects}
+    this.cells = gl.createTexture();                     // the gather's cell list (RG32I origins)
+    this._cellList(new Int32Array(2));
+    this.drawVbo = gl.createBuffer();                    // DrawSlice's quads when skipping
+    this.drawVao = gl.createVertexArray();
+    gl.bindVertexArray(this.drawVao);
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.drawVbo);
+    const corner = gl.getAttribLocation(this.drawSlice.prog, 'in_corner');
+    gl.enableVertexAttribArray(corner);
+    gl.vertexAttribPointer(corner, 2, gl.FLOAT, false, 0, 0);
+    gl.bindVertexArray(null);
+    this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0, gatherPoints: 0, viewQuads: 0, last: {} };
+  }
+
+  _cellList(origins) {
+    const gl = this.gl;
+    const count = Math.max(1, origins.length / 2);
+    const w = Math.min(count, 4096);
+    const h = Math.ceil(count / w);
+    const data = new Int32Array(w * h * 2);
+    data.set(origins);
+    gl.bindTexture(gl.TEXTURE_2D, this.cells);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 4);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RG32I, w, h, 0, gl.RG_INTEGER, gl.INT, data);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
   }
 
   _texture(internal, format, w, h, filter) {
@@ -160,6 +191,7 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, this.width, this.height, gl.RED, gl.FLOAT, density);
+    this.occupancy.setAtlas(density, this.width);
     this.stats.uploads++;
     this.litValid = false;
   }
@@ -171,6 +203,7 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, (z % cols) * nx, Math.floor(z / cols) * ny, nx, ny, gl.RED, gl.FLOAT, density);
+    this.occupancy.setTile(z, density);
     this.stats.tileUploads++;
     this.litValid = false;
   }
@@ -193,6 +226,22 @@ export class Renderer {
     const n = [lay.nx, lay.ny, lay.nz];
     const g = lightGeometry(n, s.direction, s.lightScale);
     const buf = this._lightBuffer(g.size);
+    const skip = this.skip;
+    let plan = null;
+    if (skip) {
+      const key = JSON.stringify([this.occupancy.version, g]);
+      if (!this.plan || this.plan.key !== key) {
+        this.plan = { key, ...lightPlan(this.occupancy, g) };
+        this._cellList(this.plan.origins);
+        gl.bindBuffer(gl.ARRAY_BUFFER, this.drawVbo);
+        gl.bufferData(gl.ARRAY_BUFFER, this.plan.quads.length ? this.plan.quads : new Float32Array(2), gl.STATIC_DRAW);
+      }
+      plan = this.plan;
+      gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);   // what is not gathered stays (0, 0, 0, 0)
+      gl.viewport(0, 0, this.width, this.height);
+      gl.clearColor(0, 0, 0, 0);
+      gl.clear(gl.COLOR_BUFFER_BIT);
+    }
     gl.bindFramebuffer(gl.FRAMEBUFFER, buf.fbo);
     gl.viewport(0, 0, g.size[0], g.size[1]);
     gl.clearColor(1, 1, 1, 1);                           // CreateAndFillBuffer(b, c): transmittance 1
@@ -212,6 +261,8 @@ export class Renderer {
     set(gl, gather, 'u_shadows_only', s.mode === 'shadows');
     set(gl, gather, 'u_density', 0);
     set(gl, gather, 'u_light_buffer', 1);
+    set(gl, gather, 'u_cells', 2);
+    set(gl, gather, 'u_cell_size', plan ? plan.cellSize : [1, 1]);
     gl.useProgram(drawSlice.prog);
     set(gl, drawSlice, 'u_density', 0);
     set(gl, drawSlice, 'u_path', g.path);
@@ -219,33 +270,58 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.activeTexture(gl.TEXTURE1);
     gl.bindTexture(gl.TEXTURE_2D, buf.tex);
+    gl.activeTexture(gl.TEXTURE2);
+    gl.bindTexture(gl.TEXTURE_2D, this.cells);
+    gl.activeTexture(gl.TEXTURE0);
     const points = n[g.others[0]] * n[g.others[1]];
     const quad = this._quadVao(drawSlice);
     gl.blendFunc(gl.ZERO, gl.ONE_MINUS_SRC_ALPHA);
+    let drawn = 0;
+    const points0 = this.stats.gatherPoints;
     for (let step = 0; step < g.count; step++) {
       const k = g.first + step * g.step;
-      // lines 4-10: ProjectPixel, gather, SetPixelColor into the lit atlas
-      gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);
-      gl.viewport(0, 0, this.width, this.height);
-      gl.useProgram(gather.prog);
-      set(gl, gather, 'u_slice', k);
-      set(gl, gather, 'u_step', step);
-      gl.bindVertexArray(this.pointsVao);
-      gl.drawArrays(gl.POINTS, 0, points);
-      // line 11: DrawSlice(b, s), attenuating the buffer by blending
+      // lines 4-10: ProjectPixel, gather, SetPixelColor into the lit atlas (skipping: only where
+      // the lit texel can reach an image; the transmittance it reads is the same)
+      let first = 0, count = points;
+      const list = plan && !plan.whole[k];
+      if (list) {
+        const per = plan.cellSize[0] * plan.cellSize[1];
+        first = plan.cellOffsets[k] * per;
+        count = plan.cellOffsets[k + 1] * per - first;
+      }
+      if (count > 0) {
+        gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);
+        gl.viewport(0, 0, this.width, this.height);
+        gl.useProgram(gather.prog);
+        set(gl, gather, 'u_slice', k);
+        set(gl, gather, 'u_step', step);
+        set(gl, gather, 'u_list', !!list);
+        gl.bindVertexArray(this.pointsVao);
+        gl.drawArrays(gl.POINTS, first, count);
+        this.stats.gatherPoints += count;
+      }
+      // line 11: DrawSlice(b, s), attenuating the buffer by blending (skipping: over the texels
+      // whose bilinear density can be > 0; an empty slice attenuates nothing)
+      let quads = [0, 1];
+      if (plan) {
+        quads = [plan.quadOffsets[k], plan.quadOffsets[k + 1] - plan.quadOffsets[k]];
+        if (!quads[1]) continue;
+      }
       gl.bindFramebuffer(gl.FRAMEBUFFER, buf.fbo);
       gl.viewport(0, 0, g.size[0], g.size[1]);
       gl.useProgram(drawSlice.prog);
       set(gl, drawSlice, 'u_slice', k);
       set(gl, drawSlice, 'u_step', step);
-      gl.bindVertexArray(quad);
+      gl.bindVertexArray(plan ? this.drawVao : quad);
       gl.enable(gl.BLEND);
-      gl.drawArrays(gl.TRIANGLES, 0, 6);
+      gl.drawArrays(gl.TRIANGLES, quads[0] * 6, quads[1] * 6);
       gl.disable(gl.BLEND);
+      drawn++;
     }
     gl.bindVertexArray(null);
     this.stats.lightPasses++;
-    this.stats.lightSlices += g.count;
+    this.stats.lightSlices += drawn;
+    this.stats.last = { ...this.stats.last, gatherPoints: this.stats.gatherPoints - points0, lightSlices: drawn };
     this.litValid = true;
   }
 
@@ -268,17 +344,31 @@ export class Renderer {
     const others = [0, 1, 2].filter((a) => a !== m);
     const planes = Array.from({ length: slices }, (_, i) => ((i + 0.5) * n[m]) / slices);
     const order = planes.map((p, i) => [-Math.abs(p - camera.eye[m]), i]).sort((a, b) => a[0] - b[0] || a[1] - b[1]).map((x) => x[1]);
-    const corners = new Float32Array(slices * 18);
+    let rects;                                          // per plane: voxel rectangles lo1, hi1, lo2, hi2
+    if (this.skip) {
+      const key = `${this.occupancy.version}/${m}/${slices}`;
+      if (!this.views_ || this.views_.key !== key) this.views_ = { key, rects: viewQuads(this.occupancy, m, planes) };
+      rects = this.views_.rects;
+    } else {
+      const all = Float32Array.of(0, n[others[0]], 0, n[others[1]]);
+      rects = planes.map(() => all);
+    }
+    const quads = order.reduce((q, idx) => q + rects[idx].length / 4, 0);
+    const corners = new Float32Array(quads * 18);
     const square = [[0, 0], [1, 0], [0, 1], [0, 1], [1, 0], [1, 1]];
-    order.forEach((idx, s) => {
-      square.forEach(([c1, c2], v) => {
-        const o = s * 18 + v * 3;
-        corners[o + m] = planes[idx];
-        corners[o + others[0]] = c1 * n[others[0]];
-        corners[o + others[1]] = c2 * n[others[1]];
-      });
-    });
-    return { corners, m, spacing: n[m] / slices };
+    let s = 0;
+    for (const idx of order) {
+      const r = rects[idx];
+      for (let q = 0; q < r.length; q += 4, s++) {
+        square.forEach(([c1, c2], v) => {
+          const o = s * 18 + v * 3;
+          corners[o + m] = planes[idx];
+          corners[o + others[0]] = r[q + c1];
+          corners[o + others[1]] = r[q + 2 + c2];
+        });
+      }
+    }
+    return { corners, quads, m, spacing: n[m] / slices };
   }
 
   /** Draw one frame onto the canvas: light pass when needed, view pass, sky colour, sRGB. */
@@ -290,7 +380,7 @@ export class Renderer {
     gl.viewport(0, 0, width, height);
     gl.clearColor(0, 0, 0, 0);
     gl.clear(gl.COLOR_BUFFER_BIT);
-    const { corners, m, spacing } = this._sliceCorners(camera, slices);
+    const { corners, quads, m, spacing } = this._sliceCorners(camera, slices);
     const prog = this.views[s.mode === 'unlit' ? 'unlit' : s.mode === 'single' ? 'single' : 'lit'];
     gl.useProgram(prog.prog);
     if (!this.sliceVao.has(prog)) {
@@ -316,9 +406,11 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, s.mode === 'unlit' ? this.density : this.lit);
     gl.enable(gl.BLEND);
     gl.blendFunc(gl.ONE, gl.ONE_MINUS_SRC_ALPHA);
-    gl.drawArrays(gl.TRIANGLES, 0, slices * 6);
+    if (quads) gl.drawArrays(gl.TRIANGLES, 0, quads * 6);
     gl.disable(gl.BLEND);
     this.stats.viewPasses++;
+    this.stats.viewQuads += quads;
+    this.stats.last = { ...this.stats.last, viewQuads: quads };
     // the image over the sky, onto the canvas
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
     gl.viewport(0, 0, width, height);

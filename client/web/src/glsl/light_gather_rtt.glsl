@@ -13,11 +13,27 @@ uniform int u_slice;                // index along m
 
 #if defined VERTEX_SHADER
 uniform vec2 u_atlas_size;
+uniform bool u_list;                // false: one point per voxel of the slice; true: the cells of u_cells
+uniform highp isampler2D u_cells;   // skipping (src/skip.js): cell origins along the other two axes
+uniform ivec2 u_cell_size;          // a cell's voxels along the other two axes
 flat out ivec2 v_a;                 // the voxel's coordinates along the two other axes
 void main()
 {
     int n0 = u_grid[u_others.x];
     ivec2 a = ivec2(gl_VertexID % n0, gl_VertexID / n0);
+    if (u_list) {
+        int per = u_cell_size.x * u_cell_size.y;
+        int cell = gl_VertexID / per;
+        int w = gl_VertexID - cell * per;
+        int width = textureSize(u_cells, 0).x;
+        a = texelFetch(u_cells, ivec2(cell % width, cell / width), 0).xy + ivec2(w % u_cell_size.x, w / u_cell_size.x);
+        if (a.x >= n0 || a.y >= u_grid[u_others.y]) {      // a cell past the slice's edge (odd sides)
+            v_a = a;
+            gl_Position = vec4(2.0, 2.0, 0.0, 1.0);         // clipped: no fragment
+            gl_PointSize = 1.0;
+            return;
+        }
+    }
     ivec3 v;
     v[u_axis] = u_slice;
     v[u_others.x] = a.x;

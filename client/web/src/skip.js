@@ -1,0 +1,199 @@
+// Skipping what is empty, for the page: client/renderer.py's skip_empty in JS.
+//
+// * Occupancy: the max density per brick (BRICK x BRICK voxels in x and y, one tile in z),
+//   recomputed only for the tiles an upload changed.
+// * Light pass: the gather runs only over the voxels whose lit texel can reach an image (the
+//   occupied bricks grown by one brick in all three axes; the rest of the lit atlas is cleared to
+//   (0, 0, 0, 0), alpha 0 being every empty voxel's), a slice wholly within that set as the plane;
+//   DrawSlice only over the buffer texels whose bilinear density can be > 0 (the slice's occupied
+//   cells grown by one cell, one quad per run of cells in a row); an empty slice attenuates nothing.
+// * View pass: each plane only where a trilinear fetch can see an occupied voxel (the occupied cells
+//   of the two voxel slices it samples, grown by a cell): one quad over their box when they fill at
+//   least half of it, else one quad per run of cells in a row.
+// What is left out contributes exactly nothing (alpha 0, or a blend by 1 - 0), so the picture is
+// Algorithm 1's.  No DOM, no WebGL: node's test runner checks it against brute force.
+export const BRICK = 2;
+
+/** Brick maxima of a layout's density, by tile. */
+export class Occupancy {
+  constructor(layout) {
+    const { nx, ny, nz, cols } = layout;
+    Object.assign(this, { nx, ny, nz, cols, bx: Math.ceil(nx / BRICK), by: Math.ceil(ny / BRICK) });
+    this.max = new Float32Array(nz * this.by * this.bx);
+    this.version = 0;                                   // bumped by every change: the plans' cache key
+    this._mask = null;
+  }
+
+  /** Tile z's brick maxima from `src` (its row j at offset + j * stride, nx values). */
+  setTile(z, src, offset = 0, stride = this.nx) {
+    const { nx, ny, bx, by } = this;
+    if (!(Number.isInteger(z) && z >= 0 && z < this.nz)) throw new RangeError(`tile ${z} outside 0..${this.nz - 1}`);
+    const base = z * by * bx;
+    const out = this.max;
+    out.fill(0, base, base + by * bx);
+    for (let j = 0; j < ny; j++) {
+      const row = offset + j * stride;
+      const b = base + Math.floor(j / BRICK) * bx;
+      for (let i = 0; i < nx; i++) {
+        const v = src[row + i];
+        const q = b + Math.floor(i / BRICK);
+        if (v > out[q]) out[q] = v;
+      }
+    }
+    this.version++;
+    this._mask = null;
+  }
+
+  /** Every tile from the whole atlas image (`width` texels a row). */
+  setAtlas(density, width) {
+    for (let z = 0; z < this.nz; z++) this.setTile(z, density, Math.floor(z / this.cols) * this.ny * width + (z % this.cols) * this.nx, width);
+  }
+
+  /** Occupied bricks, Uint8Array (nz, by, bx). */
+  mask() {
+    if (!this._mask) this._mask = Uint8Array.from(this.max, (v) => (v > 0 ? 1 : 0));
+    return this._mask;
+  }
+}
+
+/** `data` (a C-order array of `shape`) grown by one cell along `axes` (all of them: the full neighbourhood). */
+export function dilate(data, shape, axes = shape.map((_, i) => i)) {
+  let out = Uint8Array.from(data);
+  for (const axis of axes) {
+    const stride = shape.slice(axis + 1).reduce((a, b) => a * b, 1);
+    const len = shape[axis];
+    const grown = Uint8Array.from(out);
+    for (let i = 0; i < out.length; i++) {
+      if (!out[i]) continue;
+      const c = Math.floor(i / stride) % len;
+      if (c > 0) grown[i - stride] = 1;
+      if (c < len - 1) grown[i + stride] = 1;
+    }
+    out = grown;
+  }
+  return out;
+}
+
+/**
+ * A brick mask (nz, by, bx) as voxel slices along axis m: {data (n_m, c1, c2), nm, c1, c2, size},
+ * c1 and c2 the cells along the other two axes (increasing), size their sides in voxels.
+ */
+export function cellsAlong(mask, occ, m) {
+  const { nx, ny, nz, bx, by } = occ;
+  let nm, c1, c2, size;
+  if (m === 2) [nm, c1, c2, size] = [nz, bx, by, [BRICK, BRICK]];
+  else if (m === 0) [nm, c1, c2, size] = [nx, by, nz, [BRICK, 1]];
+  else [nm, c1, c2, size] = [ny, bx, nz, [BRICK, 1]];
+  const data = new Uint8Array(nm * c1 * c2);
+  for (let k = 0; k < nm; k++) {
+    for (let a = 0; a < c1; a++) {
+      for (let b = 0; b < c2; b++) {
+        let v;
+        if (m === 2) v = mask[(k * by + b) * bx + a];
+        else if (m === 0) v = mask[(b * by + a) * bx + Math.floor(k / BRICK)];
+        else v = mask[(b * by + Math.floor(k / BRICK)) * bx + a];
+        data[(k * c1 + a) * c2 + b] = v;
+      }
+    }
+  }
+  return { data, nm, c1, c2, size };
+}
+
+/** Runs of set cells along c1 in each row b of one slice (c1, c2): [a0, a1, b] with a1 exclusive. */
+function runs(slice, c1, c2) {
+  const out = [];
+  for (let b = 0; b < c2; b++) {
+    let a = 0;
+    while (a < c1) {
+      if (!slice[a * c2 + b]) { a++; continue; }
+      const a0 = a;
+      while (a < c1 && slice[a * c2 + b]) a++;
+      out.push([a0, a, b]);
+    }
+  }
+  return out;
+}
+
+/**
+ * The light pass's work when skipping, for the geometry `g` (src/camera.js lightGeometry):
+ * {cellSize, whole (per slice k: gather the plane), origins (Int32Array, pairs: the voxel origins of
+ * the cells to gather, slice by slice), cellOffsets (n_m + 1, in cells), quads (Float32Array of
+ * DrawSlice's clip-space corners, 12 a quad), quadOffsets (n_m + 1, in quads)}.
+ */
+export function lightPlan(occ, g) {
+  const mask = occ.mask();
+  const shape = [occ.nz, occ.by, occ.bx];
+  const cells = cellsAlong(mask, occ, g.axis);
+  const reach = cellsAlong(dilate(mask, shape), occ, g.axis);
+  const { nm, c1, c2, size } = cells;
+  const per = c1 * c2;
+  const whole = new Uint8Array(nm);
+  const origins = [];
+  const cellOffsets = new Int32Array(nm + 1);
+  const corners = [];
+  const quadOffsets = new Int32Array(nm + 1);
+  const clip = (j, c, steps) => ((size[j] * c - g.lo[j] + steps * g.shift[j]) * g.scale) / g.size[j] * 2 - 1;
+  for (let k = 0; k < nm; k++) {
+    const r = reach.data.subarray(k * per, (k + 1) * per);
+    let count = 0;
+    for (let i = 0; i < per; i++) count += r[i];
+    if (count === per) whole[k] = 1;
+    else if (count) {
+      for (let i = 0; i < per; i++) if (r[i]) origins.push(Math.floor(i / c2) * size[0], (i % c2) * size[1]);
+    }
+    cellOffsets[k + 1] = origins.length / 2;
+    // DrawSlice: the occupied cells grown by one (a cell past each edge of the slice too)
+    const padded = new Uint8Array((c1 + 2) * (c2 + 2));
+    const src = cells.data.subarray(k * per, (k + 1) * per);
+    for (let a = 0; a < c1; a++) for (let b = 0; b < c2; b++) padded[(a + 1) * (c2 + 2) + b + 1] = src[a * c2 + b];
+    const grown = dilate(padded, [c1 + 2, c2 + 2]);
+    const steps = (k - g.first) * g.step;
+    for (const [a0, a1, b] of runs(grown, c1 + 2, c2 + 2)) {
+      const [lo1, hi1, lo2, hi2] = [clip(0, a0 - 1, steps), clip(0, a1 - 1, steps), clip(1, b - 1, steps), clip(1, b, steps)];
+      corners.push(lo1, lo2, hi1, lo2, lo1, hi2, lo1, hi2, hi1, lo2, hi1, hi2);
+    }
+    quadOffsets[k + 1] = corners.length / 12;
+  }
+  return { cellSize: size, whole, origins: Int32Array.from(origins), cellOffsets, quads: Float32Array.from(corners), quadOffsets };
+}
+
+/**
+ * The view pass's quads when skipping, for `planes` (positions along m, any order): per plane, a
+ * Float32Array of voxel rectangles (lo1, hi1, lo2, hi2) over the other two axes (increasing).
+ */
+export function viewQuads(occ, m, planes) {
+  const n = [occ.nx, occ.ny, occ.nz];
+  const others = [0, 1, 2].filter((a) => a !== m);
+  const [n1, n2] = [n[others[0]], n[others[1]]];
+  const cells = cellsAlong(occ.mask(), occ, m);
+  const { nm, c1, c2, size: [s1, s2] } = cells;
+  const per = c1 * c2;
+  const memo = new Map();
+  return planes.map((p) => {
+    const k0 = Math.min(nm - 1, Math.max(0, Math.floor(p - 0.5)));
+    const k1 = Math.min(k0 + 1, nm - 1);
+    const key = k0 * nm + k1;
+    if (memo.has(key)) return memo.get(key);
+    const both = new Uint8Array(per);
+    for (let i = 0; i < per; i++) both[i] = cells.data[k0 * per + i] | cells.data[k1 * per + i];
+    const seen = dilate(both, [c1, c2]);
+    let count = 0, a0 = c1, a1 = -1, b0 = c2, b1 = -1;
+    for (let i = 0; i < per; i++) {
+      if (!seen[i]) continue;
+      const a = Math.floor(i / c2), b = i % c2;
+      count++;
+      a0 = Math.min(a0, a); a1 = Math.max(a1, a); b0 = Math.min(b0, b); b1 = Math.max(b1, b);
+    }
+    let rects;
+    if (!count) rects = new Float32Array(0);
+    else if (2 * count >= (a1 - a0 + 1) * (b1 - b0 + 1)) {
+      rects = Float32Array.of(a0 * s1, Math.min((a1 + 1) * s1, n1), b0 * s2, Math.min((b1 + 1) * s2, n2));
+    } else {
+      const out = [];
+      for (const [r0, r1, b] of runs(seen, c1, c2)) out.push(r0 * s1, Math.min(r1 * s1, n1), b * s2, Math.min((b + 1) * s2, n2));
+      rects = Float32Array.from(out);
+    }
+    memo.set(key, rects);
+    return rects;
+  });
+}
