@@ -188,6 +188,7 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, mode, nor
             shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / f"page-{mode}-{normalisation}.png")
         assert state["hashOk"] is True and state["mismatches"] == 0 and state["codec"] == "CODEC_ATLAS"
         assert not state["error"], state["error"]
+        assert state["decoder"] == "worker"         # decoded off the main thread, under the page's CSP
         skipped = state["stats"]["last"]
         # the same tick drawn without skipping what is empty (#skip=0's path): the same picture, more work
         page.evaluate("() => { window.flatcloud.skip = false; }")
@@ -269,7 +270,8 @@ def test_page_resyncs_after_a_server_restart(tmp_path, browser, scene_file):
 
 
 def test_page_over_tls(tmp_path, browser, scene_file):
-    """With --tls-cert the page is https:// and it opens wss:// back to the same port."""
+    """With --tls-cert the page is https:// and it opens wss:// back to the same port (decoding on the main
+    thread here, #worker=0: the path where no worker starts, checked by the same hashes)."""
     key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
     subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
                     "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True)
@@ -279,9 +281,10 @@ def test_page_over_tls(tmp_path, browser, scene_file):
         page = context.new_page()
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"https://127.0.0.1:{port}/")
+        page.goto(f"https://127.0.0.1:{port}/#worker=0")
         state = _wait(page, "s.shownTick !== null && s.hashOk === true", "the weather over TLS", errors)
         assert page.evaluate("() => location.protocol") == "https:" and state["mismatches"] == 0
+        assert state["decoder"] == "main thread" and not state["error"], state["error"]
     finally:
         context.close()
         server.terminate()
@@ -313,6 +316,7 @@ def test_page_cell_codec_replica_picture_and_scene_updates(tmp_path, browser, sc
         tick, shown = state["shownTick"], state["shownHash"]
         image = _canvas_srgb(page, tmp_path / "canvas-cells.png")
         assert state["codec"] == "CODEC_CELLS" and state["hashOk"] is True and state["mismatches"] == 0, state
+        assert state["decoder"] == "worker", state["decoder"]
         assert state["hashes"][str(tick)] == shown and not state["error"]
 
         page.evaluate("() => { window.flatcloud.hold = false; }")

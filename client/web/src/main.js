@@ -1,15 +1,17 @@
 // The page: the weather of the server it was loaded from, in a WebGL2 canvas.
 //
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
-// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0
+// &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0&worker=0
 // (codec: force one; by default the page asks for the cell codec, then the atlas codec; skip=0:
-// draw every slice whole, as before empty space was skipped, for comparisons).
+// draw every slice whole, as before empty space was skipped; worker=0: decode on the main thread,
+// as before the decoding worker; both for comparisons).
 // The weather's light (Welcome and SceneUpdate) is followed unless light/albedo/extinction are given.
 // Without a token the page connects without one and asks for it if the server refuses.
 // State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
 import schema from '../../../proto/flatcloud.proto';
 import { frameCodec } from './wire.js';
 import { ready, toHex } from './codec.js';
+import { InlineDecoder, WorkerDecoder } from './decoder.js';
 import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
 import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
@@ -35,6 +37,7 @@ const state = {
   hashes: {}, fps: 0, bytesPerS: 0, ratio: 0, decodeMs: { keyframe: [], delta: [] },
   frames: 0, mismatches: 0, settings: null, slices: null, error: null, stats: null, counts: null,
   codec: null, light: null, sceneUpdates: 0, cellMs: null,   // the Welcome's codec, the weather's light, cell decode parts
+  decoder: null, densityMs: [],                         // where frames decode (worker or main thread); ms of the density conversion
   hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
   skip: params.get('skip') !== '0',                     // skip what is empty (client/web/src/skip.js)
 };
@@ -54,7 +57,9 @@ function show(text, kind) {
 const codec = frameCodec(schema);
 const wsUrl = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/`;
 let renderer = null;
-let dirty = null;                                       // null: nothing; 'all'; or a Set of tiles
+// what the decoder sent for frames whose hash matched, not drawn yet: {tick, hash, all (the whole
+// atlas image) or null, tiles (z -> that tile's density)}
+let pending = null;
 const traffic = [];                                     // [time ms, wire bytes, raw bytes]
 
 function codecsWanted() {
@@ -78,10 +83,22 @@ function followLight(light) {
   if (renderer) renderer.litValid = false;
 }
 
+function decoder() {
+  if (params.get('worker') !== '0') {
+    try {
+      return new WorkerDecoder(new URL('decoder.js', import.meta.url));
+    } catch (e) {
+      state.error = `no decoding worker here (${e.message}): decoding on the main thread`;
+    }
+  }
+  return new InlineDecoder();
+}
+
 const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
   status: (text, kind) => show(text, kind),
   welcome: (welcome) => {
     state.epoch = welcome.epoch;
+    pending = null;                                     // a new timeline (maybe another layout) starts from its keyframe
     const gl = canvas.getContext('webgl2', { antialias: false, preserveDrawingBuffer: true, alpha: false });
     try {
       if (!gl) throw new Error('this browser has no WebGL2');
@@ -105,30 +122,47 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
   },
   frame: (f) => {
     state.tick = f.tick;
-    state.hash = toHex(f.replica.hash);
+    state.hash = toHex(f.hash);
     state.hashOk = f.hashOk;
     state.counts = { ...stream.counts };
-    const raw = f.replica.sizes.atlasBytes;
-    traffic.push([performance.now(), f.wireBytes, raw]);
+    traffic.push([performance.now(), f.wireBytes, f.atlasBytes]);
     const ms = state.decodeMs[f.kind];
     ms.push(f.decodeMs);
-    if (f.replica.times) state.cellMs = { ...f.replica.times };
     if (ms.length > 100) ms.shift();
+    if (f.times) state.cellMs = { ...f.times };
     if (!f.hashOk) {
       state.mismatches++;
-      return;                                           // never shown: a keyframe was asked for
+      return;                                           // never shown (no density came): a keyframe was asked for
     }
+    state.densityMs.push(f.densityMs);
+    if (state.densityMs.length > 100) state.densityMs.shift();
     state.hashes[f.tick] = state.hash;
     const keys = Object.keys(state.hashes);
     if (keys.length > HASH_HISTORY) delete state.hashes[keys[0]];
-    if (f.kind === 'keyframe' || dirty === 'all') dirty = 'all';
+    if (f.kind === 'keyframe') pending = { all: f.density, tiles: new Map() };
     else {
-      dirty = dirty ?? new Set();
-      for (const z of f.tiles) dirty.add(z);
+      pending = pending ?? { all: null, tiles: new Map() };
+      const { nx, ny } = stream.welcome.scene.atlas;
+      f.tiles.forEach((z, i) => {
+        const tile = f.density.subarray(i * nx * ny, (i + 1) * nx * ny);
+        if (pending.all) writeTile(pending.all, z, tile);
+        else pending.tiles.set(z, tile);
+      });
     }
+    pending.tick = f.tick;
+    pending.hash = state.hash;
     if (state.status !== 'ok') show('', 'ok');
   },
-}, 'browser', codecsWanted());
+}, 'browser', codecsWanted(), decoder());
+state.decoder = stream.decoder.where;
+
+/** A tile's density into the whole atlas image not uploaded yet. */
+function writeTile(all, z, tile) {
+  const { nx, ny, cols } = stream.welcome.scene.atlas;
+  const width = cols * nx;
+  const r0 = Math.floor(z / cols) * ny, c0 = (z % cols) * nx;
+  for (let j = 0; j < ny; j++) all.set(tile.subarray(j * nx, (j + 1) * nx), (r0 + j) * width + c0);
+}
 
 function initialSettings(light) {
   const dir = numbers(params.get('light'), 3) ?? (light ? [light.dir_x, light.dir_y, light.dir_z] : [0.4, 0.3, 0.87]);
@@ -222,14 +256,13 @@ let fpsStart = performance.now();
 
 function draw(now) {
   requestAnimationFrame(draw);
-  if (!renderer || !stream.replica) return;
-  const replica = stream.replica;
-  if (dirty && replica.valid && !state.hold) {            // only a replica whose hash matched is shown
-    if (dirty === 'all') renderer.uploadAtlas(replica.density());
-    else for (const z of dirty) renderer.uploadTile(z, replica.density(z));
-    dirty = null;
-    state.shownTick = replica.tick;
-    state.shownHash = toHex(replica.hash);
+  if (!renderer) return;
+  if (pending && !state.hold) {                           // only what a matching hash brought is shown
+    if (pending.all) renderer.uploadAtlas(pending.all);
+    for (const [z, tile] of pending.tiles) renderer.uploadTile(z, tile);
+    state.shownTick = pending.tick;
+    state.shownHash = pending.hash;
+    pending = null;
   }
   if (state.shownTick === null) return;
   if (renderer.skip !== state.skip) { renderer.skip = state.skip; renderer.litValid = false; }
@@ -265,7 +298,7 @@ function updateHud(now) {
     `tick ${state.tick}   epoch ${state.epoch}   ${state.codec === CODECS.cells ? 'cell' : 'atlas'} codec`,
     `${(state.bytesPerS / 1024).toFixed(1)} KiB/s   compression ${state.ratio.toFixed(1)}x`,
     `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
-    `${state.fps.toFixed(1)} fps   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe`,
+    `${state.fps.toFixed(1)} fps   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
     `${s.mode} / ${s.normalisation}   ${state.slices ?? currentSlices()} slices`,
   ];
   hud.innerHTML = lines.join('\n');

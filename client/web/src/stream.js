@@ -2,8 +2,9 @@
 // Hello, Welcome, a keyframe, deltas; every frame hash-checked; a keyframe asked
 // for when one fails; reconnects with backoff; a refused token is final until the
 // user gives another.  The browser answers WebSocket pings by itself.
-import { AtlasReplica, CodecError } from './codec.js';
-import { CellReplica } from './cell_replica.js';
+// Decoding goes to a decoder (src/decoder.js: a Web Worker, or the same code inline), in order;
+// the Stream posts frames as they come and follows the replies.
+import { InlineDecoder, newReplica } from './decoder.js';
 import { PROTOCOL_VERSION } from './wire.js';
 
 export const BACKOFF_FIRST_MS = 250;
@@ -16,11 +17,14 @@ const FRAMES = { CODEC_ATLAS: { keyframe: 'keyframe', delta: 'delta' }, CODEC_CE
 
 /**
  * Events go to `handlers`: status(text, kind) with kind 'ok' | 'wait' | 'down' | 'refused',
- * welcome(welcome), scene(scene, tick), frame({kind, tick, tiles, wireBytes, decodeMs, hashOk, replica}).
+ * welcome(welcome), scene(scene, tick), frame({kind, tick, tiles, hashOk, hash, wireBytes, decodeMs, densityMs,
+ * times, atlasBytes, density}): density (float32 in [0, 1]: the whole atlas image for a keyframe, else the
+ * listed tiles one after another) only where the hash matched.
  * `codecs` lists the codecs the page accepts, preferred first (Hello.codecs); the Welcome says which it got.
+ * `decoder`: where frames decode (src/decoder.js; inline by default).
  */
 export class Stream {
-  constructor(url, codec, token, handlers, name = 'browser', codecs = [CODECS.cells, CODECS.atlas]) {
+  constructor(url, codec, token, handlers, name = 'browser', codecs = [CODECS.cells, CODECS.atlas], decoder = new InlineDecoder()) {
     this.url = url;
     this.codec = codec;
     this.codecs = codecs;
@@ -30,7 +34,8 @@ export class Stream {
     this.name = name;
     this.backoff = BACKOFF_FIRST_MS;
     this.ws = null;
-    this.replica = null;
+    this.decoder = decoder;
+    this.generation = 0;                                // bumped by each Welcome: replies of an older one are stale
     this.welcome = null;
     this.stopped = false;
     this.timer = null;
@@ -78,8 +83,7 @@ export class Stream {
 
   _closed(ev) {
     if (this.ws && this.ws !== ev.target) return;      // an old socket (retry replaced it)
-    this.ws = null;
-    if (this.replica) this.replica.valid = false;      // a new connection starts from a keyframe
+    this.ws = null;                                    // a new connection starts from a keyframe (its Welcome resets the decoder)
     const refused = this.session?.refused;
     if (refused && FATAL.has(refused.code)) {
       const what = refused.code === 'UNAUTHORIZED' ? 'the server refused the token' : 'the server speaks another protocol version';
@@ -130,29 +134,21 @@ export class Stream {
         return this._violation('UNEXPECTED_MESSAGE', `the server picked ${message.codec}, this page listed ${this.codecs.join(', ')}`);
       }
       try {
-        if (picked === CODECS.cells) this.replica = new CellReplica(layout, message.scene);    // a new weather timeline
-        else if (!(this.replica instanceof AtlasReplica) || JSON.stringify(this.replica.layout) !== JSON.stringify(layout)) {
-          this.replica = new AtlasReplica(layout);
-        }
+        newReplica(picked, layout, message.scene);      // checked here, at once; the decoder makes its own
       } catch (e) {
         return this._violation('BAD_FRAME', e.message);
       }
+      this.generation++;
+      this._decode({ op: 'reset', codec: picked, layout, scene: message.scene }, () => {});   // a new weather timeline
       this.atlasCodec = picked;
-      this.replica.valid = false;
       this.welcome = message;
       s.state = 'keyframe';
       this.handlers.welcome?.(message);
       return;
     }
     if (body === 'scene_update') {
-      if (this.replica instanceof CellReplica) {
-        try {
-          this.replica.sceneUpdate(message.tick, message.scene);    // governs the steps from message.tick on
-        } catch (e) {
-          if (!(e instanceof CodecError)) throw e;
-          return this._violation(e.code, e.message);
-        }
-      }
+      // the cell codec's: governs the steps from message.tick on (in order with the frames)
+      this._decode({ op: 'scene', tick: message.tick, scene: message.scene }, () => {});
       this.handlers.scene?.(message.scene, message.tick);
       return;
     }
@@ -160,31 +156,42 @@ export class Stream {
     if (!kind) return this._violation('UNEXPECTED_MESSAGE', `unexpected ${body} (codec ${this.atlasCodec})`);
     if (s.state === 'keyframe' && kind !== 'keyframe') return;   // waiting for the keyframe: deltas are dropped
     s.gotFrame = true;
-    const t0 = performance.now();
-    let applied;
-    try {
-      applied = this.replica.apply(message, kind);
-    } catch (e) {
-      if (!(e instanceof CodecError)) throw e;
+    s.state = 'streaming';                               // the deltas after it go to the decoder too, which drops them after a failure
+    this._decode({ op: 'frame', message, kind }, (applied) => {
+      if (applied.dropped) return;
+      this.counts[kind === 'keyframe' ? 'keyframes' : 'deltas']++;
+      if (applied.hashOk) this.backoff = BACKOFF_FIRST_MS;
+      else {
+        this.counts.mismatches++;
+        this._askKeyframe(s, 'hash mismatch');
+      }
+      this.handlers.frame?.({ ...applied, wireBytes });
+    }, (e) => {
       this.counts.refusedFrames++;
-      this._askKeyframe(e.message);
-      return;
-    }
-    const decodeMs = performance.now() - t0;
-    this.counts[kind === 'keyframe' ? 'keyframes' : 'deltas']++;
-    if (applied.hashOk) {
-      s.state = 'streaming';
-      this.backoff = BACKOFF_FIRST_MS;
-    } else {
-      this.counts.mismatches++;
-      this._askKeyframe('hash mismatch');
-    }
-    this.handlers.frame?.({ ...applied, wireBytes, decodeMs, replica: this.replica });
+      this._askKeyframe(s, e.message);
+    });
   }
 
-  _askKeyframe(reason) {
-    this.session.state = 'keyframe';
-    this.replica.valid = false;
+  /**
+   * One request to the decoder; `done(reply)` runs if the connection that asked is still the one
+   * (a Welcome since makes it stale).  A refused payload goes to `refused(error)`, by default a violation.
+   */
+  _decode(req, done, refused = (e) => this._violation(e.code, e.message)) {
+    const generation = this.generation;
+    const session = this.session;
+    this.decoder.request(req).then((reply) => {
+      if (generation !== this.generation || session !== this.session) return;
+      if (reply.error) refused(reply.error);
+      else done(reply);
+    }, (e) => {
+      this.handlers.status?.(`cannot decode the weather: ${e.message}`, 'down');
+      this.handlers.error?.(e);
+    });
+  }
+
+  _askKeyframe(session, reason) {
+    if (session.state === 'keyframe') return;           // asked already: the decoder drops what was sent before
+    session.state = 'keyframe';
     this.counts.keyframeRequests++;
     this._send('keyframe_request', { reason: reason.slice(0, 200) });
   }
