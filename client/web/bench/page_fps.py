@@ -1,8 +1,11 @@
 """The browser viewer's numbers in one run: fps in headless Chromium (SwiftShader WebGL2),
-decode ms per tick and bytes/s, for each scene and codec (the page's ``#codec=``), beside
-``flatcloud bench render`` (moderngl on llvmpipe).
+decode ms per tick and bytes/s, for each scene, codec (the page's ``#codec=``) and variant
+(``before``: ``#skip=0&worker=0``, every slice whole and decoding on the main thread; ``after``:
+the page as it is, skipping what is empty, decoding in its worker), beside ``flatcloud bench
+render`` (moderngl on llvmpipe).
 
-    .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--codecs atlas,cells] [--seconds 15]
+    .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--codecs atlas,cells]
+        [--variants before,after] [--seconds 15]
 
 Prints a table and writes out/bench/page.json.  Needs Debian's chromium and a built page (make web).
 """
@@ -24,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT / "tests"))
 from helpers import start_daemon  # noqa: E402
 
+VARIANTS = {"before": "&skip=0&worker=0", "after": ""}
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--no-first-run", "--disable-quic",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
@@ -37,14 +41,14 @@ def sample(page, seconds: float) -> list[float]:
     return fps
 
 
-def measure(browser, port: int, scene: str, codec: str, seconds: float, size: int) -> dict:
+def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: float, size: int) -> dict:
     page = browser.new_page(viewport={"width": size, "height": size})
     try:
-        page.goto(f"http://127.0.0.1:{port}/#codec={codec}")
-        deadline = time.monotonic() + 120
+        page.goto(f"http://127.0.0.1:{port}/#codec={codec}{VARIANTS[variant]}")
+        deadline = time.monotonic() + 180
         while not page.evaluate("() => window.flatcloud && window.flatcloud.shownTick !== null && window.flatcloud.frames > 3"):
             if time.monotonic() > deadline:
-                raise RuntimeError(f"{scene}: the page showed nothing in 120 s")
+                raise RuntimeError(f"{scene}: the page showed nothing in 180 s")
             time.sleep(0.5)
         streaming = sample(page, seconds)           # a light pass for every new tick, a view pass per frame
         page.evaluate("() => { window.flatcloud.hold = true; }")
@@ -53,7 +57,10 @@ def measure(browser, port: int, scene: str, codec: str, seconds: float, size: in
         st = page.evaluate("() => window.flatcloud")
     finally:
         page.close()
-    return {"scene": scene, "codec": st["codec"], "image": size, "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:]),
+    if st["error"]:
+        raise RuntimeError(f"{scene} {codec} {variant}: the page says {st['error']}")
+    return {"scene": scene, "codec": st["codec"], "variant": variant, "decoder": st["decoder"], "skip": st["skip"], "image": size,
+            "last_pass": st["stats"]["last"], "density_ms": statistics.median(st["densityMs"] or [float("nan")]), "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:]),
             "fps_view_only": statistics.median(held[1:]), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
             "decode_ms_keyframe": statistics.median(st["decodeMs"]["keyframe"] or [float("nan")]),
             "compression": st["ratio"], "kib_per_s": st["bytesPerS"] / 1024, "ticks_seen": st["counts"]["deltas"] + st["counts"]["keyframes"]}
@@ -63,6 +70,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenes", default="default,server/scenes/sky.toml")
     p.add_argument("--codecs", default="atlas,cells")
+    p.add_argument("--variants", default="before,after")
     p.add_argument("--seconds", type=float, default=15.0)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--out", default="out/bench/page.json")
@@ -76,8 +84,9 @@ def main() -> int:
             server, (port,) = start_daemon(folder, "--port", "0", *([] if scene == "default" else [scene]))
             try:
                 for codec in a.codecs.split(","):
-                    rows.append(measure(browser, port, scene, codec, a.seconds, a.size))
-                    print(json.dumps(rows[-1]), flush=True)
+                    for variant in a.variants.split(","):
+                        rows.append(measure(browser, port, scene, codec, variant, a.seconds, a.size))
+                        print(json.dumps(rows[-1]), flush=True)
             finally:
                 server.terminate()
                 server.wait(timeout=30)
@@ -86,10 +95,10 @@ def main() -> int:
                              "--repeats", "3", "--out", str(folder / "render-beside-page.json")], capture_output=True, text=True)
     print(render.stdout[-3000:])
     Path(a.out).write_text(json.dumps({"page": rows, "render_stdout": render.stdout}, indent=1))
-    print(f"{'scene':32} {'codec':12} {'fps stream':>10} {'fps view':>9} {'decode delta ms':>16} {'keyframe ms':>12} "
+    print(f"{'scene':32} {'codec':12} {'variant':8} {'fps stream':>10} {'fps view':>9} {'decode delta ms':>16} {'keyframe ms':>12} "
           f"{'KiB/s':>8} {'ratio':>7}")
     for r in rows:
-        print(f"{r['scene']:32} {r['codec']:12} {r['fps_streaming']:10.1f} {r['fps_view_only']:9.1f} {r['decode_ms_delta']:16.2f} "
+        print(f"{r['scene']:32} {r['codec']:12} {r['variant']:8} {r['fps_streaming']:10.1f} {r['fps_view_only']:9.1f} {r['decode_ms_delta']:16.2f} "
               f"{r['decode_ms_keyframe']:12.2f} {r['kib_per_s']:8.1f} {r['compression']:7.1f}")
     return 0
 

@@ -64,7 +64,7 @@ function set(gl, program, name, value) {
     case gl.FLOAT_VEC2: gl.uniform2fv(u.loc, v); break;
     case gl.FLOAT_VEC3: gl.uniform3fv(u.loc, v); break;
     case gl.FLOAT_MAT4: gl.uniformMatrix4fv(u.loc, false, v); break;
-    case gl.INT: case gl.BOOL: case gl.SAMPLER_2D: case gl.INT_SAMPLER_2D: gl.uniform1i(u.loc, v); break;
+    case gl.INT: case gl.BOOL: case gl.SAMPLER_2D: gl.uniform1i(u.loc, v); break;
     case gl.INT_VEC2: gl.uniform2iv(u.loc, v); break;
     case gl.INT_VEC3: gl.uniform3iv(u.loc, v); break;
     default: throw new RendererError(`uniform ${name} of unhandled type 0x${u.type.toString(16)}`);
@@ -121,8 +121,13 @@ export class Renderer {
     this.occupancy = new Occupancy(layout);
     this.plan = null;                                    // the light pass's skipping work {key, ...}
     this.views_ = null;                                  // the view pass's quads {key, rects}
-    this.cells = gl.createTexture();                     // the gather's cell list (RG32I origins)
-    this._cellList(new Int32Array(2));
+    this.gatherVbo = gl.createBuffer();                  // the gather's quads when skipping
+    this.gatherVao = gl.createVertexArray();
+    gl.bindVertexArray(this.gatherVao);
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.gatherVbo);
+    const gatherCorner = gl.getAttribLocation(this.gather.prog, 'in_corner');
+    gl.enableVertexAttribArray(gatherCorner);
+    gl.vertexAttribPointer(gatherCorner, 2, gl.FLOAT, false, 0, 0);
     this.drawVbo = gl.createBuffer();                    // DrawSlice's quads when skipping
     this.drawVao = gl.createVertexArray();
     gl.bindVertexArray(this.drawVao);
@@ -131,21 +136,7 @@ export class Renderer {
     gl.enableVertexAttribArray(corner);
     gl.vertexAttribPointer(corner, 2, gl.FLOAT, false, 0, 0);
     gl.bindVertexArray(null);
-    this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0, gatherPoints: 0, viewQuads: 0, last: {} };
-  }
-
-  _cellList(origins) {
-    const gl = this.gl;
-    const count = Math.max(1, origins.length / 2);
-    const w = Math.min(count, 4096);
-    const h = Math.ceil(count / w);
-    const data = new Int32Array(w * h * 2);
-    data.set(origins);
-    gl.bindTexture(gl.TEXTURE_2D, this.cells);
-    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 4);
-    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RG32I, w, h, 0, gl.RG_INTEGER, gl.INT, data);
-    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
-    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+    this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0, gatherPoints: 0, gatherQuads: 0, viewQuads: 0, last: {} };
   }
 
   _texture(internal, format, w, h, filter) {
@@ -232,7 +223,8 @@ export class Renderer {
       const key = JSON.stringify([this.occupancy.version, g]);
       if (!this.plan || this.plan.key !== key) {
         this.plan = { key, ...lightPlan(this.occupancy, g) };
-        this._cellList(this.plan.origins);
+        gl.bindBuffer(gl.ARRAY_BUFFER, this.gatherVbo);
+        gl.bufferData(gl.ARRAY_BUFFER, this.plan.gather.length ? this.plan.gather : new Float32Array(2), gl.STATIC_DRAW);
         gl.bindBuffer(gl.ARRAY_BUFFER, this.drawVbo);
         gl.bufferData(gl.ARRAY_BUFFER, this.plan.quads.length ? this.plan.quads : new Float32Array(2), gl.STATIC_DRAW);
       }
@@ -261,8 +253,7 @@ export class Renderer {
     set(gl, gather, 'u_shadows_only', s.mode === 'shadows');
     set(gl, gather, 'u_density', 0);
     set(gl, gather, 'u_light_buffer', 1);
-    set(gl, gather, 'u_cells', 2);
-    set(gl, gather, 'u_cell_size', plan ? plan.cellSize : [1, 1]);
+    set(gl, gather, 'u_quads', !!plan);
     gl.useProgram(drawSlice.prog);
     set(gl, drawSlice, 'u_density', 0);
     set(gl, drawSlice, 'u_path', g.path);
@@ -270,35 +261,31 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.activeTexture(gl.TEXTURE1);
     gl.bindTexture(gl.TEXTURE_2D, buf.tex);
-    gl.activeTexture(gl.TEXTURE2);
-    gl.bindTexture(gl.TEXTURE_2D, this.cells);
-    gl.activeTexture(gl.TEXTURE0);
     const points = n[g.others[0]] * n[g.others[1]];
     const quad = this._quadVao(drawSlice);
     gl.blendFunc(gl.ZERO, gl.ONE_MINUS_SRC_ALPHA);
     let drawn = 0;
-    const points0 = this.stats.gatherPoints;
+    const points0 = this.stats.gatherPoints, quads0 = this.stats.gatherQuads;
     for (let step = 0; step < g.count; step++) {
       const k = g.first + step * g.step;
       // lines 4-10: ProjectPixel, gather, SetPixelColor into the lit atlas (skipping: only where
       // the lit texel can reach an image; the transmittance it reads is the same)
-      let first = 0, count = points;
-      const list = plan && !plan.whole[k];
-      if (list) {
-        const per = plan.cellSize[0] * plan.cellSize[1];
-        first = plan.cellOffsets[k] * per;
-        count = plan.cellOffsets[k + 1] * per - first;
-      }
+      const [first, count] = plan ? [plan.gatherOffsets[k] * 6, (plan.gatherOffsets[k + 1] - plan.gatherOffsets[k]) * 6] : [0, points];
       if (count > 0) {
         gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);
         gl.viewport(0, 0, this.width, this.height);
         gl.useProgram(gather.prog);
         set(gl, gather, 'u_slice', k);
         set(gl, gather, 'u_step', step);
-        set(gl, gather, 'u_list', !!list);
-        gl.bindVertexArray(this.pointsVao);
-        gl.drawArrays(gl.POINTS, first, count);
-        this.stats.gatherPoints += count;
+        if (plan) {
+          gl.bindVertexArray(this.gatherVao);
+          gl.drawArrays(gl.TRIANGLES, first, count);
+          this.stats.gatherQuads += count / 6;
+        } else {
+          gl.bindVertexArray(this.pointsVao);
+          gl.drawArrays(gl.POINTS, 0, points);
+          this.stats.gatherPoints += points;
+        }
       }
       // line 11: DrawSlice(b, s), attenuating the buffer by blending (skipping: over the texels
       // whose bilinear density can be > 0; an empty slice attenuates nothing)
@@ -321,7 +308,8 @@ export class Renderer {
     gl.bindVertexArray(null);
     this.stats.lightPasses++;
     this.stats.lightSlices += drawn;
-    this.stats.last = { ...this.stats.last, gatherPoints: this.stats.gatherPoints - points0, lightSlices: drawn };
+    this.stats.last = { ...this.stats.last, gatherPoints: this.stats.gatherPoints - points0,
+      gatherQuads: this.stats.gatherQuads - quads0, gatherVoxels: plan ? plan.voxels : points * g.count, lightSlices: drawn };
     this.litValid = true;
   }
 

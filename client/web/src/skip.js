@@ -4,12 +4,13 @@
 //   recomputed only for the tiles an upload changed.
 // * Light pass: the gather runs only over the voxels whose lit texel can reach an image (the
 //   occupied bricks grown by one brick in all three axes; the rest of the lit atlas is cleared to
-//   (0, 0, 0, 0), alpha 0 being every empty voxel's), a slice wholly within that set as the plane;
+//   (0, 0, 0, 0), alpha 0 being every empty voxel's), as quads over their lit-atlas texels (one per
+//   run of cells in a row, clipped to its tile; a whole tile one quad);
 //   DrawSlice only over the buffer texels whose bilinear density can be > 0 (the slice's occupied
 //   cells grown by one cell, one quad per run of cells in a row); an empty slice attenuates nothing.
 // * View pass: each plane only where a trilinear fetch can see an occupied voxel (the occupied cells
 //   of the two voxel slices it samples, grown by a cell): one quad over their box when they fill at
-//   least half of it, else one quad per run of cells in a row.
+//   least half of it, else one quad per cell (no T-junctions under the projection).
 // What is left out contributes exactly nothing (alpha 0, or a blend by 1 - 0), so the picture is
 // Algorithm 1's.  No DOM, no WebGL: node's test runner checks it against brute force.
 export const BRICK = 2;
@@ -17,8 +18,8 @@ export const BRICK = 2;
 /** Brick maxima of a layout's density, by tile. */
 export class Occupancy {
   constructor(layout) {
-    const { nx, ny, nz, cols } = layout;
-    Object.assign(this, { nx, ny, nz, cols, bx: Math.ceil(nx / BRICK), by: Math.ceil(ny / BRICK) });
+    const { nx, ny, nz, cols, rows } = layout;
+    Object.assign(this, { nx, ny, nz, cols, rows, bx: Math.ceil(nx / BRICK), by: Math.ceil(ny / BRICK) });
     this.max = new Float32Array(nz * this.by * this.bx);
     this.version = 0;                                   // bumped by every change: the plans' cache key
     this._mask = null;
@@ -114,11 +115,30 @@ function runs(slice, c1, c2) {
   return out;
 }
 
+/** The lit-atlas texel rectangle [x0, x1) x [y0, y1) of cells a0..a1 in row b of slice k along m, inside its tile. */
+function atlasRect(occ, m, k, a0, a1, b) {
+  const { nx, ny, cols } = occ;
+  const tile = m === 2 ? k : b;
+  const [ox, oy] = [(tile % cols) * nx, Math.floor(tile / cols) * ny];
+  let x0, x1, y0, y1;
+  if (m === 2) [x0, x1, y0, y1] = [a0 * BRICK, Math.min(a1 * BRICK, nx), b * BRICK, Math.min((b + 1) * BRICK, ny)];
+  else if (m === 0) [x0, x1, y0, y1] = [k, k + 1, a0 * BRICK, Math.min(a1 * BRICK, ny)];
+  else [x0, x1, y0, y1] = [a0 * BRICK, Math.min(a1 * BRICK, nx), k, k + 1];
+  return [ox + x0, ox + x1, oy + y0, oy + y1];
+}
+
+/** Two triangles' clip-space corners (12 numbers) of a rectangle of a `w` x `h` target. */
+function quad(out, [x0, x1, y0, y1], w, h) {
+  const [a, b, c, d] = [x0 / w * 2 - 1, x1 / w * 2 - 1, y0 / h * 2 - 1, y1 / h * 2 - 1];
+  out.push(a, c, b, c, a, d, a, d, b, c, b, d);
+  return (x1 - x0) * (y1 - y0);
+}
+
 /**
  * The light pass's work when skipping, for the geometry `g` (src/camera.js lightGeometry):
- * {cellSize, whole (per slice k: gather the plane), origins (Int32Array, pairs: the voxel origins of
- * the cells to gather, slice by slice), cellOffsets (n_m + 1, in cells), quads (Float32Array of
- * DrawSlice's clip-space corners, 12 a quad), quadOffsets (n_m + 1, in quads)}.
+ * {gather (Float32Array: clip-space corners, 12 a quad, of the lit-atlas rectangles to gather: the
+ * voxels whose lit texel can reach an image), gatherOffsets (n_m + 1, in quads, by slice k), voxels (how many),
+ * quads (DrawSlice's clip-space corners in the light buffer), quadOffsets (n_m + 1, in quads)}.
  */
 export function lightPlan(occ, g) {
   const mask = occ.mask();
@@ -127,9 +147,10 @@ export function lightPlan(occ, g) {
   const reach = cellsAlong(dilate(mask, shape), occ, g.axis);
   const { nm, c1, c2, size } = cells;
   const per = c1 * c2;
-  const whole = new Uint8Array(nm);
-  const origins = [];
-  const cellOffsets = new Int32Array(nm + 1);
+  const [width, height] = [occ.cols * occ.nx, occ.rows * occ.ny];
+  const gather = [];
+  let voxels = 0;
+  const gatherOffsets = new Int32Array(nm + 1);
   const corners = [];
   const quadOffsets = new Int32Array(nm + 1);
   const clip = (j, c, steps) => ((size[j] * c - g.lo[j] + steps * g.shift[j]) * g.scale) / g.size[j] * 2 - 1;
@@ -137,11 +158,11 @@ export function lightPlan(occ, g) {
     const r = reach.data.subarray(k * per, (k + 1) * per);
     let count = 0;
     for (let i = 0; i < per; i++) count += r[i];
-    if (count === per) whole[k] = 1;
-    else if (count) {
-      for (let i = 0; i < per; i++) if (r[i]) origins.push(Math.floor(i / c2) * size[0], (i % c2) * size[1]);
-    }
-    cellOffsets[k + 1] = origins.length / 2;
+    if (count === per && g.axis === 2) {               // the whole tile, one quad
+      const [ox, oy] = [(k % occ.cols) * occ.nx, Math.floor(k / occ.cols) * occ.ny];
+      voxels += quad(gather, [ox, ox + occ.nx, oy, oy + occ.ny], width, height);
+    } else if (count) for (const [a0, a1, b] of runs(r, c1, c2)) voxels += quad(gather, atlasRect(occ, g.axis, k, a0, a1, b), width, height);
+    gatherOffsets[k + 1] = gather.length / 12;
     // DrawSlice: the occupied cells grown by one (a cell past each edge of the slice too)
     const padded = new Uint8Array((c1 + 2) * (c2 + 2));
     const src = cells.data.subarray(k * per, (k + 1) * per);
@@ -154,7 +175,7 @@ export function lightPlan(occ, g) {
     }
     quadOffsets[k + 1] = corners.length / 12;
   }
-  return { cellSize: size, whole, origins: Int32Array.from(origins), cellOffsets, quads: Float32Array.from(corners), quadOffsets };
+  return { gather: Float32Array.from(gather), gatherOffsets, voxels, quads: Float32Array.from(corners), quadOffsets };
 }
 
 /**
@@ -189,8 +210,14 @@ export function viewQuads(occ, m, planes) {
     else if (2 * count >= (a1 - a0 + 1) * (b1 - b0 + 1)) {
       rects = Float32Array.of(a0 * s1, Math.min((a1 + 1) * s1, n1), b0 * s2, Math.min((b1 + 1) * s2, n2));
     } else {
+      // one quad per cell: neighbours share whole edges, corner to corner; runs would meet in
+      // T-junctions, which the projected rasteriser may draw twice or miss (measured: a pixel 0.04 off)
       const out = [];
-      for (const [r0, r1, b] of runs(seen, c1, c2)) out.push(r0 * s1, Math.min(r1 * s1, n1), b * s2, Math.min((b + 1) * s2, n2));
+      for (let i = 0; i < per; i++) {
+        if (!seen[i]) continue;
+        const a = Math.floor(i / c2), b = i % c2;
+        out.push(a * s1, Math.min((a + 1) * s1, n1), b * s2, Math.min((b + 1) * s2, n2));
+      }
       rects = Float32Array.from(out);
     }
     memo.set(key, rects);

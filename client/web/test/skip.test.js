@@ -80,16 +80,25 @@ for (const [i, dir] of DIRECTIONS.entries()) {
     const voxel = (k, a, b) => { const v = [0, 0, 0]; v[g.axis] = k; v[o1] = a; v[o2] = b; return v; };
     const inside = (v) => v.every((c, j) => c >= 0 && c < n[j]);
     const occupied = (v) => inside(v) && vol(...v) > 0;
-    const per = plan.cellSize[0] * plan.cellSize[1];
+    // the gather's quads back to lit-atlas texels, each texel to its voxel: in slice k, inside its tile, once
+    const texels = (q) => {
+      const x = [plan.gather[q], plan.gather[q + 2]].map((c) => Math.round((c + 1) / 2 * WIDTH));
+      const y = [plan.gather[q + 1], plan.gather[q + 5]].map((c) => Math.round((c + 1) / 2 * HEIGHT));
+      const out = [];
+      for (let ty = y[0]; ty < y[1]; ty++) for (let tx = x[0]; tx < x[1]; tx++) out.push([tx, ty]);
+      return out;
+    };
     let gathered = 0;
     for (let k = 0; k < n[g.axis]; k++) {
       const set = new Set();
-      if (plan.whole[k]) for (let a = 0; a < n[o1]; a++) for (let b = 0; b < n[o2]; b++) set.add(`${a},${b}`);
-      for (let c = plan.cellOffsets[k]; c < plan.cellOffsets[k + 1]; c++) {
-        for (let w = 0; w < per; w++) {
-          const a = plan.origins[2 * c] + (w % plan.cellSize[0]);
-          const b = plan.origins[2 * c + 1] + Math.floor(w / plan.cellSize[0]);
-          if (a < n[o1] && b < n[o2]) set.add(`${a},${b}`);
+      for (let q = plan.gatherOffsets[k] * 12; q < plan.gatherOffsets[k + 1] * 12; q += 12) {
+        for (const [tx, ty] of texels(q)) {
+          const tile = Math.floor(ty / LAYOUT.ny) * LAYOUT.cols + Math.floor(tx / LAYOUT.nx);
+          const v = [tx % LAYOUT.nx, ty % LAYOUT.ny, tile];
+          assert.ok(tile < LAYOUT.nz && v[g.axis] === k, `texel ${tx},${ty} is voxel ${v}, not in slice ${k}`);
+          const key = `${v[o1]},${v[o2]}`;
+          assert.ok(!set.has(key), `voxel ${v} gathered twice`);
+          set.add(key);
         }
       }
       gathered += set.size;
@@ -120,6 +129,7 @@ for (const [i, dir] of DIRECTIONS.entries()) {
       }
     }
     assert.ok(gathered < n[0] * n[1] * n[2], 'the plan skipped nothing: the test would prove little');
+    assert.equal(plan.voxels, gathered);
   });
 }
 

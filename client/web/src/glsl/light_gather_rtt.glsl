@@ -4,6 +4,9 @@
 // kernels/light_gather.glsl (the moderngl renderer's compute pass) does per invocation:
 // ProjectPixel, the (2r+1)^2 gather of the light buffer's transmittance, the scale,
 // SetPixelColor.  Geometry: client/lighting.py (src/camera.js lightGeometry).
+// Skipping what is empty (u_quads), the slice's texels to gather come as quads over the lit atlas
+// instead (src/skip.js: runs of cells, clipped to their tiles), each fragment its own voxel:
+// the same work per voxel, without a point primitive each.
 #define PROJECT_BIAS (1.0 / 1024.0)     // client/lighting.py PROJECT_BIAS
 #include "flat3d.glsl"
 
@@ -13,27 +16,18 @@ uniform int u_slice;                // index along m
 
 #if defined VERTEX_SHADER
 uniform vec2 u_atlas_size;
-uniform bool u_list;                // false: one point per voxel of the slice; true: the cells of u_cells
-uniform highp isampler2D u_cells;   // skipping (src/skip.js): cell origins along the other two axes
-uniform ivec2 u_cell_size;          // a cell's voxels along the other two axes
+uniform bool u_quads;               // skipping (src/skip.js): quads over the lit atlas's texels to gather
+in vec2 in_corner;                  // those quads' corners, clip space of the lit atlas (u_quads only)
 flat out ivec2 v_a;                 // the voxel's coordinates along the two other axes
 void main()
 {
+    if (u_quads) {                  // the fragment finds its voxel from its texel
+        v_a = ivec2(0);
+        gl_Position = vec4(in_corner, 0.0, 1.0);
+        return;
+    }
     int n0 = u_grid[u_others.x];
     ivec2 a = ivec2(gl_VertexID % n0, gl_VertexID / n0);
-    if (u_list) {
-        int per = u_cell_size.x * u_cell_size.y;
-        int cell = gl_VertexID / per;
-        int w = gl_VertexID - cell * per;
-        int width = textureSize(u_cells, 0).x;
-        a = texelFetch(u_cells, ivec2(cell % width, cell / width), 0).xy + ivec2(w % u_cell_size.x, w / u_cell_size.x);
-        if (a.x >= n0 || a.y >= u_grid[u_others.y]) {      // a cell past the slice's edge (odd sides)
-            v_a = a;
-            gl_Position = vec4(2.0, 2.0, 0.0, 1.0);         // clipped: no fragment
-            gl_PointSize = 1.0;
-            return;
-        }
-    }
     ivec3 v;
     v[u_axis] = u_slice;
     v[u_others.x] = a.x;
@@ -57,6 +51,7 @@ uniform float u_factor;             // a/(2r+1)^2 (normalised), a.e/(4 pi^2 r^2)
 uniform vec3 u_color;               // c
 uniform float u_extinction;         // e
 uniform bool u_shadows_only;
+uniform bool u_quads;
 flat in ivec2 v_a;
 out vec4 frag;
 
@@ -71,6 +66,12 @@ void main()
 {
     ivec2 a = v_a;
     ivec3 v;
+    if (u_quads) {                  // this texel's voxel (kernels/flat3d.glsl's atlas_texel, inverted)
+        ivec2 t = ivec2(gl_FragCoord.xy);
+        ivec2 tile = t / u_grid.xy;
+        v = ivec3(t - tile * u_grid.xy, tile.y * u_cols + tile.x);
+        a = ivec2(v[u_others.x], v[u_others.y]);
+    }
     v[u_axis] = u_slice;
     v[u_others.x] = a.x;
     v[u_others.y] = a.y;
