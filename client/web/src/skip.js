@@ -10,10 +10,12 @@
 //   cells grown by one cell, one quad per run of cells in a row); an empty slice attenuates nothing.
 // * View pass: each plane only where a trilinear fetch can see an occupied voxel (the occupied cells
 //   of the two voxel slices it samples, grown by a cell): one quad over their box when they fill at
-//   least half of it, else one quad per cell (no T-junctions under the projection).
+//   least half of it, else one quad per block of cells holding one (no T-junctions under the projection).
 // What is left out contributes exactly nothing (alpha 0, or a blend by 1 - 0), so the picture is
 // Algorithm 1's.  No DOM, no WebGL: node's test runner checks it against brute force.
 export const BRICK = 2;
+/** The view pass's quads, where a plane's box is sparse: blocks of this many voxels (multiples of the cells). */
+export const VIEW_BLOCK = [8, 4];
 
 /** Brick maxima of a layout's density, by tile. */
 export class Occupancy {
@@ -210,13 +212,19 @@ export function viewQuads(occ, m, planes) {
     else if (2 * count >= (a1 - a0 + 1) * (b1 - b0 + 1)) {
       rects = Float32Array.of(a0 * s1, Math.min((a1 + 1) * s1, n1), b0 * s2, Math.min((b1 + 1) * s2, n2));
     } else {
-      // one quad per cell: neighbours share whole edges, corner to corner; runs would meet in
-      // T-junctions, which the projected rasteriser may draw twice or miss (measured: a pixel 0.04 off)
+      // one quad per block of VIEW_BLOCK cells that holds a seen one: neighbours share whole edges,
+      // corner to corner (runs would meet in T-junctions, which a projected rasteriser may round to a
+      // sliver drawn twice or missed); blocks, not cells: SwiftShader pays per quad (the sky's 103k
+      // cell quads drew at 0.7 fps, against 4.6 for its runs)
+      const [f1, f2] = [VIEW_BLOCK[0] / s1, VIEW_BLOCK[1] / s2];
+      const [t1, t2] = [Math.ceil(c1 / f1), Math.ceil(c2 / f2)];
+      const block = new Uint8Array(t1 * t2);
+      for (let i = 0; i < per; i++) if (seen[i]) block[Math.floor(Math.floor(i / c2) / f1) * t2 + Math.floor((i % c2) / f2)] = 1;
       const out = [];
-      for (let i = 0; i < per; i++) {
-        if (!seen[i]) continue;
-        const a = Math.floor(i / c2), b = i % c2;
-        out.push(a * s1, Math.min((a + 1) * s1, n1), b * s2, Math.min((b + 1) * s2, n2));
+      for (let i = 0; i < block.length; i++) {
+        if (!block[i]) continue;
+        const a = Math.floor(i / t2), b = i % t2;
+        out.push(a * f1 * s1, Math.min((a + 1) * f1 * s1, n1), b * f2 * s2, Math.min((b + 1) * f2 * s2, n2));
       }
       rects = Float32Array.from(out);
     }

@@ -7,7 +7,7 @@ import assert from 'node:assert/strict';
 import { BRICK, Occupancy, cellsAlong, dilate, lightPlan, viewQuads } from '../src/skip.js';
 import { lightGeometry, unit } from '../src/camera.js';
 
-const LAYOUT = { nx: 13, ny: 9, nz: 6, cols: 3, rows: 2 };        // rows floor(sqrt(6)), cols ceil(6 / 2)
+const LAYOUT = { nx: 37, ny: 29, nz: 10, cols: 4, rows: 3 };      // rows floor(sqrt(10)), cols ceil(10 / 3)
 const WIDTH = LAYOUT.cols * LAYOUT.nx;
 const HEIGHT = LAYOUT.rows * LAYOUT.ny;
 
@@ -16,13 +16,13 @@ function random(seed) {
   return () => ((s = (s * 1664525 + 1013904223) >>> 0) / 2 ** 32);
 }
 
-/** A sparse atlas image: two small blobs and a few lone voxels; returns {atlas, vol(x, y, z)}. */
+/** A sparse atlas image: a small blob and a dozen lone voxels; returns {atlas, vol(x, y, z)}. */
 function sparse(seed) {
   const r = random(seed);
   const atlas = new Float32Array(WIDTH * HEIGHT);
   const at = (x, y, z) => (Math.floor(z / LAYOUT.cols) * LAYOUT.ny + y) * WIDTH + (z % LAYOUT.cols) * LAYOUT.nx + x;
   const put = (x, y, z) => { atlas[at(x, y, z)] = 0.01 + r(); };
-  for (let i = 0; i < 5; i++) put(Math.floor(r() * LAYOUT.nx), Math.floor(r() * LAYOUT.ny), Math.floor(r() * LAYOUT.nz));
+  for (let i = 0; i < 12; i++) put(Math.floor(r() * LAYOUT.nx), Math.floor(r() * LAYOUT.ny), Math.floor(r() * LAYOUT.nz));
   for (let z = 1; z < 3; z++) for (let y = 2; y < 5; y++) for (let x = 3; x < 6; x++) put(x, y, z);
   put(LAYOUT.nx - 1, LAYOUT.ny - 1, LAYOUT.nz - 1);              // the far corner: the odd sides' last bricks
   return { atlas, vol: (x, y, z) => atlas[at(x, y, z)], at };
@@ -172,6 +172,7 @@ for (const m of [0, 1, 2]) {
         }
       });
       assert.ok(area < slices * n[others[0]] * n[others[1]], 'the quads cover every plane whole: the test would prove little');
+      assert.ok(rects.some((r) => r.length > 4), 'no plane drawn in blocks: the test would prove little');
     }
   });
 }
