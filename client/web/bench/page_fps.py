@@ -60,8 +60,8 @@ def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: f
     if st["error"]:
         raise RuntimeError(f"{scene} {codec} {variant}: the page says {st['error']}")
     return {"scene": scene, "codec": st["codec"], "variant": variant, "decoder": st["decoder"], "skip": st["skip"], "image": size,
-            "last_pass": st["stats"]["last"], "density_ms": statistics.median(st["densityMs"] or [float("nan")]), "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:]),
-            "fps_view_only": statistics.median(held[1:]), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
+            "last_pass": st["stats"]["last"], "density_ms": statistics.median(st["densityMs"] or [float("nan")]), "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:] or streaming),
+            "fps_view_only": statistics.median(held[1:] or held), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
             "decode_ms_keyframe": statistics.median(st["decodeMs"]["keyframe"] or [float("nan")]),
             "compression": st["ratio"], "kib_per_s": st["bytesPerS"] / 1024, "ticks_seen": st["counts"]["deltas"] + st["counts"]["keyframes"]}
 
