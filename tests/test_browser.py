@@ -188,12 +188,33 @@ def test_page_replica_and_picture_match(tmp_path, browser, scene_file, mode, nor
             shutil.copy(tmp_path / "page.png", Path(os.environ["FLATCLOUD_BROWSER_SHOTS"]) / f"page-{mode}-{normalisation}.png")
         assert state["hashOk"] is True and state["mismatches"] == 0 and state["codec"] == "CODEC_ATLAS"
         assert not state["error"], state["error"]
+        assert state["decoder"] == "worker"         # decoded off the main thread, under the page's CSP
+        skipped = state["stats"]["last"]
+        # the same tick drawn without skipping what is empty (#skip=0's path): the same picture, more work
+        page.evaluate("() => { window.flatcloud.skip = false; }")
+        frames = page.evaluate("() => window.flatcloud.frames")
+        whole = _wait(page, f"s.frames >= {frames + 2}", "two frames drawn without skipping", errors)
+        unskipped = _canvas_srgb(page, tmp_path / "canvas-whole.png")
+        assert whole["shownTick"] == tick
     finally:
         server.terminate()
         server.wait(timeout=30)
     atlas = offline_atlases(scene, tick)[tick]
     assert shown == _hash(atlas), f"the page's replica at tick {tick} is not the simulated atlas"
     assert state["hashes"][str(tick)] == shown
+    full = whole["stats"]["last"]
+    diff = float(np.abs(image - unskipped).max())
+    print(f"{mode}: skipping drew {skipped['viewQuads']} view quads, gathered {skipped.get('gatherVoxels')} voxels over "
+          f"{skipped.get('lightSlices')} slices; whole: {full['viewQuads']}, {full.get('gatherVoxels')}, {full.get('lightSlices')}; "
+          f"max difference {diff:.4f}")
+    # the same picture but for rounding, and single pixels where the near plane cuts a slice: the clipped
+    # edge of a small quad and of the whole slice are one line computed twice (seen once: 1 pixel, 0.043)
+    where = np.argwhere(np.abs(image - unskipped).max(axis=-1) > 2 / 255)
+    assert len(where) <= 0.001 * image.shape[0] * image.shape[1], \
+        f"skipping what is empty changed {len(where)} pixels, by up to {diff:.4f}, at {where[:20].tolist()} of {image.shape}"
+    assert float(np.abs(image - unskipped).mean()) < 0.5 / 255
+    if mode != "unlit":
+        assert skipped["gatherVoxels"] < full["gatherVoxels"] and skipped["lightSlices"] <= full["lightSlices"]
 
     ref = _render(tmp_path, scene_file, tick, mode, normalisation)
     assert image.shape == ref.shape
@@ -253,7 +274,8 @@ def test_page_resyncs_after_a_server_restart(tmp_path, browser, scene_file):
 
 
 def test_page_over_tls(tmp_path, browser, scene_file):
-    """With --tls-cert the page is https:// and it opens wss:// back to the same port."""
+    """With --tls-cert the page is https:// and it opens wss:// back to the same port (decoding on the main
+    thread here, #worker=0: the path where no worker starts, checked by the same hashes)."""
     key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
     subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1",
                     "-subj", "/CN=127.0.0.1", "-addext", "subjectAltName=IP:127.0.0.1"], check=True, capture_output=True)
@@ -263,9 +285,10 @@ def test_page_over_tls(tmp_path, browser, scene_file):
         page = context.new_page()
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"https://127.0.0.1:{port}/")
+        page.goto(f"https://127.0.0.1:{port}/#worker=0")
         state = _wait(page, "s.shownTick !== null && s.hashOk === true", "the weather over TLS", errors)
         assert page.evaluate("() => location.protocol") == "https:" and state["mismatches"] == 0
+        assert state["decoder"] == "main thread" and not state["error"], state["error"]
     finally:
         context.close()
         server.terminate()
@@ -297,6 +320,7 @@ def test_page_cell_codec_replica_picture_and_scene_updates(tmp_path, browser, sc
         tick, shown = state["shownTick"], state["shownHash"]
         image = _canvas_srgb(page, tmp_path / "canvas-cells.png")
         assert state["codec"] == "CODEC_CELLS" and state["hashOk"] is True and state["mismatches"] == 0, state
+        assert state["decoder"] == "worker", state["decoder"]
         assert state["hashes"][str(tick)] == shown and not state["error"]
 
         page.evaluate("() => { window.flatcloud.hold = false; }")
