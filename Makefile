@@ -18,7 +18,7 @@ demo: $(STAMP) web
 	$(BIN)/flatcloud demo --out out/demo
 
 test: typecheck web
-	cd $(WEB) && node --test test/
+	cd $(WEB) && node --test test/*.test.js
 	$(BIN)/python -m pytest
 
 # mypy cannot follow setuptools' editable finder (flatcloud.server lives in server/, ...),

@@ -28,15 +28,13 @@ NumPy twin: :mod:`flatcloud.server.sim_twin` (``growth``, ``extinction``,
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pyopencl as cl
 
-from flatcloud.errors import BadInput
 from flatcloud.server import bitplanes
 from flatcloud.server.launches import LaunchLog
-from flatcloud.server.opencl import Runtime
+from flatcloud.server.opencl import Runtime, kernel_variant
 from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
 from flatcloud.server.sim_twin import supply_tables, word_keys
@@ -53,10 +51,7 @@ AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
 
 def automaton_variant() -> str:
     """The variant named by ``FLATCLOUD_AUTOMATON`` (default: the first of :data:`AUTOMATON_VARIANTS`)."""
-    name = os.environ.get(AUTOMATON_VARIANT_ENV, "").strip() or AUTOMATON_VARIANTS[0]
-    if name not in AUTOMATON_VARIANTS:
-        raise BadInput(f"{AUTOMATON_VARIANT_ENV}={name!r} is not an automaton variant (known: {', '.join(AUTOMATON_VARIANTS)})")
-    return name
+    return kernel_variant(AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, "an automaton")
 
 
 def _nonzero_box(thr: np.ndarray):

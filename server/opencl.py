@@ -88,3 +88,16 @@ class Runtime:
 @functools.cache
 def default_runtime() -> Runtime:
     return Runtime.create()
+
+
+def kernel_variant(env: str, variants: tuple[str, ...], what: str) -> str:
+    """The kernel variant the environment variable ``env`` names (default: the first of ``variants``).
+
+    Variants are kept to be measured against each other (``flatcloud bench sim``); an unknown name is refused.
+    """
+    from flatcloud.errors import BadInput
+
+    name = os.environ.get(env, "").strip() or variants[0]
+    if name not in variants:
+        raise BadInput(f"{env}={name!r} is not {what} variant (known: {', '.join(variants)})")
+    return name

@@ -27,16 +27,14 @@ tested bit for bit in tests/test_kernels.py.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
 import pyopencl as cl
 
-from flatcloud.errors import BadInput
 from flatcloud.proto.smoothing import Smoothing, quantise_multiplier
 from flatcloud.server.launches import LaunchLog
-from flatcloud.server.opencl import Runtime
+from flatcloud.server.opencl import Runtime, kernel_variant
 from flatcloud.server.scene import Effect, Scene
 
 
@@ -47,10 +45,7 @@ SMOOTHING_VARIANT_ENV = "FLATCLOUD_SMOOTHING"
 
 def smoothing_variant() -> str:
     """The kernel variant named by ``FLATCLOUD_SMOOTHING`` (default: the first of :data:`SMOOTHING_VARIANTS`)."""
-    name = os.environ.get(SMOOTHING_VARIANT_ENV, "").strip() or SMOOTHING_VARIANTS[0]
-    if name not in SMOOTHING_VARIANTS:
-        raise BadInput(f"{SMOOTHING_VARIANT_ENV}={name!r} is not a smoothing variant (known: {', '.join(SMOOTHING_VARIANTS)})")
-    return name
+    return kernel_variant(SMOOTHING_VARIANT_ENV, SMOOTHING_VARIANTS, "a smoothing")
 
 
 def swar_lanes(nx: int, sum_size: int, little_endian: bool, variant: str = "swar") -> int:

@@ -3,22 +3,14 @@
 // planes and raw atlases, byte for byte, with the frames' hashes; corrupt input is refused.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { readFileSync } from 'node:fs';
-import { CodecError, atlasHash, ready, toHex } from '../src/codec.js';
-import { frameCodec } from '../src/wire.js';
+import { CodecError, atlasHash, toHex } from '../src/codec.js';
 import { CellReplica, changedTiles, checkCellSettings } from '../src/cell_replica.js';
 import { decodeChanges, gridOf, pack, shiftPlane, unpack } from '../src/cells.js';
 import { Smoothing, SmoothingHistory, weights } from '../src/smoothing.js';
 import { exactFraction, limitDenominator, speedFraction, windShifts } from '../src/wind.js';
 import { zstdCompress } from './zstd_helper.js';
+import { vectors, codec, fromHex, decode } from './vectors.js';
 
-const root = new URL('../../../proto/', import.meta.url);
-const vectors = JSON.parse(readFileSync(new URL('vectors/frames.json', root), 'utf8'));
-const codec = frameCodec(readFileSync(new URL('flatcloud.proto', root), 'utf8'));
-const fromHex = (h) => Uint8Array.from(h.match(/../g) ?? [], (b) => parseInt(b, 16));
-await ready();
-const byName = Object.fromEntries(vectors.frames.map((f) => [f.name, f]));
-const decode = (name) => codec.decode(fromHex(byName[name].hex)).message;
 const planeHex = (p) => toHex(new Uint8Array(p.buffer, p.byteOffset, p.byteLength));
 
 // -- wind: Fraction(v).limit_denominator(10**6), exactly --------------------------------------

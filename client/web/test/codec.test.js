@@ -2,16 +2,8 @@
 // keyframe and delta vectors applied to the vectors' atlas, hash included.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { readFileSync } from 'node:fs';
-import { AtlasReplica, CodecError, atlasHash, ready, toHex, zstdContentSize, decompressExact } from '../src/codec.js';
-import { frameCodec } from '../src/wire.js';
-
-const root = new URL('../../../proto/', import.meta.url);
-const vectors = JSON.parse(readFileSync(new URL('vectors/frames.json', root), 'utf8'));
-const codec = frameCodec(readFileSync(new URL('flatcloud.proto', root), 'utf8'));
-const fromHex = (h) => Uint8Array.from(h.match(/../g) ?? [], (b) => parseInt(b, 16));
-await ready();
-const byName = Object.fromEntries(vectors.frames.map((f) => [f.name, f]));
+import { AtlasReplica, CodecError, atlasHash, toHex, zstdContentSize, decompressExact } from '../src/codec.js';
+import { vectors, codec, fromHex, byName, decode } from './vectors.js';
 
 // The vectors write bytes fields as {hex} and leave out sub-messages that are not set;
 // the decoder gives Uint8Array and null for an unset sub-message.
@@ -31,7 +23,6 @@ function wire(v) {
   }
   return v;
 }
-const decode = (name) => codec.decode(fromHex(byName[name].hex)).message;
 
 for (const f of vectors.frames) {
   test(`vector ${f.name}: bytes decode to the message`, () => {

@@ -3,20 +3,12 @@
 // after a failure it drops deltas until a keyframe; refused payloads come back as the codec's errors.
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { readFileSync } from 'node:fs';
 import { CellReplica } from '../src/cell_replica.js';
-import { AtlasReplica, atlasHash, ready, toHex } from '../src/codec.js';
+import { AtlasReplica, atlasHash, toHex } from '../src/codec.js';
 import { Decoder, InlineDecoder } from '../src/decoder.js';
-import { frameCodec } from '../src/wire.js';
 import { zstdCompress } from './zstd_helper.js';
+import { vectors, codec, fromHex, decode } from './vectors.js';
 
-const root = new URL('../../../proto/', import.meta.url);
-const vectors = JSON.parse(readFileSync(new URL('vectors/frames.json', root), 'utf8'));
-const codec = frameCodec(readFileSync(new URL('flatcloud.proto', root), 'utf8'));
-const fromHex = (h) => Uint8Array.from(h.match(/../g) ?? [], (b) => parseInt(b, 16));
-await ready();
-const byName = Object.fromEntries(vectors.frames.map((f) => [f.name, f]));
-const decode = (name) => codec.decode(fromHex(byName[name].hex)).message;
 // the atlas vectors' delta goes from their base atlas at tick 2: that base as a keyframe
 const base = fromHex(vectors.atlas.base_hex);
 const baseKeyframe = { tick: 2, atlas: zstdCompress(base), atlas_hash: atlasHash(base) };
