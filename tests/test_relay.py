@@ -128,6 +128,24 @@ def _metric(ops_port, name):
     return float(next(line.split()[1] for line in text.splitlines() if line.startswith(name + " ")))
 
 
+def wait_healthy(ops_port, timeout=START_TIMEOUT_S):
+    """Until the relay's /healthz answers 200 (it has the origin's stream)."""
+    import urllib.error
+    import urllib.request
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/healthz") as r:
+                if r.status == 200:
+                    return
+        except urllib.error.URLError:
+            pass
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the relay's /healthz never answered 200 in {timeout} s")
+        time.sleep(0.05)
+
+
 def urls(ports_list, first):
     """Every relay's URL, starting at relay ``first`` (so viewers spread over the relays)."""
     all_urls = [f"ws://127.0.0.1:{ports[0]}" for _, ports in ports_list]
@@ -360,9 +378,12 @@ def test_serve_nats_relay_and_watch_from_the_command_line(tmp_path, nats_server,
 
     origin, (port,) = start_daemon(tmp_path, "--port", "0", "--nats", nats_server.url, "--weather", WEATHER, "--ticks", "2000")
     try:
-        with relays(tmp_path, nats_server.url, 1) as procs:
+        with relays(tmp_path, nats_server.url, 1, "--ops-port", "0") as procs:
             (_, ports), = procs
             relay_url, origin_url = f"ws://127.0.0.1:{ports[0]}", f"ws://127.0.0.1:{port}"
+            # A relay without the origin's stream yet refuses viewers ("try again"), which watch counts as a
+            # reconnect: watch once the relay says it is streaming.
+            wait_healthy(ports[1])
             assert main(["watch", relay_url, origin_url, "--ticks", "15", "--quiet"]) == 0
     finally:
         origin.send_signal(signal.SIGTERM)
