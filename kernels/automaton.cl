@@ -126,6 +126,61 @@ __kernel void supply(__global uint *plane, __global const uint *thr_word, __glob
     }
 }
 
+/* The bit mask of the 16 draws d below t. */
+inline uint maskbelow16(uint16 d, uint16 t)
+{
+    const uint16 lane = (uint16)(1u, 2u, 4u, 8u, 16u, 32u, 64u, 128u, 256u, 512u, 1024u, 2048u, 4096u, 8192u, 16384u, 32768u);
+    const uint16 m = select((uint16)0u, lane, d < t);
+    const uint8 m8 = m.lo | m.hi;
+    const uint4 m4 = m8.lo | m8.hi;
+    const uint2 m2 = m4.lo | m4.hi;
+    return m2.lo | m2.hi;
+}
+
+/* The same supply with its thresholds as per-word profiles (SUPPLY_PROFILES,
+ * FLATCLOUD_SUPPLY=profiles, the default): words[idx] = (q's threshold,
+ * profile s); profile s holds the word's 32 first-hit thresholds then its 32
+ * cell thresholds (0 past NX), pmax[s] the largest cell one.  Background words
+ * share a profile, so a fired word reads a row the cache holds instead of two
+ * full-grid tables.  Same draws, same outcome.  Tables: supply_profiles in
+ * server/sim_twin.py.
+ */
+inline uint supplied_profiles(uint v, size_t idx, uint base, __global const uint2 *words, __global const uint *pmax,
+                              __global const uint *profiles, uint k1, uint k2, uint wk1, uint wk2)
+{
+    const uint2 ws = words[idx];
+    if (ws.x == 0 || cell_draw(wk1, wk2, (uint)idx) >= ws.x)
+        return v;
+    __global const uint *prof = profiles + (size_t)ws.y * 64;
+    const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
+    const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
+    const uint first = mask16(d0, prof) | mask16(d1, prof + 16) << 16;   /* cells past NX: threshold 0, never below */
+    if (!first)
+        return v;
+    const uint f = lowest_bit(first);
+    const uint16 mx = (uint16)pmax[ws.y];
+    uint cand = (maskbelow16(d0, mx) | maskbelow16(d1, mx) << 16) & (f == 31 ? 0u : ~0u << (f + 1));
+    v |= 1u << f;
+    for (; cand; cand &= cand - 1) {
+        const uint c = lowest_bit(cand);
+        if (cell_draw(k1, k2, base + c) < prof[32 + c])
+            v |= 1u << c;
+    }
+    return v;
+}
+
+/* Supply of one variable in place, its thresholds as profiles (the separate kernel of FLATCLOUD_SUPPLY=profiles). */
+__kernel void supply_profiles(__global uint *plane, __global const uint2 *words, __global const uint *pmax, __global const uint *profiles,
+                              uint k1, uint k2, uint wk1, uint wk2)
+{
+    const int w = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
+    const size_t idx = WORD_INDEX(w, j, k);
+    const uint v = plane[idx];
+    const uint s = supplied_profiles(v, idx, CELL_INDEX(32 * w, j, k), words, pmax, profiles, k1, k2, wk1, wk2);
+    if (s != v)
+        plane[idx] = s;
+}
+
 /* Bit-plane shifted by s cells toward +x (s may be negative); 0 enters from outside. */
 inline uint shifted_word(__global const uint *plane, size_t row, int w, int q, uint r)
 {
@@ -180,16 +235,6 @@ inline uint below32(uint base, int n, __global const uint *thr, uint k1, uint k2
     return m;
 }
 
-inline uint maskbelow16(uint16 d, uint16 t)
-{
-    const uint16 lane = (uint16)(1u, 2u, 4u, 8u, 16u, 32u, 64u, 128u, 256u, 512u, 1024u, 2048u, 4096u, 8192u, 16384u, 32768u);
-    const uint16 m = select((uint16)0u, lane, d < t);
-    const uint8 m8 = m.lo | m.hi;
-    const uint4 m4 = m8.lo | m8.hi;
-    const uint2 m2 = m4.lo | m4.hi;
-    return m2.lo | m2.hi;
-}
-
 /* Supply of one word v: the same draws and outcome as the supply kernel, fewer threshold loads.
  * The 32 cell draws are computed at once (no loads); the first hit is the
  * lowest cell below its first-hit threshold, found in order (loads until it);
@@ -227,6 +272,14 @@ inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *
     return v;
 }
 
+#ifdef SUPPLY_PROFILES
+#define SUPPLY_ARGS(p) __global const uint2 *p##w_thr, __global const uint *p##m_thr, __global const uint *p##p_thr, uint p##k1, uint p##k2, uint p##wk1, uint p##wk2
+#define SUPPLIED(v, p) supplied_profiles(v, idx, base, p##w_thr, p##m_thr, p##p_thr, p##k1, p##k2, p##wk1, p##wk2)
+#else
+#define SUPPLY_ARGS(p) __global const uint *p##w_thr, __global const uint *p##m_thr, __global const uint *p##f_thr, __global const uint *p##_thr, uint p##k1, uint p##k2, uint p##wk1, uint p##wk2
+#define SUPPLIED(v, p) supplied(v, idx, base, n, p##w_thr, p##m_thr, p##f_thr, p##_thr, p##k1, p##k2, p##wk1, p##wk2)
+#endif
+
 __kernel void fused(__global const uint *hum, __global const uint *act, __global const uint *cld,
                     __global uint *hum_out, __global uint *act_out, __global uint *cld_out
 #ifdef FUSE_GROWTH
@@ -236,10 +289,10 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
                     , __global const uint *thr_ext, uint ek1, uint ek2
 #endif
 #ifdef FUSE_SUPPLY_HUM
-                    , __global const uint *hw_thr, __global const uint *hm_thr, __global const uint *hf_thr, __global const uint *h_thr, uint hk1, uint hk2, uint hwk1, uint hwk2
+                    , SUPPLY_ARGS(h)
 #endif
 #ifdef FUSE_SUPPLY_ACT
-                    , __global const uint *aw_thr, __global const uint *am_thr, __global const uint *af_thr, __global const uint *a_thr, uint ak1, uint ak2, uint awk1, uint awk2
+                    , SUPPLY_ARGS(a)
 #endif
 #ifdef FUSE_WIND
                     , __global const int *shifts
@@ -312,10 +365,10 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
             }
 #endif
 #ifdef FUSE_SUPPLY_HUM
-            h = supplied(h, idx, base, n, hw_thr, hm_thr, hf_thr, h_thr, hk1, hk2, hwk1, hwk2);
+            h = SUPPLIED(h, h);
 #endif
 #ifdef FUSE_SUPPLY_ACT
-            a = supplied(a, idx, base, n, aw_thr, am_thr, af_thr, a_thr, ak1, ak2, awk1, awk2);
+            a = SUPPLIED(a, a);
 #endif
         }
         if (w >= 0) {

@@ -37,7 +37,7 @@ from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime, kernel_variant
 from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
-from flatcloud.server.sim_twin import supply_tables, word_keys
+from flatcloud.server.sim_twin import supply_profiles, supply_tables, word_keys
 from flatcloud.server.state import CloudState
 
 
@@ -47,6 +47,20 @@ from flatcloud.server.state import CloudState
 #: "separate": a kernel per effect, as before (kept to measure against).
 AUTOMATON_VARIANTS = ("fused", "words", "separate")
 AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
+
+
+#: How supply reads its thresholds, the first the default; ``FLATCLOUD_SUPPLY`` picks one.
+#: "profiles": a per-word (q, profile) pair and a table of the distinct word profiles
+#: (background words share one), :func:`flatcloud.server.sim_twin.supply_profiles`;
+#: "cells": full-grid per-cell tables of first-hit and cell thresholds (kept to measure against).
+#: Both make the same draws with the same outcome.
+SUPPLY_VARIANTS = ("profiles", "cells")
+SUPPLY_VARIANT_ENV = "FLATCLOUD_SUPPLY"
+
+
+def supply_variant() -> str:
+    """The variant named by ``FLATCLOUD_SUPPLY`` (default: the first of :data:`SUPPLY_VARIANTS`)."""
+    return kernel_variant(SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS, "a supply")
 
 
 def automaton_variant() -> str:
@@ -102,6 +116,7 @@ class Automaton:
         self.shifts: cl.Buffer | None = None
         self.growth_active = False
         self.variant = automaton_variant()
+        self.supply_variant = supply_variant()
         #: fused kernels, without and with wind (None: separate kernels, or nothing to fuse)
         self.fused: dict[bool, cl.Kernel | None] = {False: None, True: None}
         self.build(scene)
@@ -131,18 +146,25 @@ class Automaton:
             self.extinction = automaton["extinction"]
             self.thr_ext = rt.upload(thr_ext)
         self.supplies = []
-        self.supply_max: dict[int, cl.Buffer] = {}   # per supplied plane: each word's largest cell threshold (fused path)
+        self.supply_max: dict[int, cl.Buffer] = {}   # per supplied plane: each word's largest cell threshold (fused path, "cells")
         self.fired_words = []      # per supplied variable: words expected to draw their cells each tick
+        self.profile_bytes: list[int] = []   # per supplied variable: its profile table ("profiles")
+        profiles = self.supply_variant == "profiles"
         if scene.wants(Effect.SUPPLY):
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
                 box = _nonzero_box(thr)
                 if box is not None:
                     word_thr, first_thr = supply_tables(thr)
-                    self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
-                    self.supply_max[plane] = rt.upload(_word_max(thr))
+                    if profiles:   # (words, pmax, profiles): the supply_profiles kernel's order
+                        words, table, pmax = supply_profiles(thr, (word_thr, first_thr))
+                        self.supplies.append((plane, tuple(rt.upload(t) for t in (words, pmax, table)), purpose, *box))
+                        self.profile_bytes.append(table.nbytes)
+                    else:          # (word, first, cell): the supply kernel's order
+                        self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
+                        self.supply_max[plane] = rt.upload(_word_max(thr))
                     self.fired_words.append(float(word_thr.sum(dtype=np.float64)) / (1 << 24))
             if self.supplies:
-                self.supply = automaton["supply"]
+                self.supply = automaton["supply_profiles" if profiles else "supply"]
         if scene.wind_moves():
             self.wind = automaton["wind"]
             self.shifts = rt.buffer(4 * scene.nz)
@@ -150,11 +172,15 @@ class Automaton:
         if self.variant == "words" and (self.growth is not None or self.extinction is not None):
             flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction)) if on is not None}
             flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
+            if self.supplies and profiles:
+                flags["SUPPLY_PROFILES"] = 1
             self.fused[False] = rt.kernels("automaton.cl", {**self.grid, "FUSED": 1, "FUSED_WORD": 1, **flags})["fused"]
             self.log.stage("automaton")
         if self.variant == "fused" and (self.growth is not None or self.extinction is not None or self.wind is not None):
             flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction), ("WIND", self.wind)) if on is not None}
             flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
+            if self.supplies and profiles:
+                flags["SUPPLY_PROFILES"] = 1
             for moves in (False, True) if self.wind is not None else (False,):
                 defines = {**self.grid, "FUSED": 1, **flags}
                 if not moves:
@@ -215,8 +241,11 @@ class Automaton:
         for p, thr, purpose, *_ in self.supplies:
             if p == plane:
                 keys = tick_keys(self.scene.seed, t, purpose)
+                draw_keys = list(map(np.uint32, (*keys, *word_keys(keys))))
+                if self.supply_variant == "profiles":
+                    return [*thr, *draw_keys]   # words, pmax, profiles
                 word_thr, first_thr, cell_thr = thr
-                return [word_thr, self.supply_max[plane], first_thr, cell_thr, *map(np.uint32, (*keys, *word_keys(keys)))]
+                return [word_thr, self.supply_max[plane], first_thr, cell_thr, *draw_keys]
         return []
 
     def _step_fused(self, t: int) -> None:

@@ -85,6 +85,63 @@ def supply_tables(thr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return word, np.ascontiguousarray(first)
 
 
+#: Cells of one supply profile: a word's 32 first-hit thresholds, then its 32 cell thresholds.
+PROFILE_CELLS = 64
+
+
+def supply_profiles(thr: np.ndarray, tables=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Supply's thresholds as per-word profiles: (per word (q, profile), profiles, largest threshold per profile).
+
+    The same numbers as :func:`supply_tables` and ``thr``, laid out for a fired
+    word to read one short row instead of two full-grid tables: word w's cells
+    b read ``profiles[s, b]`` (first-hit) and ``profiles[s, 32 + b]`` (cell),
+    s = ``words[w, 1]``; ``words[w, 0]`` is q's threshold.  Words whose valid
+    cells share one threshold (the background outside every ellipsoid) and
+    whose rows are equal share one profile; every other word with q > 0 has
+    its own, so the table holds only what differs.  Cells past NX read 0, like
+    the padding of the tables.  Pure layout: the draws and their outcome are
+    those of :func:`supply_variable`, exactly (``profile_thresholds`` reads
+    them back).
+    """
+    word_thr, first_thr = tables if tables is not None else supply_tables(thr)
+    nz, ny, nx = thr.shape
+    nxw = -(-nx // 32)
+    rows = np.zeros((nz, ny, nxw * 32, 2), np.uint32)
+    rows[:, :, :nx, 0], rows[:, :, :nx, 1] = first_thr, thr
+    rows = rows.reshape(nz, ny, nxw, 32, 2).transpose(0, 1, 2, 4, 3).reshape(-1, PROFILE_CELLS)
+    q = word_thr.reshape(-1)
+    valid = (np.arange(nxw * 32).reshape(nxw, 32) < nx)          # per word of a row, per cell
+    n_valid = valid.sum(axis=1)
+    cell = rows[:, 32:].reshape(nz * ny, nxw, 32)
+    lo = np.where(valid, cell, np.uint32(0xFFFFFFFF)).min(axis=-1)
+    hi = cell.max(axis=-1)
+    # a word is uniform when its valid cells share one threshold: its row then depends only on (threshold, cells)
+    key = (hi.astype(np.int64) << 6) | np.broadcast_to(n_valid, hi.shape)
+    uniform = ((lo == hi) & (q.reshape(nz * ny, nxw) > 0)).reshape(-1)
+    key = key.reshape(-1)[uniform]
+    keys, first_of, group = np.unique(key, return_index=True, return_inverse=True)
+    reps = rows[np.flatnonzero(uniform)[first_of]]
+    same = (rows[uniform] == reps[group]).all(axis=1)             # equal rows (always, as the rows are computed alike)
+    shared = np.flatnonzero(uniform)[same]
+    own = np.flatnonzero((q > 0) & ~np.isin(np.arange(q.size), shared))
+    slot = np.zeros(q.size, np.uint32)
+    slot[shared] = group[same]
+    slot[own] = len(reps) + np.arange(len(own), dtype=np.uint32)
+    profiles = np.concatenate([reps, rows[own]]) if len(reps) + len(own) else np.zeros((1, PROFILE_CELLS), np.uint32)
+    words = np.stack([q, slot], axis=-1).reshape(nz, ny, nxw, 2)
+    return np.ascontiguousarray(words), np.ascontiguousarray(profiles), profiles[:, 32:].max(axis=1)
+
+
+def profile_thresholds(words: np.ndarray, profiles: np.ndarray, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(per word, per cell first-hit, per cell) thresholds that profiles encode: :func:`supply_tables` and thr back."""
+    nz, ny, nxw, _ = words.shape
+    q, slot = words[..., 0], words[..., 1]
+    row = np.where((q > 0)[..., None], profiles[slot], 0).astype(np.uint32)          # (nz, ny, nxw, 64)
+    first = row[..., :32].reshape(nz, ny, nxw * 32)[:, :, :nx]
+    cell = row[..., 32:].reshape(nz, ny, nxw * 32)[:, :, :nx]
+    return q, np.ascontiguousarray(first), np.ascontiguousarray(cell)
+
+
 def supply_variable(v: np.ndarray, thr: np.ndarray, seed: int, tick: int, purpose: Purpose, tables=None) -> np.ndarray:
     """v' = v ∨ hit, each cell hit with its probability, skip-sampled a word at a time (:func:`supply_tables`)."""
     word_thr, first_thr = tables if tables is not None else supply_tables(thr)

@@ -133,18 +133,22 @@ def test_spread_smoothing_of_every_window_matches_reference(runtime, radius, fra
     run_both(scene, random_state(scene.shape, seed=spread), ticks=2 * spread + 2, runtime=runtime)
 
 
+@pytest.mark.parametrize("tables", ["cells", "profiles"])
 @pytest.mark.parametrize("nx", [70, 32, 5])
-def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx):
-    """Words whose cells mix p = 0, small, large and 1 (a partial last word too): the device fires the same cells."""
+def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx, tables):
+    """Words whose cells mix p = 0, small, large and 1 (a partial last word too), and uniform words
+    (one background p, a row of p = 0.4): the device fires the same cells, from either table layout."""
     from flatcloud.server import bitplanes
     from flatcloud.server.rng import Purpose, tick_keys
     from flatcloud.server.scene import THRESHOLD_ONE
-    from flatcloud.server.sim_twin import supply_tables, supply_variable, word_keys
+    from flatcloud.server.sim_twin import supply_profiles, supply_tables, supply_variable, word_keys
 
-    shape = (3, 6, nx)
+    shape = (4, 6, nx)
     rng = np.random.default_rng(nx)
     p = rng.choice([0.0, 0.001, 0.05, 0.4, 0.97, 1.0], size=shape, p=[0.3, 0.2, 0.2, 0.15, 0.1, 0.05])
     p[0] = 0.0                                            # a layer that never fires
+    p[3] = 0.03                                           # uniform words: they share one profile
+    p[3, 2] = 0.4
     thr = np.rint(p * THRESHOLD_ONE).astype(np.uint32)
     nz, ny, _ = shape
     nxw = bitplanes.words_per_row(nx)
@@ -153,8 +157,12 @@ def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx):
         start = rng.random(shape) < 0.2
         plane = runtime.upload(bitplanes.pack(start))
         keys = tick_keys(99, tick, Purpose.SUPPLY_ACT)
-        tables = [runtime.upload(t) for t in (*supply_tables(thr), thr)]
-        k["supply"](runtime.queue, (nxw, ny, nz), None, plane, *tables, *(np.uint32(v) for v in (*keys, *word_keys(keys))))
+        if tables == "cells":
+            kernel, bufs = k["supply"], [runtime.upload(t) for t in (*supply_tables(thr), thr)]
+        else:
+            words, profiles, pmax = supply_profiles(thr)
+            kernel, bufs = k["supply_profiles"], [runtime.upload(t) for t in (words, pmax, profiles)]
+        kernel(runtime.queue, (nxw, ny, nz), None, plane, *bufs, *(np.uint32(v) for v in (*keys, *word_keys(keys))))
         words = np.empty((nz, ny, nxw), np.uint32)
         cl.enqueue_copy(runtime.queue, words, plane)
         got, want = bitplanes.unpack(words, nx), supply_variable(start, thr, 99, tick, Purpose.SUPPLY_ACT)
@@ -170,9 +178,13 @@ _AUTOMATON_EFFECTS = ("growth", "extinction", "supply", "wind")
 @pytest.mark.parametrize("size, wind", [((70, 9, 6), (0.5, -33, 1 / 3, 2.5, 0, 40)), ((33, 5, 4), (1,)), ((5, 7, 3), (-1, 0.25))],
                          ids=["70", "33", "5"])
 @pytest.mark.parametrize("variant", ["fused", "words", "separate"])
-def test_every_subset_of_the_automaton_matches_reference(runtime, monkeypatch, mask, size, wind, variant):
+@pytest.mark.parametrize("supply", ["profiles", "cells"])
+def test_every_subset_of_the_automaton_matches_reference(runtime, monkeypatch, mask, size, wind, variant, supply):
     monkeypatch.setenv("FLATCLOUD_AUTOMATON", variant)
+    monkeypatch.setenv("FLATCLOUD_SUPPLY", supply)
     effects = [e for b, e in enumerate(_AUTOMATON_EFFECTS) if mask >> b & 1]
+    if supply != "profiles" and "supply" not in effects:
+        pytest.skip("the supply tables matter only with supply on")
     e = Ellipsoid(center=(size[0] - 3, 2, 1), radii=(6, 3, 2), p_ext=0.3, p_hum=0.7, p_act=0.2)
     scene = make_scene(size, effects=effects, wind=wind, p_ext=0.2, p_hum=0.05, p_act=0.01, ellipsoids=(e,))
     dev, _ = run_both(scene, random_state(scene.shape, seed=mask, density=(0.3, 0.1, 0.5)), ticks=5, runtime=runtime)

@@ -8,7 +8,7 @@ import pytest
 from helpers import make_scene, random_state
 from flatcloud.bench.sim import minimal_traffic, tick_traffic
 from flatcloud.errors import BadInput
-from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV
+from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV, SUPPLY_VARIANT_ENV
 from flatcloud.server.pipeline import MAX_PENDING_EVENTS, Pipeline
 from flatcloud.server.scene import Effect, Ellipsoid
 from flatcloud.server.sim_twin import ReferenceSimulation
@@ -47,6 +47,12 @@ def test_separate_automaton_kernels_each_launch_every_tick(monkeypatch):
 def test_an_unknown_automaton_variant_is_refused(monkeypatch):
     monkeypatch.setenv(AUTOMATON_VARIANT_ENV, "fast")
     with pytest.raises(BadInput, match="FLATCLOUD_AUTOMATON='fast' is not an automaton variant"):
+        Pipeline(make_scene((8, 8, 4)))
+
+
+def test_an_unknown_supply_variant_is_refused(monkeypatch):
+    monkeypatch.setenv(SUPPLY_VARIANT_ENV, "uint8")
+    with pytest.raises(BadInput, match="FLATCLOUD_SUPPLY='uint8' is not a supply variant"):
         Pipeline(make_scene((8, 8, 4)))
 
 
@@ -211,11 +217,14 @@ def test_spread_smoothing_does_a_slab_per_tick():
     assert unspread.stats["smoothing"].work_items == scene.cells // 4 + 2 * scene.cells    # t, x, y; z is the atlas pass
 
 
-def test_the_fused_kernel_takes_only_the_effects_the_scene_asks_for():
-    # planes in and out (6); growth: flag, tag, on (3); extinction: thresholds, keys (3); a supplied variable: 4 tables, 4 keys; wind: shifts
+@pytest.mark.parametrize("supply, tables", [("profiles", 3), ("cells", 4)])
+def test_the_fused_kernel_takes_only_the_effects_the_scene_asks_for(monkeypatch, supply, tables):
+    # planes in and out (6); growth: flag, tag, on (3); extinction: thresholds, keys (3);
+    # a supplied variable: its tables (profiles: words, pmax, profiles; cells: word, max, first, cell) and 4 keys; wind: shifts
+    monkeypatch.setenv(SUPPLY_VARIANT_ENV, supply)
     p = Pipeline(make_scene(effects=["growth", "smoothing"]))
     assert p.automaton.fused[False].num_args == 6 + 3 and p.automaton.fused[True] is None
     p = Pipeline(make_scene(effects=["extinction", "wind"], wind=(1,)))
     assert p.automaton.fused[False].num_args == 6 + 3 and p.automaton.fused[True].num_args == 6 + 3 + 1
     p = Pipeline(make_scene(effects=["growth", "extinction", "supply", "wind"]))
-    assert len(p.automaton.supplies) == 2 and p.automaton.fused[True].num_args == 6 + 3 + 3 + 2 * 8 + 1
+    assert len(p.automaton.supplies) == 2 and p.automaton.fused[True].num_args == 6 + 3 + 3 + 2 * (tables + 4) + 1

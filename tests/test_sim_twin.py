@@ -124,6 +124,28 @@ def test_supply_tables_word_and_first_hit_thresholds():
     assert first.sum() == 2 << 24
 
 
+@pytest.mark.parametrize("nx", [70, 64, 5])
+def test_supply_profiles_hold_exactly_the_supply_tables(nx):
+    """Uniform words (one threshold, full or a row's partial last word) share a profile; the others have their own."""
+    shape = (4, 5, nx)
+    thr = np.full(shape, 1 << 14, np.uint32)                 # a background every word shares
+    thr[1, 2, 3] = 1 << 20                                   # one word that mixes two values
+    thr[2, :, :] = 0                                         # a layer that never fires: no profile
+    thr[3, 4, :] = 1 << 22                                   # a row of another uniform value
+    words, profiles, pmax = ref.supply_profiles(thr)
+    q, first, cell = ref.profile_thresholds(words, profiles, nx)
+    word_thr, first_thr = ref.supply_tables(thr)
+    assert np.array_equal(q, word_thr) and np.array_equal(first, first_thr) and np.array_equal(cell, thr)
+    nxw = -(-nx // 32)
+    kinds = 2 if nx % 32 == 0 or nx < 32 else 4             # (value, cells) pairs: partial last words are their own kind
+    assert len(profiles) == kinds + 1                        # ... plus the mixed word
+    assert words[2, ..., 1].tolist() == [[0] * nxw] * 5 and not words[2, ..., 0].any()
+    assert np.array_equal(pmax, profiles[:, 32:].max(axis=1))
+    if nx % 32:                                              # a row's last word reads 0 past NX
+        last = profiles[np.unique(words[words[..., -1, 0] > 0][:, -1, 1])].reshape(-1, 2, 32)
+        assert len(last) and not last[:, :, nx % 32:].any() and last[:, 1, : nx % 32].all()
+
+
 @pytest.mark.parametrize("kernel", ["box", "gaussian"])
 def test_smoothing_preserves_mass_and_spreads_a_point(kernel):
     sm = Smoothing(radius=2, frames=3, kernel=SmoothingKernel(kernel))
