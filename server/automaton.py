@@ -148,21 +148,29 @@ class Automaton:
         self.supplies = []
         self.supply_max: dict[int, cl.Buffer] = {}   # per supplied plane: each word's largest cell threshold (fused path, "cells")
         self.fired_words = []      # per supplied variable: words expected to draw their cells each tick
-        self.profile_bytes: list[int] = []   # per supplied variable: its profile table ("profiles")
+        #: per supplied variable: the threshold bytes its supply reads a tick, expected (the bench's traffic model)
+        self.supply_traffic: list[int] = []
         profiles = self.supply_variant == "profiles"
         if scene.wants(Effect.SUPPLY):
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
                 box = _nonzero_box(thr)
                 if box is not None:
                     word_thr, first_thr = supply_tables(thr)
+                    box_words = int(np.prod(box[1][1]))
+                    fired = float(word_thr.sum(dtype=np.float64)) / (1 << 24)
                     if profiles:   # (words, pmax, profiles): the supply_profiles kernel's order
                         words, table, pmax = supply_profiles(thr, (word_thr, first_thr))
                         self.supplies.append((plane, tuple(rt.upload(t) for t in (words, pmax, table)), purpose, *box))
-                        self.profile_bytes.append(table.nbytes)
+                        # (q, profile) of each word; a row of 64 thresholds per fired word of its own profile, shared rows once
+                        slot = words[..., 1]
+                        shared = np.bincount(slot.ravel(), minlength=len(table)) > 1
+                        own_fired = float(word_thr[~shared[slot]].sum(dtype=np.float64)) / (1 << 24)
+                        self.supply_traffic.append(int(8 * box_words + 256 * (own_fired + shared.sum())))
                     else:          # (word, first, cell): the supply kernel's order
                         self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
                         self.supply_max[plane] = rt.upload(_word_max(thr))
-                    self.fired_words.append(float(word_thr.sum(dtype=np.float64)) / (1 << 24))
+                        self.supply_traffic.append(int(4 * box_words + 8 * 32 * fired))   # q of each word; two per cell of a fired word
+                    self.fired_words.append(fired)
             if self.supplies:
                 self.supply = automaton["supply_profiles" if profiles else "supply"]
         if scene.wind_moves():

@@ -13,6 +13,9 @@ until clouds exist, then measures in one run, side by side:
 * the same for the automaton's variants (``--automaton-variants``, see
   :data:`flatcloud.server.automaton.AUTOMATON_VARIANTS`: one fused pass or a
   kernel per effect);
+* the same for supply's threshold layouts (``--supply-variants``, see
+  :data:`flatcloud.server.automaton.SUPPLY_VARIANTS`: per-word profiles or
+  full-grid per-cell tables);
 * the device's buffer-copy bandwidth, and two floors it puts under a tick:
   the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
   a model of the pipeline's stages as built), and the fewest bytes any tick
@@ -37,7 +40,7 @@ import numpy as np
 import pyopencl as cl
 
 from flatcloud.files import atomic_write
-from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS
+from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS
 from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Scene, load_scene
@@ -63,6 +66,8 @@ def add_arguments(p) -> None:
                    help=f"smoothing kernel variants to compare, alternated in one run (default {','.join(SMOOTHING_VARIANTS)}; the first is the default)")
     p.add_argument("--automaton-variants", type=_automaton_variant_list, default=list(AUTOMATON_VARIANTS),
                    help=f"automaton variants to compare, alternated in one run (default {','.join(AUTOMATON_VARIANTS)}; the first is the default)")
+    p.add_argument("--supply-variants", type=_supply_variant_list, default=list(SUPPLY_VARIANTS),
+                   help=f"supply threshold layouts to compare, alternated in one run (default {','.join(SUPPLY_VARIANTS)}; the first is the default)")
     p.add_argument("--rounds", type=a.integer(1, 100), default=5, help="alternations of the variants, --ticks split among them (default 5)")
     p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
     p.set_defaults(run=run)
@@ -82,6 +87,11 @@ def _variant_list(text: str, known=SMOOTHING_VARIANTS) -> list[str]:
 def _automaton_variant_list(text: str) -> list[str]:
     """An argparse type: comma-separated automaton variants, each known, none twice."""
     return _variant_list(text, AUTOMATON_VARIANTS)
+
+
+def _supply_variant_list(text: str) -> list[str]:
+    """An argparse type: comma-separated supply variants, each known, none twice."""
+    return _variant_list(text, SUPPLY_VARIANTS)
 
 
 def scaled(scene: Scene, size: tuple[int, int, int]) -> Scene:
@@ -114,15 +124,14 @@ def tick_traffic(pipe: Pipeline, cloud_cells: int) -> dict[str, int]:
     P = auto.plane_bytes
     traffic = {}
     if auto.fused[False] is not None:   # one pass: the planes in and out once, the thresholds it reads
-        supply = sum(P + 8 * 32 * fired for fired in auto.fired_words)   # word thresholds of every word, two per cell of a fired word
-        traffic["automaton"] = int(6 * P + (4 * cloud_cells if auto.extinction is not None else 0) + supply)
+        traffic["automaton"] = int(6 * P + (4 * cloud_cells if auto.extinction is not None else 0) + sum(auto.supply_traffic))
     elif auto.growth is not None and auto.growth_active:
         traffic["growth"] = 6 * P                       # read hum, act, cld; write all three
     if auto.extinction is not None and auto.fused[False] is None:
         traffic["extinction"] = 2 * P + 4 * cloud_cells  # cld in place; thresholds where clouds are
-    if auto.supplies and auto.fused[False] is None:   # per word of the box: its threshold and the plane word in and out; per cell of a fired word: two thresholds
-        traffic["supply"] = int(sum(12 * int(np.prod(words)) + 8 * 32 * fired
-                                    for (_, _, _, _, (_, words)), fired in zip(auto.supplies, auto.fired_words)))
+    if auto.supplies and auto.fused[False] is None:   # per word of the box: the plane word in and out; the thresholds it reads
+        traffic["supply"] = int(sum(8 * int(np.prod(words)) + thr
+                                    for (_, _, _, _, (_, words)), thr in zip(auto.supplies, auto.supply_traffic)))
     if auto.wind is not None and auto.fused[False] is None:
         traffic["wind"] = 6 * P
     atlas_bytes = sc.layout.shape[0] * sc.layout.shape[1] * sc.layout.dtype.itemsize
@@ -220,6 +229,7 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
 
     variants = _alternated_variants(scene, warm, args) if scene.wants(Effect.SMOOTHING) else {}
     automaton_variants = _alternated_variants(scene, warm, args, AUTOMATON_VARIANT_ENV, args.automaton_variants)
+    supply_variants = _alternated_variants(scene, warm, args, SUPPLY_VARIANT_ENV, args.supply_variants) if scene.wants(Effect.SUPPLY) else {}
 
     spread = None
     if args.spread > 1 and scene.wants(Effect.SMOOTHING):
@@ -235,13 +245,13 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
     minimal = minimal_traffic(pipe)
     minimal_ms = sum(minimal.values()) / bandwidth * 1e3
-    for v in (*variants.values(), *automaton_variants.values()):
+    for v in (*variants.values(), *automaton_variants.values(), *supply_variants.values()):
         v.update(times_floor=v["tick_ms"] / floor_ms, times_minimal_floor=v["tick_ms"] / minimal_ms)
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
         "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
         "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
-        "effects_off": effects_off, "smoothing_variants": variants, "automaton_variants": automaton_variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
+        "effects_off": effects_off, "smoothing_variants": variants, "automaton_variants": automaton_variants, "supply_variants": supply_variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
         "times_floor": full_ms / floor_ms,
         "minimal_bytes": minimal, "minimal_floor_ms": minimal_ms, "times_minimal_floor": full_ms / minimal_ms,
     }
@@ -283,6 +293,13 @@ def run(args) -> int:
                  [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
                    f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
                   for r in results for name, v in r["automaton_variants"].items()])
+
+    if any(r["supply_variants"] for r in results):
+        print(f"\nsupply threshold layouts, alternated {args.rounds} times from the same state (FLATCLOUD_SUPPLY; floors of the default):")
+        _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "automaton total ms", *[f"{s} ms" for s in AUTOMATON_STAGES]],
+                     [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
+                       f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
+                      for r in results for name, v in r["supply_variants"].items()])
 
     if any(r["spread"] for r in results):
         print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
