@@ -140,12 +140,13 @@ inline uint maskbelow16(uint16 d, uint16 t)
 /* The same supply with its thresholds as per-word profiles (SUPPLY_PROFILES,
  * FLATCLOUD_SUPPLY=profiles, the default): words[idx] = (q's threshold,
  * profile s); profile s holds the word's 32 first-hit thresholds then its 32
- * cell thresholds (0 past NX), pmax[s] the largest cell one.  Background words
- * share a profile, so a fired word reads a row the cache holds instead of two
- * full-grid tables.  Same draws, same outcome.  Tables: supply_profiles in
- * server/sim_twin.py.
+ * cell thresholds (0 past NX).  Background words share a profile, so a fired
+ * word reads one 256-byte row, which the cache mostly holds, instead of two
+ * full-grid tables; its four vector loads are cheaper than the per-candidate
+ * loads and redrawn hashes of the per-cell layout.  Same draws, same outcome.
+ * Tables: supply_profiles in server/sim_twin.py.
  */
-inline uint supplied_profiles(uint v, size_t idx, uint base, __global const uint2 *words, __global const uint *pmax,
+inline uint supplied_profiles(uint v, size_t idx, uint base, __global const uint2 *words,
                               __global const uint *profiles, uint k1, uint k2, uint wk1, uint wk2)
 {
     const uint2 ws = words[idx];
@@ -157,26 +158,19 @@ inline uint supplied_profiles(uint v, size_t idx, uint base, __global const uint
     const uint first = mask16(d0, prof) | mask16(d1, prof + 16) << 16;   /* cells past NX: threshold 0, never below */
     if (!first)
         return v;
+    const uint later = mask16(d0, prof + 32) | mask16(d1, prof + 48) << 16;
     const uint f = lowest_bit(first);
-    const uint16 mx = (uint16)pmax[ws.y];
-    uint cand = (maskbelow16(d0, mx) | maskbelow16(d1, mx) << 16) & (f == 31 ? 0u : ~0u << (f + 1));
-    v |= 1u << f;
-    for (; cand; cand &= cand - 1) {
-        const uint c = lowest_bit(cand);
-        if (cell_draw(k1, k2, base + c) < prof[32 + c])
-            v |= 1u << c;
-    }
-    return v;
+    return v | (1u << f) | (later & (f == 31 ? 0u : ~0u << (f + 1)));   /* in order: the first hit, then each below its own */
 }
 
 /* Supply of one variable in place, its thresholds as profiles (the separate kernel of FLATCLOUD_SUPPLY=profiles). */
-__kernel void supply_profiles(__global uint *plane, __global const uint2 *words, __global const uint *pmax, __global const uint *profiles,
+__kernel void supply_profiles(__global uint *plane, __global const uint2 *words, __global const uint *profiles,
                               uint k1, uint k2, uint wk1, uint wk2)
 {
     const int w = get_global_id(0), j = get_global_id(1), k = get_global_id(2);
     const size_t idx = WORD_INDEX(w, j, k);
     const uint v = plane[idx];
-    const uint s = supplied_profiles(v, idx, CELL_INDEX(32 * w, j, k), words, pmax, profiles, k1, k2, wk1, wk2);
+    const uint s = supplied_profiles(v, idx, CELL_INDEX(32 * w, j, k), words, profiles, k1, k2, wk1, wk2);
     if (s != v)
         plane[idx] = s;
 }
@@ -273,8 +267,8 @@ inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *
 }
 
 #ifdef SUPPLY_PROFILES
-#define SUPPLY_ARGS(p) __global const uint2 *p##w_thr, __global const uint *p##m_thr, __global const uint *p##p_thr, uint p##k1, uint p##k2, uint p##wk1, uint p##wk2
-#define SUPPLIED(v, p) supplied_profiles(v, idx, base, p##w_thr, p##m_thr, p##p_thr, p##k1, p##k2, p##wk1, p##wk2)
+#define SUPPLY_ARGS(p) __global const uint2 *p##w_thr, __global const uint *p##p_thr, uint p##k1, uint p##k2, uint p##wk1, uint p##wk2
+#define SUPPLIED(v, p) supplied_profiles(v, idx, base, p##w_thr, p##p_thr, p##k1, p##k2, p##wk1, p##wk2)
 #else
 #define SUPPLY_ARGS(p) __global const uint *p##w_thr, __global const uint *p##m_thr, __global const uint *p##f_thr, __global const uint *p##_thr, uint p##k1, uint p##k2, uint p##wk1, uint p##wk2
 #define SUPPLIED(v, p) supplied(v, idx, base, n, p##w_thr, p##m_thr, p##f_thr, p##_thr, p##k1, p##k2, p##wk1, p##wk2)

@@ -158,9 +158,9 @@ class Automaton:
                     word_thr, first_thr = supply_tables(thr)
                     box_words = int(np.prod(box[1][1]))
                     fired = float(word_thr.sum(dtype=np.float64)) / (1 << 24)
-                    if profiles:   # (words, pmax, profiles): the supply_profiles kernel's order
-                        words, table, pmax = supply_profiles(thr, (word_thr, first_thr))
-                        self.supplies.append((plane, tuple(rt.upload(t) for t in (words, pmax, table)), purpose, *box))
+                    if profiles:   # (words, profiles): the supply_profiles kernel's order
+                        words, table = supply_profiles(thr, (word_thr, first_thr))
+                        self.supplies.append((plane, tuple(rt.upload(t) for t in (words, table)), purpose, *box))
                         # (q, profile) of each word; a row of 64 thresholds per fired word of its own profile, shared rows once
                         slot = words[..., 1]
                         shared = np.bincount(slot.ravel(), minlength=len(table)) > 1
@@ -251,7 +251,7 @@ class Automaton:
                 keys = tick_keys(self.scene.seed, t, purpose)
                 draw_keys = list(map(np.uint32, (*keys, *word_keys(keys))))
                 if self.supply_variant == "profiles":
-                    return [*thr, *draw_keys]   # words, pmax, profiles
+                    return [*thr, *draw_keys]   # words, profiles
                 word_thr, first_thr, cell_thr = thr
                 return [word_thr, self.supply_max[plane], first_thr, cell_thr, *draw_keys]
         return []

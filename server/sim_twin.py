@@ -89,8 +89,8 @@ def supply_tables(thr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 PROFILE_CELLS = 64
 
 
-def supply_profiles(thr: np.ndarray, tables=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Supply's thresholds as per-word profiles: (per word (q, profile), profiles, largest threshold per profile).
+def supply_profiles(thr: np.ndarray, tables=None) -> tuple[np.ndarray, np.ndarray]:
+    """Supply's thresholds as per-word profiles: (per word (q, profile), profiles).
 
     The same numbers as :func:`supply_tables` and ``thr``, laid out for a fired
     word to read one short row instead of two full-grid tables: word w's cells
@@ -129,7 +129,7 @@ def supply_profiles(thr: np.ndarray, tables=None) -> tuple[np.ndarray, np.ndarra
     slot[own] = len(reps) + np.arange(len(own), dtype=np.uint32)
     profiles = np.concatenate([reps, rows[own]]) if len(reps) + len(own) else np.zeros((1, PROFILE_CELLS), np.uint32)
     words = np.stack([q, slot], axis=-1).reshape(nz, ny, nxw, 2)
-    return np.ascontiguousarray(words), np.ascontiguousarray(profiles), profiles[:, 32:].max(axis=1)
+    return np.ascontiguousarray(words), np.ascontiguousarray(profiles)
 
 
 def profile_thresholds(words: np.ndarray, profiles: np.ndarray, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -160,8 +160,8 @@ def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx, tables):
         if tables == "cells":
             kernel, bufs = k["supply"], [runtime.upload(t) for t in (*supply_tables(thr), thr)]
         else:
-            words, profiles, pmax = supply_profiles(thr)
-            kernel, bufs = k["supply_profiles"], [runtime.upload(t) for t in (words, pmax, profiles)]
+            words, profiles = supply_profiles(thr)
+            kernel, bufs = k["supply_profiles"], [runtime.upload(t) for t in (words, profiles)]
         kernel(runtime.queue, (nxw, ny, nz), None, plane, *bufs, *(np.uint32(v) for v in (*keys, *word_keys(keys))))
         words = np.empty((nz, ny, nxw), np.uint32)
         cl.enqueue_copy(runtime.queue, words, plane)

@@ -217,10 +217,10 @@ def test_spread_smoothing_does_a_slab_per_tick():
     assert unspread.stats["smoothing"].work_items == scene.cells // 4 + 2 * scene.cells    # t, x, y; z is the atlas pass
 
 
-@pytest.mark.parametrize("supply, tables", [("profiles", 3), ("cells", 4)])
+@pytest.mark.parametrize("supply, tables", [("profiles", 2), ("cells", 4)])
 def test_the_fused_kernel_takes_only_the_effects_the_scene_asks_for(monkeypatch, supply, tables):
     # planes in and out (6); growth: flag, tag, on (3); extinction: thresholds, keys (3);
-    # a supplied variable: its tables (profiles: words, pmax, profiles; cells: word, max, first, cell) and 4 keys; wind: shifts
+    # a supplied variable: its tables (profiles: words, profiles; cells: word, max, first, cell) and 4 keys; wind: shifts
     monkeypatch.setenv(SUPPLY_VARIANT_ENV, supply)
     p = Pipeline(make_scene(effects=["growth", "smoothing"]))
     assert p.automaton.fused[False].num_args == 6 + 3 and p.automaton.fused[True] is None

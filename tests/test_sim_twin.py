@@ -132,7 +132,7 @@ def test_supply_profiles_hold_exactly_the_supply_tables(nx):
     thr[1, 2, 3] = 1 << 20                                   # one word that mixes two values
     thr[2, :, :] = 0                                         # a layer that never fires: no profile
     thr[3, 4, :] = 1 << 22                                   # a row of another uniform value
-    words, profiles, pmax = ref.supply_profiles(thr)
+    words, profiles = ref.supply_profiles(thr)
     q, first, cell = ref.profile_thresholds(words, profiles, nx)
     word_thr, first_thr = ref.supply_tables(thr)
     assert np.array_equal(q, word_thr) and np.array_equal(first, first_thr) and np.array_equal(cell, thr)
@@ -140,7 +140,6 @@ def test_supply_profiles_hold_exactly_the_supply_tables(nx):
     kinds = 2 if nx % 32 == 0 or nx < 32 else 4             # (value, cells) pairs: partial last words are their own kind
     assert len(profiles) == kinds + 1                        # ... plus the mixed word
     assert words[2, ..., 1].tolist() == [[0] * nxw] * 5 and not words[2, ..., 0].any()
-    assert np.array_equal(pmax, profiles[:, 32:].max(axis=1))
     if nx % 32:                                              # a row's last word reads 0 past NX
         last = profiles[np.unique(words[words[..., -1, 0] > 0][:, -1, 1])].reshape(-1, 2, 32)
         assert len(last) and not last[:, :, nx % 32:].any() and last[:, 1, : nx % 32].all()
