@@ -17,6 +17,12 @@ once (into ``spare``); ``words`` runs it a work-item per word without wind,
 then the wind kernel; ``separate`` enqueues a kernel per effect as described
 above.  All three make the same draws with the same outcome.
 
+Supply reads its thresholds (``FLATCLOUD_SUPPLY``) as per-word profiles by
+default (``profiles``: a (q, profile) pair per word, background words sharing
+one row of 64 thresholds, :func:`~flatcloud.server.sim_twin.supply_profiles`),
+or from the full-grid per-cell tables (``cells``, kept to measure against):
+again the same draws and outcome.
+
 Growth stops paying once the automaton reaches its fixed point: with no act
 bit left and no act supply possible, growth is the identity (hum' = hum,
 cld' = cld, act' = 0), so the kernel flags whether any act' bit was produced
