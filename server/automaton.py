@@ -17,6 +17,12 @@ once (into ``spare``); ``words`` runs it a work-item per word without wind,
 then the wind kernel; ``separate`` enqueues a kernel per effect as described
 above.  All three make the same draws with the same outcome.
 
+Supply reads its thresholds (``FLATCLOUD_SUPPLY``) as per-word profiles by
+default (``profiles``: a (q, profile) pair per word, background words sharing
+one row of 64 thresholds, :func:`~flatcloud.server.sim_twin.supply_profiles`),
+or from the full-grid per-cell tables (``cells``, kept to measure against):
+again the same draws and outcome.
+
 Growth stops paying once the automaton reaches its fixed point: with no act
 bit left and no act supply possible, growth is the identity (hum' = hum,
 cld' = cld, act' = 0), so the kernel flags whether any act' bit was produced
@@ -37,7 +43,7 @@ from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime, kernel_variant
 from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
-from flatcloud.server.sim_twin import supply_tables, word_keys
+from flatcloud.server.sim_twin import supply_profiles, supply_tables, word_keys
 from flatcloud.server.state import CloudState
 
 
@@ -47,6 +53,20 @@ from flatcloud.server.state import CloudState
 #: "separate": a kernel per effect, as before (kept to measure against).
 AUTOMATON_VARIANTS = ("fused", "words", "separate")
 AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
+
+
+#: How supply reads its thresholds, the first the default; ``FLATCLOUD_SUPPLY`` picks one.
+#: "profiles": a per-word (q, profile) pair and a table of the distinct word profiles
+#: (background words share one), :func:`flatcloud.server.sim_twin.supply_profiles`;
+#: "cells": full-grid per-cell tables of first-hit and cell thresholds (kept to measure against).
+#: Both make the same draws with the same outcome.
+SUPPLY_VARIANTS = ("profiles", "cells")
+SUPPLY_VARIANT_ENV = "FLATCLOUD_SUPPLY"
+
+
+def supply_variant() -> str:
+    """The variant named by ``FLATCLOUD_SUPPLY`` (default: the first of :data:`SUPPLY_VARIANTS`)."""
+    return kernel_variant(SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS, "a supply")
 
 
 def automaton_variant() -> str:
@@ -102,6 +122,7 @@ class Automaton:
         self.shifts: cl.Buffer | None = None
         self.growth_active = False
         self.variant = automaton_variant()
+        self.supply_variant = supply_variant()
         #: fused kernels, without and with wind (None: separate kernels, or nothing to fuse)
         self.fused: dict[bool, cl.Kernel | None] = {False: None, True: None}
         self.build(scene)
@@ -131,18 +152,33 @@ class Automaton:
             self.extinction = automaton["extinction"]
             self.thr_ext = rt.upload(thr_ext)
         self.supplies = []
-        self.supply_max: dict[int, cl.Buffer] = {}   # per supplied plane: each word's largest cell threshold (fused path)
+        self.supply_max: dict[int, cl.Buffer] = {}   # per supplied plane: each word's largest cell threshold (fused path, "cells")
         self.fired_words = []      # per supplied variable: words expected to draw their cells each tick
+        #: per supplied variable: the threshold bytes its supply reads a tick, expected (the bench's traffic model)
+        self.supply_traffic: list[int] = []
+        profiles = self.supply_variant == "profiles"
         if scene.wants(Effect.SUPPLY):
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
                 box = _nonzero_box(thr)
                 if box is not None:
                     word_thr, first_thr = supply_tables(thr)
-                    self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
-                    self.supply_max[plane] = rt.upload(_word_max(thr))
-                    self.fired_words.append(float(word_thr.sum(dtype=np.float64)) / (1 << 24))
+                    box_words = int(np.prod(box[1][1]))
+                    fired = float(word_thr.sum(dtype=np.float64)) / (1 << 24)
+                    if profiles:   # (words, profiles): the supply_profiles kernel's order
+                        words, table = supply_profiles(thr, (word_thr, first_thr))
+                        self.supplies.append((plane, tuple(rt.upload(t) for t in (words, table)), purpose, *box))
+                        # (q, profile) of each word; a row of 64 thresholds per fired word of its own profile, shared rows once
+                        slot = words[..., 1]
+                        shared = np.bincount(slot.ravel(), minlength=len(table)) > 1
+                        own_fired = float(word_thr[~shared[slot]].sum(dtype=np.float64)) / (1 << 24)
+                        self.supply_traffic.append(int(8 * box_words + 256 * (own_fired + shared.sum())))
+                    else:          # (word, first, cell): the supply kernel's order
+                        self.supplies.append((plane, tuple(rt.upload(t) for t in (word_thr, first_thr, thr)), purpose, *box))
+                        self.supply_max[plane] = rt.upload(_word_max(thr))
+                        self.supply_traffic.append(int(4 * box_words + 8 * 32 * fired))   # q of each word; two per cell of a fired word
+                    self.fired_words.append(fired)
             if self.supplies:
-                self.supply = automaton["supply"]
+                self.supply = automaton["supply_profiles" if profiles else "supply"]
         if scene.wind_moves():
             self.wind = automaton["wind"]
             self.shifts = rt.buffer(4 * scene.nz)
@@ -150,11 +186,15 @@ class Automaton:
         if self.variant == "words" and (self.growth is not None or self.extinction is not None):
             flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction)) if on is not None}
             flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
+            if self.supplies and profiles:
+                flags["SUPPLY_PROFILES"] = 1
             self.fused[False] = rt.kernels("automaton.cl", {**self.grid, "FUSED": 1, "FUSED_WORD": 1, **flags})["fused"]
             self.log.stage("automaton")
         if self.variant == "fused" and (self.growth is not None or self.extinction is not None or self.wind is not None):
             flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction), ("WIND", self.wind)) if on is not None}
             flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
+            if self.supplies and profiles:
+                flags["SUPPLY_PROFILES"] = 1
             for moves in (False, True) if self.wind is not None else (False,):
                 defines = {**self.grid, "FUSED": 1, **flags}
                 if not moves:
@@ -215,8 +255,11 @@ class Automaton:
         for p, thr, purpose, *_ in self.supplies:
             if p == plane:
                 keys = tick_keys(self.scene.seed, t, purpose)
+                draw_keys = list(map(np.uint32, (*keys, *word_keys(keys))))
+                if self.supply_variant == "profiles":
+                    return [*thr, *draw_keys]   # words, profiles
                 word_thr, first_thr, cell_thr = thr
-                return [word_thr, self.supply_max[plane], first_thr, cell_thr, *map(np.uint32, (*keys, *word_keys(keys)))]
+                return [word_thr, self.supply_max[plane], first_thr, cell_thr, *draw_keys]
         return []
 
     def _step_fused(self, t: int) -> None:
