@@ -174,17 +174,23 @@ def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx, tables):
 _AUTOMATON_EFFECTS = ("growth", "extinction", "supply", "wind")
 
 
-@pytest.mark.parametrize("mask", range(1, 16), ids=lambda m: "+".join(e for b, e in enumerate(_AUTOMATON_EFFECTS) if m >> b & 1))
+def _effects_of(mask: int) -> list[str]:
+    return [e for b, e in enumerate(_AUTOMATON_EFFECTS) if mask >> b & 1]
+
+
+# every subset with the default supply layout; the old per-cell layout only where supply runs (it is all it changes)
+_SUBSETS = [(mask, supply) for mask in range(1, 16) for supply in ("profiles", "cells")
+            if supply == "profiles" or "supply" in _effects_of(mask)]
+
+
+@pytest.mark.parametrize("mask, supply", _SUBSETS, ids=[f"{'+'.join(_effects_of(m))}-{s}" for m, s in _SUBSETS])
 @pytest.mark.parametrize("size, wind", [((70, 9, 6), (0.5, -33, 1 / 3, 2.5, 0, 40)), ((33, 5, 4), (1,)), ((5, 7, 3), (-1, 0.25))],
                          ids=["70", "33", "5"])
 @pytest.mark.parametrize("variant", ["fused", "words", "separate"])
-@pytest.mark.parametrize("supply", ["profiles", "cells"])
 def test_every_subset_of_the_automaton_matches_reference(runtime, monkeypatch, mask, size, wind, variant, supply):
     monkeypatch.setenv("FLATCLOUD_AUTOMATON", variant)
     monkeypatch.setenv("FLATCLOUD_SUPPLY", supply)
-    effects = [e for b, e in enumerate(_AUTOMATON_EFFECTS) if mask >> b & 1]
-    if supply != "profiles" and "supply" not in effects:
-        pytest.skip("the supply tables matter only with supply on")
+    effects = _effects_of(mask)
     e = Ellipsoid(center=(size[0] - 3, 2, 1), radii=(6, 3, 2), p_ext=0.3, p_hum=0.7, p_act=0.2)
     scene = make_scene(size, effects=effects, wind=wind, p_ext=0.2, p_hum=0.05, p_act=0.01, ellipsoids=(e,))
     dev, _ = run_both(scene, random_state(scene.shape, seed=mask, density=(0.3, 0.1, 0.5)), ticks=5, runtime=runtime)
