@@ -9,6 +9,26 @@
 /* Word of a row, 0 outside the grid. */
 #define ROW_WORD(plane, row, w) (((w) >= 0 && (w) < NXW) ? (plane)[(row) + (w)] : 0u)
 
+/* The growth rule's f_act for the 32 cells of word `idx` (row j, layer k): bit b is set when cell 32w+b has an act
+ * neighbour, two cells either way along x and y, one above, two below.  lo and hi are the row's neighbouring words.
+ * Bit b of (a << 1 | lo >> 31) is act at i-1, and so on. */
+inline uint act_neighbours(__global const uint *act, uint a, uint lo, uint hi, size_t idx, int j, int k)
+{
+    uint f = (a << 1) | (lo >> 31);
+    f |= (a >> 1) | (hi << 31);
+    f |= (a << 2) | (lo >> 30);
+    f |= (a >> 2) | (hi << 30);
+    const size_t sy = NXW, sz = (size_t)NXW * NY;
+    if (j >= 1) f |= act[idx - sy];
+    if (j + 1 < NY) f |= act[idx + sy];
+    if (j >= 2) f |= act[idx - 2 * sy];
+    if (j + 2 < NY) f |= act[idx + 2 * sy];
+    if (k >= 1) f |= act[idx - sz];
+    if (k + 1 < NZ) f |= act[idx + sz];
+    if (k >= 2) f |= act[idx - 2 * sz];
+    return f;
+}
+
 /* Growth, read at t and written to t+1 (double-buffered):
  *   hum' = hum & ~act,  cld' = cld | act,  act' = ~act & hum & f_act,
  * f_act = OR of act at i±1, j±1, k±1, i±2, j±2, k-2 (not k+2); outside is 0.
@@ -25,19 +45,7 @@ __kernel void growth(__global const uint *hum, __global const uint *act, __globa
     const uint a = act[idx];
     const uint lo = ROW_WORD(act, row, w - 1);   /* cells 32w-32 .. 32w-1 */
     const uint hi = ROW_WORD(act, row, w + 1);   /* cells 32w+32 .. 32w+63 */
-    /* bit b of (a << 1 | lo >> 31) is act at i-1, and so on */
-    uint f = (a << 1) | (lo >> 31);
-    f |= (a >> 1) | (hi << 31);
-    f |= (a << 2) | (lo >> 30);
-    f |= (a >> 2) | (hi << 30);
-    const size_t sy = NXW, sz = (size_t)NXW * NY;
-    if (j >= 1) f |= act[idx - sy];
-    if (j + 1 < NY) f |= act[idx + sy];
-    if (j >= 2) f |= act[idx - 2 * sy];
-    if (j + 2 < NY) f |= act[idx + 2 * sy];
-    if (k >= 1) f |= act[idx - sz];
-    if (k + 1 < NZ) f |= act[idx + sz];
-    if (k >= 2) f |= act[idx - 2 * sz];
+    const uint f = act_neighbours(act, a, lo, hi, idx, j, k);
     const uint h = hum[idx];
     const uint a_next = ~a & h & f;
     hum_out[idx] = h & ~a;
@@ -299,7 +307,6 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
     const int j = get_global_id(0), k = get_global_id(1);
 #endif
     const size_t row = WORD_INDEX(0, j, k);
-    const size_t sy = NXW, sz = (size_t)NXW * NY;
 #ifdef FUSE_WIND
     const int s = shifts[k];
     const int q = s >> 5;            /* floor(s / 32) */
@@ -327,17 +334,7 @@ __kernel void fused(__global const uint *hum, __global const uint *act, __global
 #ifdef FUSE_GROWTH
             if (grow) {
                 const uint lo = ROW_WORD(act, row, src - 1), hi = ROW_WORD(act, row, src + 1);
-                uint f = (a << 1) | (lo >> 31);
-                f |= (a >> 1) | (hi << 31);
-                f |= (a << 2) | (lo >> 30);
-                f |= (a >> 2) | (hi << 30);
-                if (j >= 1) f |= act[idx - sy];
-                if (j + 1 < NY) f |= act[idx + sy];
-                if (j >= 2) f |= act[idx - 2 * sy];
-                if (j + 2 < NY) f |= act[idx + 2 * sy];
-                if (k >= 1) f |= act[idx - sz];
-                if (k + 1 < NZ) f |= act[idx + sz];
-                if (k >= 2) f |= act[idx - 2 * sz];
+                const uint f = act_neighbours(act, a, lo, hi, idx, j, k);
                 const uint a_next = ~a & h & f;
                 h &= ~a;
                 c |= a;

@@ -288,18 +288,11 @@ def run(args) -> int:
                        f"{v['stage_device_ms'].get('smoothing', 0):.3f}", f"{v['stage_device_ms'].get('atlas', 0):.3f}"]
                       for r in results for name, v in r["smoothing_variants"].items()])
 
-    print(f"\nautomaton variants, alternated {args.rounds} times from the same state (FLATCLOUD_AUTOMATON; floors of the default):")
-    _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "automaton total ms", *[f"{s} ms" for s in AUTOMATON_STAGES]],
-                 [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
-                   f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
-                  for r in results for name, v in r["automaton_variants"].items()])
-
+    _automaton_table(results, "automaton_variants", f"automaton variants, alternated {args.rounds} times from the same state "
+                     "(FLATCLOUD_AUTOMATON; floors of the default)")
     if any(r["supply_variants"] for r in results):
-        print(f"\nsupply threshold layouts, alternated {args.rounds} times from the same state (FLATCLOUD_SUPPLY; floors of the default):")
-        _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "automaton total ms", *[f"{s} ms" for s in AUTOMATON_STAGES]],
-                     [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
-                       f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
-                      for r in results for name, v in r["supply_variants"].items()])
+        _automaton_table(results, "supply_variants", f"supply threshold layouts, alternated {args.rounds} times from the same "
+                         "state (FLATCLOUD_SUPPLY; floors of the default)")
 
     if any(r["spread"] for r in results):
         print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
@@ -314,6 +307,15 @@ def run(args) -> int:
     print(f"\nwrote {args.out}")
     return 0
 
+
+
+def _automaton_table(results: list[dict], key: str, title: str) -> None:
+    """One table of the automaton's variants or supply layouts (``results[i][key]``): the tick and the automaton's stages."""
+    print(f"\n{title}:")
+    _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "automaton total ms", *[f"{s} ms" for s in AUTOMATON_STAGES]],
+                 [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
+                   f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
+                  for r in results for name, v in r[key].items()])
 
 def _print_table(header, rows) -> None:
     widths = [max(len(str(c)) for c in col) for col in zip(header, *rows)]
