@@ -64,7 +64,11 @@ class CellEncoder:
         self._cache: dict[int | None, Encoded] = {}
         self._rule: StepRule | None = None
         self._restart = UNKNOWN_RESTART
-        self._compressor = CellCompressor(level)
+        # Two compressors: a zstd compressor must never be used by two threads at once (python-zstandard's objects
+        # are not thread-safe; sharing one crashed the process).  push() compresses its step outside ``_lock`` (the
+        # tick thread; pushes are serialised by the service), frame_for() its keyframes under ``_lock`` (any thread).
+        self._step_compressor = CellCompressor(level)
+        self._frame_compressor = CellCompressor(level)
         self._lock = threading.Lock()
         self.stats = EncoderStats()
 
@@ -90,7 +94,7 @@ class CellEncoder:
         step = None
         if prev is not None:
             t0 = time.perf_counter()
-            step = self._compressor.delta(shift_plane(prev.plane, shifts, self.nx), plane, self.nx, STEP_METHODS)
+            step = self._step_compressor.delta(shift_plane(prev.plane, shifts, self.nx), plane, self.nx, STEP_METHODS)
             self.stats.encode_s += time.perf_counter() - t0
         with self._lock:
             self._ring[tick] = _Tick(plane, shifts, step, digest, sent)
@@ -149,6 +153,6 @@ class CellEncoder:
         zero = np.zeros(self.shape[0], dtype=np.int32)
         shifts = [(self._ring[a].shifts if a != b else zero).tolist() for a, b in zip(ticks, ticks[1:])]
         top = self._ring[newest]
-        payload = self._compressor.keyframe(planes, shifts, self.nx, state)
+        payload = self._frame_compressor.keyframe(planes, shifts, self.nx, state)
         self.stats.keyframes += 1
         return m.encode(m.CellKeyframe(newest, payload, top.digest, top.sent_at_us))

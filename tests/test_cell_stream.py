@@ -302,3 +302,52 @@ def test_a_scene_update_without_cell_settings_is_refused():
     rep, *_ = streaming_replica()
     with pytest.raises(m.ProtocolError, match="without cell settings"):
         rep.scene_update(9, replace(summary(small_scene(size=(16, 8, 4))), cells=None))
+
+
+_CONCURRENT = r'''
+import sys, threading, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from flatcloud.proto import bitplanes
+from flatcloud.server.cell_encoder import CellEncoder
+from flatcloud.server.service import step_rule
+from flatcloud.server.sim_twin import ReferenceSimulation
+from helpers import small_scene
+
+scene = small_scene(size=(96, 96, 16))
+sim = ReferenceSimulation(scene)
+planes = []
+for _ in range(8):
+    sim.step()
+    planes.append(bitplanes.pack(sim.state().cld))
+enc = CellEncoder(scene.shape, 1 << 20)
+rule, zero = step_rule(scene), np.zeros(scene.nz, np.int32)
+done = threading.Event()
+
+def frames():
+    while not done.is_set():
+        enc.frame_for(None)
+
+reader = threading.Thread(target=frames)
+reader.start()
+tick, end = 0, time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    tick += 1
+    enc.push(tick, planes[tick % len(planes)], zero, rule, 0, bytes(16))
+done.set()
+reader.join()
+print(tick)
+'''
+
+
+def test_the_tick_thread_and_a_sender_encode_at_once_without_sharing_a_compressor():
+    """push() (the tick thread) compresses its step while frame_for() (a sender) compresses a keyframe: with one zstd
+    compressor for both the process crashed (a segfault in CI).  In a child process, so a crash fails this test alone."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tests = Path(__file__).parent
+    r = subprocess.run([sys.executable, "-c", _CONCURRENT, str(tests), "3"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, f"exit {r.returncode}: {r.stderr[-2000:]}"
+    assert int(r.stdout.split()[-1]) > 10
