@@ -56,7 +56,8 @@ if TYPE_CHECKING:
 log = logging.getLogger("flatcloud.server")
 
 # WebSocket close codes for refusals (RFC 6455 §7.4.1); anything else is a protocol error (1002).
-_CLOSE_CODES = {m.ErrorCode.UNAUTHORIZED: 1008, m.ErrorCode.SERVER_FULL: 1013}   # 1013: try again later
+# 1013: try again later (full, or a relay without the origin's stream yet)
+_CLOSE_CODES = {m.ErrorCode.UNAUTHORIZED: 1008, m.ErrorCode.SERVER_FULL: 1013, m.ErrorCode.SHUTTING_DOWN: 1013}
 
 
 @dataclass(eq=False)

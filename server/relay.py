@@ -322,6 +322,7 @@ class RelayService:
         self._gap_read: set[str] = set()        # codecs whose gap was answered by a read (again only after a live keyframe)
         self._weather_read: set[tuple[str, int | None, int]] = set()   # (codec, epoch, first tick) metas read for a frame
         self._buffer: list | None = None        # live messages held while a recovery reads the stream
+        self._framed = False                    # a frame of this epoch was taken (see ``ready``)
         self.finished = asyncio.Event()
 
     # -- the atlas codec's ring, as before there were two ----------------------------------
@@ -345,6 +346,17 @@ class RelayService:
 
     def next_frame(self, baseline: int | None) -> Frame | None:
         return self.rings[ATLAS].next_frame(baseline)
+
+    @property
+    def ready(self) -> bool:
+        """Whether viewers are welcomed: a meta and a frame of this epoch were taken.
+
+        The origin publishes an epoch's metas (``meta``, then ``cells.meta`` when it offers the cell codec) before its
+        first keyframe, in order on one connection.  Between the two metas the relay would offer the atlas codec
+        only, and a viewer that accepts only the cell codec would be refused for good ("no common codec").  Once a
+        frame came, every codec the origin offers is known; until then a viewer is told to try again.
+        """
+        return self.scene is not None and self._framed
 
     # -- what ViewerConnection asks of its service ----------------------------------------
     cells = None                   # no cell encoder here: the origin's cell frames are forwarded
@@ -494,6 +506,7 @@ class RelayService:
                     v.session.close_with(m.ErrorCode.SHUTTING_DOWN, "the origin restarted (new epoch); reconnect")
                     v.wake.set()
             self.epoch = epoch
+            self._framed = False
             for ring in self.rings.values():
                 ring.clear()
         if self.rings[ATLAS].take_scene(update.tick, update.scene, data):
@@ -501,6 +514,7 @@ class RelayService:
                 v.wake.set()
 
     def _take_frame(self, ring: CodecRing, f: Frame, live: bool = True) -> None:
+        self._framed = True
         newest = ring.scenes[-1].tick if ring.scenes else None
         if (newest is None or f.weather > newest) and (ring.codec, self.epoch, f.weather) not in self._weather_read:
             # a weather whose meta has not come: it may have been lost on the way (a slow consumer) while the stream
@@ -611,7 +625,7 @@ class RelayConnection(ViewerConnection):
     service: RelayService       # type: ignore[assignment]
 
     async def serve(self) -> None:
-        if self.service.scene is None:       # nothing from the origin yet: the viewer retries (or fails over)
+        if not self.service.ready:           # nothing (or only a meta) from the origin yet: the viewer retries (or fails over)
             await self._refuse(m.ErrorCode.SHUTTING_DOWN, "the relay has no stream from the origin yet; try again")
             return
         await super().serve()
@@ -709,7 +723,7 @@ class RelayOps(OpsServer):
         r = self.service
         if not r.nats_connected:
             return False, "NATS disconnected"
-        if r.scene is None:
+        if not r.ready:
             return False, "no stream from the origin yet"
         period = 1.0 / r.scene.tick_hz
         limit = max(self.STALL_S, 20 * period)

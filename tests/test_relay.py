@@ -113,6 +113,10 @@ class Watcher:
 
     @property
     def tick(self):
+        """The newest tick it applied; raises when its viewer gave up (so a wait on it says why, not just "timed out")."""
+        if self.task is not None and self.task.done() and not self.task.cancelled() and self.task.exception() is not None:
+            raise AssertionError(f"viewer {self.viewer.name} stopped at tick {self.updates[-1][0] if self.updates else -1}: "
+                                 f"{self.task.exception()!r}")
         return self.updates[-1][0] if self.updates else -1
 
     async def stop(self):

@@ -65,7 +65,7 @@ def test_cell_viewers_and_a_mixed_room_through_relays_equal_the_offline_sim(nats
         svc, pub = await start_origin(scene, nats_server.url)
         try:
             async with relay(nats_server.url) as r1, relay(nats_server.url) as r2:
-                await wait_for(lambda: m.Codec.CELLS in r1.codecs and m.Codec.CELLS in r2.codecs, 30)
+                await wait_for(lambda: all(r.ready and m.Codec.CELLS in r.codecs for r in (r1, r2)), 30)
                 sinks = [[] for _ in range(5)]
                 early = [follow(r1.url, "cells-a", until, sinks[0], CELLS), follow(r2.url, "cells-b", until, sinks[1]),
                          follow(r1.url, "atlas-a", until, sinks[2], ATLAS), follow(r2.url, "atlas-b", until, sinks[3], ATLAS)]
@@ -101,7 +101,7 @@ def test_weather_changes_mid_stream_through_a_relay_stay_exact_for_cell_viewers(
         svc, pub = await start_origin(scene, nats_server.url)
         try:
             async with relay(nats_server.url) as r:
-                await wait_for(lambda: m.Codec.CELLS in r.codecs, 30)
+                await wait_for(lambda: r.ready and m.Codec.CELLS in r.codecs, 30)
                 sinks = [[], []]
                 tasks = [asyncio.create_task(follow(r.url, "cells", 10**9, sinks[0], CELLS)),
                          asyncio.create_task(follow(r.url, "atlas", 10**9, sinks[1], ATLAS))]
@@ -145,7 +145,7 @@ def test_an_origin_without_the_cell_codec_gives_relay_viewers_the_atlas_codec(na
         svc.frame_sinks.append(pub)
         try:
             async with relay(nats_server.url) as r:
-                await wait_for(lambda: r.scene is not None, 30)
+                await wait_for(lambda: r.ready, 30)
                 sink: list = []
                 await asyncio.wait_for(follow(r.url, "both", svc.tick + 5, sink, BOTH), 60)
                 return sink, r.codecs, pub.stats

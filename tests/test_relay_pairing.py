@@ -67,7 +67,7 @@ def test_a_failed_meta_publish_at_a_weather_change_pairs_no_frame_with_the_weath
         svc, pub = await start_origin(scene, nats_server.url)
         try:
             async with relay(nats_server.url) as r:
-                await wait_for(lambda: m.Codec.CELLS in r.codecs, 30)
+                await wait_for(lambda: r.ready and m.Codec.CELLS in r.codecs, 30)
                 sinks = [[], []]
                 tasks = [asyncio.create_task(watch(r.url, "cells", CELLS, sinks[0])),
                          asyncio.create_task(watch(r.url, "atlas", ATLAS, sinks[1]))]
@@ -131,7 +131,7 @@ def test_a_relay_too_slow_for_its_subscription_loses_real_messages_and_no_viewer
         r._on_msg = stalling
         try:
             async with r:
-                await wait_for(lambda: m.Codec.CELLS in r.codecs, 30)
+                await wait_for(lambda: r.ready and m.Codec.CELLS in r.codecs, 30)
                 sinks = [[], []]
                 tasks = [asyncio.create_task(watch(r.url, "cells", CELLS, sinks[0])),
                          asyncio.create_task(watch(r.url, "atlas", ATLAS, sinks[1]))]

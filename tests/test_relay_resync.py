@@ -69,7 +69,7 @@ def test_a_gap_in_a_relays_stream_is_filled_from_jetstream_without_waiting_for_a
 
             r._on_msg = lossy                 # before start(): the subscription's callback
             async with r:
-                await wait_for(lambda: m.Codec.CELLS in r.codecs and r.newest is not None and r.newest < gap[0] - 5, 30)
+                await wait_for(lambda: r.ready and m.Codec.CELLS in r.codecs and r.newest is not None and r.newest < gap[0] - 5, 30)
                 sinks = [[], []]
                 viewers = await asyncio.wait_for(asyncio.gather(follow(r.url, "cells", until, sinks[0], CELLS),
                                                                 follow(r.url, "atlas", until, sinks[1], ATLAS)), 120)
@@ -104,7 +104,7 @@ def test_a_stalled_cell_viewer_through_a_relay_skips_to_a_keyframe_and_equals_th
         svc, pub = await origin(scene, nats_server.url, keyframe_every=10)
         try:
             async with RelayService(NatsOptions((nats_server.url,)), WEATHER, port=0) as r:
-                await wait_for(lambda: m.Codec.CELLS in r.codecs and r.newest is not None, 30)
+                await wait_for(lambda: r.ready and m.Codec.CELLS in r.codecs and r.newest is not None, 30)
                 async with BareViewer(r.url, "stalled", rcvbuf=4096, codecs=CELLS) as stalled:
                     while stalled.replica is None or stalled.replica.tick is None:
                         await stalled.read_one()

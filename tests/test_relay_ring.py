@@ -391,3 +391,60 @@ def test_a_slow_consumer_counts_as_a_gap_in_every_codec():
     assert reads == [] and not r.rings["cells"].missed
     r._nats_error(nats_errors.SlowConsumerError(subject=subject(W, "atlas", "delta", 3), reply="", sid=1, sub=None))
     assert reads == [True] and all(ring.missed for ring in r.rings.values())
+
+
+# -- who is welcomed before the stream is complete -----------------------------------------------
+
+def first_answer(r, codecs):
+    """Connect one viewer accepting ``codecs`` to the relay's handler (no NATS): how its first connection ended."""
+    from websockets import ConnectionClosed
+    from websockets.asyncio.server import serve
+
+    from flatcloud.client.session import ServerRefused, StreamViewer
+
+    async def main():
+        async with serve(r._handler, "127.0.0.1", 0) as server:
+            viewer = StreamViewer(f"ws://127.0.0.1:{server.sockets[0].getsockname()[1]}", "v", reconnect=False, codecs=codecs)
+            try:
+                async for _ in viewer.updates():
+                    return "welcomed"
+            except ServerRefused as exc:
+                return exc.code.name
+            except ConnectionClosed as exc:
+                return "try again" if exc.rcvd is not None and exc.rcvd.code == 1013 else f"closed {exc.rcvd}"
+            return "ended"
+
+    return asyncio.run(main())
+
+
+def test_a_cell_viewer_arriving_between_the_two_metas_is_told_to_try_again_not_refused_for_good():
+    """The origin publishes ``meta`` then ``cells.meta`` then the keyframes: in between, the relay offers the atlas
+    codec only, and a viewer accepting only the cell codec was refused as having no common codec (CI saw it)."""
+    r = relay()
+    meta(r, 5)
+    assert not r.ready and first_answer(r, (m.Codec.CELLS,)) == "try again"
+    assert r.stats.rejected == {"shutting_down": 1}
+    cell_meta(r, 5, 0)
+    key(r, 5, 0)
+    assert r.ready and r.codecs == (m.Codec.CELLS, m.Codec.ATLAS)
+
+
+def test_a_cell_viewer_of_an_origin_without_the_cell_codec_is_refused_once_the_stream_is_there():
+    r = relay()
+    meta(r, 5)
+    key(r, 5, 0)
+    assert r.ready and r.codecs == (m.Codec.ATLAS,)
+    assert first_answer(r, (m.Codec.CELLS,)) == "UNSUPPORTED_VERSION"
+
+
+def test_a_new_epoch_is_not_ready_until_its_first_frame():
+    r = relay()
+    meta(r, 5)
+    cell_meta(r, 5, 0)
+    key(r, 5, 0)
+    assert r.ready
+    meta(r, 6)                                         # the origin restarted: its cells.meta is still on the way
+    assert not r.ready and r.codecs == (m.Codec.ATLAS,)
+    cell_meta(r, 6, 0)
+    key(r, 6, 0)
+    assert r.ready and r.codecs == (m.Codec.CELLS, m.Codec.ATLAS)
