@@ -72,6 +72,9 @@ def refused(capsys, argv, code, what=None):
     (["view", "ws://127.0.0.1:1", "--exit-after", "0"], "--exit-after"),
     (["demo", "--ticks", "0"], "--ticks"),
     (["bench", "sim", "--sizes", "64,big"], "--sizes"),
+    (["bench", "sim", "--sizes", "256x32"], "NXxNYxNZ"),
+    (["bench", "sim", "--sizes", "4096x4096x4096"], "over the limit"),
+    (["bench", "sim", "--sizes", "64x0x32"], "--sizes"),
     (["bench", "sim", "--ticks", "0"], "--ticks"),
     (["bench", "render", "--repeats", "0"], "--repeats"),
     (["bench", "stream", "--levels", "1,99"], "--levels"),
@@ -80,6 +83,14 @@ def refused(capsys, argv, code, what=None):
 ])
 def test_out_of_range_flags_are_usage_errors(capsys, argv, what):
     refused(capsys, argv, 2, what)
+
+
+def test_grid_sizes_are_cube_sides_or_three_sides():
+    from flatcloud.commands.args import grid_label, grid_sizes
+
+    parse = grid_sizes(2, 4096, 512**3)
+    assert parse("64, 256x256x32,8×4×2") == [(64, 64, 64), (256, 256, 32), (8, 4, 2)]
+    assert [grid_label(s) for s in parse("64,256x256x32")] == ["64³", "256×256×32"]
 
 
 @pytest.mark.parametrize("flag, value, what", [

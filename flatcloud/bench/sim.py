@@ -1,12 +1,13 @@
 """``flatcloud bench sim``: what one tick costs, per stage, on OpenCL and in NumPy.
 
-For each grid size (the default scene scaled to n³) it warms the simulation up
+For each grid size (the default scene, or SCENE, scaled to n³ or to NXxNYxNZ) it warms the simulation up
 until clouds exist, then measures in one run, side by side:
 
 * the wall time of a full tick (automaton + smoothing + atlas, synchronised)
   on OpenCL, and its per-stage device time from profiling events;
 * the same tick in the NumPy reference, from the same state;
-* the tick with each effect switched off in turn (what that effect costs);
+* the tick with each effect switched off in turn (what that effect costs),
+  alternated with the full tick from the same state;
 * the tick with each smoothing kernel variant (``--smoothing-variants``, see
   :data:`flatcloud.server.smoothing.SMOOTHING_VARIANTS`), from the same state,
   alternated a few ticks at a time so the machine's load falls on each alike;
@@ -39,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import pyopencl as cl
 
+from flatcloud.commands.args import grid_label
 from flatcloud.files import atomic_write
 from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS
 from flatcloud.server.opencl import default_runtime
@@ -57,7 +59,8 @@ def add_arguments(p) -> None:
     from flatcloud.proto import limits
 
     p.add_argument("scene", nargs="?", help="scene to scale to each size (default: the built-in scene)")
-    p.add_argument("--sizes", type=a.integers(2, 4096), default="64,128,256", help="cube sides to measure, comma-separated (default 64,128,256)")
+    p.add_argument("--sizes", type=a.grid_sizes(2, limits.MAX_GRID_SIDE, limits.MAX_GRID_CELLS), default="64,128,256",
+                   help="grids to measure, comma-separated: a cube side N or NXxNYxNZ, e.g. 256x256x32 (default 64,128,256)")
     p.add_argument("--ticks", type=a.integer(1, a.MAX_TICKS), default=30, help="measured OpenCL ticks per setting (default 30)")
     p.add_argument("--warmup", type=a.ticks, default=40, help="ticks run first so clouds exist (default 40)")
     p.add_argument("--reference-ticks", type=a.integer(1, a.MAX_TICKS), default=3, help="measured NumPy ticks per size (default 3)")
@@ -193,6 +196,12 @@ def _alternated_variants(scene: Scene, warm, args, env=SMOOTHING_VARIANT_ENV, na
             os.environ.pop(env, None)
         else:
             os.environ[env] = before
+    return _alternate(pipes, args)
+
+
+def _alternate(pipes: dict[str, Pipeline], args) -> dict[str, dict]:
+    """Median tick and stage times of each pipeline, the pipelines taking turns ``args.rounds`` times (the load of
+    the machine then weighs on each alike)."""
     walls: dict[str, list[float]] = {n: [] for n in pipes}
     stages: dict[str, list[dict[str, float]]] = {n: [] for n in pipes}
     chunk = max(1, -(-args.ticks // args.rounds))
@@ -207,6 +216,19 @@ def _alternated_variants(scene: Scene, warm, args, env=SMOOTHING_VARIANT_ENV, na
             for name in pipes}
 
 
+def _effects_off(scene: Scene, warm, args) -> dict[str, dict]:
+    """The tick with each effect switched off, alternated with the full tick from the same state: its median and what
+    it saves against the full tick's median of the same rounds."""
+    pipes = {"": Pipeline(scene, warm)}
+    for effect in sorted(scene.effects, key=lambda e: e.value):
+        pipes[effect.value] = Pipeline(scene.with_effects(scene.effects - {effect}), warm)
+    for p in pipes.values():
+        _timed_ticks(p, 2)
+    timed = _alternate(pipes, args)
+    full_ms = timed.pop("")["tick_ms"]
+    return {name: {"tick_ms": t["tick_ms"], "saved_ms": full_ms - t["tick_ms"], "full_tick_ms": full_ms} for name, t in timed.items()}
+
+
 def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     pipe = Pipeline(scene)
     _timed_ticks(pipe, args.warmup)
@@ -219,13 +241,7 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     ref_walls, _ = _timed_ticks(ref, args.reference_ticks)
     ref_ms = statistics.median(ref_walls) * 1e3
 
-    effects_off = {}
-    for effect in sorted(scene.effects, key=lambda e: e.value):
-        without = Pipeline(scene.with_effects(scene.effects - {effect}), warm)
-        _timed_ticks(without, 3)
-        off_walls, _ = _timed_ticks(without, args.ticks)
-        off_ms = statistics.median(off_walls) * 1e3
-        effects_off[effect.value] = {"tick_ms": off_ms, "saved_ms": full_ms - off_ms}
+    effects_off = _effects_off(scene, warm, args)
 
     variants = _alternated_variants(scene, warm, args) if scene.wants(Effect.SMOOTHING) else {}
     automaton_variants = _alternated_variants(scene, warm, args, AUTOMATON_VARIANT_ENV, args.automaton_variants)
@@ -259,32 +275,32 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
 
 def run(args) -> int:
     base = load_scene(args.scene)
-    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     rt = default_runtime()
     bandwidth = copy_bandwidth()
     print(f"device: {rt.device_name}; copy bandwidth {bandwidth / 1e9:.1f} GB/s (read+write)")
     results = []
-    for n in sizes:
-        scene = scaled(base, (n, n, n))
-        print(f"measuring {n}³ ...", flush=True)
+    for size in args.sizes:
+        scene = scaled(base, size)
+        print(f"measuring {grid_label(size)} ...", flush=True)
         results.append(measure_size(scene, args, bandwidth))
 
     stage_names = sorted({k for r in results for k in r["stage_device_ms"]}, key=[*AUTOMATON_STAGES, "smoothing", "atlas"].index)
     header = ["size", "OpenCL ms", "NumPy ms", "speedup", "floor ms", "x floor", "min floor ms", "x min floor", *[f"{s} ms" for s in stage_names]]
-    rows = [[f"{r['size'][0]}³", f"{r['opencl_tick_ms']:.2f}", f"{r['numpy_tick_ms']:.1f}", f"{r['speedup']:.0f}x",
+    rows = [[grid_label(r['size']), f"{r['opencl_tick_ms']:.2f}", f"{r['numpy_tick_ms']:.1f}", f"{r['speedup']:.0f}x",
              f"{r['bandwidth_floor_ms']:.2f}", f"{r['times_floor']:.1f}", f"{r['minimal_floor_ms']:.2f}", f"{r['times_minimal_floor']:.1f}",
              *[f"{r['stage_device_ms'].get(s, 0):.3f}" for s in stage_names]]
             for r in results]
     _print_table(header, rows)
-    print("\nmedian tick (ms) with one effect switched off, and what that saves against the full tick:")
+    print(f"\nmedian tick (ms) with one effect switched off, and what that saves against the full tick, alternated {args.rounds} times:")
     effects = sorted(results[0]["effects_off"])
-    _print_table(["size", *[f"no {e}" for e in effects]],
-                 [[f"{r['size'][0]}³", *[f"{r['effects_off'][e]['tick_ms']:.2f} (saves {r['effects_off'][e]['saved_ms']:+.2f})" for e in effects]] for r in results])
+    _print_table(["size", "all", *[f"no {e}" for e in effects]],
+                 [[grid_label(r['size']), f"{next(iter(r['effects_off'].values()))['full_tick_ms']:.2f}" if r["effects_off"] else "-",
+                   *[f"{r['effects_off'][e]['tick_ms']:.2f} (saves {r['effects_off'][e]['saved_ms']:+.2f})" for e in effects]] for r in results])
 
     if any(r["smoothing_variants"] for r in results):
         print(f"\nsmoothing kernel variants, alternated {args.rounds} times from the same state (FLATCLOUD_SMOOTHING):")
         _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "smoothing ms", "atlas ms"],
-                     [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
+                     [[grid_label(r['size']), name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
                        f"{v['stage_device_ms'].get('smoothing', 0):.3f}", f"{v['stage_device_ms'].get('atlas', 0):.3f}"]
                       for r in results for name, v in r["smoothing_variants"].items()])
 
@@ -297,7 +313,7 @@ def run(args) -> int:
     if any(r["spread"] for r in results):
         print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
         _print_table(["size", "tick ms", "spread tick ms", "smoothing+atlas ms", "spread smoothing+atlas ms"],
-                     [[f"{r['size'][0]}³", f"{r['opencl_tick_ms']:.2f}", f"{r['spread']['tick_ms']:.2f}",
+                     [[grid_label(r['size']), f"{r['opencl_tick_ms']:.2f}", f"{r['spread']['tick_ms']:.2f}",
                        f"{r['stage_device_ms'].get('smoothing', 0) + r['stage_device_ms'].get('atlas', 0):.3f}",
                        f"{r['spread']['smoothing_plus_atlas_device_ms']:.3f}"] for r in results if r["spread"]])
 
@@ -313,7 +329,7 @@ def _automaton_table(results: list[dict], key: str, title: str) -> None:
     """One table of the automaton's variants or supply layouts (``results[i][key]``): the tick and the automaton's stages."""
     print(f"\n{title}:")
     _print_table(["size", "variant", "tick ms", "x floor", "x min floor", "automaton total ms", *[f"{s} ms" for s in AUTOMATON_STAGES]],
-                 [[f"{r['size'][0]}³", name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
+                 [[grid_label(r['size']), name, f"{v['tick_ms']:.2f}", f"{v['times_floor']:.1f}", f"{v['times_minimal_floor']:.1f}",
                    f"{v['automaton_device_ms']:.3f}", *[f"{v['stage_device_ms'].get(s, 0):.3f}" for s in AUTOMATON_STAGES]]
                   for r in results for name, v in r[key].items()])
 

@@ -97,3 +97,32 @@ def integers(lo: int, hi: int):
         return text
 
     return parse
+
+
+def grid_sizes(lo: int, hi: int, max_cells: int):
+    """An argparse type: comma-separated grids, each a cube side ``N`` or ``NXxNYxNZ`` (sides in [lo, hi], at most
+    ``max_cells`` cells), returned as a list of (nx, ny, nz)."""
+
+    one = integer(lo, hi)
+
+    def parse(text: str) -> list[tuple[int, int, int]]:
+        if not text.strip():
+            raise argparse.ArgumentTypeError("expected comma-separated grid sizes (N or NXxNYxNZ), got nothing")
+        out = []
+        for part in text.split(","):
+            sides = [one(s.strip()) for s in part.strip().lower().replace("×", "x").split("x")]
+            if len(sides) not in (1, 3):
+                raise argparse.ArgumentTypeError(f"a grid size is N (a cube) or NXxNYxNZ, got {part.strip()!r}")
+            size = (sides * 3)[:3] if len(sides) == 1 else sides
+            if math.prod(size) > max_cells:
+                raise argparse.ArgumentTypeError(f"grid {part.strip()} is {math.prod(size)} cells, over the limit of {max_cells}")
+            out.append((size[0], size[1], size[2]))
+        return out
+
+    return parse
+
+
+def grid_label(size) -> str:
+    """``64³`` for a cube, ``256×256×32`` otherwise."""
+    nx, ny, nz = size
+    return f"{nx}³" if nx == ny == nz else f"{nx}×{ny}×{nz}"

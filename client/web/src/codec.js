@@ -166,29 +166,17 @@ export class AtlasReplica {
       }
       return;
     }
-    if (bpt === 1) {
-      const a = this.atlas;
-      let p = 0;
-      for (const z of tiles) {
-        const r0 = Math.floor(z / cols) * ny;
-        const c0 = (z % cols) * nx;
-        for (let j = 0; j < ny; j++) {
-          let q = (r0 + j) * width + c0;
-          for (let i = 0; i < nx; i++, q++, p++) a[q] = (a[q] + diffs[p]) & 255;
-        }
-      }
-      return;
-    }
-    if (!littleEndian) throw new CodecError('INTERNAL', '16-bit atlases need a little-endian host');
-    const a = new Uint16Array(this.atlas.buffer, this.atlas.byteOffset, this.atlas.length / 2);
-    const d = new Uint16Array(diffs.buffer.slice(diffs.byteOffset, diffs.byteOffset + diffs.length));
+    // one texel an element, 8 or 16 bits: the typed array's store wraps the sum
+    if (bpt === 2 && !littleEndian) throw new CodecError('INTERNAL', '16-bit atlases need a little-endian host');
+    const a = bpt === 1 ? this.atlas : new Uint16Array(this.atlas.buffer, this.atlas.byteOffset, this.atlas.length / 2);
+    const d = bpt === 1 ? diffs : new Uint16Array(diffs.buffer.slice(diffs.byteOffset, diffs.byteOffset + diffs.length));
     let p = 0;
     for (const z of tiles) {
       const r0 = Math.floor(z / cols) * ny;
       const c0 = (z % cols) * nx;
       for (let j = 0; j < ny; j++) {
         let q = (r0 + j) * width + c0;
-        for (let i = 0; i < nx; i++, q++, p++) a[q] = (a[q] + d[p]) & 65535;
+        for (let i = 0; i < nx; i++, q++, p++) a[q] += d[p];
       }
     }
   }

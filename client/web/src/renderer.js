@@ -122,19 +122,9 @@ export class Renderer {
     this.plan = null;                                    // the light pass's skipping work {key, ...}
     this.views_ = null;                                  // the view pass's quads {key, rects}
     this.gatherVbo = gl.createBuffer();                  // the gather's quads when skipping
-    this.gatherVao = gl.createVertexArray();
-    gl.bindVertexArray(this.gatherVao);
-    gl.bindBuffer(gl.ARRAY_BUFFER, this.gatherVbo);
-    const gatherCorner = gl.getAttribLocation(this.gather.prog, 'in_corner');
-    gl.enableVertexAttribArray(gatherCorner);
-    gl.vertexAttribPointer(gatherCorner, 2, gl.FLOAT, false, 0, 0);
+    this.gatherVao = this._vao(this.gatherVbo, this.gather, 'in_corner', 2);
     this.drawVbo = gl.createBuffer();                    // DrawSlice's quads when skipping
-    this.drawVao = gl.createVertexArray();
-    gl.bindVertexArray(this.drawVao);
-    gl.bindBuffer(gl.ARRAY_BUFFER, this.drawVbo);
-    const corner = gl.getAttribLocation(this.drawSlice.prog, 'in_corner');
-    gl.enableVertexAttribArray(corner);
-    gl.vertexAttribPointer(corner, 2, gl.FLOAT, false, 0, 0);
+    this.drawVao = this._vao(this.drawVbo, this.drawSlice, 'in_corner', 2);
     gl.bindVertexArray(null);
     this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0, gatherPoints: 0, gatherQuads: 0, viewQuads: 0, last: {} };
   }
@@ -161,18 +151,26 @@ export class Renderer {
     return fbo;
   }
 
-  _quadVao(program) {
+  /** A vertex array (left bound) feeding `program`'s `attribute` with `size` floats a vertex from `buffer`. */
+  _vao(buffer, program, attribute, size) {
     const gl = this.gl;
-    if (!this.quadVaos.has(program)) {
-      const vao = gl.createVertexArray();
-      gl.bindVertexArray(vao);
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.quad);
-      const loc = gl.getAttribLocation(program.prog, 'in_corner');
-      gl.enableVertexAttribArray(loc);
-      gl.vertexAttribPointer(loc, 2, gl.FLOAT, false, 0, 0);
-      this.quadVaos.set(program, vao);
-    }
-    return this.quadVaos.get(program);
+    const vao = gl.createVertexArray();
+    gl.bindVertexArray(vao);
+    gl.bindBuffer(gl.ARRAY_BUFFER, buffer);
+    const loc = gl.getAttribLocation(program.prog, attribute);
+    gl.enableVertexAttribArray(loc);
+    gl.vertexAttribPointer(loc, size, gl.FLOAT, false, 0, 0);
+    return vao;
+  }
+
+  /** `cache`'s vertex array for `program`, made by `_vao` on first use. */
+  _cachedVao(cache, program, buffer, attribute, size) {
+    if (!cache.has(program)) cache.set(program, this._vao(buffer, program, attribute, size));
+    return cache.get(program);
+  }
+
+  _quadVao(program) {
+    return this._cachedVao(this.quadVaos, program, this.quad, 'in_corner', 2);
   }
 
   // -- the atlas ------------------------------------------------------------
@@ -371,16 +369,7 @@ export class Renderer {
     const { corners, quads, m, spacing } = this._sliceCorners(camera, slices);
     const prog = this.views[s.mode === 'unlit' ? 'unlit' : s.mode === 'single' ? 'single' : 'lit'];
     gl.useProgram(prog.prog);
-    if (!this.sliceVao.has(prog)) {
-      const vao = gl.createVertexArray();
-      gl.bindVertexArray(vao);
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.sliceVbo);
-      const loc = gl.getAttribLocation(prog.prog, 'in_position');
-      gl.enableVertexAttribArray(loc);
-      gl.vertexAttribPointer(loc, 3, gl.FLOAT, false, 0, 0);
-      this.sliceVao.set(prog, vao);
-    }
-    gl.bindVertexArray(this.sliceVao.get(prog));
+    gl.bindVertexArray(this._cachedVao(this.sliceVao, prog, this.sliceVbo, 'in_position', 3));
     gl.bindBuffer(gl.ARRAY_BUFFER, this.sliceVbo);
     gl.bufferData(gl.ARRAY_BUFFER, corners, gl.STREAM_DRAW);
     set(gl, prog, 'u_view_projection', camera.viewProjection(width, height));

@@ -1,0 +1,23 @@
+"""``flatcloud bench sim`` end to end on a tiny non-cube grid: the tables print and the JSON holds every figure."""
+
+from __future__ import annotations
+
+import json
+
+from flatcloud.commands import main
+
+
+def test_bench_sim_measures_a_non_cube_grid_and_each_effect_against_the_full_tick(tmp_path, capsys):
+    out = tmp_path / "sim.json"
+    assert main(["bench", "sim", "--sizes", "24x16x8", "--ticks", "4", "--warmup", "3", "--reference-ticks", "1",
+                 "--rounds", "2", "--spread", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "24×16×8" in printed and "alternated 2 times" in printed
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["size"] == [24, 16, 8] and r["cells"] == 24 * 16 * 8
+    assert set(r["effects_off"]) == {"growth", "extinction", "supply", "wind", "smoothing"}
+    for off in r["effects_off"].values():                 # one full-tick median, from the same rounds, for every effect
+        assert off["tick_ms"] > 0 and off["saved_ms"] == off["full_tick_ms"] - off["tick_ms"]
+    assert len({off["full_tick_ms"] for off in r["effects_off"].values()}) == 1
+    assert set(r["automaton_variants"]) == {"fused", "words", "separate"} and r["spread"]["spread"] == 2
+    assert r["opencl_tick_ms"] > 0 and r["numpy_tick_ms"] > 0 and r["times_floor"] > 0
