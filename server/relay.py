@@ -67,7 +67,10 @@ exactly waits for a keyframe (at most ``keyframe_every`` ticks).
 
 A WeatherChange is refused with a ChangeResult that says to send it to the
 origin.  A new epoch (the origin restarted) closes every viewer with
-SHUTTING_DOWN; they reconnect and get the new Welcome.
+SHUTTING_DOWN; they reconnect and get the new Welcome.  Until the relay has
+an epoch's meta and a first frame (``RelayService.ready``) it refuses viewers
+with SHUTTING_DOWN and close code 1013, so they retry or fail over: only then
+does it know every codec the origin offers.
 """
 
 from __future__ import annotations
