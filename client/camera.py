@@ -63,7 +63,7 @@ class Camera:
             eye, target = ([float(v) for v in p.split(",")] for p in parts[:2])
             if len(eye) != 3 or len(target) != 3:
                 raise ValueError
-            return cls(tuple(eye), tuple(target), fov_y=float(parts[2]) if len(parts) == 3 else 45.0)
+            return cls((eye[0], eye[1], eye[2]), (target[0], target[1], target[2]), fov_y=float(parts[2]) if len(parts) == 3 else 45.0)
         except ValueError:
             raise SettingsError(f"camera {text!r}: use orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV]") from None
 

@@ -18,7 +18,7 @@ from websockets.asyncio.client import connect
 from flatcloud.errors import Refused
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
-from flatcloud.proto.session import Closed, ViewerSession, Violation
+from flatcloud.proto.session import Closed, Event, ViewerSession, Violation
 
 
 class ChangeRefused(Refused):
@@ -36,7 +36,11 @@ class WeatherControl:
         self._ws = await connect(self.url, compression=None, max_size=limits.MAX_FRAME_BYTES, open_timeout=self.timeout)
         await self._flush()
         while self._session.welcome is None:                # changes are sent once welcomed
-            events = self._session.receive(await asyncio.wait_for(self._ws.recv(), self.timeout))
+            data = await asyncio.wait_for(self._ws.recv(), self.timeout)
+            if isinstance(data, str):                       # what receive() answers a text message
+                events: list[Event] = [self._session.close_with(m.ErrorCode.BAD_FRAME, "frames are binary messages")]
+            else:
+                events = self._session.receive(data)
             for event in events:
                 if isinstance(event, (Closed, Violation)):
                     await self._ws.close()
@@ -55,7 +59,7 @@ class WeatherControl:
 
     async def _read(self) -> None:
         """Keeps reading (the stream's frames are dropped: this connection only controls)."""
-        error = ConnectionError("connection closed")
+        error: Exception = ConnectionError("connection closed")
         try:
             async for data in self._ws:
                 for event in self._session.receive(data if isinstance(data, bytes) else b""):

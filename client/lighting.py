@@ -70,6 +70,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Iterable, TypeVar
 
 import numpy as np
 
@@ -205,6 +206,15 @@ class LightSettings:
         return self.albedo / (2 * self.radius + 1) ** 2
 
 
+_T = TypeVar("_T")
+
+
+def _pair(values: Iterable[_T]) -> tuple[_T, _T]:
+    """The two values of a generator over the two axes other than the major one."""
+    a, b = values
+    return a, b
+
+
 @dataclass(frozen=True)
 class LightGeometry:
     """Where slices project into the light buffer (step 2 above)."""
@@ -225,12 +235,12 @@ class LightGeometry:
         n = (shape_zyx[2], shape_zyx[1], shape_zyx[0])          # (nx, ny, nz)
         l = settings.direction
         m = major_axis(l)
-        others = tuple(a for a in range(3) if a != m)
-        shift = tuple(l[a] / abs(l[m]) for a in others)
+        others = _pair(a for a in range(3) if a != m)
+        shift = _pair(l[a] / abs(l[m]) for a in others)
         span = n[m] - 1
-        lo = tuple(min(0.0, span * t) for t in shift)
-        hi = tuple(n[a] + max(0.0, span * t) for a, t in zip(others, shift))
-        size = tuple(max(1, math.ceil((h - o) * settings.light_scale - 1e-9)) for o, h in zip(lo, hi))
+        lo = _pair(min(0.0, span * t) for t in shift)
+        hi = _pair(n[a] + max(0.0, span * t) for a, t in zip(others, shift))
+        size = _pair(max(1, math.ceil((h - o) * settings.light_scale - 1e-9)) for o, h in zip(lo, hi))
         first, step = (n[m] - 1, -1) if l[m] > 0 else (0, 1)
         return cls(m, others, first, step, n[m], shift, lo, size, settings.light_scale, 1.0 / abs(l[m]))
 

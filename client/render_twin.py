@@ -86,7 +86,7 @@ def light_passes(density: np.ndarray, settings: LightSettings) -> tuple[np.ndarr
     g = LightGeometry.create(density.shape, settings)
     ms = settings.mode == "ms"
     octaves = np.zeros((nz, ny, nx, 4)) if ms else None
-    if ms:
+    if octaves is not None:
         lit[..., :3] = settings.albedo * sky_light(density, settings)[..., None] * np.asarray(settings.sky)
         oct_out = np.moveaxis(octaves.transpose(2, 1, 0, 3), g.axis, 0)      # a view into octaves
     vol = np.moveaxis(density.transpose(2, 1, 0), g.axis, 0)          # (n_m, n_a1, n_a2)
@@ -118,7 +118,7 @@ def light_passes(density: np.ndarray, settings: LightSettings) -> tuple[np.ndarr
         u2 = g.lo[1] + (w2 + 0.5) / g.scale - s * g.shift[1]
         d = _bilinear_zero(vol[k], u1[:, None], u2[None, :])
         T *= 1.0 - opacity(d, settings.extinction, g.path)
-    if ms and settings.isotropic:                     # the sun's octaves with 4π·p = 1 (kernels/light_sky.glsl)
+    if octaves is not None and settings.isotropic:                     # the sun's octaves with 4π·p = 1 (kernels/light_sky.glsl)
         lit[..., :3] += settings.albedo * octaves.sum(axis=-1)[..., None] * np.asarray(settings.color)
     return lit, octaves
 
@@ -150,7 +150,7 @@ def _trilinear_clamped(lit: np.ndarray, p: np.ndarray) -> np.ndarray:
     i0 = np.minimum(np.floor(q).astype(int), [nx - 1, ny - 1, nz - 1])
     f = q - i0
     i1 = np.minimum(i0 + 1, [nx - 1, ny - 1, nz - 1])
-    out = 0.0
+    out: np.ndarray | float = 0.0
     for dz in (0, 1):
         z = i1[:, 2] if dz else i0[:, 2]
         wz = f[:, 2] if dz else 1 - f[:, 2]
@@ -161,6 +161,7 @@ def _trilinear_clamped(lit: np.ndarray, p: np.ndarray) -> np.ndarray:
                 x = i1[:, 0] if dx else i0[:, 0]
                 wx = f[:, 0] if dx else 1 - f[:, 0]
                 out = out + (wz * wy * wx)[:, None] * lit[z, y, x]
+    assert isinstance(out, np.ndarray)     # the eight corners were added
     return out
 
 

@@ -129,8 +129,8 @@ class StreamViewer:
         # bound and narrows to this atlas's worst-case keyframe once welcomed.
         async with connect(self.url, compression=None, max_size=limits.MAX_FRAME_BYTES, open_timeout=OPEN_TIMEOUT_S,
                            ping_interval=limits.PING_INTERVAL_S, ping_timeout=limits.PING_TIMEOUT_S) as ws:
-            for data in session.data_to_send():
-                await ws.send(data)
+            for hello in session.data_to_send():
+                await ws.send(hello)
             async for data in ws:
                 if isinstance(data, str):
                     session.close_with(m.ErrorCode.BAD_FRAME, "text messages are not part of the protocol")
@@ -187,6 +187,7 @@ class StreamViewer:
 
     def _apply(self, frame, wire_bytes: int, received_at: float, session: ViewerSession) -> Update | None:
         replica = self.replica
+        assert replica is not None, "frames come only once welcomed, and the Welcome sets the replica"
         try:
             applied = replica.apply(frame)
         except (m.ProtocolError, ValueError) as exc:

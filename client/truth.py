@@ -142,7 +142,7 @@ def raymarch(density: np.ndarray, camera: Camera, size, steps: int, shadow_steps
         pts = eye[hit] + (t0[hit] + (i + 0.5) * dt[hit])[:, None] * rays[hit]
         sigma = settings.extinction * density_at(density, pts)
         if settings.mode == "unlit":
-            light = 1.0
+            light: float | np.ndarray = 1.0
         else:
             _, exit_t = box_interval(pts, np.broadcast_to(l, pts.shape), (nx, ny, nz))
             ds = np.maximum(exit_t, 0.0) / shadow_steps

@@ -101,6 +101,9 @@ def read_image(path: str | Path) -> np.ndarray:
     if inp is None:
         raise OutputError(f"{path}: OpenImageIO cannot read it: {oiio.geterror()}")
     try:
-        return inp.read_image(inp.spec().format)
+        image = inp.read_image(inp.spec().format)
+        if image is None:
+            raise OutputError(f"{path}: OpenImageIO cannot read its pixels: {inp.geterror()}")
+        return image
     finally:
         inp.close()

@@ -85,11 +85,18 @@ def probabilities(scene: Scene, ids: EllipsoidIds, given) -> Change:
     return Change(set_probabilities(scene, **given))
 
 
+def _xyz(values, what: str) -> tuple[float, float, float]:
+    xs = tuple(map(float, values))
+    if len(xs) != 3:
+        raise ValueError(f"{what} must be 3 numbers (x, y, z), got {len(xs)}")
+    return xs
+
+
 def add_ellipsoid(scene: Scene, ids: EllipsoidIds, arg) -> Change:
     """``{"center", "radii", "p_ext", "p_hum", "p_act"}``; the change's ``new_id`` names it from then on."""
     center, radii, p = arg["center"], arg["radii"], (arg["p_ext"], arg["p_hum"], arg["p_act"])
     key = ids.new_id()
-    by_id = {**ids.by_id, key: Ellipsoid(tuple(map(float, center)), tuple(map(float, radii)), *p)}
+    by_id = {**ids.by_id, key: Ellipsoid(_xyz(center, "center"), _xyz(radii, "radii"), *p)}
     return _with_ellipsoids(scene, by_id, key)
 
 
@@ -97,7 +104,7 @@ def move_ellipsoid(scene: Scene, ids: EllipsoidIds, arg) -> Change:
     """``{"id", "center"}``."""
     key, center = int(arg["id"]), arg["center"]
     by_id = dict(ids.by_id)
-    by_id[key] = replace(by_id[ids.known(key)], center=tuple(map(float, center)))
+    by_id[key] = replace(by_id[ids.known(key)], center=_xyz(center, "center"))
     return _with_ellipsoids(scene, by_id)
 
 

@@ -69,11 +69,11 @@ class OpsServer:
         self.service, self.host, self.port = service, host, port
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(ServiceCollector(service))
-        self._server = None
+        self._server: asyncio.Server | None = None
 
     async def start(self) -> None:
-        self._server = await asyncio.start_server(self._handle, self.host, self.port)
-        self.port = self._server.sockets[0].getsockname()[1]
+        self._server = server = await asyncio.start_server(self._handle, self.host, self.port)
+        self.port = server.sockets[0].getsockname()[1]
         log.info("operations endpoints on http://%s:%d/healthz and /metrics", self.host, self.port)
 
     async def stop(self) -> None:

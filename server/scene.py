@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -399,7 +399,8 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
     bits = v.integer(doc.get("atlas", {}), "atlas", "bits", default=d.atlas_bits)
     if bits not in (8, 16):
         v.fail("[atlas].bits", f"must be 8 or 16, got {_show(bits)}")
-    layout = AtlasLayout(*size, bits)
+    nx, ny, nz = size
+    layout = AtlasLayout(nx, ny, nz, bits)
     atlas_bytes = layout.shape[0] * layout.shape[1] * layout.dtype.itemsize
     if atlas_bytes > limits.MAX_ATLAS_BYTES:     # what every viewer accepts in one keyframe
         v.fail("[grid].size", f"{size} at {bits} bits makes a {atlas_bytes}-byte atlas, over the limit of {limits.MAX_ATLAS_BYTES}")
@@ -417,7 +418,7 @@ class _Validator:
     def __init__(self, source: str) -> None:
         self.source = source
 
-    def fail(self, where: str, what: str):
+    def fail(self, where: str, what: str) -> NoReturn:
         raise SceneError(f"{self.source}: {where}: {what}")
 
     @staticmethod

@@ -78,6 +78,7 @@ def measure_scene(scene_path, ticks: int, warmup: int, level: int = 1) -> dict:
 
         (_, atlas_payload), atlas_enc_ms = _ms(atlas_codec.delta, atlas, new_atlas, scene.layout)
         frame = encoder.push(pipe.tick, new_atlas)
+        assert frame is not None, "the encoder holds the previous tick, so every push after the first is a delta"
 
         shifted, shift_ms = _ms(cells.shift_plane, plane, shifts, nx)
         flips = int(np.unpackbits((shifted ^ new_plane).view(np.uint8)).sum())
@@ -103,7 +104,7 @@ def measure_scene(scene_path, ticks: int, warmup: int, level: int = 1) -> dict:
         steps.insert(0, shifts)
         plane, atlas = new_plane, new_atlas
 
-    frames = scene.smoothing.frames if scene.wants(Effect.SMOOTHING) else 1
+    frames: int | None = scene.smoothing.frames if scene.wants(Effect.SMOOTHING) else 1
     if scene.wants(Effect.SMOOTHING) and scene.smoothing.spread > 1:
         frames = None   # the spread window needs the pipeline's job state (integration); not measured here
     keyframes = {"atlas_keyframe_bytes": len(atlas_codec.keyframe(atlas))}

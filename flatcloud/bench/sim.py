@@ -36,6 +36,7 @@ import statistics
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import pyopencl as cl
@@ -101,17 +102,23 @@ def scaled(scene: Scene, size: tuple[int, int, int]) -> Scene:
     """The scene on another grid: ellipsoids keep their place and shape relative to the grid."""
     f = [n / o for n, o in zip(size, scene.size)]
     ellipsoids = tuple(
-        replace(e, center=tuple(min(c * s, n - 1) for c, s, n in zip(e.center, f, size)), radii=tuple(r * s for r, s in zip(e.radii, f)))
+        replace(e, center=_xyz(min(c * s, n - 1) for c, s, n in zip(e.center, f, size)), radii=_xyz(r * s for r, s in zip(e.radii, f)))
         for e in scene.ellipsoids
     )
-    return replace(scene, size=tuple(size), ellipsoids=ellipsoids)
+    nx, ny, nz = size
+    return replace(scene, size=(nx, ny, nz), ellipsoids=ellipsoids)
+
+
+def _xyz(values: Iterable[float]) -> tuple[float, float, float]:
+    x, y, z = values
+    return x, y, z
 
 
 def copy_bandwidth(nbytes: int = 128 << 20, repeats: int = 7) -> float:
     """Device buffer-to-buffer copy bandwidth in bytes/s (read + write counted)."""
     rt = default_runtime()
     a, b = rt.buffer(nbytes), rt.buffer(nbytes)
-    cl.enqueue_fill_buffer(rt.queue, a, np.uint8(1), 0, nbytes)
+    cl.enqueue_fill_buffer(rt.queue, a, np.array([1], np.uint8), 0, nbytes)   # a one-byte pattern
     times = []
     for _ in range(repeats):
         ev = cl.enqueue_copy(rt.queue, b, a)
