@@ -92,14 +92,14 @@ def shift_plane(words: np.ndarray, shifts: Sequence[int], nx: int) -> np.ndarray
     The NumPy twin of kernels/automaton.cl ``wind`` (and of server/sim_twin.py ``wind``), on words.
     """
     words = np.asarray(words, dtype=np.uint32)
-    shifts = np.asarray(shifts, dtype=np.int64)
-    if shifts.shape != (words.shape[0],):
-        raise ValueError(f"{len(shifts)} shifts for a plane of {words.shape[0]} layers")
-    if not shifts.any():
+    by_layer = np.asarray(shifts, dtype=np.int64)
+    if by_layer.shape != (words.shape[0],):
+        raise ValueError(f"{len(by_layer)} shifts for a plane of {words.shape[0]} layers")
+    if not by_layer.any():
         return words.copy()
     out = words.copy()
-    for k in np.flatnonzero(shifts):
-        s = int(shifts[k])
+    for k in np.flatnonzero(by_layer):
+        s = int(by_layer[k])
         layer = bitplanes.unpack(words[k:k + 1], nx)
         moved = np.zeros_like(layer)
         if abs(s) < nx:

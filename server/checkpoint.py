@@ -265,7 +265,15 @@ def list_checkpoints(directory: str | Path) -> list[Path]:
     if not directory.is_dir():
         return []
     found = [p for p in directory.iterdir() if _NAME.match(p.name)]
-    return sorted(found, key=lambda p: int(_NAME.match(p.name).group(1)), reverse=True)
+    return sorted(found, key=_named_tick, reverse=True)
+
+
+def _named_tick(path: Path) -> int:
+    """The tick a checkpoint's file name gives (names from :func:`list_checkpoints` all match)."""
+    named = _NAME.match(path.name)
+    if named is None:
+        raise CheckpointError(f"{path}: not a checkpoint file name (ckpt-TTTTTTTTTTTT.fcp)")
+    return int(named.group(1))
 
 
 def newest_valid(directory: str | Path, key: bytes | None = None) -> Checkpoint | None:
@@ -320,7 +328,7 @@ def _encode(pipeline, epoch: int, base_scene: Scene | None, key: bytes | None) -
 
 def _prune(directory: Path, tick: int, keep: int) -> None:
     """Keep the newest ``keep`` checkpoints at or below ``tick``; never touch a newer one."""
-    older = [p for p in list_checkpoints(directory) if int(_NAME.match(p.name).group(1)) <= tick]
+    older = [p for p in list_checkpoints(directory) if _named_tick(p) <= tick]
     for old in older[keep:]:
         try:
             old.unlink(missing_ok=True)
@@ -356,7 +364,7 @@ class CheckpointWriter:
         self.base_scene: Scene | None = None
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            self._fd = os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            self._fd: int | None = os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         except FileExistsError:
             raise CheckpointError(f"{self.directory}: exists and is not a directory; --checkpoint takes a directory") from None
         except OSError as exc:

@@ -35,7 +35,7 @@ import time
 from collections import deque
 
 import numpy as np
-from websockets.asyncio.server import ServerConnection, serve
+from websockets.asyncio.server import Server, ServerConnection, serve
 
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
@@ -136,7 +136,7 @@ class WeatherService:
         self._pending_lock = threading.Lock()          # the loop queues changes, the tick thread takes them
         self._ellipsoids = changes.EllipsoidIds(scene.ellipsoids)   # the API's ids; changed with the pending scene
         self._density: tuple[int, np.ndarray] | None = None
-        self._server = None
+        self._server: Server | None = None
         self._tick_task: asyncio.Task | None = None
         self.finished = asyncio.Event()                # set when max_ticks were run or stop() was called
         #: Called in the tick thread once per tick, after encoding, as ``sink(tick, changed_scene_or_None)``
@@ -176,11 +176,11 @@ class WeatherService:
             self.codecs = tuple(c for c in self.codecs if c is not m.Codec.CELLS) or (m.Codec.ATLAS,)
         if m.Codec.CELLS in self.codecs:      # its ring grows to whatever window the smoothing of the day needs
             self.cells = CellEncoder(self.scene.shape, atlas.nbytes, self.zstd_level)
-        self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
+        self._server = server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
                                    open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
                                    create_connection=BudgetedConnection, process_request=serve_page)   # GET /: the browser viewer
-        self.port = self._server.sockets[0].getsockname()[1]   # port 0 picks a free one
+        self.port = server.sockets[0].getsockname()[1]   # port 0 picks a free one
         self._tick_task = asyncio.create_task(self._tick_loop(), name="flatcloud-tick")
         log.info("serving %s on %s (%dx%dx%d, %.3g Hz, effects %s)", self.scene.source, self.url, *self.scene.size,
                  self.scene.tick_hz, ",".join(sorted(e.value for e in self.scene.effects)))
@@ -234,7 +234,9 @@ class WeatherService:
 
     @property
     def tick(self) -> int:
-        return self.encoder.newest
+        newest = self.encoder.newest
+        assert newest is not None, "start() pushes the first tick as soon as it makes the encoder"
+        return newest
 
     # -- the tick -------------------------------------------------------------
     async def _wait_for_viewers(self) -> None:
@@ -312,7 +314,9 @@ class WeatherService:
         """The cell encoder's push of ``tick`` (the step into it used ``self.scene``); the caller holds ``_lock``."""
         scene = self.scene
         shifts = scene.wind_shifts(tick - 1) if scene.wants(Effect.WIND) else np.zeros(scene.nz, np.int32)
-        self.cells.push(tick, plane, shifts, step_rule(scene), self._restart_tick, self.encoder.digest(tick), sent)
+        cells, digest = self.cells, self.encoder.digest(tick)
+        assert cells is not None and digest is not None, "callers push only with the cell encoder on and the tick's atlas held"
+        cells.push(tick, plane, shifts, step_rule(scene), self._restart_tick, digest, sent)
 
     def _prime_cells(self) -> None:
         """Give the cell encoder the current tick's plane when it holds none (the first cell-codec viewer arrived):

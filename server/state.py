@@ -19,7 +19,7 @@ import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NoReturn
+from typing import IO, NoReturn
 
 import numpy as np
 from numpy.lib import format as npy_format
@@ -58,7 +58,7 @@ class CloudState:
 
     @classmethod
     def empty(cls, shape: tuple[int, int, int], tick: int = 0) -> "CloudState":
-        return cls(*(np.zeros(shape, dtype=bool) for _ in range(3)), tick=tick)
+        return cls(np.zeros(shape, dtype=bool), np.zeros(shape, dtype=bool), np.zeros(shape, dtype=bool), tick=tick)
 
     def copy(self) -> "CloudState":
         return CloudState(self.hum.copy(), self.act.copy(), self.cld.copy(), self.tick)
@@ -70,7 +70,7 @@ class CloudState:
 
 
 def save_state(path: str | Path, state: CloudState, density: np.ndarray, atlas: np.ndarray, seed: int) -> None:
-    arrays = {
+    arrays: dict[str, np.ndarray | np.generic] = {
         "hum": state.hum.astype(np.uint8), "act": state.act.astype(np.uint8), "cld": state.cld.astype(np.uint8),
         "density": density.astype(np.float32), "atlas": atlas,
         "tick": np.int64(state.tick), "seed": np.uint64(seed),
@@ -78,7 +78,7 @@ def save_state(path: str | Path, state: CloudState, density: np.ndarray, atlas: 
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            np.savez_compressed(f, allow_pickle=False, **arrays)   # numbers only (and the stub then takes **arrays)
 
     atomic_write(path, write)
 
@@ -112,7 +112,7 @@ class NpzReader:
         self.name, self.error, self.kind = name, error, kind
         try:
             if isinstance(source, (bytes, bytearray, memoryview)):
-                fileobj = io.BytesIO(source)
+                fileobj: IO[bytes] = io.BytesIO(source)
                 size = len(source)
             else:
                 fileobj = open(source, "rb")
