@@ -23,6 +23,7 @@ import threading
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -31,9 +32,26 @@ from flatcloud.client.lighting import MODES, LightSettings
 from flatcloud.client.gl_cell_replica import GLCellReplica, GLThread, GLStreamViewer
 from flatcloud.client.session import DEFAULT_CODECS, StreamViewer
 from flatcloud.errors import FlatcloudError, Unreachable
+from flatcloud.proto.atlas import AtlasLayout
 
 #: How long the window waits for the first frame before giving up.
 STREAM_WAIT_S = 30.0
+
+
+class _Orbit(TypedDict):
+    """The window's camera, as the mouse and keys move it."""
+
+    az: float
+    el: float
+    dist: float
+    target: np.ndarray
+    drag: tuple[float, float] | None     # the cursor while the left button is held
+
+
+class _View(TypedDict):
+    settings: LightSettings
+    slices: int
+    mode: int                            # index into MODES
 
 
 class NoDisplay(FlatcloudError):
@@ -45,9 +63,9 @@ class LatestAtlas:
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.layout = None
-        self.atlas = None
-        self.tick = None
+        self.layout: AtlasLayout | None = None
+        self.atlas: np.ndarray | None = None
+        self.tick: int | None = None
         self.dirty: set[int] | None = set()     # None: everything changed
         self.error: BaseException | None = None
         self.ready = threading.Event()
@@ -143,16 +161,22 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
                     time.sleep(0.002)
             if mailbox.error is not None:
                 raise Unreachable(f"lost the stream from {url}: {mailbox.error}")
-            renderer = gl.renderer if gl.renderer is not None else gl.renderer_for(mailbox.layout)
+            if gl.renderer is not None:
+                renderer = gl.renderer
+            elif mailbox.layout is not None:
+                renderer = gl.renderer_for(mailbox.layout)
+            else:                       # woken by the replica's GL calls, but no frame came
+                raise Unreachable(f"no weather from {url}: nothing within {STREAM_WAIT_S:g} s")
         else:
+            assert mailbox.layout is not None, "ready is set by a frame (with its layout) or by an error, raised above"
             renderer = Renderer(mailbox.layout, ctx)
         layout = renderer.layout
         n = np.array([layout.nx, layout.ny, layout.nz], float)
         start_cam = Camera.parse(camera_text, tuple(n))
-        state = {"settings": settings, "slices": slices or int(n.max()), "mode": MODES.index(settings.mode)}
+        state: _View = {"settings": settings, "slices": slices or int(n.max()), "mode": MODES.index(settings.mode)}
         offset = np.asarray(start_cam.eye) - np.asarray(start_cam.target)
         dist = float(np.linalg.norm(offset))
-        orbit = {"az": math.degrees(math.atan2(offset[1], offset[0])), "el": math.degrees(math.asin(offset[2] / dist)),
+        orbit: _Orbit = {"az": math.degrees(math.atan2(offset[1], offset[0])), "el": math.degrees(math.asin(offset[2] / dist)),
                  "dist": dist, "target": np.asarray(start_cam.target, float), "drag": None}
 
         def camera() -> Camera:
@@ -203,6 +227,7 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
         glfw.set_mouse_button_callback(window, on_button)
         glfw.set_cursor_pos_callback(window, on_cursor)
         glfw.set_key_callback(window, on_key)
+        red, green, blue = background
         frames, fps_t, fps_n, tick = 0, time.perf_counter(), 0, None
         while not glfw.window_should_close(window):
             glfw.poll_events()
@@ -216,7 +241,7 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
             w, h = glfw.get_framebuffer_size(window)
             ctx.screen.use()
             ctx.screen.viewport = (0, 0, w, h)
-            ctx.screen.clear(*background, 1.0)
+            ctx.screen.clear(red, green, blue, 1.0)
             renderer.draw_view(camera(), (w, h), state["slices"], state["settings"])
             if screenshot and exit_after is not None and frames + 1 == exit_after:
                 from flatcloud.client.images import save_frame

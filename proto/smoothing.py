@@ -254,20 +254,23 @@ class SmoothingHistory:
         self.history = deque([cld.copy()] * keep, maxlen=keep)
         self.tick = self.restart_tick = self.published_tick = tick
         self.snapshots = None
-        if self.spread > 1:
-            first = smoothing_sums(list(self.history)[: self.smoothing.frames], self.smoothing)
+        sm = self.smoothing
+        if sm is not None and sm.spread > 1:
+            first = smoothing_sums(list(self.history)[: sm.frames], sm)
             self.snapshots = [first, first]          # older, newer
 
     def push(self, cld: np.ndarray, tick: int) -> None:
         """The cld plane of ``tick`` (the tick just reached); finishes a spread snapshot when one is due."""
         self.history.appendleft(cld)
         self.tick = tick
-        if self.spread == 1:
+        sm = self.smoothing
+        if sm is None or sm.spread == 1:
             return
         # the snapshot of tick s (a multiple of spread, after the restart) is finished
         # spread - 1 ticks later; the whole-volume sums equal the device's slab-wise ones
-        sm, start = self.smoothing, tick - (self.spread - 1)
+        start = tick - (sm.spread - 1)
         if start > self.restart_tick and start % sm.spread == 0:
+            assert self.snapshots is not None, "restart() makes the snapshots of a spread window"
             history = list(self.history)[sm.spread - 1: sm.spread - 1 + sm.frames]
             self.snapshots = [self.snapshots[1], smoothing_sums(history, sm)]
             self.published_tick = tick
@@ -281,6 +284,7 @@ class SmoothingHistory:
         if sm.spread > 1:
             # m + 1 parts of spread toward the newer snapshot
             m = min(self.tick - self.published_tick, sm.spread - 1)
+            assert self.snapshots is not None, "restart() makes the snapshots of a spread window"
             older, newer = self.snapshots
             blended = older * np.uint32(sm.spread - 1 - m) + newer * np.uint32(m + 1)
             return blended, sm.total_weight() * sm.spread

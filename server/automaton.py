@@ -112,7 +112,10 @@ class Automaton:
         self.planes = [runtime.buffer(self.plane_bytes) for _ in range(3)]   # hum, act, cld at the current tick
         self.spare: list[cl.Buffer] | None = None                            # tick + 1 of growth and wind
         self.scene = scene
-        self.growth = self.extinction = self.supply = self.wind = None
+        self.growth: cl.Kernel | None = None
+        self.extinction: cl.Kernel | None = None
+        self.supply: cl.Kernel | None = None
+        self.wind: cl.Kernel | None = None
         self.act_any: cl.Buffer | None = None          # growth: set to the tick's tag when act' has a bit
         self._act_any_host = np.zeros(1, np.int32)
         self._act_any_read: tuple[cl.Event, int] | None = None
@@ -142,7 +145,7 @@ class Automaton:
         double = scene.wants(Effect.GROWTH) or scene.wind_moves() or (self.variant != "separate" and scene.wants(Effect.EXTINCTION))
         if double and self.spare is None:
             self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
-        automaton = None
+        automaton: dict[str, cl.Kernel] = {}
         if scene.wants(Effect.GROWTH) or scene.wants(Effect.EXTINCTION) or scene.wants(Effect.SUPPLY) or scene.wind_moves():
             automaton = rt.kernels("automaton.cl", self.grid)
         if scene.wants(Effect.GROWTH):
@@ -229,11 +232,17 @@ class Automaton:
             words = np.empty(self.word_shape, np.uint32)
             cl.enqueue_copy(self.queue, words, buf)
             fields.append(bitplanes.unpack(words, self.nx))
-        return CloudState(*fields, tick=tick)
+        hum, act, cld = fields
+        return CloudState(hum, act, cld, tick=tick)
 
     # -- the tick -------------------------------------------------------------
+    def _spares(self) -> list[cl.Buffer]:
+        """The planes of tick + 1 (build() makes them for every effect that writes them)."""
+        assert self.spare is not None, "build() makes the spare planes of every effect that writes tick + 1"
+        return self.spare
+
     def _swap(self) -> None:
-        self.planes, self.spare = self.spare, self.planes
+        self.planes, self.spare = self._spares(), self.planes
 
     def _check_fixed_point(self) -> None:
         if self._act_any_read is None:
@@ -280,14 +289,15 @@ class Automaton:
         else:
             self._launch_fused(t, grow, moves and not by_word, shifts)
         if moves and by_word:
+            assert shifts is not None, "moves: the wind's shifts of this tick"
             log.keep.append(shifts)
             log.copy("wind", self.shifts, shifts, is_blocking=False)
-            log.launch("wind", self.wind, self.word_shape[::-1], *self.planes, *self.spare, self.shifts)
+            log.launch("wind", self.wind, self.word_shape[::-1], *self.planes, *self._spares(), self.shifts)
             self._swap()
 
     def _launch_fused(self, t: int, grow: bool, moves: bool, shifts) -> None:
         sc, log = self.scene, self.log
-        args: list = [*self.planes, *self.spare]
+        args: list = [*self.planes, *self._spares()]
         applied = []
         tag = t % ((1 << 31) - 1) + 1   # never 0, the flag's initial value
         if self.growth is not None:
@@ -310,6 +320,7 @@ class Automaton:
         log.launch("automaton", self.fused[moves], size, *args, also=applied)
         self._swap()
         if grow and not sc.act_supply_possible():
+            assert self.act_any is not None, "build() makes act_any with the growth kernel"
             ev = cl.enqueue_copy(self.queue, self._act_any_host, self.act_any, is_blocking=False)
             self._act_any_read = (ev, tag)
 
@@ -326,9 +337,10 @@ class Automaton:
         if self.growth is not None:
             if self.growth_active:
                 tag = t % ((1 << 31) - 1) + 1   # never 0, the flag's initial value
-                launch("growth", self.growth, words, *self.planes, *self.spare, self.act_any, np.int32(tag))
+                launch("growth", self.growth, words, *self.planes, *self._spares(), self.act_any, np.int32(tag))
                 self._swap()
                 if not sc.act_supply_possible():
+                    assert self.act_any is not None, "build() makes act_any with the growth kernel"
                     ev = cl.enqueue_copy(self.queue, self._act_any_host, self.act_any, is_blocking=False)
                     self._act_any_read = (ev, tag)
             else:
@@ -342,7 +354,7 @@ class Automaton:
             if shifts.any():
                 self.log.keep.append(shifts)
                 self.log.copy("wind", self.shifts, shifts, is_blocking=False)
-                launch("wind", self.wind, words, *self.planes, *self.spare, self.shifts)
+                launch("wind", self.wind, words, *self.planes, *self._spares(), self.shifts)
                 self._swap()
             else:
                 self.log.stats["wind"].skipped += 1

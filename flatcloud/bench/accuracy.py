@@ -53,7 +53,7 @@ def add_arguments(p) -> None:
 def settings_grid(n_slices: int, resolution: int):
     """Viewer-side knobs; the smoothing window (a server knob that changes the field) is measured separately."""
     # (knob, value, overrides) rows; overrides apply to the default slicing or ray-march setting
-    rows = [("default", "default", {})]
+    rows: list[tuple[str, str | int | float, dict[str, object]]] = [("default", "default", {})]
     rows += [("slices", s, {"slices": s}) for s in (8, 16, 32, 64, 128) if s != n_slices]
     rows += [("light_scale", s, {"light_scale": s}) for s in (0.5, 2.0, 4.0)]
     rows += [("radius", r, {"radius": r}) for r in (0, 2, 4)]
@@ -62,7 +62,7 @@ def settings_grid(n_slices: int, resolution: int):
     rows += [("resolution", resolution // 2, {"resolution": resolution // 2})]
     rows += [("raymarch_steps", s, {"method": "raymarch", "steps": s, "shadow_steps": max(4, s // 4)}) for s in (8, 16, 32, 64, 128, 256)]
     # the ms model: its defaults, then one knob at a time from them
-    ms = {"mode": "ms"}
+    ms: dict[str, object] = {"mode": "ms"}
     rows += [("ms", "default", ms)]
     rows += [("ms_octaves", n, {**ms, "octaves": n}) for n in (1, 2, 4)]
     rows += [("ms_a", v, {**ms, "ms_a": v}) for v in (0.5, 0.6, 1.0)]
