@@ -39,7 +39,8 @@ def check_view(size: tuple[int, int], slices: int) -> None:
 
 def create_headless_context() -> moderngl.Context:
     """An OpenGL 4.3+ context without a window (EGL)."""
-    return moderngl.create_context(standalone=True, backend="egl", require=GL_REQUIRE)
+    # moderngl's stub annotates **settings as Dict[str, Any], typing every keyword as a dict; backend is a name
+    return moderngl.create_context(standalone=True, backend="egl", require=GL_REQUIRE)  # type: ignore[arg-type]
 
 
 @dataclass
@@ -120,15 +121,15 @@ class Renderer:
         self._partial: LightSettings | None = None     # the settings of the last light pass, when it skipped
         self._blocks = ctx.buffer(reserve=8)              # the 8x8 blocks a skipping dispatch computes
         grid = (layout.nx, layout.ny, layout.nz)
-        atlas = {"ATLAS_COLS": layout.cols}         # kernels/flat3d.glsl: the tile lookup's divisor a constant
+        atlas: dict[str, object] = {"ATLAS_COLS": layout.cols}         # kernels/flat3d.glsl: the tile lookup's divisor a constant
         self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE", atlas))
         self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX", atlas),
                                        fragment_shader=shaders.source("light_draw_slice.glsl", "FRAGMENT", atlas))
         self._views = {}
         self._sky = ctx.compute_shader(shaders.source("light_sky.glsl", "COMPUTE", atlas))
-        for mode, defines in (("lit", {}), ("unlit", {"UNLIT": 1}), ("single", {"SINGLE_SCATTERING": 1}),
-                              ("ms", {"MULTIPLE_SCATTERING": 1})):
-            defines = {**defines, **atlas}
+        for mode, extra in (("lit", {}), ("unlit", {"UNLIT": 1}), ("single", {"SINGLE_SCATTERING": 1}),
+                            ("ms", {"MULTIPLE_SCATTERING": 1})):
+            defines = {**extra, **atlas}
             self._views[mode] = ctx.program(vertex_shader=shaders.source("view_pass.glsl", "VERTEX", defines),
                                             fragment_shader=shaders.source("view_pass.glsl", "FRAGMENT", defines))
         for prog in (self._gather, self._draw_slice, self._sky, *self._views.values()):
@@ -142,8 +143,8 @@ class Renderer:
         quad_buffer = ctx.buffer(quad.tobytes())
         self._quad = ctx.vertex_array(self._draw_slice, [(quad_buffer, "2f", "in_corner")])
         self._raymarch_quad = ctx.vertex_array(self._raymarch, [(quad_buffer, "2f", "in_corner")])
-        self._buffers = {}      # light buffers by size
-        self._targets = {}      # view targets by size
+        self._buffers: dict[tuple[int, int], tuple[moderngl.Texture, moderngl.Framebuffer]] = {}   # light buffers by size
+        self._targets: dict[tuple[int, int], moderngl.Framebuffer] = {}                           # view targets by size
         self._slice_vbo = None
 
     # -- the atlas ------------------------------------------------------------
@@ -209,8 +210,8 @@ class Renderer:
         """(slices, 4): lo1, hi1, lo2, hi2, the voxel rectangle of each slice's occupied cells (empty: lo == hi)."""
         others = [a for a in range(3) if a != m]
         n = (self.layout.nx, self.layout.ny, self.layout.nz)
-        lo1, hi1 = _ranges(cells.any(axis=2), size[0], n[others[0]])
-        lo2, hi2 = _ranges(cells.any(axis=1), size[1], n[others[1]])
+        lo1, hi1 = _ranges(np.any(cells, axis=2), size[0], n[others[0]])
+        lo2, hi2 = _ranges(np.any(cells, axis=1), size[1], n[others[1]])
         empty = (hi1 <= lo1) | (hi2 <= lo2)
         return np.stack([lo1, np.where(empty, lo1, hi1), lo2, np.where(empty, lo2, hi2)], axis=1)
 
@@ -274,7 +275,7 @@ class Renderer:
             draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, *self._cells(occupied, g.axis))
             reach = _dilate(occupied)
             reach_cells, cell_size = self._cells(reach, g.axis)
-            whole = reach_cells.all(axis=(1, 2))          # slices gathered whole: no list to build and upload
+            whole = np.all(reach_cells, axis=(1, 2))          # slices gathered whole: no list to build and upload
             cell_offsets = self._cell_list(reach_cells & ~whole[:, None, None], cell_size)
             per_group = 64 // (cell_size[0] * cell_size[1])
             self._blocks.bind_to_storage_buffer(0)
@@ -405,7 +406,7 @@ class Renderer:
             blocks = None
             if reach is not None:   # only the columns through a voxel whose lit texel can reach an image
                 cells, size = self._cells(reach, axis)
-                _, blocks = self._block_list(cells.any(axis=0)[None], size)
+                _, blocks = self._block_list(np.any(cells, axis=0)[None], size)
                 if not len(blocks):
                     continue
             if blocks is None or 2 * len(blocks) > groups[0] * groups[1]:     # mostly occupied: the whole plane

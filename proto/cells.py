@@ -86,7 +86,7 @@ def _check_shape(shape: Shape) -> tuple[int, int, int]:
 
 # -- wind on packed planes ---------------------------------------------------------
 
-def shift_plane(words: np.ndarray, shifts: Sequence[int], nx: int) -> np.ndarray:
+def shift_plane(words: np.ndarray, shifts: Sequence[int] | np.ndarray, nx: int) -> np.ndarray:
     """The wind step on a packed plane: layer k moves ``shifts[k]`` cells along +x; cells entering are 0.
 
     The NumPy twin of kernels/automaton.cl ``wind`` (and of server/sim_twin.py ``wind``), on words.

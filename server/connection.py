@@ -240,15 +240,17 @@ class ViewerConnection:
         try:
             for data in session.data_to_send():
                 await ws.send(data)
-            await ws.close(_CLOSE_CODES.get(code, 1002), why[:120])
+            await ws.close(_CLOSE_CODES.get(code, 1002) if code is not None else 1002, why[:120])
         except websockets.ConnectionClosed:
             pass
 
     async def _send_loop(self) -> None:
         """The sender task: the only writer to the socket once the viewer is welcomed."""
         svc, viewer = self.service, self.viewer
+        assert viewer is not None, "the sender starts once the viewer is welcomed"
         cells = viewer.codec is m.Codec.CELLS
         encoder = svc.cells if cells else svc.encoder
+        assert encoder is not None, "a viewer gets the cell codec only while the cell encoder is on"
         session = viewer.session
         try:
             while await self._woken():
@@ -300,6 +302,7 @@ class ViewerConnection:
     def _weather_change(self, req: m.WeatherChange) -> m.ChangeResult:
         """A WeatherChange from the protocol: admin token first, then the same table as the API (``changes.py``)."""
         svc, viewer = self.service, self.viewer
+        assert viewer is not None, "changes are read once the viewer is welcomed"
 
         def refuse(why: str) -> m.ChangeResult:
             self.logs.info("change refused", "weather change %d from %r refused: %s", req.request_id, viewer.name, printable(why))

@@ -77,7 +77,7 @@ class DeviceSmoothing:
         self.atlas_buf = runtime.upload(np.zeros(self.layout.shape, self.layout.dtype))   # tiles past nz stay 0
         self.density_buf: cl.Buffer | None = None       # allocated the first time the density is asked for
         self.window: Smoothing | None = None            # None: the scene does not smooth
-        self.kernels = None
+        self.kernels: dict[str, cl.Kernel] = {}      # build() makes them
         self.total_weight = 1
         self.ring_len = self.spread = 1
         self.snap_size = 0                              # bytes per cell of a finished spread snapshot
@@ -95,6 +95,20 @@ class DeviceSmoothing:
     @property
     def enabled(self) -> bool:
         return self.window is not None
+
+    # build() makes the ring and sums of a smoothing scene, the snapshots of one with spread > 1:
+    # what only those paths use, asserted there
+    def _ring(self) -> cl.Buffer:
+        assert self.ring is not None, "only a smoothing scene uses the ring"
+        return self.ring
+
+    def _sums(self) -> tuple[cl.Buffer, cl.Buffer]:
+        assert self.sums is not None, "only a smoothing scene uses the sums"
+        return self.sums
+
+    def _snapshots(self) -> list[cl.Buffer]:
+        assert self.snapshots is not None, "only a spread window uses the snapshots"
+        return self.snapshots
 
     def build(self, scene: Scene) -> None:
         """The programs and buffers of ``scene``'s smoothing (same grid and atlas); call :meth:`restart` next."""
@@ -115,7 +129,7 @@ class DeviceSmoothing:
             snap_t, self.snap_size = ("ushort", 2) if total * sm.spread < 1 << 16 else ("uint", 4)
             variant = smoothing_variant()
             self.lanes = swar_lanes(scene.nx, sum_size, bool(rt.device.endian_little), variant)
-            fast = {} if self.lanes == 1 else dict(LANES=self.lanes)
+            fast: dict[str, object] = {} if self.lanes == 1 else dict(LANES=self.lanes)
             magic = quantise_multiplier(total, layout.max_value) if variant == "swar" else None
             if magic is not None:   # the atlas's quantisation as one 32-bit multiply (exact: checked for every sum)
                 fast.update(QUANT_MUL=f"{magic[0]}u", QUANT_ADD=f"{magic[1]}u", QUANT_SHIFT=magic[2])
@@ -142,12 +156,13 @@ class DeviceSmoothing:
         """The history (and spread snapshots) start over as ``cld``, the plane of ``tick``."""
         if self.enabled:
             for slot in range(self.ring_len):
-                cl.enqueue_copy(self.queue, self.ring, cld, dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+                cl.enqueue_copy(self.queue, self._ring(), cld, dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
             if self.spread > 1:
                 # both finished snapshots start as the current density
                 nz = self.shape[0]
-                self._smooth_slab(0, nz, tick, into=self.snapshots[1], z_range=(0, nz))
-                cl.enqueue_copy(self.queue, self.snapshots[0], self.snapshots[1])
+                snapshots = self._snapshots()
+                self._smooth_slab(0, nz, tick, into=snapshots[1], z_range=(0, nz))
+                cl.enqueue_copy(self.queue, snapshots[0], snapshots[1])
                 self.published_tick, self.job = tick, None
         self.invalidate()
 
@@ -159,10 +174,11 @@ class DeviceSmoothing:
     def buffers(self) -> dict[str, cl.Buffer]:
         if not self.enabled:
             return {}
-        bufs = {"ring": self.ring}
+        bufs = {"ring": self._ring()}
         if self.spread > 1:
-            bufs.update(snap_older=self.snapshots[0], snap_newer=self.snapshots[1], snap_fresh=self.snapshots[2],
-                        sums_a=self.sums[0], sums_b=self.sums[1])
+            snapshots, sums = self._snapshots(), self._sums()
+            bufs.update(snap_older=snapshots[0], snap_newer=snapshots[1], snap_fresh=snapshots[2],
+                        sums_a=sums[0], sums_b=sums[1])
         return bufs
 
     def meta(self, tick: int) -> tuple[int, int, int]:
@@ -182,7 +198,7 @@ class DeviceSmoothing:
         if not self.enabled:
             return
         slot = tick % self.ring_len
-        self.log.copy("smoothing", self.ring, cld, dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
+        self.log.copy("smoothing", self._ring(), cld, dst_offset=slot * self.plane_bytes, byte_count=self.plane_bytes)
         if self.spread > 1:
             self._advance_spread(tick)
 
@@ -191,15 +207,15 @@ class DeviceSmoothing:
         ``sums[0]``; then, if ``z_range`` is given, the z pass over it into ``into``."""
         _, ny, nx = self.shape
         launch, stage, k = self.log.launch, "smoothing", self.kernels
-        a, b = self.sums
+        a, b = self._sums()
         if k1 > k0:
             # the swar kernels: one work-item per word of `lanes` sums along x
             slab, offset = (nx, ny, k1 - k0), (0, 0, k0)
             newest = np.uint32(snapshot_tick % self.ring_len)
             if self.lanes > 1:    # one work-item per word of `lanes` sums along x
-                launch(stage, k["smooth_t_swar"], (nx // self.lanes, ny, k1 - k0), self.ring, a, newest, offset=offset)
+                launch(stage, k["smooth_t_swar"], (nx // self.lanes, ny, k1 - k0), self._ring(), a, newest, offset=offset)
             else:
-                launch(stage, k["smooth_t"], slab, self.ring, a, newest, offset=offset)
+                launch(stage, k["smooth_t"], slab, self._ring(), a, newest, offset=offset)
             launch(stage, k["smooth_x"], slab, a, b, offset=offset)
             launch(stage, k["smooth_y"], slab, b, a, offset=offset)
         if z_range is not None and z_range[1] > z_range[0]:
@@ -213,6 +229,7 @@ class DeviceSmoothing:
         z pass of a layer runs once the y pass has reached ``radius`` layers
         above it.  On the job's last tick the result becomes the newer snapshot.
         """
+        assert self.window is not None, "only a spread window has jobs"
         n, nz, r = self.spread, self.shape[0], self.window.radius
         if tick % n == 0:
             self.job = SpreadJob(start=tick)
@@ -222,10 +239,10 @@ class DeviceSmoothing:
         m = tick - job.start
         k0, k1 = m * nz // n, (m + 1) * nz // n
         z_end = nz if m == n - 1 else max(job.z_done, min(nz, k1 - r))
-        self._smooth_slab(k0, k1, job.start, into=self.snapshots[2], z_range=(job.z_done, z_end))
+        self._smooth_slab(k0, k1, job.start, into=self._snapshots()[2], z_range=(job.z_done, z_end))
         job.z_done = z_end
         if m == n - 1:
-            older, newer, fresh = self.snapshots
+            older, newer, fresh = self._snapshots()
             self.snapshots = [newer, fresh, older]
             self.published_tick, self.job = tick, None
 
@@ -245,10 +262,10 @@ class DeviceSmoothing:
         if self._atlas_tick != tick:
             cells, k = self.shape[::-1], self.kernels
             if self.enabled and self.spread > 1:
-                self.log.launch("atlas", k["blend_atlas"], cells, *self.snapshots[:2], self.atlas_buf, self._blend_phase(tick))
+                self.log.launch("atlas", k["blend_atlas"], cells, *self._snapshots()[:2], self.atlas_buf, self._blend_phase(tick))
             elif self.enabled:
                 self._smooth(tick)
-                self.log.launch("atlas", k["smooth_z_atlas"], cells, self.sums[0], self.atlas_buf)
+                self.log.launch("atlas", k["smooth_z_atlas"], cells, self._sums()[0], self.atlas_buf)
             else:
                 self.log.launch("atlas", k["atlas_from_bits"], cells, cld, self.atlas_buf)
             self._atlas_tick = tick
@@ -260,11 +277,11 @@ class DeviceSmoothing:
             self.density_buf = self.rt.buffer(4 * self.cells)
         cells, k = self.shape[::-1], self.kernels
         if self.enabled and self.spread > 1:
-            self.log.launch("density", k["blend_density"], cells, *self.snapshots[:2], self.density_buf,
+            self.log.launch("density", k["blend_density"], cells, *self._snapshots()[:2], self.density_buf,
                             self._blend_phase(tick), np.float32(1.0 / (self.total_weight * self.spread)))
         elif self.enabled:
             self._smooth(tick)
-            self.log.launch("density", k["smooth_z_density"], cells, self.sums[0], self.density_buf,
+            self.log.launch("density", k["smooth_z_density"], cells, self._sums()[0], self.density_buf,
                             np.float32(1.0 / self.total_weight))
         else:
             self.log.launch("density", k["density_from_bits"], cells, cld, self.density_buf)

@@ -28,11 +28,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from flatcloud.bench.sim import _print_table
 from flatcloud.files import atomic_write
+
+if TYPE_CHECKING:
+    from flatcloud.proto import messages as m
+    from flatcloud.server.encoder import Encoded
 
 
 def add_arguments(p) -> None:
@@ -104,7 +109,6 @@ def codec_comparison(scene, warmup: int, ticks: int, level: int = 1) -> dict:
     from flatcloud.bench.cell_payloads import flip_entropy_bytes
     from flatcloud.client.cell_replica import CellReplica
     from flatcloud.client.replica import AtlasReplica
-    from flatcloud.proto import messages as m
     from flatcloud.proto.cells import shift_plane
     from flatcloud.server.cell_encoder import CellEncoder
     from flatcloud.server.encoder import DeltaEncoder
@@ -119,7 +123,7 @@ def codec_comparison(scene, warmup: int, ticks: int, level: int = 1) -> dict:
     rule = step_rule(scene)
     summary = svc.summary(scene, cells=True)
     atlas_rep, cell_rep = AtlasReplica(scene.layout), CellReplica(scene.layout, summary)
-    rows = {k: [] for k in ("atlas_bytes", "cell_bytes", "atlas_encode_ms", "cell_encode_ms", "atlas_decode_ms", "cell_decode_ms",
+    rows: dict[str, list[float]] = {k: [] for k in ("atlas_bytes", "cell_bytes", "atlas_encode_ms", "cell_encode_ms", "atlas_decode_ms", "cell_decode_ms",
                             "flips", "entropy_bytes")}
     keys = {}
     prev_plane = None
@@ -132,30 +136,33 @@ def codec_comparison(scene, warmup: int, ticks: int, level: int = 1) -> dict:
         atlas_ms = (time.perf_counter() - t0) * 1e3
         shifts = scene.wind_shifts(pipe.tick - 1) if "wind" in summary.effects else np.zeros(scene.nz, np.int32)
         e0 = cell_enc.stats.encode_s
-        cell_enc.push(pipe.tick, plane, shifts, rule, 0, atlas_enc.digest(pipe.tick))
+        digest = atlas_enc.digest(pipe.tick)
+        assert digest is not None, "the atlas encoder holds the tick just pushed"
+        cell_enc.push(pipe.tick, plane, shifts, rule, 0, digest)
         cell_ms = (cell_enc.stats.encode_s - e0) * 1e3
         if cell_rep.tick is None:
             enc = cell_enc.frame_for(None)
             if enc is None:
                 prev_plane = plane
                 continue
-            keys = {"cell_keyframe_bytes": len(enc.data), "atlas_keyframe_bytes": len(atlas_enc.frame_for(None).data)}
-            assert cell_rep.apply(m.decode(enc.data)).hash_ok and atlas_rep.apply(m.decode(atlas_enc.frame_for(None).data)).hash_ok
+            keys = {"cell_keyframe_bytes": len(enc.data), "atlas_keyframe_bytes": len(_sent(atlas_enc.frame_for(None)))}
+            assert cell_rep.apply(_cell_frame(enc)).hash_ok and atlas_rep.apply(_atlas_frame(atlas_enc.frame_for(None))).hash_ok
             prev_plane = plane
             continue
         a_frame, c_frame = atlas_enc.frame_for(atlas_rep.tick), cell_enc.frame_for(cell_rep.tick)
         t0 = time.perf_counter()
-        ok_a = atlas_rep.apply(m.decode(a_frame.data)).hash_ok
+        ok_a = atlas_rep.apply(_atlas_frame(a_frame)).hash_ok
         rows["atlas_decode_ms"].append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
-        ok_c = cell_rep.apply(m.decode(c_frame.data)).hash_ok
+        ok_c = cell_rep.apply(_cell_frame(c_frame)).hash_ok
         rows["cell_decode_ms"].append((time.perf_counter() - t0) * 1e3)
         if not (ok_a and ok_c and np.array_equal(cell_rep.atlas, atlas)):
             raise RuntimeError(f"tick {pipe.tick}: a replica does not match the server's atlas")
+        assert prev_plane is not None, "the keyframe's tick set it"
         flips = int(np.unpackbits((shift_plane(prev_plane, shifts, scene.nx) ^ plane).view(np.uint8)).sum())
         prev_plane = plane
-        rows["atlas_bytes"].append(len(a_frame.data))
-        rows["cell_bytes"].append(len(c_frame.data))
+        rows["atlas_bytes"].append(len(_sent(a_frame)))
+        rows["cell_bytes"].append(len(_sent(c_frame)))
         rows["atlas_encode_ms"].append(atlas_ms)
         rows["cell_encode_ms"].append(cell_ms)
         rows["flips"].append(flips)
@@ -163,6 +170,31 @@ def codec_comparison(scene, warmup: int, ticks: int, level: int = 1) -> dict:
     med = {k: statistics.median(v) for k, v in rows.items()}
     return {"scene": scene.source, "size": list(scene.size), "bits": scene.atlas_bits, "ticks": len(rows["cell_bytes"]), **med, **keys,
             "atlas_over_cell": med["atlas_bytes"] / med["cell_bytes"], "cell_over_entropy": med["cell_bytes"] / med["entropy_bytes"]}
+
+
+def _sent(enc: Encoded | None) -> bytes:
+    """The bytes of a frame an encoder made for a replica (one that is behind: there is one)."""
+    if enc is None:
+        raise RuntimeError("the encoder had no frame for a replica behind it")
+    return enc.data
+
+
+def _atlas_frame(enc: Encoded | None) -> m.Keyframe | m.Delta:
+    from flatcloud.proto import messages as m
+
+    msg = m.decode(_sent(enc))
+    if not isinstance(msg, (m.Keyframe, m.Delta)):
+        raise RuntimeError(f"the atlas encoder made a {type(msg).__name__}")
+    return msg
+
+
+def _cell_frame(enc: Encoded | None) -> m.CellKeyframe | m.CellDelta:
+    from flatcloud.proto import messages as m
+
+    msg = m.decode(_sent(enc))
+    if not isinstance(msg, (m.CellKeyframe, m.CellDelta)):
+        raise RuntimeError(f"the cell encoder made a {type(msg).__name__}")
+    return msg
 
 
 async def _sink(url: str, n: int, seconds: float, codec: str = "atlas") -> None:
@@ -196,6 +228,8 @@ async def _measure_viewers(scene, n: int, seconds: float, codec: str = "atlas") 
         sink = await asyncio.create_subprocess_exec(sys.executable, "-m", "flatcloud", "bench", "stream", "--sink", svc.url, str(n),
                                                     str(seconds + 30), codec, stdout=subprocess.PIPE)
         encoder = svc.cells if codec == "cells" else svc.encoder
+        if encoder is None:
+            raise RuntimeError(f"{scene.source}: the service runs no cell encoder (it refused the cell codec for this scene)")
         deadline = time.monotonic() + 60
         while len(svc.viewers) < n or any(v.baseline is None for v in svc.viewers):
             if time.monotonic() > deadline:
@@ -233,10 +267,11 @@ def run(args) -> int:
 
     scenes = [load_scene(p) for p in args.scenes] if args.scenes else [load_scene(SKY), load_scene(None)]
     levels = [int(x) for x in args.levels.split(",")]
-    report = {"benchmark": "stream", "scenes": []}
+    results: list[dict] = []
+    report = {"benchmark": "stream", "scenes": results}
     for scene in scenes:
-        report["scenes"].append(_one_scene(scene, args, levels))
-    comparison = [r["codecs"] for r in report["scenes"]]
+        results.append(_one_scene(scene, args, levels))
+    comparison = [r["codecs"] for r in results]
     print("\nsummary, per viewer per tick (frame bytes):")
     _print_table(["scene", "atlas B", "cell B", "atlas / cell", "cell / flip entropy"],
                  [[c["scene"], f"{c['atlas_bytes']:.0f}", f"{c['cell_bytes']:.0f}", f"{c['atlas_over_cell']:.1f}x",
