@@ -86,9 +86,10 @@ def probabilities(scene: Scene, ids: EllipsoidIds, given) -> Change:
 
 
 def _xyz(values, what: str) -> tuple[float, float, float]:
+    """An ellipsoid's center or radii; refused as the scene validator refuses them (which would see the same list)."""
     xs = tuple(map(float, values))
     if len(xs) != 3:
-        raise ValueError(f"{what} must be 3 numbers (x, y, z), got {len(xs)}")
+        raise SceneError(f"change (ellipsoids): {what}: must be a list of 3 numbers, got {len(xs)}")
     return xs
 
 
