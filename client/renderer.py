@@ -27,6 +27,37 @@ MAX_SLICES = 4096
 #: grown bricks hug the cloud closer, ~10% less light and view work on the built-in scene, measured).
 BRICK = 2
 assert BRICK & (BRICK - 1) == 0 and BRICK <= 8, "the gather indexes a brick's voxels by shifts (kernels/light_gather.glsl)"
+#: Skipping what is empty (``LightSettings.skip_empty``) pays only while the work it leaves out is worth
+#: more than its bookkeeping: each quad it draws instead of a whole slice costs a set-up and a draw of its
+#: own.  A pass skips when (share of the whole pass's work it still does) x (that work) + (its quads) x
+#: (a quad's cost in the same work) is less than the whole pass's work, and takes the whole-slice path (the
+#: same picture) otherwise: the light pass counts voxels gathered, the share of bricks its gather reaches
+#: and DrawSlice's runs; the view pass counts fragments, the share of the slices' area its quads cover and
+#: their number.  The costs were fitted on llvmpipe (2 cores) over `flatcloud bench render --occupancy
+#: 5,10,...,100 --forced` (clustered bricks, 64³, 64 slices) at 256² and 512², two camera distances: a
+#: DrawSlice run costs about as much as gathering 15 to 24 voxels (the light pass's crossover on 64³ lies
+#: between 66% and 75% of the bricks reached, ~3700-4200 runs), a view quad about 110 fragments (least
+#: squares over 48 passes); README "The viewer at 30 fps" has the sweep.
+LIGHT_QUAD_VOXELS = 20.0
+VIEW_QUAD_FRAGMENTS = 100.0
+
+
+@dataclass(frozen=True)
+class SkipRule:
+    """What skipping costs against what it saves, in units of the whole path's work (measured)."""
+    light_quad_voxels: float = LIGHT_QUAD_VOXELS     # one DrawSlice quad costs as much as gathering this many voxels
+    view_quad_fragments: float = VIEW_QUAD_FRAGMENTS  # one view quad costs as much as this many fragments
+    always: bool = False                             # skip whatever it costs (the benchmarks' "forced")
+
+
+def light_skip_pays(reach: float, quads: int, voxels: int, rule: SkipRule) -> bool:
+    """Whether a light pass that gathers the ``reach`` share of ``voxels`` and draws ``quads`` is cheaper than the whole pass."""
+    return rule.always or reach * voxels + rule.light_quad_voxels * quads < voxels
+
+
+def view_skip_pays(area: float, quads: int, fragments: float, rule: SkipRule) -> bool:
+    """Whether a view pass over the ``area`` share of the whole slices (``fragments``), in ``quads``, is cheaper than the whole pass."""
+    return rule.always or area * fragments + rule.view_quad_fragments * quads < fragments
 
 
 def check_view(size: tuple[int, int], slices: int) -> None:
@@ -50,6 +81,8 @@ class RenderStats:
     light_passes: int = 0
     light_slices: int = 0       # slices drawn into the light buffer (skipping leaves out the empty ones)
     view_passes: int = 0
+    light_path: str = ""        # the last light pass's: "skip", "whole" (skipping would not pay) or "off" (skip_empty=False)
+    view_path: str = ""         # the last view pass's, the same
     gl_calls: dict = field(default_factory=dict)
 
 
@@ -146,6 +179,8 @@ class Renderer:
         self._buffers: dict[tuple[int, int], tuple[moderngl.Texture, moderngl.Framebuffer]] = {}   # light buffers by size
         self._targets: dict[tuple[int, int], moderngl.Framebuffer] = {}                           # view targets by size
         self._slice_vbo = None
+        #: when skipping what is empty pays (SkipRule(always=True): whatever it costs, as the benchmarks' "forced")
+        self.skip_rule = SkipRule()
 
     # -- the atlas ------------------------------------------------------------
     def _normalised(self, pixels: np.ndarray) -> np.ndarray:
@@ -244,6 +279,10 @@ class Renderer:
             self._blocks.write(origins.tobytes())
         return np.searchsorted(k, np.arange(cells.shape[0] + 1))
 
+    def reach_share(self) -> float:
+        """The share of bricks a skipping light pass gathers: the occupied ones and their neighbours."""
+        return float(_dilate(self.occupancy > 0).mean())
+
     def reach(self) -> np.ndarray:
         """Voxels (nz, ny, nx) whose lit texel can reach an image: the occupied bricks and their
         neighbours.  A skipping light pass computes these exactly and leaves the others (0, 0, 0, 0)."""
@@ -267,13 +306,18 @@ class Renderer:
         g = LightGeometry.create((lay.nz, lay.ny, lay.nx), settings)
         buffer, fbo = self._light_buffer(g.size)
         skip = settings.skip_empty
+        if skip:        # does it pay?  The gather's voxels and DrawSlice's quads against the whole slices'
+            occupied = self.occupancy > 0
+            reach = _dilate(occupied)
+            cells, cell_size = self._cells(occupied, g.axis)
+            runs = self._draw_runs(cells)
+            skip = light_skip_pays(float(reach.mean()), len(runs[0]), lay.nx * lay.ny * lay.nz, self.skip_rule)
+        self.stats.light_path = "skip" if skip else "whole" if settings.skip_empty else "off"
         if skip:        # what is not gathered stays (0, 0, 0, 0): alpha 0 is every empty voxel's
             cleared = self._lit_fbo if settings.mode == "ms" else self._lit_only_fbo     # only ms writes octaves
             cleared.use()
             cleared.clear(0.0, 0.0, 0.0, 0.0)
-            occupied = self.occupancy > 0
-            draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, *self._cells(occupied, g.axis))
-            reach = _dilate(occupied)
+            draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, runs, cells.shape[0], cell_size)
             reach_cells, cell_size = self._cells(reach, g.axis)
             whole = np.all(reach_cells, axis=(1, 2))          # slices gathered whole: no list to build and upload
             cell_offsets = self._cell_list(reach_cells & ~whole[:, None, None], cell_size)
@@ -358,20 +402,26 @@ class Renderer:
         self.lit_valid = True
         self._partial = settings if skip else None
 
-    def _draw_cells(self, g: LightGeometry, cells: np.ndarray, size: tuple[int, int]):
-        """DrawSlice's geometry when skipping: for each slice k, buffer-space quads over the occupied
-        cells grown by one cell (a cell past each edge of the slice too): a buffer texel whose bilinear
-        density can be > 0 is within one voxel of an occupied one.  One quad per run of such cells along
-        the first axis in each row: all edges are axis-aligned on the cell grid of the slice, computed
-        from the same integers where quads meet, so no texel is drawn twice or missed.  (vertex array,
-        its buffer, offsets (n_m + 1,) in quads by k)."""
+    @staticmethod
+    def _draw_runs(cells: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The runs DrawSlice draws when skipping (see _draw_cells): (k, lo1, hi1, lo2, hi2) per run, in
+        cells of the unpadded slice, sorted by slice k."""
         grown = _dilate(np.pad(cells, ((0, 0), (1, 1), (1, 1))), axes=(1, 2)).transpose(0, 2, 1)   # (k, row, run axis)
         edge = np.zeros(grown.shape[:2] + (1,), bool)
         starts = grown & ~np.concatenate([edge, grown[:, :, :-1]], axis=2)
         ends = grown & ~np.concatenate([grown[:, :, 1:], edge], axis=2)
         k, b2, b1 = np.nonzero(starts)
         _, _, e1 = np.nonzero(ends)             # the same rows in the same order: run i is starts[i]..ends[i]
-        lo1, hi1, lo2, hi2 = b1 - 1, e1, b2 - 1, b2        # in cells of the unpadded slice: [lo, hi)
+        return k, b1 - 1, e1, b2 - 1, b2        # [lo, hi)
+
+    def _draw_cells(self, g: LightGeometry, runs: tuple[np.ndarray, ...], slices: int, size: tuple[int, int]):
+        """DrawSlice's geometry when skipping: for each slice k, buffer-space quads over the occupied
+        cells grown by one cell (a cell past each edge of the slice too): a buffer texel whose bilinear
+        density can be > 0 is within one voxel of an occupied one.  One quad per run of such cells along
+        the first axis in each row (``runs``, from _draw_runs): all edges are axis-aligned on the cell grid
+        of the slice, computed from the same integers where quads meet, so no texel is drawn twice or
+        missed.  (vertex array, its buffer, offsets (slices + 1,) in quads by k)."""
+        k, lo1, hi1, lo2, hi2 = runs
         steps = (k - g.first) * g.step                     # s: slices between slice k and the light
         corners = np.zeros((len(k), 6, 2))
         for v, (c1, c2) in enumerate([(lo1, lo2), (hi1, lo2), (lo1, hi2), (lo1, hi2), (hi1, lo2), (hi1, hi2)]):
@@ -380,7 +430,7 @@ class Renderer:
                 corners[:, v, j] = texel / g.size[j] * 2 - 1
         vbo = self.ctx.buffer(corners.astype("f4").tobytes() if len(k) else bytes(8))
         vao = self.ctx.vertex_array(self._draw_slice, [(vbo, "2f", "in_corner")])
-        return vao, vbo, np.searchsorted(k, np.arange(cells.shape[0] + 1))
+        return vao, vbo, np.searchsorted(k, np.arange(slices + 1))
 
     def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering, reach=None) -> None:
         """The ms mode's sky light into the lit atlas: one column march per axis (kernels/light_sky.glsl)."""
@@ -464,8 +514,14 @@ class Renderer:
         order = np.argsort(-np.abs(planes - eye[m]), kind="stable")      # back to front
         planes = planes[order]
         rect = np.tile(np.array([0, n[others[0]], 0, n[others[1]]]), (slices, 1))
+        self.stats.view_path = "off"
         if settings.skip_empty:
-            planes, rect = self._view_quads(planes, m)
+            quad_planes, quads = self._view_quads(planes, m)
+            area = float(((quads[:, 1] - quads[:, 0]) * (quads[:, 3] - quads[:, 2])).sum()) / (slices * n[others[0]] * n[others[1]])
+            skip = view_skip_pays(area, len(quads), self._fragments(camera, size, planes, m), self.skip_rule)
+            self.stats.view_path = "skip" if skip else "whole"
+            if skip:
+                planes, rect = quad_planes, quads
         corners = np.zeros((len(planes), 6, 3), dtype="f4")
         square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
         for v, (c1, c2) in enumerate(square):
@@ -501,6 +557,26 @@ class Renderer:
         vao.release()
         vbo.release()
         self.stats.view_passes += 1
+
+    def _fragments(self, camera: Camera, size: tuple[int, int], planes: np.ndarray, m: int) -> float:
+        """About how many fragments the whole view slices at ``planes`` (along axis m) draw into an image
+        of ``size``: each slice's projected area in pixels, at most the image's (a slice reaching behind
+        the eye: the image's)."""
+        lay = self.layout
+        n = (lay.nx, lay.ny, lay.nz)
+        others = [a for a in range(3) if a != m]
+        w, h = size
+        corners = np.ones((len(planes), 4, 4))
+        corners[:, :, m] = planes[:, None]
+        for v, (c1, c2) in enumerate([(0, 0), (1, 0), (1, 1), (0, 1)]):      # around the quad
+            corners[:, v, others[0]] = c1 * n[others[0]]
+            corners[:, v, others[1]] = c2 * n[others[1]]
+        clip = corners @ camera.view_projection(w, h).T
+        behind = np.any(clip[..., 3] <= camera.near, axis=1)
+        xy = clip[..., :2] / np.where(clip[..., 3:] > camera.near, clip[..., 3:], 1.0) * (np.array([w, h]) / 2)
+        x, y = xy[..., 0], xy[..., 1]
+        area = np.abs(np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)) / 2     # shoelace
+        return float(np.where(behind, w * h, np.minimum(area, w * h)).sum())
 
     def _view_quads(self, planes: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
         """The view slices (plane positions back to front) as quads over only where a trilinear fetch can

@@ -1,6 +1,8 @@
 """Skipping empty slices and bricks (LightSettings.skip_empty) changes nothing that can be seen: the same
 lit atlas wherever it reaches an image, the same images, on volumes with empty tiles, none, or only
-empty ones, and after tile updates (the occupancy follows the changed tiles)."""
+empty ones, and after tile updates (the occupancy follows the changed tiles).  The renderer skips only
+where it pays (SkipRule): a dense volume takes the whole-slice path and draws what ``skip_empty=False``
+draws, bit for bit; the built-in scene still skips; either pass may take either path alone."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import pytest
 
 from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import LightSettings, SettingsError
-from flatcloud.client.renderer import BRICK, Renderer
+from flatcloud.client.renderer import BRICK, Renderer, SkipRule, light_skip_pays, view_skip_pays
 from flatcloud.proto.atlas import AtlasLayout
 
 VIEW_TOL = 2e-4         # tests/test_render_gl.py: the quads' vertices move, so fragments may differ in the last bits
@@ -40,11 +42,14 @@ CAMERAS = [Camera.orbit((10.5, 9, 7), 60, 30, 25), Camera.orbit((10.5, 9, 7), 50
            Camera.orbit((10.5, 9, 7), 45, 95, 80), Camera(eye=(15.0, 12.0, 4.0), target=(0.0, 0.0, 10.0))]
 
 
-def renderer(gl, vol):
+def renderer(gl, vol, forced=False):
+    """The volume's renderer; ``forced``: skipping on every pass, whether or not it pays (the skipping path itself)."""
     nz, ny, nx = vol.shape
     layout = AtlasLayout(nx, ny, nz, 8)
     r = Renderer(layout, gl)
     r.upload_atlas(layout.pack(vol))
+    if forced:
+        r.skip_rule = SkipRule(always=True)
     return r
 
 
@@ -101,18 +106,18 @@ def assert_same_images(r, st, slices=(7, 16)):
 
 @pytest.mark.parametrize("light", LIGHTS, ids=str)
 @pytest.mark.parametrize("kw", MODES, ids=lambda kw: "-".join(f"{k}={v}" for k, v in kw.items()))
-@pytest.mark.parametrize("name", ["corner", "two clouds", "empty", "full"])
+@pytest.mark.parametrize("name", ["corner", "two clouds", "empty", "full", "full forced"])
 def test_skipping_gives_the_same_lit_atlas(gl, light, kw, name):
-    vol = volumes()[name]
-    r = renderer(gl, vol)
+    vol = volumes()[name.removesuffix(" forced")]
+    r = renderer(gl, vol, forced=name.endswith("forced"))
     assert_same_light(r, vol, LightSettings(direction=light, extinction=3.0, **kw))
 
 
 @pytest.mark.parametrize("kw", MODES + [dict(mode="unlit")], ids=lambda kw: "-".join(f"{k}={v}" for k, v in kw.items()))
-@pytest.mark.parametrize("name", ["corner", "two clouds", "empty", "full"])
+@pytest.mark.parametrize("name", ["corner", "two clouds", "empty", "full", "full forced"])
 def test_skipping_gives_the_same_images(gl, kw, name):
-    vol = volumes()[name]
-    r = renderer(gl, vol)
+    vol = volumes()[name.removesuffix(" forced")]
+    r = renderer(gl, vol, forced=name.endswith("forced"))
     assert_same_images(r, LightSettings(direction=(0.4, -0.3, 0.87), extinction=2.5, **kw))
 
 
@@ -167,6 +172,107 @@ def test_tiles_written_on_the_gpu_update_the_occupancy(gl):
     assert_same_images(r, st, slices=(14,))
     with pytest.raises(ValueError, match="outside"):
         r.tiles_changed([SHAPE[0]])
+
+
+ADAPTIVE_MODES = [dict(mode="forward"), dict(mode="ms", sky=(0.3, 0.5, 0.8)), dict(mode="unlit")]
+
+
+def test_the_rule_weighs_the_work_left_out_against_the_quads():
+    rule = SkipRule()
+    voxels = 64**3
+    assert light_skip_pays(0.1, 400, voxels, rule)                       # the built-in scene: a tenth reached, few runs
+    assert not light_skip_pays(1.0, 0, voxels, rule)                     # nothing left out: never
+    assert not light_skip_pays(0.75, 4246, voxels, rule)                 # measured: past the crossover
+    assert light_skip_pays(0.75, 0, voxels, rule)                        # the same share without the quads' cost would pay
+    assert light_skip_pays(1.0, 10**6, voxels, SkipRule(always=True))    # forced
+    assert view_skip_pays(0.12, 223, 2.7e6, rule)
+    assert not view_skip_pays(0.2, 26159, 0.67e6, rule)                  # many small quads on a small image: no
+    assert view_skip_pays(0.2, 26159, 9.2e6, rule)                       # the same quads on a large one: yes
+    assert not view_skip_pays(1.0, 64, 2.7e6, rule)
+
+
+@pytest.mark.parametrize("kw", ADAPTIVE_MODES, ids=lambda kw: kw["mode"])
+def test_a_dense_volume_takes_the_whole_path_and_draws_the_same(gl, kw):
+    r = renderer(gl, volumes()["full"])
+    st = LightSettings(direction=(0.4, -0.3, 0.87), extinction=2.5, **kw)
+    assert st.skip_empty and (r.occupancy > 0).all()
+    for cam in CAMERAS:
+        r.lit_valid = False
+        want = r.view_pass(cam, (40, 32), 16, replace(st, skip_empty=False), background=(0.1, 0.2, 0.3))
+        assert (r.stats.light_path if st.lit else "off", r.stats.view_path) == ("off", "off")
+        r.lit_valid = False
+        got = r.view_pass(cam, (40, 32), 16, st, background=(0.1, 0.2, 0.3))
+        assert r.stats.view_path == "whole"
+        assert r.stats.light_path == ("whole" if st.lit else "")     # unlit: no light pass
+        np.testing.assert_array_equal(got, want)
+    if st.lit:
+        full = r.lit_volume(complete=False)
+        r.light_pass(replace(st, skip_empty=False))
+        np.testing.assert_array_equal(full, r.lit_volume(complete=False))     # the whole pass, nothing left 0
+
+
+def test_the_whole_light_pass_draws_every_slice(gl):
+    r = renderer(gl, volumes()["full"])
+    st = LightSettings(direction=(0, 0, 1), extinction=3.0)
+    r.light_pass(st)
+    assert r.stats.light_path == "whole" and r.stats.light_slices == r.layout.nz
+    r.skip_rule = SkipRule(always=True)          # forced: the skipping path, its own geometry, the same count here
+    r.light_pass(st)
+    assert r.stats.light_path == "skip" and r.stats.light_slices == 2 * r.layout.nz
+
+
+def test_skip_empty_false_is_the_whole_path_whatever_the_rule(gl):
+    r = renderer(gl, corner_cloud())
+    r.skip_rule = SkipRule(always=True)
+    r.view_pass(CAMERAS[0], (40, 32), 16, LightSettings(extinction=2.5, skip_empty=False))
+    assert (r.stats.light_path, r.stats.view_path) == ("off", "off")
+
+
+def test_the_built_in_scene_still_skips(gl):
+    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.scene import default_scene
+
+    scene = default_scene()
+    pipe = Pipeline(scene)
+    pipe.step(40)
+    layout = scene.layout
+    r = Renderer(layout, gl)
+    r.upload_atlas(pipe.atlas())
+    assert 0 < (r.occupancy > 0).mean() < 0.3
+    size = (layout.nx, layout.ny, layout.nz)
+    camera = Camera.orbit(tuple(x / 2 for x in size), 1.6 * sum(x * x for x in size) ** 0.5, -60, 20)
+    st = LightSettings(direction=(0.4, 0.3, 0.87), extinction=4.0, radius=1)
+    got = r.view_pass(camera, (256, 256), 64, st)
+    assert (r.stats.light_path, r.stats.view_path) == ("skip", "skip")
+    r.lit_valid = False
+    want = r.view_pass(camera, (256, 256), 64, replace(st, skip_empty=False))
+    # The same picture but at the volume's silhouette: where the cloud touches the volume's side (x = 64
+    # here), a skipping quad's edge along it runs between other vertices than the whole slice's, and a
+    # pixel centre on that line may be rasterised by one and not the other (one pixel of 65536 here, on
+    # main before the rule too).  Bounded, so that a real difference fails.
+    off = np.any(np.abs(got - want) > VIEW_TOL * max(1.0, float(want.max())), axis=2)
+    assert off.sum() <= 4, f"{off.sum()} pixels differ"
+    np.testing.assert_allclose(got.mean(axis=(0, 1)), want.mean(axis=(0, 1)), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("kw", ADAPTIVE_MODES[:2], ids=lambda kw: kw["mode"])
+@pytest.mark.parametrize("paths", [("skip", "whole"), ("whole", "skip")], ids="/".join)
+def test_either_pass_may_skip_alone(gl, kw, paths):
+    """A skipping light pass leaves unreached voxels (0, 0, 0, 0): a whole view pass over them adds nothing;
+    a whole light pass under a skipping view pass is the full one."""
+    vol = corner_cloud() | corner_cloud(centre=(11.0, 3.0, 4.0), radius=2.5, seed=3)
+    r = renderer(gl, vol)
+    never, always = 1e30, 0.0
+    r.skip_rule = SkipRule(light_quad_voxels=always if paths[0] == "skip" else never,
+                           view_quad_fragments=always if paths[1] == "skip" else never)
+    st = LightSettings(direction=(0.4, -0.3, 0.87), extinction=2.5, **kw)
+    for cam in CAMERAS:
+        want = r.view_pass(cam, (40, 32), 14, replace(st, skip_empty=False), background=(0.1, 0.2, 0.3))
+        r.lit_valid = False
+        got = r.view_pass(cam, (40, 32), 14, st, background=(0.1, 0.2, 0.3))
+        assert (r.stats.light_path, r.stats.view_path) == paths
+        np.testing.assert_allclose(got, want, atol=VIEW_TOL * max(1.0, float(want.max())), rtol=0)
+        r.lit_valid = False
 
 
 def test_skip_empty_must_be_a_bool():
