@@ -3,10 +3,12 @@ for Algorithm 1 (``forward``) and for the ``ms`` light model beside it.
 
 Volumes are the default scene scaled to n³ and simulated for a while (so the
 clouds have shape), a dense n³ volume (every voxel > 0: nothing to skip), and
-any ``--scene`` at its own size; each pass is timed with the GL pipeline drained
+any ``--scene`` at its own size; with ``--occupancy``, also n³ volumes with that share of their bricks
+occupied, in clustered blobs (where skipping stops paying: the renderer's rule); each pass is timed with the GL pipeline drained
 (``ctx.finish``) around it, median of several runs, on the context's device,
 without and with skipping what is empty (``LightSettings.skip_empty``), alternating
-in the same run.
+in the same run; with ``--forced`` also skipping on every pass (the renderer's rule off, as before it
+had one).
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ def add_arguments(p) -> None:
     p.add_argument("--scene", action="append", default=[], help="also a scene file at its own size (repeatable)")
     p.add_argument("--scene-slices", type=a.integer(1, 4096), default=64, help="view slices for a --scene (default 64)")
     p.add_argument("--no-dense", action="store_true", help="leave out the dense volume")
+    p.add_argument("--occupancy", type=a.integers(1, 100), default="",
+                   help="also n³ volumes with these percentages of their bricks occupied, clustered (e.g. 10,25,50,75,100)")
+    p.add_argument("--forced", action="store_true", help="also time skipping forced on every pass (the renderer's rule off)")
     p.add_argument("--out", default="out/bench/render.json", help="JSON output (default out/bench/render.json)")
     p.set_defaults(run=run)
 
@@ -48,6 +53,25 @@ def timed_gl(ctx, fn, repeats: int):
     return result, statistics.median(times) * 1e3
 
 
+def clustered(layout, share: float, rng):
+    """An atlas of ``layout`` whose bricks (client/renderer.py BRICK) are occupied in the ``share`` of
+    them where smoothed noise is highest (blobs, as clouds are), every voxel of those > 0, the rest 0."""
+    import numpy as np
+
+    from flatcloud.client.renderer import BRICK
+
+    nx, ny, nz = layout.nx, layout.ny, layout.nz
+    field = rng.random((nz, -(-ny // BRICK), -(-nx // BRICK)))
+    for _ in range(3):          # a box blur, 5 bricks wide, three times: blobs a few bricks across
+        for axis in range(3):
+            field = sum(np.roll(field, d, axis=axis) for d in range(-2, 3))
+    occupied = np.zeros(field.size, bool)
+    occupied[np.argsort(field, axis=None, kind="stable")[field.size - round(share * field.size):]] = True
+    voxels = np.repeat(np.repeat(occupied.reshape(field.shape), BRICK, axis=1), BRICK, axis=2)[:, :ny, :nx]
+    values = rng.integers(1, layout.max_value + 1, (nz, ny, nx))
+    return layout.pack(np.where(voxels, values, 0).astype(layout.dtype))
+
+
 def run(args) -> int:
     from dataclasses import replace
 
@@ -55,7 +79,7 @@ def run(args) -> int:
 
     from flatcloud.client.camera import Camera
     from flatcloud.client.lighting import LightSettings
-    from flatcloud.client.renderer import Renderer, create_headless_context
+    from flatcloud.client.renderer import Renderer, SkipRule, create_headless_context
     from flatcloud.server.pipeline import Pipeline
     from flatcloud.server.scene import default_scene, load_scene
 
@@ -77,6 +101,8 @@ def run(args) -> int:
             rng = np.random.default_rng(0)
             dense = rng.integers(1, layout.max_value + 1, (n, n, n)).astype(atlas.dtype)
             volumes.append((f"dense {n}³", layout, layout.pack(dense), n))
+        for pct in (int(s) for s in args.occupancy.split(",") if s):
+            volumes.append((f"clustered {n}³ {pct}%", layout, clustered(layout, pct / 100, np.random.default_rng(pct)), n))
     for path in args.scene:
         scene = load_scene(path)
         layout, atlas = simulated(scene)
@@ -87,30 +113,45 @@ def run(args) -> int:
         renderer = Renderer(layout, ctx)
         renderer.upload_atlas(atlas)
         occupied = float((renderer.occupancy > 0).mean())
+        reaching = float(renderer.reach_share())
         size = (layout.nx, layout.ny, layout.nz)
         centre = tuple(x / 2 for x in size)
         camera = Camera.orbit(centre, 1.6 * sum(x * x for x in size) ** 0.5, -60, 20)
         for base in (settings, ms):
             for res in (int(s) for s in args.resolutions.split(",")):
-                row: dict[str, Any] = {"volume": name, "slices": slices, "resolution": res, "mode": base.mode, "occupied_bricks": occupied}
+                row: dict[str, Any] = {"volume": name, "slices": slices, "resolution": res, "mode": base.mode, "occupied_bricks": occupied,
+                                       "reaching_bricks": reaching}
                 # without and with skipping, alternating run by run (a shared machine's load drifts)
                 times: dict[str, list[float]] = {}
+                runs: list[tuple[str, LightSettings, SkipRule | None]] = [("full", replace(base, skip_empty=False), None),
+                                                                           ("skip", base, None)]
+                if args.forced:
+                    runs.append(("forced", base, SkipRule(always=True)))
                 for _ in range(args.repeats):
-                    for key, st in (("full", replace(base, skip_empty=False)), ("skip", base)):
+                    for key, st, rule in runs:
+                        renderer.skip_rule = rule or SkipRule()
                         _, light_ms = timed_gl(ctx, lambda: renderer.light_pass(st), 1)
                         _, view_ms = timed_gl(ctx, lambda: renderer.view_pass(camera, (res, res), slices, st), 1)
                         times.setdefault(f"{key}_light_pass_ms", []).append(light_ms)
                         times.setdefault(f"{key}_view_pass_ms", []).append(view_ms)
-                for key in ("full", "skip"):
+                renderer.skip_rule = SkipRule()
+                renderer.light_pass(base)
+                renderer.view_pass(camera, (res, res), slices, base)
+                row["paths"] = [renderer.stats.light_path, renderer.stats.view_path]      # the rule's, light and view
+                for key, _, _ in runs:
                     light_ms, view_ms = (statistics.median(times[f"{key}_{p}_pass_ms"]) for p in ("light", "view"))
                     row.update({f"{key}_light_pass_ms": light_ms, f"{key}_view_pass_ms": view_ms, f"{key}_frame_ms": light_ms + view_ms})
                 rows.append(row)
-    _print_table(["volume", "occupied", "slices", "image", "mode", "light ms", "view ms", "frame ms",
-                  "light ms skip", "view ms skip", "frame ms skip", "speed-up"],
-                 [[r["volume"], f"{100 * r['occupied_bricks']:.0f}%", r["slices"], f"{r['resolution']}²", r["mode"],
+    forced = ["light ms forced", "view ms forced", "frame ms forced"] if args.forced else []
+    _print_table(["volume", "occupied", "reaching", "slices", "image", "mode", "light ms", "view ms", "frame ms",
+                  "light ms skip", "view ms skip", "frame ms skip", "speed-up", "paths", *forced],
+                 [[r["volume"], f"{100 * r['occupied_bricks']:.0f}%", f"{100 * r['reaching_bricks']:.0f}%", r["slices"],
+                   f"{r['resolution']}²", r["mode"],
                    f"{r['full_light_pass_ms']:.1f}", f"{r['full_view_pass_ms']:.1f}", f"{r['full_frame_ms']:.1f}",
                    f"{r['skip_light_pass_ms']:.1f}", f"{r['skip_view_pass_ms']:.1f}", f"{r['skip_frame_ms']:.1f}",
-                   f"{r['full_frame_ms'] / r['skip_frame_ms']:.2f}x"] for r in rows])
+                   f"{r['full_frame_ms'] / r['skip_frame_ms']:.2f}x", "/".join(r["paths"]),
+                   *([f"{r['forced_light_pass_ms']:.1f}", f"{r['forced_view_pass_ms']:.1f}", f"{r['forced_frame_ms']:.1f}"]
+                     if args.forced else [])] for r in rows])
     report = {"benchmark": "render", "device": device, "repeats": args.repeats, "results": rows}
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))
     print(f"\nwrote {args.out}")
