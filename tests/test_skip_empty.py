@@ -285,3 +285,22 @@ def test_readme_quotes_the_brick_size():
     from pathlib import Path
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert f"(`BRICK`² = {BRICK}×{BRICK} voxels of a tile" in readme
+
+
+def test_bench_render_sweeps_the_occupancy(tmp_path):
+    """`flatcloud bench render --occupancy ... --forced`: clustered volumes with that share of bricks, the
+    path the rule took, and the forced skipping timed beside the full and the adaptive passes."""
+    import json
+
+    from flatcloud.commands import main
+
+    out = tmp_path / "render.json"
+    assert main(["bench", "render", "--sizes", "12", "--resolutions", "16", "--repeats", "1", "--ticks", "1",
+                 "--occupancy", "30,100", "--forced", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["results"]
+    by = {(r["volume"], r["mode"]): r for r in rows}
+    assert by[("clustered 12³ 30%", "forward")]["occupied_bricks"] == pytest.approx(0.3, abs=0.005)
+    assert 0.3 < by[("clustered 12³ 30%", "forward")]["reaching_bricks"] < 1
+    assert by[("clustered 12³ 100%", "forward")]["paths"] == ["whole", "whole"]
+    assert by[("dense 12³", "ms")]["paths"] == ["whole", "whole"]
+    assert all(r["forced_frame_ms"] > 0 and r["skip_frame_ms"] > 0 for r in rows)

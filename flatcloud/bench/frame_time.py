@@ -33,7 +33,7 @@ def add_arguments(p) -> None:
     p.add_argument("--scene", action="append", default=[], help="also a scene file at its own size (repeatable)")
     p.add_argument("--scene-slices", type=a.integer(1, 4096), default=64, help="view slices for a --scene (default 64)")
     p.add_argument("--no-dense", action="store_true", help="leave out the dense volume")
-    p.add_argument("--occupancy", type=a.integers(1, 100), default="",
+    p.add_argument("--occupancy", type=a.integers(1, 100), default=None,
                    help="also n³ volumes with these percentages of their bricks occupied, clustered (e.g. 10,25,50,75,100)")
     p.add_argument("--forced", action="store_true", help="also time skipping forced on every pass (the renderer's rule off)")
     p.add_argument("--out", default="out/bench/render.json", help="JSON output (default out/bench/render.json)")
@@ -101,7 +101,7 @@ def run(args) -> int:
             rng = np.random.default_rng(0)
             dense = rng.integers(1, layout.max_value + 1, (n, n, n)).astype(atlas.dtype)
             volumes.append((f"dense {n}³", layout, layout.pack(dense), n))
-        for pct in (int(s) for s in args.occupancy.split(",") if s):
+        for pct in (int(s) for s in args.occupancy.split(",")) if args.occupancy else ():
             volumes.append((f"clustered {n}³ {pct}%", layout, clustered(layout, pct / 100, np.random.default_rng(pct)), n))
     for path in args.scene:
         scene = load_scene(path)
