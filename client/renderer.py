@@ -516,12 +516,13 @@ class Renderer:
         rect = np.tile(np.array([0, n[others[0]], 0, n[others[1]]]), (slices, 1))
         self.stats.view_path = "off"
         if settings.skip_empty:
-            quad_planes, quads = self._view_quads(planes, m)
-            area = float(((quads[:, 1] - quads[:, 0]) * (quads[:, 3] - quads[:, 2])).sum()) / (slices * n[others[0]] * n[others[1]])
-            skip = view_skip_pays(area, len(quads), self._fragments(camera, size, planes, m), self.skip_rule)
+            view = self._view_cells(planes, m)        # what skipping would draw, counted before it is built
+            quads, area = self._view_work(view, m)
+            skip = view_skip_pays(area / (slices * n[others[0]] * n[others[1]]), quads,
+                                  self._fragments(camera, size, planes, m), self.skip_rule)
             self.stats.view_path = "skip" if skip else "whole"
             if skip:
-                planes, rect = quad_planes, quads
+                planes, rect = self._view_quads(planes, m, view)
         corners = np.zeros((len(planes), 6, 3), dtype="f4")
         square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
         for v, (c1, c2) in enumerate(square):
@@ -578,23 +579,51 @@ class Renderer:
         area = np.abs(np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)) / 2     # shoelace
         return float(np.where(behind, w * h, np.minimum(area, w * h)).sum())
 
-    def _view_quads(self, planes: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """The view slices (plane positions back to front) as quads over only where a trilinear fetch can
-        see an occupied voxel: the occupied cells of the two voxel slices a plane samples, grown by a cell.
-        A slice whose cells fill most of their box is one quad around them; another, one quad per cell
-        (neighbours share their corners exactly, so no fragment is drawn twice or missed).  Returns each
-        quad's plane and voxel rectangle (lo1, hi1, lo2, hi2), in drawing order."""
+    def _view_cells(self, planes: np.ndarray, m: int):
+        """What the skipping view pass would draw for the slices at ``planes`` (along axis m): the cells a
+        trilinear fetch can see an occupied voxel through, the occupied cells of the two voxel slices a
+        plane samples grown by a cell, (slices, cells1, cells2); each slice's box around them (slices, 4);
+        whether a slice is one quad over its box (its cells fill most of it); the cells' sizes."""
         lay = self.layout
         n = (lay.nx, lay.ny, lay.nz)
-        others = [a for a in range(3) if a != m]
-        cells, (s1, s2) = self._cells(self.occupancy > 0, m)
         k0 = np.clip(np.floor(planes - 0.5).astype(int), 0, n[m] - 1)
         k1 = np.minimum(k0 + 1, n[m] - 1)
+        occupied = self.occupancy > 0
+        if m == 2:
+            cells, (s1, s2) = self._cells(occupied, m)
+        else:           # _cells(occupied, m)[k] without repeating every brick BRICK times first: brick k // BRICK
+            cells, (s1, s2) = occupied.transpose(2, 1, 0) if m == 0 else occupied.transpose(1, 2, 0), (BRICK, 1)
+            k0, k1 = k0 // BRICK, k1 // BRICK
         seen = _dilate(cells[k0] | cells[k1], axes=(1, 2))
         box = self._rects(seen, (s1, s2), m)
         count = seen.sum(axis=(1, 2))
         box_cells = -(-(box[:, 1] - box[:, 0]) // s1) * -(-(box[:, 3] - box[:, 2]) // s2)
         whole = (count > 0) & (2 * count >= box_cells)
+        return seen, box, whole, (s1, s2)
+
+    def _view_work(self, view, m: int) -> tuple[int, float]:
+        """(quads, voxel area) the skipping view pass would draw, from _view_cells, without building them."""
+        seen, box, whole, (s1, s2) = view
+        lay = self.layout
+        n = (lay.nx, lay.ny, lay.nz)
+        others = [a for a in range(3) if a != m]
+        apart = seen[~whole]
+        quads = int(whole.sum()) + int(apart.sum())
+        w1 = np.minimum(np.arange(1, seen.shape[1] + 1) * s1, n[others[0]]) - np.arange(seen.shape[1]) * s1
+        w2 = np.minimum(np.arange(1, seen.shape[2] + 1) * s2, n[others[1]]) - np.arange(seen.shape[2]) * s2
+        boxes = ((box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2]))[whole].sum()
+        return quads, float(boxes + w1 @ apart.sum(axis=0) @ w2)
+
+    def _view_quads(self, planes: np.ndarray, m: int, view=None) -> tuple[np.ndarray, np.ndarray]:
+        """The view slices (plane positions back to front) as quads over only where a trilinear fetch can
+        see an occupied voxel (_view_cells; ``view``: its result for these planes, if at hand).  A slice
+        whose cells fill most of their box is one quad around them; another, one quad per cell
+        (neighbours share their corners exactly, so no fragment is drawn twice or missed).  Returns each
+        quad's plane and voxel rectangle (lo1, hi1, lo2, hi2), in drawing order."""
+        lay = self.layout
+        n = (lay.nx, lay.ny, lay.nz)
+        others = [a for a in range(3) if a != m]
+        seen, box, whole, (s1, s2) = view if view is not None else self._view_cells(planes, m)
         one = np.nonzero(whole)[0]
         sl, a, b = np.nonzero(seen & ~whole[:, None, None])
         pieces = np.stack([a * s1, np.minimum((a + 1) * s1, n[others[0]]), b * s2, np.minimum((b + 1) * s2, n[others[1]])], axis=1)

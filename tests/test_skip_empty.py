@@ -287,6 +287,28 @@ def test_readme_quotes_the_brick_size():
     assert f"(`BRICK`² = {BRICK}×{BRICK} voxels of a tile" in readme
 
 
+def test_the_view_work_is_counted_as_the_quads_would_be_built(gl):
+    """The view pass decides from counts (Renderer._view_work) before building its quads: the same number,
+    the same area, on every axis, and the cells those come from are _cells' voxel slices."""
+    from flatcloud.client.render_twin import slice_positions
+    from flatcloud.client.renderer import _dilate
+
+    r = renderer(gl, volumes()["two clouds"])
+    n = (SHAPE[2], SHAPE[1], SHAPE[0])
+    for m in range(3):
+        for slices in (5, n[m], 2 * n[m] + 1):
+            planes = slice_positions(n[m], slices)[::-1]
+            view = r._view_cells(planes, m)
+            cells, size = r._cells(r.occupancy > 0, m)
+            k0 = np.clip(np.floor(planes - 0.5).astype(int), 0, n[m] - 1)
+            np.testing.assert_array_equal(view[0], _dilate(cells[k0] | cells[np.minimum(k0 + 1, n[m] - 1)], axes=(1, 2)))
+            assert view[3] == size
+            quads, area = r._view_work(view, m)
+            _, rects = r._view_quads(planes, m, view)
+            assert quads == len(rects) > 0
+            assert area == ((rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])).sum()
+
+
 def test_bench_render_sweeps_the_occupancy(tmp_path):
     """`flatcloud bench render --occupancy ... --forced`: clustered volumes with that share of bricks, the
     path the rule took, and the forced skipping timed beside the full and the adaptive passes."""
