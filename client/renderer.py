@@ -148,6 +148,9 @@ class Renderer:
         self.lit_valid = False
         # max density per brick (nz, ceil(ny/BRICK), ceil(nx/BRICK)), normalised; what both passes skip by
         self.occupancy = np.zeros((layout.nz, -(-layout.ny // BRICK), -(-layout.nx // BRICK)), np.float32)
+        #: per (view axis, slice count): _view_cells in slice_positions order and their _view_work (the
+        #: occupancy's alone; cleared whenever it changes)
+        self._view_cache: dict[tuple[int, int], tuple[tuple, tuple[int, float]]] = {}
         self._density_fbo = ctx.framebuffer(color_attachments=[self.density])
         self._lit_fbo = ctx.framebuffer(color_attachments=[self.lit, self.octaves])
         self._lit_only_fbo = ctx.framebuffer(color_attachments=[self.lit])     # what a skipping pass outside ms clears
@@ -200,6 +203,7 @@ class Renderer:
         pixels = self._normalised(atlas)
         self.density.write(pixels.tobytes())
         self.occupancy[:] = self._brick_max(self.layout.unpack(pixels))
+        self._view_cache.clear()
         self.stats.uploads += 1
         self.lit_valid = False
 
@@ -215,6 +219,7 @@ class Renderer:
             r, c = lay.tile_origin(z)
             tile = np.frombuffer(self._density_fbo.read(viewport=(c, r, lay.nx, lay.ny), components=1, dtype="f4"), "f4")
             self.occupancy[z] = self._brick_max(tile.reshape(1, lay.ny, lay.nx))[0]
+            self._view_cache.clear()
         if tiles:
             self.lit_valid = False
 
@@ -226,6 +231,7 @@ class Renderer:
             pixels = self._normalised(atlas[r:r + lay.ny, c:c + lay.nx])
             self.density.write(pixels.tobytes(), viewport=(c, r, lay.nx, lay.ny))
             self.occupancy[z] = self._brick_max(pixels[None])[0]
+            self._view_cache.clear()
         self.stats.tile_uploads += len(tiles)
         if len(tiles):
             self.lit_valid = False
@@ -510,19 +516,21 @@ class Renderer:
         eye = np.asarray(camera.eye, float)
         m = major_axis(camera.forward)
         others = [a for a in range(3) if a != m]
-        planes = slice_positions(n[m], slices)
-        order = np.argsort(-np.abs(planes - eye[m]), kind="stable")      # back to front
-        planes = planes[order]
+        positions = slice_positions(n[m], slices)
+        order = np.argsort(-np.abs(positions - eye[m]), kind="stable")      # back to front
+        planes = positions[order]
         rect = np.tile(np.array([0, n[others[0]], 0, n[others[1]]]), (slices, 1))
         self.stats.view_path = "off"
         if settings.skip_empty:
-            view = self._view_cells(planes, m)        # what skipping would draw, counted before it is built
-            quads, area = self._view_work(view, m)
+            if (m, slices) not in self._view_cache:    # what skipping would draw, counted before it is built
+                view = self._view_cells(positions, m)
+                self._view_cache[m, slices] = view, self._view_work(view, m)
+            (seen, box, whole, cell), (quads, area) = self._view_cache[m, slices]
             skip = view_skip_pays(area / (slices * n[others[0]] * n[others[1]]), quads,
                                   self._fragments(camera, size, planes, m), self.skip_rule)
             self.stats.view_path = "skip" if skip else "whole"
             if skip:
-                planes, rect = self._view_quads(planes, m, view)
+                planes, rect = self._view_quads(planes, m, (seen[order], box[order], whole[order], cell))
         corners = np.zeros((len(planes), 6, 3), dtype="f4")
         square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
         for v, (c1, c2) in enumerate(square):

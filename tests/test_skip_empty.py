@@ -137,9 +137,11 @@ def test_skipping_leaves_out_the_empty_slices(gl):
 
 def test_occupancy_follows_changed_tiles(gl):
     vol = corner_cloud()
-    r = renderer(gl, vol)
+    r = renderer(gl, vol, forced=True)
     layout = r.layout
     np.testing.assert_array_equal(r.occupancy, brick_max(vol))
+    st = LightSettings(direction=(0.3, 0.2, 0.93), extinction=3.0)
+    assert_same_images(r, st, slices=(14,))         # the view's cells counted (and kept) before the change
     # a new cloud in tiles that were empty, and a tile cleared
     new = vol.copy()
     new[9:12, 2:6, 3:8] = 200
@@ -147,7 +149,6 @@ def test_occupancy_follows_changed_tiles(gl):
     changed = [4, 9, 10, 11]
     r.update_tiles(layout.pack(new), changed)
     np.testing.assert_array_equal(r.occupancy, brick_max(new))
-    st = LightSettings(direction=(0.3, 0.2, 0.93), extinction=3.0)
     assert_same_light(r, new, st)
     assert_same_images(r, st, slices=(14,))
 
@@ -155,8 +156,10 @@ def test_occupancy_follows_changed_tiles(gl):
 def test_tiles_written_on_the_gpu_update_the_occupancy(gl):
     """GLSmoothing writes the density texture itself and says which tiles changed."""
     vol = corner_cloud()
-    r = renderer(gl, vol)
+    r = renderer(gl, vol, forced=True)
     layout = r.layout
+    st = LightSettings(direction=(-1, 1, -1), extinction=3.0, mode="ms", sky=(0.3, 0.5, 0.8))
+    assert_same_images(r, st, slices=(14,))
     new = vol.copy()
     new[1:3, 0:5, 0:4] = 120                 # tiles 1, 2: empty before
     new[5] = 0
@@ -167,7 +170,6 @@ def test_tiles_written_on_the_gpu_update_the_occupancy(gl):
     r.tiles_changed([1, 2, 5])
     assert not r.lit_valid
     np.testing.assert_array_equal(r.occupancy, brick_max(new))
-    st = LightSettings(direction=(-1, 1, -1), extinction=3.0, mode="ms", sky=(0.3, 0.5, 0.8))
     assert_same_light(r, new, st)
     assert_same_images(r, st, slices=(14,))
     with pytest.raises(ValueError, match="outside"):
