@@ -40,6 +40,7 @@ const state = {
   decoder: null, densityMs: [],                         // where frames decode (worker or main thread); ms of the density conversion
   hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
   skip: params.get('skip') !== '0',                     // skip what is empty (client/web/src/skip.js)
+  profile: params.get('profile') === '1' ? [] : null,   // #profile=1: per frame, ms by part with the GPU waited for
 };
 window.flatcloud = state;
 
@@ -104,6 +105,7 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
       if (!gl) throw new Error('this browser has no WebGL2');
       if (!renderer || JSON.stringify(renderer.layout) !== JSON.stringify(welcome.scene.atlas)) renderer = new Renderer(gl, welcome.scene.atlas);
       renderer.skip = state.skip;
+      renderer.profile = state.profile !== null;
     } catch (e) {
       state.error = e.message;
       show(`cannot draw the weather here: ${e.message}`, 'down');
@@ -257,6 +259,8 @@ let fpsStart = performance.now();
 function draw(now) {
   requestAnimationFrame(draw);
   if (!renderer) return;
+  const t0 = performance.now();
+  const lightPasses = renderer.stats.lightPasses;
   if (pending && !state.hold) {                           // only what a matching hash brought is shown
     if (pending.all) renderer.uploadAtlas(pending.all);
     for (const [z, tile] of pending.tiles) renderer.uploadTile(z, tile);
@@ -271,6 +275,10 @@ function draw(now) {
   const h = Math.max(1, Math.round(canvas.clientHeight * devicePixelRatio));
   if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   renderer.frame(camera(), w, h, state.slices ?? currentSlices(), state.settings, background);
+  if (state.profile) {
+    state.profile.push({ ...renderer.takeSplit(), frame: performance.now() - t0, lit: renderer.stats.lightPasses > lightPasses });
+    if (state.profile.length > 200) state.profile.shift();
+  }
   state.frames++;
   state.stats = { ...renderer.stats, formats: renderer.formats };
   fpsCount++;

@@ -71,6 +71,8 @@ function set(gl, program, name, value) {
   }
 }
 
+const newSplit = () => ({ upload: 0, maxima: 0, plan: 0, light: 0, viewPlan: 0, view: 0 });
+
 export class Renderer {
   /** `layout`: Welcome.scene.atlas. Throws RendererError without WebGL2 float render targets. */
   constructor(gl, layout) {
@@ -127,6 +129,29 @@ export class Renderer {
     this.drawVao = this._vao(this.drawVbo, this.drawSlice, 'in_corner', 2);
     gl.bindVertexArray(null);
     this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0, gatherPoints: 0, gatherQuads: 0, viewQuads: 0, last: {} };
+    this.profile = false;                                // true: wait for the GPU after each part (page #profile=1)
+    this.ms = newSplit();                                // ms spent by part since the last takeSplit()
+  }
+
+  /** With `profile` on, wait until the GPU has done what was asked (a one-texel read of the lit atlas). */
+  _sync(part, t0) {
+    if (this.profile) {
+      const gl = this.gl;
+      const bound = gl.getParameter(gl.FRAMEBUFFER_BINDING);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.FLOAT, this._texel ??= new Float32Array(4));
+      gl.bindFramebuffer(gl.FRAMEBUFFER, bound);
+    }
+    const t = performance.now();
+    this.ms[part] += t - t0;
+    return t;
+  }
+
+  /** The ms spent by part since the last call (upload, maxima, plan, light, viewPlan, view), then zeroed. */
+  takeSplit() {
+    const out = this.ms;
+    this.ms = newSplit();
+    return out;
   }
 
   _texture(internal, format, w, h, filter) {
@@ -177,10 +202,13 @@ export class Renderer {
   /** Upload the whole replica (`density`: Float32Array of the atlas image, row 0 first). */
   uploadAtlas(density) {
     const gl = this.gl;
+    let t = performance.now();
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, this.width, this.height, gl.RED, gl.FLOAT, density);
+    t = this._sync('upload', t);
     this.occupancy.setAtlas(density, this.width);
+    this.ms.maxima += performance.now() - t;
     this.stats.uploads++;
     this.litValid = false;
   }
@@ -189,10 +217,13 @@ export class Renderer {
   uploadTile(z, density) {
     const gl = this.gl;
     const { nx, ny, cols } = this.layout;
+    let t = performance.now();
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, (z % cols) * nx, Math.floor(z / cols) * ny, nx, ny, gl.RED, gl.FLOAT, density);
+    t = this._sync('upload', t);
     this.occupancy.setTile(z, density);
+    this.ms.maxima += performance.now() - t;
     this.stats.tileUploads++;
     this.litValid = false;
   }
@@ -217,6 +248,7 @@ export class Renderer {
     const buf = this._lightBuffer(g.size);
     const skip = this.skip;
     let plan = null;
+    let t = performance.now();
     if (skip) {
       const key = JSON.stringify([this.occupancy.version, g]);
       if (!this.plan || this.plan.key !== key) {
@@ -227,6 +259,7 @@ export class Renderer {
         gl.bufferData(gl.ARRAY_BUFFER, this.plan.quads.length ? this.plan.quads : new Float32Array(2), gl.STATIC_DRAW);
       }
       plan = this.plan;
+      t = this._sync('plan', t);
       gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);   // what is not gathered stays (0, 0, 0, 0)
       gl.viewport(0, 0, this.width, this.height);
       gl.clearColor(0, 0, 0, 0);
@@ -304,6 +337,7 @@ export class Renderer {
       drawn++;
     }
     gl.bindVertexArray(null);
+    this._sync('light', t);
     this.stats.lightPasses++;
     this.stats.lightSlices += drawn;
     this.stats.last = { ...this.stats.last, gatherPoints: this.stats.gatherPoints - points0,
@@ -366,7 +400,9 @@ export class Renderer {
     gl.viewport(0, 0, width, height);
     gl.clearColor(0, 0, 0, 0);
     gl.clear(gl.COLOR_BUFFER_BIT);
+    let t = performance.now();
     const { corners, quads, m, spacing } = this._sliceCorners(camera, slices);
+    t = this._sync('viewPlan', t);
     const prog = this.views[s.mode === 'unlit' ? 'unlit' : s.mode === 'single' ? 'single' : 'lit'];
     gl.useProgram(prog.prog);
     gl.bindVertexArray(this._cachedVao(this.sliceVao, prog, this.sliceVbo, 'in_position', 3));
@@ -398,5 +434,6 @@ export class Renderer {
     gl.bindVertexArray(this._quadVao(this.present));
     gl.drawArrays(gl.TRIANGLES, 0, 6);
     gl.bindVertexArray(null);
+    this._sync('view', t);
   }
 }
