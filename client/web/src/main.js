@@ -2,9 +2,11 @@
 //
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
 // &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0&worker=0
+// &relight=R&profile=1
 // (codec: force one; by default the page asks for the cell codec, then the atlas codec; skip=0:
 // draw every slice whole, as before empty space was skipped; worker=0: decode on the main thread,
-// as before the decoding worker; both for comparisons).
+// as before the decoding worker; both for comparisons; relight: light passes leave R times their
+// cost to the view pass, 0 lights every tick (src/relight.js); profile=1: ms by part per frame).
 // The weather's light (Welcome and SceneUpdate) is followed unless light/albedo/extinction are given.
 // Without a token the page connects without one and asks for it if the server refuses.
 // State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
@@ -14,6 +16,7 @@ import { ready, toHex } from './codec.js';
 import { InlineDecoder, WorkerDecoder } from './decoder.js';
 import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
+import { RELIGHT_RATIO, RelightGate } from './relight.js';
 import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
 
 const DEFAULT_CAMERA = 'orbit:-60,20';                 // flatcloud render/view's default
@@ -41,6 +44,7 @@ const state = {
   hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
   skip: params.get('skip') !== '0',                     // skip what is empty (client/web/src/skip.js)
   profile: params.get('profile') === '1' ? [] : null,   // #profile=1: per frame, ms by part with the GPU waited for
+  relight: null,                                        // {ratio, passes, deferred, perS, lastMs}: src/relight.js
 };
 window.flatcloud = state;
 
@@ -83,6 +87,17 @@ function followLight(light) {
   state.settings = s;
   if (renderer) renderer.litValid = false;
 }
+
+function relightGate() {
+  const ratio = Number(params.get('relight') ?? RELIGHT_RATIO);
+  try {
+    return new RelightGate(ratio);
+  } catch (e) {
+    state.error = `fragment settings: ${e.message}`;
+    return new RelightGate();
+  }
+}
+const gate = relightGate();
 
 function decoder() {
   if (params.get('worker') !== '0') {
@@ -255,13 +270,18 @@ function currentSlices() {
 // -- drawing --------------------------------------------------------------------
 let fpsCount = 0;
 let fpsStart = performance.now();
+let passesStart = 0;
 
 function draw(now) {
   requestAnimationFrame(draw);
   if (!renderer) return;
   const t0 = performance.now();
   const lightPasses = renderer.stats.lightPasses;
-  if (pending && !state.hold) {                           // only what a matching hash brought is shown
+  const lit = state.settings.mode !== 'unlit';
+  // only what a matching hash brought is shown; lit, a new tick waits for the gate (the newest wins)
+  // unless a light pass runs anyway (new settings)
+  const newTick = !!pending && !state.hold && (!lit || !renderer.litValid || gate.open(t0));
+  if (newTick) {
     if (pending.all) renderer.uploadAtlas(pending.all);
     for (const [z, tile] of pending.tiles) renderer.uploadTile(z, tile);
     state.shownTick = pending.tick;
@@ -275,8 +295,10 @@ function draw(now) {
   const h = Math.max(1, Math.round(canvas.clientHeight * devicePixelRatio));
   if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   renderer.frame(camera(), w, h, state.slices ?? currentSlices(), state.settings, background);
+  const relit = renderer.stats.lightPasses > lightPasses;
+  if (relit && newTick) gate.ran(t0, performance.now());
   if (state.profile) {
-    state.profile.push({ ...renderer.takeSplit(), frame: performance.now() - t0, lit: renderer.stats.lightPasses > lightPasses });
+    state.profile.push({ ...renderer.takeSplit(), frame: performance.now() - t0, lit: relit });
     if (state.profile.length > 200) state.profile.shift();
   }
   state.frames++;
@@ -284,6 +306,9 @@ function draw(now) {
   fpsCount++;
   if (now - fpsStart >= 500) {
     state.fps = (fpsCount * 1000) / (now - fpsStart);
+    state.relight = { ratio: gate.ratio, passes: gate.passes, deferred: gate.deferred, lastMs: gate.lastCostMs,
+      perS: ((renderer.stats.lightPasses - passesStart) * 1000) / (now - fpsStart) };
+    passesStart = renderer.stats.lightPasses;
     fpsCount = 0;
     fpsStart = now;
     updateHud(now);
@@ -306,7 +331,7 @@ function updateHud(now) {
     `tick ${state.tick}   epoch ${state.epoch}   ${state.codec === CODECS.cells ? 'cell' : 'atlas'} codec`,
     `${(state.bytesPerS / 1024).toFixed(1)} KiB/s   compression ${state.ratio.toFixed(1)}x`,
     `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
-    `${state.fps.toFixed(1)} fps   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
+    `${state.fps.toFixed(1)} fps   relit ${state.relight.perS.toFixed(1)}/s (${gate.ratio ? `at most 1/${1 + gate.ratio} of the time` : 'every tick'})   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
     `${s.mode} / ${s.normalisation}   ${state.slices ?? currentSlices()} slices`,
   ];
   hud.innerHTML = lines.join('\n');
