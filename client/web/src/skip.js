@@ -54,7 +54,12 @@ export class Occupancy {
 
   /** Occupied bricks, Uint8Array (nz, by, bx). */
   mask() {
-    if (!this._mask) this._mask = Uint8Array.from(this.max, (v) => (v > 0 ? 1 : 0));
+    if (!this._mask) {
+      const max = this.max;
+      const mask = new Uint8Array(max.length);
+      for (let i = 0; i < max.length; i++) mask[i] = max[i] > 0 ? 1 : 0;
+      this._mask = mask;
+    }
     return this._mask;
   }
 }
@@ -65,14 +70,34 @@ export function dilate(data, shape, axes = shape.map((_, i) => i)) {
   for (const axis of axes) {
     const stride = shape.slice(axis + 1).reduce((a, b) => a * b, 1);
     const len = shape[axis];
-    const grown = Uint8Array.from(out);
-    for (let i = 0; i < out.length; i++) {
-      if (!out[i]) continue;
-      const c = Math.floor(i / stride) % len;
-      if (c > 0) grown[i - stride] = 1;
-      if (c < len - 1) grown[i + stride] = 1;
+    const span = len * stride;
+    const grown = out.slice();
+    // each line along the axis: a cell set makes its two neighbours set (rows of `stride` at a time)
+    for (let base = 0; base < out.length; base += span) {
+      for (let c = 0; c < len; c++) {
+        const row = base + c * stride;
+        if (c > 0) for (let i = 0; i < stride; i++) grown[row - stride + i] |= out[row + i];
+        if (c < len - 1) for (let i = 0; i < stride; i++) grown[row + stride + i] |= out[row + i];
+      }
     }
     out = grown;
+  }
+  return out;
+}
+
+/** dilate(src, [n1, n2]) into `out`, with `tmp` as scratch (all n1 * n2 long): no allocation, for the plans' slices. */
+export function grow2(src, n1, n2, tmp, out) {
+  tmp.set(src);
+  for (let a = 0; a < n1; a++) {
+    const row = a * n2;
+    if (a > 0) for (let b = 0; b < n2; b++) tmp[row - n2 + b] |= src[row + b];
+    if (a < n1 - 1) for (let b = 0; b < n2; b++) tmp[row + n2 + b] |= src[row + b];
+  }
+  out.set(tmp);
+  for (let a = 0; a < n1; a++) {
+    const row = a * n2;
+    for (let b = 1; b < n2; b++) out[row + b - 1] |= tmp[row + b];
+    for (let b = 0; b < n2 - 1; b++) out[row + b + 1] |= tmp[row + b];
   }
   return out;
 }
@@ -89,14 +114,15 @@ export function cellsAlong(mask, occ, m) {
   else [nm, c1, c2, size] = [ny, bx, nz, [BRICK, 1]];
   const data = new Uint8Array(nm * c1 * c2);
   for (let k = 0; k < nm; k++) {
+    const kb = Math.floor(k / BRICK);
     for (let a = 0; a < c1; a++) {
-      for (let b = 0; b < c2; b++) {
-        let v;
-        if (m === 2) v = mask[(k * by + b) * bx + a];
-        else if (m === 0) v = mask[(b * by + a) * bx + Math.floor(k / BRICK)];
-        else v = mask[(b * by + Math.floor(k / BRICK)) * bx + a];
-        data[(k * c1 + a) * c2 + b] = v;
-      }
+      const out = (k * c1 + a) * c2;
+      // the mask's index of (k, a, b) is from + b * step
+      let from, step;
+      if (m === 2) [from, step] = [k * by * bx + a, bx];
+      else if (m === 0) [from, step] = [a * bx + kb, by * bx];
+      else [from, step] = [kb * bx + a, by * bx];
+      for (let b = 0; b < c2; b++) data[out + b] = mask[from + b * step];
     }
   }
   return { data, nm, c1, c2, size };
@@ -156,6 +182,8 @@ export function lightPlan(occ, g) {
   const corners = [];
   const quadOffsets = new Int32Array(nm + 1);
   const clip = (j, c, steps) => ((size[j] * c - g.lo[j] + steps * g.shift[j]) * g.scale) / g.size[j] * 2 - 1;
+  const [p1, p2] = [c1 + 2, c2 + 2];
+  const [padded, tmp, grown] = [new Uint8Array(p1 * p2), new Uint8Array(p1 * p2), new Uint8Array(p1 * p2)];
   for (let k = 0; k < nm; k++) {
     const r = reach.data.subarray(k * per, (k + 1) * per);
     let count = 0;
@@ -166,12 +194,11 @@ export function lightPlan(occ, g) {
     } else if (count) for (const [a0, a1, b] of runs(r, c1, c2)) voxels += quad(gather, atlasRect(occ, g.axis, k, a0, a1, b), width, height);
     gatherOffsets[k + 1] = gather.length / 12;
     // DrawSlice: the occupied cells grown by one (a cell past each edge of the slice too)
-    const padded = new Uint8Array((c1 + 2) * (c2 + 2));
     const src = cells.data.subarray(k * per, (k + 1) * per);
-    for (let a = 0; a < c1; a++) for (let b = 0; b < c2; b++) padded[(a + 1) * (c2 + 2) + b + 1] = src[a * c2 + b];
-    const grown = dilate(padded, [c1 + 2, c2 + 2]);
+    for (let a = 0; a < c1; a++) padded.set(src.subarray(a * c2, (a + 1) * c2), (a + 1) * p2 + 1);
+    grow2(padded, p1, p2, tmp, grown);
     const steps = (k - g.first) * g.step;
-    for (const [a0, a1, b] of runs(grown, c1 + 2, c2 + 2)) {
+    for (const [a0, a1, b] of runs(grown, p1, p2)) {
       const [lo1, hi1, lo2, hi2] = [clip(0, a0 - 1, steps), clip(0, a1 - 1, steps), clip(1, b - 1, steps), clip(1, b, steps)];
       corners.push(lo1, lo2, hi1, lo2, lo1, hi2, lo1, hi2, hi1, lo2, hi1, hi2);
     }
@@ -192,20 +219,24 @@ export function viewQuads(occ, m, planes) {
   const { nm, c1, c2, size: [s1, s2] } = cells;
   const per = c1 * c2;
   const memo = new Map();
+  const [both, tmp, seen] = [new Uint8Array(per), new Uint8Array(per), new Uint8Array(per)];
   return planes.map((p) => {
     const k0 = Math.min(nm - 1, Math.max(0, Math.floor(p - 0.5)));
     const k1 = Math.min(k0 + 1, nm - 1);
     const key = k0 * nm + k1;
     if (memo.has(key)) return memo.get(key);
-    const both = new Uint8Array(per);
     for (let i = 0; i < per; i++) both[i] = cells.data[k0 * per + i] | cells.data[k1 * per + i];
-    const seen = dilate(both, [c1, c2]);
+    grow2(both, c1, c2, tmp, seen);
     let count = 0, a0 = c1, a1 = -1, b0 = c2, b1 = -1;
-    for (let i = 0; i < per; i++) {
-      if (!seen[i]) continue;
-      const a = Math.floor(i / c2), b = i % c2;
-      count++;
-      a0 = Math.min(a0, a); a1 = Math.max(a1, a); b0 = Math.min(b0, b); b1 = Math.max(b1, b);
+    for (let a = 0, i = 0; a < c1; a++) {
+      for (let b = 0; b < c2; b++, i++) {
+        if (!seen[i]) continue;
+        count++;
+        if (a < a0) a0 = a;
+        a1 = a;
+        if (b < b0) b0 = b;
+        if (b > b1) b1 = b;
+      }
     }
     let rects;
     if (!count) rects = new Float32Array(0);
@@ -219,7 +250,10 @@ export function viewQuads(occ, m, planes) {
       const [f1, f2] = [VIEW_BLOCK[0] / s1, VIEW_BLOCK[1] / s2];
       const [t1, t2] = [Math.ceil(c1 / f1), Math.ceil(c2 / f2)];
       const block = new Uint8Array(t1 * t2);
-      for (let i = 0; i < per; i++) if (seen[i]) block[Math.floor(Math.floor(i / c2) / f1) * t2 + Math.floor((i % c2) / f2)] = 1;
+      for (let a = 0, i = 0; a < c1; a++) {
+        const row = Math.floor(a / f1) * t2;
+        for (let b = 0; b < c2; b++, i++) if (seen[i]) block[row + Math.floor(b / f2)] = 1;
+      }
       const out = [];
       for (let i = 0; i < block.length; i++) {
         if (!block[i]) continue;
