@@ -429,3 +429,56 @@ def test_page_follows_scene_update_light_and_never_shows_a_failed_replica(tmp_pa
     assert state["shownTick"] == 7 and 8 not in [int(t) for t in state["hashes"]]
     assert any(isinstance(x, m.KeyframeRequest) for x in srv.received)
     page.close()
+
+
+def test_page_relights_latest_only_when_the_gate_opens(tmp_path, browser, scene_file):
+    """With light passes held to a small share of the time (``#relight=40``: 40 times a pass's cost
+    between passes), ticks wait and the newest is lit: the tick shown is always the one the lit atlas
+    was computed from, the view pass redraws between light passes, the HUD says how often it relit,
+    and the held replica is still the simulated atlas.  ``#relight=0`` lights every tick; a bad ratio
+    is refused by name."""
+    scene = parse_scene(scene_file.read_text(), str(scene_file))
+    server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
+    try:
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=40")
+        state = _wait(page, "s.shownTick !== null && s.relight !== null && s.relight.deferred > 0",
+                      "a tick held back by the relight gate", errors)
+        first = state
+        samples = []
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline:
+            samples.append(page.evaluate("() => { const s = window.flatcloud; return [s.shownTick, s.litTick, s.tick, s.frames]; }"))
+            time.sleep(0.1)
+        state = page.evaluate("() => ({...window.flatcloud, decodeMs: null})")
+        assert not state["error"], state["error"]
+        stale = [s for s in samples if s[0] != s[1]]
+        assert not stale, f"a tick was shown on the lit atlas of another: (shown, lit, received, frames) {stale[:5]}"
+        ticks = state["counts"]["deltas"] - first["counts"]["deltas"]
+        passes = state["relight"]["passes"] - first["relight"]["passes"]
+        frames = state["frames"] - first["frames"]
+        assert ticks >= 8, f"only {ticks} ticks came in 6 s: the test would prove little"
+        assert 0 < passes < ticks, f"{passes} light passes for {ticks} new ticks at ratio 40"
+        assert frames > 2 * passes, f"{frames} frames for {passes} light passes: the view pass did not redraw between them"
+        assert len({s[0] for s in samples}) >= 2, "the shown tick never moved on"
+        assert "relit" in page.inner_text("#hud")
+        page.evaluate("() => { window.flatcloud.hold = true; }")
+        held = page.evaluate("() => window.flatcloud.frames")
+        state = _wait(page, f"s.frames >= {held + 2}", "two frames drawn while holding", errors)
+        tick, shown = state["shownTick"], state["shownHash"]
+        assert state["litTick"] == tick
+        page.close()
+
+        every, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=0")
+        state = _wait(every, "s.relight !== null && s.relight.passes >= 4", "four light passes at ratio 0", errors)
+        assert state["relight"]["deferred"] == 0 and state["relight"]["ratio"] == 0
+        assert "every tick" in every.inner_text("#hud")
+        every.close()
+
+        bad, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=-2")
+        state = _wait(bad, "s.error !== null && s.shownTick !== null", "the bad ratio refused", errors)
+        assert "relight ratio must be a number >= 0, got -2" in state["error"]
+        bad.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert shown == _hash(offline_atlases(scene, tick)[tick]), f"the page's replica at tick {tick} is not the simulated atlas"

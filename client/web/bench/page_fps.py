@@ -1,11 +1,12 @@
 """The browser viewer's numbers in one run: fps in headless Chromium (SwiftShader WebGL2),
 decode ms per tick and bytes/s, for each scene, codec (the page's ``#codec=``) and variant
 (``before``: ``#skip=0&worker=0``, every slice whole and decoding on the main thread; ``after``:
-the page as it is, skipping what is empty, decoding in its worker), beside ``flatcloud bench
-render`` (moderngl on llvmpipe).
+the page as it is, skipping what is empty, decoding in its worker; ``every``: that page with
+``#relight=0``, a light pass for every tick; ``main``: the page of another checkout, served by
+its own Python, ``--baseline``), beside ``flatcloud bench render`` (moderngl on llvmpipe).
 
     .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--codecs atlas,cells]
-        [--variants before,after] [--seconds 15]
+        [--variants before,after] [--seconds 15] [--baseline /work/main/.venv/bin/python]
 
 Prints a table and writes out/bench/page.json.  Needs Debian's chromium and a built page (make web).
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -25,11 +27,24 @@ from playwright.sync_api import sync_playwright
 
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT / "tests"))
-from helpers import start_daemon  # noqa: E402
+from helpers import DAEMON_START_TIMEOUT_S, wait_for_port_file  # noqa: E402
 
-VARIANTS = {"before": "&skip=0&worker=0", "after": ""}
+VARIANTS = {"before": "&skip=0&worker=0", "after": "", "every": "&relight=0", "main": ""}
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--no-first-run", "--disable-quic",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def start_daemon(folder: Path, python: str, *args: str):
+    """``flatcloud serve`` run by ``python`` (this checkout's or the baseline's .venv/bin/python, run in
+    its checkout so that ``-m`` imports that one); returns (process, ports)."""
+    port_file = folder / f"ports-{time.monotonic_ns()}"
+    proc = subprocess.Popen([python, "-m", "flatcloud", "serve", "--port-file", str(port_file), *args],
+                            cwd=Path(python).absolute().parents[2], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        return proc, wait_for_port_file(port_file, proc, DAEMON_START_TIMEOUT_S)
+    except BaseException:
+        proc.kill()
+        raise
 
 
 def sample(page, seconds: float) -> list[float]:
@@ -50,7 +65,10 @@ def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: f
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{scene}: the page showed nothing in 180 s")
             time.sleep(0.5)
-        streaming = sample(page, seconds)           # a light pass for every new tick, a view pass per frame
+        passes = page.evaluate("() => window.flatcloud.stats.lightPasses")
+        t0 = time.monotonic()
+        streaming = sample(page, seconds)           # light passes for new ticks, a view pass per frame
+        relit = (page.evaluate("() => window.flatcloud.stats.lightPasses") - passes) / (time.monotonic() - t0)
         page.evaluate("() => { window.flatcloud.hold = true; }")
         sample(page, 1.0)
         held = sample(page, seconds / 2)            # the view pass only
@@ -59,7 +77,9 @@ def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: f
         page.close()
     if st["error"]:
         raise RuntimeError(f"{scene} {codec} {variant}: the page says {st['error']}")
+    relight = st.get("relight") or {}           # the baseline's page has none
     return {"scene": scene, "codec": st["codec"], "variant": variant, "decoder": st["decoder"], "skip": st["skip"], "image": size,
+            "relit_per_s": relit, "relight_ms": relight.get("lastMs"), "load_average": os.getloadavg(),
             "last_pass": st["stats"]["last"], "density_ms": statistics.median(st["densityMs"] or [float("nan")]), "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:] or streaming),
             "fps_view_only": statistics.median(held[1:] or held), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
             "decode_ms_keyframe": statistics.median(st["decodeMs"]["keyframe"] or [float("nan")]),
@@ -74,6 +94,8 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=15.0)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--out", default="out/bench/page.json")
+    p.add_argument("--baseline", default="/work/main/.venv/bin/python",
+                   help="the Python (of another checkout, its page built) serving the 'main' variant")
     a = p.parse_args()
     folder = ROOT / "out" / "bench"
     folder.mkdir(parents=True, exist_ok=True)
@@ -81,25 +103,33 @@ def main() -> int:
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=ARGS)
         for scene in a.scenes.split(","):
-            server, (port,) = start_daemon(folder, "--port", "0", *([] if scene == "default" else [scene]))
+            scene_args = ["--port", "0", *([] if scene == "default" else [str(ROOT / scene)])]
+            servers = {}
             try:
-                for codec in a.codecs.split(","):
-                    for variant in a.variants.split(","):
+                for variant in a.variants.split(","):
+                    who = "main" if variant == "main" else "here"
+                    if who not in servers:
+                        servers[who] = start_daemon(folder, a.baseline if who == "main" else sys.executable, *scene_args)
+                    port = servers[who][1][0]
+                    for codec in a.codecs.split(","):
                         rows.append(measure(browser, port, scene, codec, variant, a.seconds, a.size))
                         print(json.dumps(rows[-1]), flush=True)
             finally:
-                server.terminate()
-                server.wait(timeout=30)
+                for server, _ in servers.values():
+                    server.terminate()
+                    server.wait(timeout=30)
         browser.close()
     render = subprocess.run([sys.executable, "-m", "flatcloud", "bench", "render", "--sizes", "64", "--resolutions", str(a.size),
                              "--repeats", "3", "--out", str(folder / "render-beside-page.json")], capture_output=True, text=True)
     print(render.stdout[-3000:])
     Path(a.out).write_text(json.dumps({"page": rows, "render_stdout": render.stdout}, indent=1))
-    print(f"{'scene':32} {'codec':12} {'variant':8} {'fps stream':>10} {'fps view':>9} {'decode delta ms':>16} {'keyframe ms':>12} "
-          f"{'KiB/s':>8} {'ratio':>7}")
+    print(f"{'scene':32} {'codec':12} {'variant':8} {'fps stream':>10} {'relit/s':>8} {'fps view':>9} {'decode delta ms':>16} "
+          f"{'keyframe ms':>12} {'KiB/s':>8} {'ratio':>7} {'load':>5}")
     for r in rows:
-        print(f"{r['scene']:32} {r['codec']:12} {r['variant']:8} {r['fps_streaming']:10.1f} {r['fps_view_only']:9.1f} {r['decode_ms_delta']:16.2f} "
-              f"{r['decode_ms_keyframe']:12.2f} {r['kib_per_s']:8.1f} {r['compression']:7.1f}")
+        relit = f"{r['relit_per_s']:.1f}"
+        print(f"{r['scene']:32} {r['codec']:12} {r['variant']:8} {r['fps_streaming']:10.1f} {relit:>8} {r['fps_view_only']:9.1f} "
+              f"{r['decode_ms_delta']:16.2f} {r['decode_ms_keyframe']:12.2f} {r['kib_per_s']:8.1f} {r['compression']:7.1f} "
+              f"{r['load_average'][0]:5.1f}")
     return 0
 
 

@@ -45,6 +45,7 @@ const state = {
   skip: params.get('skip') !== '0',                     // skip what is empty (client/web/src/skip.js)
   profile: params.get('profile') === '1' ? [] : null,   // #profile=1: per frame, ms by part with the GPU waited for
   relight: null,                                        // {ratio, passes, deferred, perS, lastMs}: src/relight.js
+  litTick: null,                                        // the tick shown when the lit atlas was last computed
 };
 window.flatcloud = state;
 
@@ -297,6 +298,7 @@ function draw(now) {
   renderer.frame(camera(), w, h, state.slices ?? currentSlices(), state.settings, background);
   const relit = renderer.stats.lightPasses > lightPasses;
   if (relit && newTick) gate.ran(t0, performance.now());
+  if (relit) state.litTick = state.shownTick;
   if (state.profile) {
     state.profile.push({ ...renderer.takeSplit(), frame: performance.now() - t0, lit: relit });
     if (state.profile.length > 200) state.profile.shift();

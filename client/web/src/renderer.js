@@ -123,6 +123,8 @@ export class Renderer {
     this.occupancy = new Occupancy(layout);
     this.plan = null;                                    // the light pass's skipping work {key, ...}
     this.views_ = null;                                  // the view pass's quads {key, rects}
+    this.corners_ = null;                                // their corners in drawing order {key, order, out}
+    this.sliceCorners = null;                            // the corners in sliceVbo now
     this.gatherVbo = gl.createBuffer();                  // the gather's quads when skipping
     this.gatherVao = this._vao(this.gatherVbo, this.gather, 'in_corner', 2);
     this.drawVbo = gl.createBuffer();                    // DrawSlice's quads when skipping
@@ -365,8 +367,10 @@ export class Renderer {
     const planes = Array.from({ length: slices }, (_, i) => ((i + 0.5) * n[m]) / slices);
     const order = planes.map((p, i) => [-Math.abs(p - camera.eye[m]), i]).sort((a, b) => a[0] - b[0] || a[1] - b[1]).map((x) => x[1]);
     let rects;                                          // per plane: voxel rectangles lo1, hi1, lo2, hi2
+    const key = this.skip ? `${this.occupancy.version}/${m}/${slices}` : `whole/${m}/${slices}`;
+    const last = this.corners_;                         // the same quads in the same order: the same corners
+    if (last && last.key === key && last.order.length === order.length && last.order.every((x, i) => x === order[i])) return last.out;
     if (this.skip) {
-      const key = `${this.occupancy.version}/${m}/${slices}`;
       if (!this.views_ || this.views_.key !== key) this.views_ = { key, rects: viewQuads(this.occupancy, m, planes) };
       rects = this.views_.rects;
     } else {
@@ -388,7 +392,9 @@ export class Renderer {
         });
       }
     }
-    return { corners, quads, m, spacing: n[m] / slices };
+    const out = { corners, quads, m, spacing: n[m] / slices };
+    this.corners_ = { key, order, out };
+    return out;
   }
 
   /** Draw one frame onto the canvas: light pass when needed, view pass, sky colour, sRGB. */
@@ -407,7 +413,10 @@ export class Renderer {
     gl.useProgram(prog.prog);
     gl.bindVertexArray(this._cachedVao(this.sliceVao, prog, this.sliceVbo, 'in_position', 3));
     gl.bindBuffer(gl.ARRAY_BUFFER, this.sliceVbo);
-    gl.bufferData(gl.ARRAY_BUFFER, corners, gl.STREAM_DRAW);
+    if (this.sliceCorners !== corners) {                // uploaded once for as long as they hold
+      gl.bufferData(gl.ARRAY_BUFFER, corners, gl.STATIC_DRAW);
+      this.sliceCorners = corners;
+    }
     set(gl, prog, 'u_view_projection', camera.viewProjection(width, height));
     set(gl, prog, 'u_eye', camera.eye);
     set(gl, prog, 'u_axis', m);
