@@ -104,20 +104,17 @@ def main() -> int:
         browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=ARGS)
         for scene in a.scenes.split(","):
             scene_args = ["--port", "0", *([] if scene == "default" else [str(ROOT / scene)])]
-            servers = {}
-            try:
+            for codec in a.codecs.split(","):
                 for variant in a.variants.split(","):
-                    who = "main" if variant == "main" else "here"
-                    if who not in servers:
-                        servers[who] = start_daemon(folder, a.baseline if who == "main" else sys.executable, *scene_args)
-                    port = servers[who][1][0]
-                    for codec in a.codecs.split(","):
+                    # a daemon of its own for each page: each meets the weather at the same age (the sky's
+                    # cloud grows for minutes, and with it the work of a frame)
+                    server, (port,) = start_daemon(folder, a.baseline if variant == "main" else sys.executable, *scene_args)
+                    try:
                         rows.append(measure(browser, port, scene, codec, variant, a.seconds, a.size))
                         print(json.dumps(rows[-1]), flush=True)
-            finally:
-                for server, _ in servers.values():
-                    server.terminate()
-                    server.wait(timeout=30)
+                    finally:
+                        server.terminate()
+                        server.wait(timeout=30)
         browser.close()
     render = subprocess.run([sys.executable, "-m", "flatcloud", "bench", "render", "--sizes", "64", "--resolutions", str(a.size),
                              "--repeats", "3", "--out", str(folder / "render-beside-page.json")], capture_output=True, text=True)

@@ -4,7 +4,7 @@
 // can be > 0, the view quads every point whose trilinear fetch sees an occupied voxel, none twice).
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { BRICK, Occupancy, cellsAlong, dilate, lightPlan, viewQuads } from '../src/skip.js';
+import { BRICK, Occupancy, cellsAlong, dilate, grow2, lightPlan, viewQuads } from '../src/skip.js';
 import { lightGeometry, unit } from '../src/camera.js';
 
 const LAYOUT = { nx: 37, ny: 29, nz: 10, cols: 4, rows: 3 };      // rows floor(sqrt(10)), cols ceil(10 / 3)
@@ -65,6 +65,33 @@ test('dilate grows by one cell along the axes asked for', () => {
   const d = dilate(Uint8Array.of(0, 0, 0, 0, 1, 0, 0, 0, 0), [3, 3]);
   assert.deepEqual([...d], [1, 1, 1, 1, 1, 1, 1, 1, 1]);
   assert.deepEqual([...dilate(Uint8Array.of(0, 0, 0, 0, 1, 0, 0, 0, 0), [3, 3], [1])], [0, 0, 0, 1, 1, 1, 0, 0, 0]);
+});
+
+test('grow2 is dilate over both axes, into reused buffers, on odd and thin shapes', () => {
+  const r = random(7);
+  for (const [n1, n2] of [[1, 1], [1, 9], [7, 1], [5, 13], [16, 3]]) {
+    const tmp = new Uint8Array(n1 * n2), out = new Uint8Array(n1 * n2).fill(1);   // stale contents must not leak
+    for (const density of [0, 0.05, 0.3, 1]) {
+      const src = Uint8Array.from({ length: n1 * n2 }, () => (r() < density ? 1 : 0));
+      assert.deepEqual([...grow2(src, n1, n2, tmp, out)], [...dilate(src, [n1, n2])], `${n1}x${n2} at ${density}`);
+    }
+  }
+});
+
+test('dilate by rows is the neighbourhood rule on a 3-D volume', () => {
+  const r = random(8);
+  const shape = [3, 5, 4];
+  const src = Uint8Array.from({ length: 60 }, () => (r() < 0.1 ? 1 : 0));
+  const at = (z, y, x) => (z * 5 + y) * 4 + x;
+  const want = new Uint8Array(60);
+  for (let z = 0; z < 3; z++) for (let y = 0; y < 5; y++) for (let x = 0; x < 4; x++) {
+    for (let dz = -1; dz <= 1; dz++) for (let dy = -1; dy <= 1; dy++) for (let dx = -1; dx <= 1; dx++) {
+      const [zz, yy, xx] = [z + dz, y + dy, x + dx];
+      if (zz >= 0 && zz < 3 && yy >= 0 && yy < 5 && xx >= 0 && xx < 4 && src[at(zz, yy, xx)]) want[at(z, y, x)] = 1;
+    }
+  }
+  assert.ok(src.some((v) => v) && want.some((v) => !v), 'neither empty nor full');
+  assert.deepEqual([...dilate(src, shape)], [...want]);
 });
 
 const DIRECTIONS = [[0.4, 0.3, 0.87], [0.2, -0.3, -0.9], [0.9, 0.3, 0.2], [-0.8, 0.5, -0.1], [0.1, 0.95, 0.3], [0.3, -0.9, 0.2]];
