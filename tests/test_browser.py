@@ -432,15 +432,14 @@ def test_page_follows_scene_update_light_and_never_shows_a_failed_replica(tmp_pa
 
 
 def test_page_relights_latest_only_when_the_gate_opens(tmp_path, browser, scene_file):
-    """With light passes held to a small share of the time (``#relight=40``: 40 times a pass's cost
-    between passes), ticks wait and the newest is lit: the tick shown is always the one the lit atlas
-    was computed from, the view pass redraws between light passes, the HUD says how often it relit,
-    and the held replica is still the simulated atlas.  ``#relight=0`` lights every tick; a bad ratio
-    is refused by name."""
+    """With light passes at most once a second (``#relight_ms=1000``; the ticks come at 4 Hz), ticks
+    wait and the newest is lit: the tick shown is always the one the lit atlas was computed from, the
+    view pass redraws between light passes, the HUD says how often it relit, and the held replica is
+    still the simulated atlas.  ``#relight=0`` lights every tick; a bad ratio is refused by name."""
     scene = parse_scene(scene_file.read_text(), str(scene_file))
     server, (port,) = start_daemon(tmp_path, "--port", "0", str(scene_file))
     try:
-        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=40")
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight_ms=1000")
         state = _wait(page, "s.shownTick !== null && s.relight !== null && s.relight.deferred > 0",
                       "a tick held back by the relight gate", errors)
         first = state
@@ -457,7 +456,7 @@ def test_page_relights_latest_only_when_the_gate_opens(tmp_path, browser, scene_
         passes = state["relight"]["passes"] - first["relight"]["passes"]
         frames = state["frames"] - first["frames"]
         assert ticks >= 8, f"only {ticks} ticks came in 6 s: the test would prove little"
-        assert 0 < passes < ticks, f"{passes} light passes for {ticks} new ticks at ratio 40"
+        assert 0 < passes <= ticks / 2, f"{passes} light passes for {ticks} new ticks at most once a second"
         assert frames > 2 * passes, f"{frames} frames for {passes} light passes: the view pass did not redraw between them"
         assert len({s[0] for s in samples}) >= 2, "the shown tick never moved on"
         assert "relit" in page.inner_text("#hud")

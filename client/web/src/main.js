@@ -2,11 +2,12 @@
 //
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
 // &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0&worker=0
-// &relight=R&profile=1
+// &relight=R&relight_ms=MS&profile=1
 // (codec: force one; by default the page asks for the cell codec, then the atlas codec; skip=0:
 // draw every slice whole, as before empty space was skipped; worker=0: decode on the main thread,
 // as before the decoding worker; both for comparisons; relight: light passes leave R times their
-// cost to the view pass, 0 lights every tick (src/relight.js); profile=1: ms by part per frame).
+// cost to the view pass, 0 lights every tick, and relight_ms at least MS between them (src/relight.js);
+// profile=1: ms by part per frame).
 // The weather's light (Welcome and SceneUpdate) is followed unless light/albedo/extinction are given.
 // Without a token the page connects without one and asks for it if the server refuses.
 // State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
@@ -16,7 +17,7 @@ import { ready, toHex } from './codec.js';
 import { InlineDecoder, WorkerDecoder } from './decoder.js';
 import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
-import { RELIGHT_RATIO, RelightGate } from './relight.js';
+import { RELIGHT_MIN_MS, RELIGHT_RATIO, RelightGate } from './relight.js';
 import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
 
 const DEFAULT_CAMERA = 'orbit:-60,20';                 // flatcloud render/view's default
@@ -91,8 +92,9 @@ function followLight(light) {
 
 function relightGate() {
   const ratio = Number(params.get('relight') ?? RELIGHT_RATIO);
+  const minMs = Number(params.get('relight_ms') ?? RELIGHT_MIN_MS);
   try {
-    return new RelightGate(ratio);
+    return new RelightGate(ratio, minMs);
   } catch (e) {
     state.error = `fragment settings: ${e.message}`;
     return new RelightGate();
@@ -333,7 +335,7 @@ function updateHud(now) {
     `tick ${state.tick}   epoch ${state.epoch}   ${state.codec === CODECS.cells ? 'cell' : 'atlas'} codec`,
     `${(state.bytesPerS / 1024).toFixed(1)} KiB/s   compression ${state.ratio.toFixed(1)}x`,
     `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
-    `${state.fps.toFixed(1)} fps   relit ${state.relight.perS.toFixed(1)}/s (${gate.ratio ? `at most 1/${1 + gate.ratio} of the time` : 'every tick'})   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
+    `${state.fps.toFixed(1)} fps   relit ${state.relight.perS.toFixed(1)}/s (${gate.describe()})   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
     `${s.mode} / ${s.normalisation}   ${state.slices ?? currentSlices()} slices`,
   ];
   hud.innerHTML = lines.join('\n');

@@ -15,7 +15,7 @@ export const RELIGHT_RATIO = 1;
 export const RELIGHT_MIN_MS = 0;
 
 export class RelightGate {
-  /** `ratio`: 0 opens the gate for every tick (the page's #relight=every). */
+  /** `ratio`: 0 and `minMs` 0 open the gate for every tick (the page's #relight=0). */
   constructor(ratio = RELIGHT_RATIO, minMs = RELIGHT_MIN_MS) {
     if (!(Number.isFinite(ratio) && ratio >= 0)) throw new RangeError(`relight ratio must be a number >= 0, got ${ratio}`);
     if (!(Number.isFinite(minMs) && minMs >= 0)) throw new RangeError(`relight interval must be a number of ms >= 0, got ${minMs}`);
@@ -25,6 +25,18 @@ export class RelightGate {
     this.passes = 0;                                    // light passes for new ticks
     this.deferred = 0;                                  // frames that kept a new tick waiting
     this.lastCostMs = null;
+  }
+
+  /** Whether no tick is ever held back (ratio and interval 0). */
+  get everyTick() { return this.ratio === 0 && this.minMs === 0; }
+
+  /** What the gate does, in words (the page's HUD). */
+  describe() {
+    if (this.everyTick) return 'every tick';
+    const parts = [];
+    if (this.ratio) parts.push(`at most 1/${1 + this.ratio} of the time`);
+    if (this.minMs) parts.push(`${this.minMs} ms apart at least`);
+    return parts.join(', ');
   }
 
   /** Whether a new tick may be uploaded and lit at `now`; a false counts the frame as deferred. */
@@ -39,6 +51,6 @@ export class RelightGate {
     const cost = Math.max(0, end - start);
     this.passes++;
     this.lastCostMs = cost;
-    this.openAt = this.ratio === 0 ? -Infinity : end + Math.max(this.minMs, this.ratio * cost);
+    this.openAt = this.everyTick ? -Infinity : end + Math.max(this.minMs, this.ratio * cost);
   }
 }

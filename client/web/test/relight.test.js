@@ -45,6 +45,15 @@ test('the default leaves the view pass at least as much time as the light pass',
   assert.ok(gate.passes > 0);
 });
 
+test('the gate says what it does', () => {
+  assert.equal(new RelightGate(0).describe(), 'every tick');
+  assert.equal(new RelightGate(0).everyTick, true);
+  assert.equal(new RelightGate(0, 1000).everyTick, false);
+  assert.equal(new RelightGate(1).describe(), 'at most 1/2 of the time');
+  assert.equal(new RelightGate(0, 1000).describe(), '1000 ms apart at least');
+  assert.equal(new RelightGate(3, 250).describe(), 'at most 1/4 of the time, 250 ms apart at least');
+});
+
 test('bad settings are refused with what was wrong', () => {
   assert.throws(() => new RelightGate(-1), /relight ratio must be a number >= 0, got -1/);
   assert.throws(() => new RelightGate(NaN), /relight ratio/);
