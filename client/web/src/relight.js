@@ -1,12 +1,13 @@
 // When the page relights: a light pass costs the sky's page a few hundred ms on SwiftShader, and the
-// ticks come every 50 ms, so a light pass for every tick left no frame for anything else (0.6 fps,
-// a camera drag answered seconds later).  The RelightGate lets a new tick in only when the time
-// since the last light pass ended is at least RELIGHT_RATIO times what that pass cost (and
-// RELIGHT_MIN_MS): at most 1 / (1 + RELIGHT_RATIO) of the time goes to light passes, the frames
+// ticks come every 50 ms, so a light pass for every tick left no frame for anything else (0.6 fps
+// in the README's table: a camera drag answered a frame of 1.5 s later).  The RelightGate lets a new
+// tick in only when the time since the last lit frame ended is at least RELIGHT_RATIO times what
+// that frame took (its upload, light pass and view pass; and at least RELIGHT_MIN_MS): at most 1 / (1 + RELIGHT_RATIO) of the time goes to light passes, the frames
 // between them redraw the view pass (camera moves at full rate).  Latest-only: the ticks that came
 // meanwhile wait as one pending replica (the newest), which the next light pass shows lit; a tick is
 // never shown on an old lit atlas (the view pass reads density from the lit atlas's alpha).  Where a
-// light pass is cheaper than a tick the gate always opens: every tick is lit, as before.
+// lit frame is much shorter than a tick the gate is open when the next tick comes: nearly every
+// tick is lit, as before.
 // No DOM, no WebGL: node's test runner checks it.
 
 /** Light passes leave at least this many times their own cost to the view pass. */
@@ -46,7 +47,7 @@ export class RelightGate {
     return false;
   }
 
-  /** A light pass for a new tick ran from `start` to `end` (ms): the gate closes for ratio x its cost. */
+  /** A frame lit a new tick from `start` to `end` (ms): the gate closes for ratio x that (minMs at least). */
   ran(start, end) {
     const cost = Math.max(0, end - start);
     this.passes++;
