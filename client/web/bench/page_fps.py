@@ -47,6 +47,16 @@ def start_daemon(folder: Path, python: str, *args: str):
         raise
 
 
+#: Gaps between the page's animation frames, recorded by a loop of our own (any page, main's too): how long
+#: a camera move waits to be drawn.
+GAPS = """() => { window.__gaps = []; let last = performance.now();
+  const f = (t) => { window.__gaps.push(t - last); last = t; requestAnimationFrame(f); }; requestAnimationFrame(f); }"""
+
+
+def percentile(values: list[float], q: float) -> float:
+    return statistics.quantiles(values, n=100, method="inclusive")[q - 1] if len(values) > 1 else float("nan")
+
+
 def sample(page, seconds: float) -> list[float]:
     fps = []
     end = time.monotonic() + seconds
@@ -67,7 +77,9 @@ def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: f
             time.sleep(0.5)
         passes = page.evaluate("() => window.flatcloud.stats.lightPasses")
         t0 = time.monotonic()
+        page.evaluate(GAPS)
         streaming = sample(page, seconds)           # light passes for new ticks, a view pass per frame
+        gaps = page.evaluate("() => window.__gaps.splice(0)")[1:]
         relit = (page.evaluate("() => window.flatcloud.stats.lightPasses") - passes) / (time.monotonic() - t0)
         page.evaluate("() => { window.flatcloud.hold = true; }")
         sample(page, 1.0)
@@ -79,7 +91,7 @@ def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: f
         raise RuntimeError(f"{scene} {codec} {variant}: the page says {st['error']}")
     relight = st.get("relight") or {}           # the baseline's page has none
     return {"scene": scene, "codec": st["codec"], "variant": variant, "decoder": st["decoder"], "skip": st["skip"], "image": size,
-            "relit_per_s": relit, "relight_ms": relight.get("lastMs"), "load_average": os.getloadavg(),
+            "relit_per_s": relit, "frame_gap_ms": {"p50": percentile(gaps, 50), "p95": percentile(gaps, 95), "max": max(gaps, default=float("nan"))}, "relight_ms": relight.get("lastMs"), "load_average": os.getloadavg(),
             "last_pass": st["stats"]["last"], "density_ms": statistics.median(st["densityMs"] or [float("nan")]), "cell_ms": st["cellMs"], "atlas": st["stats"]["formats"], "fps_streaming": statistics.median(streaming[1:] or streaming),
             "fps_view_only": statistics.median(held[1:] or held), "decode_ms_delta": statistics.median(st["decodeMs"]["delta"] or [float("nan")]),
             "decode_ms_keyframe": statistics.median(st["decodeMs"]["keyframe"] or [float("nan")]),
@@ -121,12 +133,13 @@ def main() -> int:
     print(render.stdout[-3000:])
     Path(a.out).write_text(json.dumps({"page": rows, "render_stdout": render.stdout}, indent=1))
     print(f"{'scene':32} {'codec':12} {'variant':8} {'fps stream':>10} {'relit/s':>8} {'fps view':>9} {'decode delta ms':>16} "
-          f"{'keyframe ms':>12} {'KiB/s':>8} {'ratio':>7} {'load':>5}")
+          f"{'keyframe ms':>12} {'KiB/s':>8} {'ratio':>7} {'gap p50/p95/max ms':>20} {'load':>5}")
     for r in rows:
         relit = f"{r['relit_per_s']:.1f}"
+        gap = "/".join(f"{r['frame_gap_ms'][k]:.0f}" for k in ("p50", "p95", "max"))
         print(f"{r['scene']:32} {r['codec']:12} {r['variant']:8} {r['fps_streaming']:10.1f} {relit:>8} {r['fps_view_only']:9.1f} "
               f"{r['decode_ms_delta']:16.2f} {r['decode_ms_keyframe']:12.2f} {r['kib_per_s']:8.1f} {r['compression']:7.1f} "
-              f"{r['load_average'][0]:5.1f}")
+              f"{gap:>20} {r['load_average'][0]:5.1f}")
     return 0
 
 
