@@ -467,10 +467,16 @@ def test_page_relights_latest_only_when_the_gate_opens(tmp_path, browser, scene_
         assert state["litTick"] == tick
         page.close()
 
-        every, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=0")
+        every, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=0&profile=1")
         state = _wait(every, "s.relight !== null && s.relight.passes >= 4", "four light passes at ratio 0", errors)
         assert state["relight"]["deferred"] == 0 and state["relight"]["ratio"] == 0
         assert "every tick" in every.inner_text("#hud")
+        # #profile=1: each frame's ms by part; a lit frame spent some in the light pass, and the parts fit in the frame
+        lit = [f for f in state["profile"] if f["lit"]]
+        assert lit, "no lit frame profiled"
+        for f in lit:
+            assert f["light"] > 0 and f["view"] > 0
+            assert sum(f[k] for k in ("upload", "maxima", "plan", "light", "viewPlan", "view")) <= f["frame"] + 1e-6
         every.close()
 
         bad, errors = _open(browser, f"http://127.0.0.1:{port}/#camera={CAMERA}&codec=atlas&relight=-2")
