@@ -2,9 +2,12 @@
 //
 // URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
 // &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0&worker=0
+// &relight=R&relight_ms=MS&profile=1
 // (codec: force one; by default the page asks for the cell codec, then the atlas codec; skip=0:
 // draw every slice whole, as before empty space was skipped; worker=0: decode on the main thread,
-// as before the decoding worker; both for comparisons).
+// as before the decoding worker; both for comparisons; relight: light passes leave R times their
+// cost to the view pass, 0 lights every tick, and relight_ms at least MS between them (src/relight.js);
+// profile=1: ms by part per frame).
 // The weather's light (Welcome and SceneUpdate) is followed unless light/albedo/extinction are given.
 // Without a token the page connects without one and asks for it if the server refuses.
 // State for tests and people: window.flatcloud (tick, hash, hashOk, shownTick, shownHash, fps, ...).
@@ -14,6 +17,7 @@ import { ready, toHex } from './codec.js';
 import { InlineDecoder, WorkerDecoder } from './decoder.js';
 import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
+import { RELIGHT_MIN_MS, RELIGHT_RATIO, RelightGate } from './relight.js';
 import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
 
 const DEFAULT_CAMERA = 'orbit:-60,20';                 // flatcloud render/view's default
@@ -40,6 +44,9 @@ const state = {
   decoder: null, densityMs: [],                         // where frames decode (worker or main thread); ms of the density conversion
   hold: false,                                          // true: keep drawing the tick shown now (tests, screenshots)
   skip: params.get('skip') !== '0',                     // skip what is empty (client/web/src/skip.js)
+  profile: params.get('profile') === '1' ? [] : null,   // #profile=1: per frame, ms by part with the GPU waited for
+  relight: null,                                        // {ratio, passes, deferred, perS, lastMs}: src/relight.js
+  litTick: null,                                        // the tick shown when the lit atlas was last computed
 };
 window.flatcloud = state;
 
@@ -83,6 +90,18 @@ function followLight(light) {
   if (renderer) renderer.litValid = false;
 }
 
+function relightGate() {
+  const ratio = Number(params.get('relight') ?? RELIGHT_RATIO);
+  const minMs = Number(params.get('relight_ms') ?? RELIGHT_MIN_MS);
+  try {
+    return new RelightGate(ratio, minMs);
+  } catch (e) {
+    state.error = `fragment settings: ${e.message}`;
+    return new RelightGate();
+  }
+}
+const gate = relightGate();
+
 function decoder() {
   if (params.get('worker') !== '0') {
     try {
@@ -104,6 +123,7 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
       if (!gl) throw new Error('this browser has no WebGL2');
       if (!renderer || JSON.stringify(renderer.layout) !== JSON.stringify(welcome.scene.atlas)) renderer = new Renderer(gl, welcome.scene.atlas);
       renderer.skip = state.skip;
+      renderer.profile = state.profile !== null;
     } catch (e) {
       state.error = e.message;
       show(`cannot draw the weather here: ${e.message}`, 'down');
@@ -253,11 +273,18 @@ function currentSlices() {
 // -- drawing --------------------------------------------------------------------
 let fpsCount = 0;
 let fpsStart = performance.now();
+let passesStart = 0;
 
 function draw(now) {
   requestAnimationFrame(draw);
   if (!renderer) return;
-  if (pending && !state.hold) {                           // only what a matching hash brought is shown
+  const t0 = performance.now();
+  const lightPasses = renderer.stats.lightPasses;
+  const lit = state.settings.mode !== 'unlit';
+  // only what a matching hash brought is shown; lit, a new tick waits for the gate (the newest wins)
+  // unless a light pass runs anyway (new settings)
+  const newTick = !!pending && !state.hold && (!lit || !renderer.litValid || gate.open(t0));
+  if (newTick) {
     if (pending.all) renderer.uploadAtlas(pending.all);
     for (const [z, tile] of pending.tiles) renderer.uploadTile(z, tile);
     state.shownTick = pending.tick;
@@ -271,11 +298,21 @@ function draw(now) {
   const h = Math.max(1, Math.round(canvas.clientHeight * devicePixelRatio));
   if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
   renderer.frame(camera(), w, h, state.slices ?? currentSlices(), state.settings, background);
+  const relit = renderer.stats.lightPasses > lightPasses;
+  if (relit && newTick) gate.ran(t0, performance.now());
+  if (relit) state.litTick = state.shownTick;
+  if (state.profile) {
+    state.profile.push({ ...renderer.takeSplit(), frame: performance.now() - t0, lit: relit });
+    if (state.profile.length > 200) state.profile.shift();
+  }
   state.frames++;
   state.stats = { ...renderer.stats, formats: renderer.formats };
   fpsCount++;
   if (now - fpsStart >= 500) {
     state.fps = (fpsCount * 1000) / (now - fpsStart);
+    state.relight = { ratio: gate.ratio, passes: gate.passes, deferred: gate.deferred, lastMs: gate.lastCostMs,
+      perS: ((renderer.stats.lightPasses - passesStart) * 1000) / (now - fpsStart) };
+    passesStart = renderer.stats.lightPasses;
     fpsCount = 0;
     fpsStart = now;
     updateHud(now);
@@ -298,7 +335,7 @@ function updateHud(now) {
     `tick ${state.tick}   epoch ${state.epoch}   ${state.codec === CODECS.cells ? 'cell' : 'atlas'} codec`,
     `${(state.bytesPerS / 1024).toFixed(1)} KiB/s   compression ${state.ratio.toFixed(1)}x`,
     `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
-    `${state.fps.toFixed(1)} fps   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
+    `${state.fps.toFixed(1)} fps   relit ${state.relight.perS.toFixed(1)}/s (${gate.describe()})   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
     `${s.mode} / ${s.normalisation}   ${state.slices ?? currentSlices()} slices`,
   ];
   hud.innerHTML = lines.join('\n');

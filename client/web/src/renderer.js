@@ -71,6 +71,8 @@ function set(gl, program, name, value) {
   }
 }
 
+const newSplit = () => ({ upload: 0, maxima: 0, plan: 0, light: 0, viewPlan: 0, view: 0 });
+
 export class Renderer {
   /** `layout`: Welcome.scene.atlas. Throws RendererError without WebGL2 float render targets. */
   constructor(gl, layout) {
@@ -121,12 +123,37 @@ export class Renderer {
     this.occupancy = new Occupancy(layout);
     this.plan = null;                                    // the light pass's skipping work {key, ...}
     this.views_ = null;                                  // the view pass's quads {key, rects}
+    this.corners_ = null;                                // their corners in drawing order {key, order, out}
+    this.sliceCorners = null;                            // the corners in sliceVbo now
     this.gatherVbo = gl.createBuffer();                  // the gather's quads when skipping
     this.gatherVao = this._vao(this.gatherVbo, this.gather, 'in_corner', 2);
     this.drawVbo = gl.createBuffer();                    // DrawSlice's quads when skipping
     this.drawVao = this._vao(this.drawVbo, this.drawSlice, 'in_corner', 2);
     gl.bindVertexArray(null);
     this.stats = { lightPasses: 0, lightSlices: 0, viewPasses: 0, uploads: 0, tileUploads: 0, gatherPoints: 0, gatherQuads: 0, viewQuads: 0, last: {} };
+    this.profile = false;                                // true: wait for the GPU after each part (page #profile=1)
+    this.ms = newSplit();                                // ms spent by part since the last takeSplit()
+  }
+
+  /** With `profile` on, wait until the GPU has done what was asked (a one-texel read of the lit atlas). */
+  _sync(part, t0) {
+    if (this.profile) {
+      const gl = this.gl;
+      const bound = gl.getParameter(gl.FRAMEBUFFER_BINDING);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.FLOAT, this._texel ??= new Float32Array(4));
+      gl.bindFramebuffer(gl.FRAMEBUFFER, bound);
+    }
+    const t = performance.now();
+    this.ms[part] += t - t0;
+    return t;
+  }
+
+  /** The ms spent by part since the last call (upload, maxima, plan, light, viewPlan, view), then zeroed. */
+  takeSplit() {
+    const out = this.ms;
+    this.ms = newSplit();
+    return out;
   }
 
   _texture(internal, format, w, h, filter) {
@@ -177,10 +204,13 @@ export class Renderer {
   /** Upload the whole replica (`density`: Float32Array of the atlas image, row 0 first). */
   uploadAtlas(density) {
     const gl = this.gl;
+    let t = performance.now();
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, this.width, this.height, gl.RED, gl.FLOAT, density);
+    t = this._sync('upload', t);
     this.occupancy.setAtlas(density, this.width);
+    this.ms.maxima += performance.now() - t;
     this.stats.uploads++;
     this.litValid = false;
   }
@@ -189,10 +219,13 @@ export class Renderer {
   uploadTile(z, density) {
     const gl = this.gl;
     const { nx, ny, cols } = this.layout;
+    let t = performance.now();
     gl.bindTexture(gl.TEXTURE_2D, this.density);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, (z % cols) * nx, Math.floor(z / cols) * ny, nx, ny, gl.RED, gl.FLOAT, density);
+    t = this._sync('upload', t);
     this.occupancy.setTile(z, density);
+    this.ms.maxima += performance.now() - t;
     this.stats.tileUploads++;
     this.litValid = false;
   }
@@ -217,6 +250,7 @@ export class Renderer {
     const buf = this._lightBuffer(g.size);
     const skip = this.skip;
     let plan = null;
+    let t = performance.now();
     if (skip) {
       const key = JSON.stringify([this.occupancy.version, g]);
       if (!this.plan || this.plan.key !== key) {
@@ -227,6 +261,7 @@ export class Renderer {
         gl.bufferData(gl.ARRAY_BUFFER, this.plan.quads.length ? this.plan.quads : new Float32Array(2), gl.STATIC_DRAW);
       }
       plan = this.plan;
+      t = this._sync('plan', t);
       gl.bindFramebuffer(gl.FRAMEBUFFER, this.litFbo);   // what is not gathered stays (0, 0, 0, 0)
       gl.viewport(0, 0, this.width, this.height);
       gl.clearColor(0, 0, 0, 0);
@@ -304,6 +339,7 @@ export class Renderer {
       drawn++;
     }
     gl.bindVertexArray(null);
+    this._sync('light', t);
     this.stats.lightPasses++;
     this.stats.lightSlices += drawn;
     this.stats.last = { ...this.stats.last, gatherPoints: this.stats.gatherPoints - points0,
@@ -331,8 +367,10 @@ export class Renderer {
     const planes = Array.from({ length: slices }, (_, i) => ((i + 0.5) * n[m]) / slices);
     const order = planes.map((p, i) => [-Math.abs(p - camera.eye[m]), i]).sort((a, b) => a[0] - b[0] || a[1] - b[1]).map((x) => x[1]);
     let rects;                                          // per plane: voxel rectangles lo1, hi1, lo2, hi2
+    const key = this.skip ? `${this.occupancy.version}/${m}/${slices}` : `whole/${m}/${slices}`;
+    const last = this.corners_;                         // the same quads in the same order: the same corners
+    if (last && last.key === key && last.order.length === order.length && last.order.every((x, i) => x === order[i])) return last.out;
     if (this.skip) {
-      const key = `${this.occupancy.version}/${m}/${slices}`;
       if (!this.views_ || this.views_.key !== key) this.views_ = { key, rects: viewQuads(this.occupancy, m, planes) };
       rects = this.views_.rects;
     } else {
@@ -354,7 +392,9 @@ export class Renderer {
         });
       }
     }
-    return { corners, quads, m, spacing: n[m] / slices };
+    const out = { corners, quads, m, spacing: n[m] / slices };
+    this.corners_ = { key, order, out };
+    return out;
   }
 
   /** Draw one frame onto the canvas: light pass when needed, view pass, sky colour, sRGB. */
@@ -366,12 +406,17 @@ export class Renderer {
     gl.viewport(0, 0, width, height);
     gl.clearColor(0, 0, 0, 0);
     gl.clear(gl.COLOR_BUFFER_BIT);
+    let t = performance.now();
     const { corners, quads, m, spacing } = this._sliceCorners(camera, slices);
+    t = this._sync('viewPlan', t);
     const prog = this.views[s.mode === 'unlit' ? 'unlit' : s.mode === 'single' ? 'single' : 'lit'];
     gl.useProgram(prog.prog);
     gl.bindVertexArray(this._cachedVao(this.sliceVao, prog, this.sliceVbo, 'in_position', 3));
     gl.bindBuffer(gl.ARRAY_BUFFER, this.sliceVbo);
-    gl.bufferData(gl.ARRAY_BUFFER, corners, gl.STREAM_DRAW);
+    if (this.sliceCorners !== corners) {                // uploaded once for as long as they hold
+      gl.bufferData(gl.ARRAY_BUFFER, corners, gl.STATIC_DRAW);
+      this.sliceCorners = corners;
+    }
     set(gl, prog, 'u_view_projection', camera.viewProjection(width, height));
     set(gl, prog, 'u_eye', camera.eye);
     set(gl, prog, 'u_axis', m);
@@ -398,5 +443,6 @@ export class Renderer {
     gl.bindVertexArray(this._quadVao(this.present));
     gl.drawArrays(gl.TRIANGLES, 0, 6);
     gl.bindVertexArray(null);
+    this._sync('view', t);
   }
 }
