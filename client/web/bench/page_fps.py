@@ -6,7 +6,7 @@ the page as it is, skipping what is empty, decoding in its worker; ``every``: th
 its own Python, ``--baseline``), beside ``flatcloud bench render`` (moderngl on llvmpipe).
 
     .venv/bin/python client/web/bench/page_fps.py [--scenes default,server/scenes/sky.toml] [--codecs atlas,cells]
-        [--variants before,after] [--seconds 15] [--baseline /work/main/.venv/bin/python]
+        [--variants before,after] [--seconds 15] [--baseline OTHER_CHECKOUT/.venv/bin/python]
 
 Prints a table and writes out/bench/page.json.  Needs Debian's chromium and a built page (make web).
 """
@@ -106,9 +106,11 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=15.0)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--out", default="out/bench/page.json")
-    p.add_argument("--baseline", default="/work/main/.venv/bin/python",
-                   help="the Python (of another checkout, its page built) serving the 'main' variant")
+    p.add_argument("--baseline", metavar="PYTHON",
+                   help="the Python (of another checkout, its page built) serving the 'main' variant (needed for it)")
     a = p.parse_args()
+    if "main" in a.variants.split(",") and not a.baseline:
+        p.error("the 'main' variant needs --baseline PYTHON (another checkout's .venv/bin/python, its page built)")
     folder = ROOT / "out" / "bench"
     folder.mkdir(parents=True, exist_ok=True)
     rows = []
