@@ -66,15 +66,26 @@ def sample(page, seconds: float) -> list[float]:
     return fps
 
 
-def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: float, size: int) -> dict:
+def open_page(browser, url: str, size: int, what: str, timeout_s: float = 180.0):
+    """A ``size``² page at ``url`` once it has shown a tick and drawn a few frames (RuntimeError naming ``what``
+    after ``timeout_s``); the caller closes it."""
     page = browser.new_page(viewport={"width": size, "height": size})
     try:
-        page.goto(f"http://127.0.0.1:{port}/#codec={codec}{VARIANTS[variant]}")
-        deadline = time.monotonic() + 180
+        page.goto(url)
+        deadline = time.monotonic() + timeout_s
         while not page.evaluate("() => window.flatcloud && window.flatcloud.shownTick !== null && window.flatcloud.frames > 3"):
             if time.monotonic() > deadline:
-                raise RuntimeError(f"{scene}: the page showed nothing in 180 s")
+                raise RuntimeError(f"{what}: the page showed nothing in {timeout_s:g} s")
             time.sleep(0.5)
+    except BaseException:
+        page.close()
+        raise
+    return page
+
+
+def measure(browser, port: int, scene: str, codec: str, variant: str, seconds: float, size: int) -> dict:
+    page = open_page(browser, f"http://127.0.0.1:{port}/#codec={codec}{VARIANTS[variant]}", size, scene)
+    try:
         passes = page.evaluate("() => window.flatcloud.stats.lightPasses")
         t0 = time.monotonic()
         page.evaluate(GAPS)

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from helpers import start_daemon  # noqa: E402
-from page_fps import ARGS  # noqa: E402
+from page_fps import ARGS, open_page  # noqa: E402
 
 PARTS = ("upload", "maxima", "plan", "light", "viewPlan", "view", "frame")
 
@@ -36,14 +36,8 @@ def median_split(frames: list[dict]) -> dict:
 
 
 def profile(browser, port: int, codec: str, seconds: float, size: int, fragment: str) -> dict:
-    page = browser.new_page(viewport={"width": size, "height": size})
+    page = open_page(browser, f"http://127.0.0.1:{port}/#profile=1&codec={codec}{fragment}", size, codec)
     try:
-        page.goto(f"http://127.0.0.1:{port}/#profile=1&codec={codec}{fragment}")
-        deadline = time.monotonic() + 180
-        while not page.evaluate("() => window.flatcloud && window.flatcloud.shownTick !== null && window.flatcloud.frames > 3"):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the page showed nothing in 180 s")
-            time.sleep(0.5)
         page.evaluate("() => { window.flatcloud.profile.length = 0; }")
         time.sleep(seconds)
         st = page.evaluate("() => window.flatcloud")
