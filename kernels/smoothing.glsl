@@ -30,6 +30,19 @@ ivec2 atlas_texel(ivec3 v)
     return ivec2((v.z % COLS) * NX + v.x, (v.z / COLS) * NY + v.y);
 }
 
+// a · b as the 64-bit (hi, lo), from 16-bit pieces in plain 32-bit arithmetic.
+// Not umulExtended: Mesa's llvmpipe (LLVM 15) aborts with "Cannot emit physreg
+// copy instruction" compiling umulExtended by the constant 1 (TOTAL = 1:
+// radius 0, frames 1) on AVX-512 hosts; uaddCarry/usubBorrow are avoided too.
+void mul_wide(uint a, uint b, out uint hi, out uint lo)
+{
+    uint a0 = a & 0xffffu, a1 = a >> 16, b0 = b & 0xffffu, b1 = b >> 16;
+    uint p00 = a0 * b0, p01 = a0 * b1, p10 = a1 * b0;
+    uint mid = (p00 >> 16) + (p01 & 0xffffu) + (p10 & 0xffffu);      // < 3 · 2^16
+    lo = (mid << 16) | (p00 & 0xffffu);
+    hi = a1 * b1 + (p01 >> 16) + (p10 >> 16) + (mid >> 16);
+}
+
 // (s · ATLAS_MAX + total / 2) / total, exactly, for s <= total < 2^32.
 // The 48-bit numerator n is held as (hi, lo).  When it fits 32 bits the uint
 // division is exact; otherwise a float estimate of the quotient (<= ATLAS_MAX
@@ -37,21 +50,22 @@ ivec2 atlas_texel(ivec3 v)
 // corrected by comparing q · total with n in exact 64-bit pieces.
 uint quantise(uint s, uint total)
 {
-    uint hi, lo, carry;
-    umulExtended(s, ATLAS_MAX, hi, lo);
-    lo = uaddCarry(lo, total >> 1, carry);
-    hi += carry;
+    uint hi, lo;
+    mul_wide(s, ATLAS_MAX, hi, lo);
+    uint n_lo = lo + (total >> 1);
+    hi += uint(n_lo < lo);                          // the carry
+    lo = n_lo;
     if (hi == 0u)
         return lo / total;
     uint q = uint(max((float(hi) * 4294967296.0 + float(lo)) / float(total), 0.0));
     for (int pass = 0; pass < 2; ++pass) {
-        uint phi, plo, borrow;
-        umulExtended(q, total, phi, plo);
+        uint phi, plo;
+        mul_wide(q, total, phi, plo);
         if (phi > hi || (phi == hi && plo > lo)) {
             q -= 1u;                                // q · total > n: one too many
         } else {
-            uint rlo = usubBorrow(lo, plo, borrow);
-            uint rhi = hi - phi - borrow;
+            uint rlo = lo - plo;
+            uint rhi = hi - phi - uint(lo < plo);   // n - q · total, with the borrow
             if (rhi != 0u || rlo >= total)
                 q += 1u;                            // remainder >= total: one too few
         }
