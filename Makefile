@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test typecheck bench clean web
+.PHONY: demo test test-bundled-pocl typecheck bench clean web
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -14,12 +14,31 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,dev,bench,pathtrace]'
 	touch $(STAMP)
 
-demo: $(STAMP) web
+# A system OpenCL (Debian's pocl-opencl-icd) beside pip's PoCL, where this host can install one:
+# docker/system-opencl.sh says why and what it does; `flatcloud doctor` shows what is used.
+OPENCL := $(VENV)/.system-opencl
+$(OPENCL): docker/system-opencl.sh
+	sh docker/system-opencl.sh
+	mkdir -p $(VENV) && touch $(OPENCL)
+
+demo: $(STAMP) $(OPENCL) web
 	$(BIN)/flatcloud demo --out out/demo
 
-test: typecheck web
+# The device matrix: the whole suite on the OpenCL flatcloud picks (the newest LLVM: the system PoCL
+# where there is one), then the kernel, pipeline and stream tests again on pip's PoCL alone, system
+# ICDs hidden (what a user gets from pip alone); where that PoCL cannot compile on this CPU, its leg
+# checks that flatcloud says so in one line, and skips the rest with the reason.
+NO_ICDS := build/no-icd-vendors
+BUNDLED_TESTS := tests/test_kernels.py tests/test_pipeline.py tests/test_smoothing_variants.py tests/test_build_guard.py \
+	tests/test_stream.py tests/test_stream_cells.py
+test: typecheck web $(OPENCL)
 	cd $(WEB) && node --test test/*.test.js
 	$(BIN)/python -m pytest
+	$(MAKE) --no-print-directory test-bundled-pocl
+
+test-bundled-pocl: $(STAMP)
+	mkdir -p $(NO_ICDS)
+	OCL_ICD_VENDORS=$(CURDIR)/$(NO_ICDS) FLATCLOUD_TEST_LEG=bundled-pocl $(BIN)/python -m pytest $(BUNDLED_TESTS)
 
 # mypy cannot follow setuptools' editable finder (flatcloud.server lives in server/, ...),
 # so the package-dir mapping of pyproject.toml is linked into build/typecheck/flatcloud,

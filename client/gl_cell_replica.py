@@ -34,6 +34,7 @@ its :class:`~flatcloud.client.replica.AtlasReplica`, uploaded as before).
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 from collections.abc import Callable, Iterable
@@ -43,12 +44,16 @@ from typing import Any
 import numpy as np
 
 from flatcloud.client.cell_replica import CellReplica, Step
+from flatcloud.client.gl_guard import GLUnusable
 from flatcloud.client.replica import Applied
 from flatcloud.client.session import StreamViewer
 from flatcloud.proto import cells
 from flatcloud.proto import messages as m
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.cell_stream import StepRule
+from flatcloud.proto.smoothing import SmoothingHistory
+
+log = logging.getLogger("flatcloud.client")
 
 class GLClosed(RuntimeError):
     """The GL thread stopped serving calls (the window closed)."""
@@ -132,6 +137,8 @@ class GLCellReplica(CellReplica):
         self.gl = gl
         self.gls: Any = None                # the GLSmoothing, made on the GL thread by the first keyframe
         self.renderer: Any = None
+        #: why the smoothing runs in NumPy instead (the GL driver cannot run one of its programs), or None
+        self.fallback: str | None = None
 
     # -- the GPU side (GL thread only) ---------------------------------------------
     def _smoothing(self):
@@ -165,24 +172,63 @@ class GLCellReplica(CellReplica):
     # The history a frame yields is a job for the GL thread (a keyframe's NumPy history to load, or a delta's
     # decoded steps); compute_atlas runs it, reads the atlas back and takes the changed-tile flags in ONE call,
     # so a network thread waits for the GL thread once per frame.
+    # Where the GL driver cannot run a smoothing program (GLUnusable: its compiler crashed in the guard's
+    # child), the replica falls back to the NumPy smoothing for good, logged once, and uploads each atlas
+    # into the renderer's density texture itself; the frame that found it out still applies if it was a
+    # keyframe (its NumPy history is at hand), else it fails and the keyframe it asks for mends it.
     def history_of_keyframe(self, rule: StepRule, key: cells.CellKeyframe, tick: int):
         return ("load", super().history_of_keyframe(rule, key, tick))     # NumPy: the spread snapshots' sums, once
 
     def walk(self, steps: Iterable[Step]):
+        if self.fallback is not None:
+            base = self.history             # ("load" | "numpy", the NumPy history) since the fallback
+            self.history = base[1] if isinstance(base, tuple) and isinstance(base[1], SmoothingHistory) else base
+            try:
+                return ("numpy", super().walk(steps))
+            finally:
+                self.history = base
         return ("walk", list(steps))        # every step decoded (or refused) before the GPU is touched
+
+    def _fall_back(self, exc: Exception) -> None:
+        self.fallback = str(exc)
+        log.warning("GL smoothing unusable, smoothing in NumPy instead: %s", exc)
+        if self.gls is not None:
+            self.gls.release()
+            self.gls = None
+
+    def _numpy_atlas(self, history: SmoothingHistory, keyframe: bool) -> np.ndarray:
+        """The NumPy fallback (on the GL thread): the atlas, uploaded into the renderer's density texture."""
+        atlas = history.atlas(self.layout)
+        self.renderer = self.gl.renderer_for(self.layout)
+        self._tiles = tuple(range(self.layout.nz)) if keyframe else super().changed_tiles(atlas)
+        self.renderer.update_tiles(atlas, self._tiles)
+        return atlas
 
     def compute_atlas(self, history) -> np.ndarray:
         kind, job = history
 
         def run():
-            gls = self._smoothing()
-            if kind == "load":
-                gls.load(job)
-            else:
-                for s in job:
-                    if s.restart:
-                        gls.configure(s.rule.smoothing, s.base, s.tick)
-                    gls.push(s.plane, s.tick + 1)
+            if kind == "numpy":
+                return self._numpy_atlas(job, keyframe=False)
+            if self.fallback is not None:
+                if kind == "load":
+                    return self._numpy_atlas(job, keyframe=True)
+                raise m.ProtocolError(m.ErrorCode.BAD_FRAME, "the GL smoothing fell back to NumPy after this delta was walked")
+            try:
+                gls = self._smoothing()
+                if kind == "load":
+                    gls.load(job)
+                else:
+                    for s in job:
+                        if s.restart:
+                            gls.configure(s.rule.smoothing, s.base, s.tick)
+                        gls.push(s.plane, s.tick + 1)
+            except GLUnusable as exc:
+                self._fall_back(exc)
+                if kind == "load":
+                    return self._numpy_atlas(job, keyframe=True)
+                raise m.ProtocolError(m.ErrorCode.BAD_FRAME, f"the GL smoothing is unusable ({exc}); "
+                                      "smoothing in NumPy from the next keyframe") from None
             atlas = gls.atlas()
             self._tiles = gls.changed_tiles()
             self._tell_renderer(self._tiles)
@@ -199,7 +245,8 @@ class GLCellReplica(CellReplica):
             self.valid = False
             raise
         except BaseException:
-            if self.gls is not None:
+            self.valid = False              # the GPU may hold half of this frame: only a keyframe rewrites it all
+            if self.gls is not None or self.fallback is not None:
                 self.gl.call(self._restore)
             raise
         if not applied.hash_ok:

@@ -30,6 +30,11 @@ To draw with it, hand it the renderer's own density texture
 not upload atlases into that texture meanwhile (texels are written only where
 the integer atlas changed, so the two would no longer agree until a restart).
 
+Each program is compiled and dispatched once in a child process first
+(:mod:`flatcloud.client.gl_guard`): a driver that would crash on one raises
+:class:`~flatcloud.client.gl_guard.GLUnusable` instead, and the cell viewer
+smooths in NumPy.
+
 Not thread-safe: use it from the thread that owns the context.
 """
 
@@ -37,7 +42,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flatcloud.client import shaders
+from flatcloud.client import gl_guard, shaders
 from flatcloud.errors import BadInput
 from flatcloud.proto import bitplanes, limits
 from flatcloud.proto.atlas import AtlasLayout
@@ -134,8 +139,20 @@ class GLSmoothing:
                 passes["blend"] = dict(window, TOTAL=f"{sm.total_weight() * sm.spread}u")
             else:
                 passes["z_atlas"] = window
-        return {name: self.ctx.compute_shader(shaders.source("smoothing.glsl", "COMPUTE", {**base, **d, f"PASS_{name.upper()}": 1}))
-                for name, d in passes.items()}
+        # the largest buffer a pass indexes: the ring, the sums and snapshots (4 bytes a cell)
+        probe_bytes = max(self.plane_bytes * (1 if smoothing is None else smoothing.history), 4 * lay.nx * lay.ny * lay.nz) + 4096
+        programs = {}
+        try:
+            for name, d in passes.items():
+                defines = {**base, **d, f"PASS_{name.upper()}": 1}
+                source = shaders.source("smoothing.glsl", "COMPUTE", defines)
+                gl_guard.check(self.ctx, "smoothing.glsl", source, defines, probe_bytes)   # GLUnusable if it would crash us
+                programs[name] = self.ctx.compute_shader(source)
+        except BaseException:
+            for prog in programs.values():
+                prog.release()
+            raise
+        return programs
 
     def _release_resources(self) -> None:
         for obj in (*self._buffers, *self._programs.values()):
@@ -287,8 +304,10 @@ def gl_quantise(ctx, sums, totals, bits: int) -> np.ndarray:
     if (t < 1).any() or (t >= MAX_TOTAL_WEIGHT).any() or (s > t).any():
         raise BadInput("every total must be in 1..2^32-1 and every sum at most its total")
     lay = AtlasLayout(1, 1, 1, bits)
-    prog = ctx.compute_shader(shaders.source("smoothing.glsl", "COMPUTE", dict(
-        NX=1, NY=1, NZ=1, NXW=1, COLS=1, ATLAS_MAX=f"{lay.max_value}u", PASS_QUANTISE=1)))
+    defines = dict(NX=1, NY=1, NZ=1, NXW=1, COLS=1, ATLAS_MAX=f"{lay.max_value}u", PASS_QUANTISE=1)
+    source = shaders.source("smoothing.glsl", "COMPUTE", defines)
+    gl_guard.check(ctx, "smoothing.glsl", source, defines)
+    prog = ctx.compute_shader(source)
     pairs = ctx.buffer(np.stack([s, t], axis=1).astype("<u4").tobytes())
     out = ctx.buffer(reserve=4 * s.size)
     try:

@@ -83,6 +83,36 @@ __kernel void extinction(__global uint *cld, __global const uint *thr_ext, uint 
  * costs one draw.  The host launches it only over the bounding box of words
  * whose p > 0.  Tables: supply_tables in server/sim_twin.py.
  */
+/* Two forms of the same draws (the host picks one at build time, server/automaton.py):
+ *   vector (the default): a word's 32 draws as two uint16 vectors, compared and
+ *     reduced to bit masks at once;
+ *   SCALAR_DRAWS: a cell at a time in loops the compiler must not vectorise
+ *     (FLATCLOUD_DRAWS=scalar, or chosen when the vector build crashed its
+ *     compiler: LLVM 14's x86 back end aborts on the uint16 compares and
+ *     reductions when it targets AVX-512, see the README's device matrix).
+ * Same draws, same outcome, bit for bit. */
+#ifdef SCALAR_DRAWS
+#define NO_VECTORISE _Pragma("clang loop vectorize(disable) interleave(disable) unroll(disable)")
+
+/* Supply of one word v in order: cells miss until the first one (of n) below
+ * its first-hit threshold first[b], then each after it fires below its own thr[b]. */
+inline uint supply_word(uint v, uint base, int n, __global const uint *first, __global const uint *thr, uint k1, uint k2)
+{
+    int b = 0;
+    NO_VECTORISE
+    for (; b < n; ++b)
+        if (cell_draw(k1, k2, base + b) < first[b])
+            break;
+    if (b == n)
+        return v;
+    v |= 1u << b;
+    NO_VECTORISE
+    for (++b; b < n; ++b)
+        if (cell_draw(k1, k2, base + b) < thr[b])
+            v |= 1u << b;
+    return v;
+}
+#else
 /* The 16 draws of cells c (one uint16 vector), and the bit mask of those below thr. */
 inline uint16 draws16(uint16 c, uint k1, uint k2)
 {
@@ -103,6 +133,8 @@ inline uint mask16(uint16 d, __global const uint *thr)
     return m2.lo | m2.hi;
 }
 
+#endif
+
 __kernel void supply(__global uint *plane, __global const uint *thr_word, __global const uint *thr_first, __global const uint *thr,
                      uint k1, uint k2, uint wk1, uint wk2)
 {
@@ -112,6 +144,11 @@ __kernel void supply(__global uint *plane, __global const uint *thr_word, __glob
         return;
     const uint base = CELL_INDEX(32 * w, j, k);
     const int n = min(32, NX - 32 * w);
+#ifdef SCALAR_DRAWS
+    const uint v = plane[idx], s = supply_word(v, base, n, thr_first + base, thr + base, k1, k2);
+    if (s != v)
+        plane[idx] = s;
+#else
     uint first, later;                 /* cells below their first-hit and their plain threshold */
     if (n == 32) {
         const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
@@ -132,8 +169,10 @@ __kernel void supply(__global uint *plane, __global const uint *thr_word, __glob
         const uint after = f == 31 ? 0u : ~0u << (f + 1);
         plane[idx] |= (1u << f) | (later & after);
     }
+#endif
 }
 
+#ifndef SCALAR_DRAWS
 /* The bit mask of the 16 draws d below t. */
 inline uint maskbelow16(uint16 d, uint16 t)
 {
@@ -144,6 +183,7 @@ inline uint maskbelow16(uint16 d, uint16 t)
     const uint2 m2 = m4.lo | m4.hi;
     return m2.lo | m2.hi;
 }
+#endif
 
 /* The same supply with its thresholds as per-word profiles (SUPPLY_PROFILES,
  * FLATCLOUD_SUPPLY=profiles, the default): words[idx] = (q's threshold,
@@ -161,6 +201,9 @@ inline uint supplied_profiles(uint v, size_t idx, uint base, __global const uint
     if (ws.x == 0 || cell_draw(wk1, wk2, (uint)idx) >= ws.x)
         return v;
     __global const uint *prof = profiles + (size_t)ws.y * 64;
+#ifdef SCALAR_DRAWS
+    return supply_word(v, base, 32, prof, prof + 32, k1, k2);   /* cells past NX: threshold 0, never below */
+#else
     const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
     const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
     const uint first = mask16(d0, prof) | mask16(d1, prof + 16) << 16;   /* cells past NX: threshold 0, never below */
@@ -169,6 +212,7 @@ inline uint supplied_profiles(uint v, size_t idx, uint base, __global const uint
     const uint later = mask16(d0, prof + 32) | mask16(d1, prof + 48) << 16;
     const uint f = lowest_bit(first);
     return v | (1u << f) | (later & (f == 31 ? 0u : ~0u << (f + 1)));   /* in order: the first hit, then each below its own */
+#endif
 }
 
 /* Supply of one variable in place, its thresholds as profiles (the separate kernel of FLATCLOUD_SUPPLY=profiles). */
@@ -227,11 +271,16 @@ __kernel void wind(__global const uint *hum, __global const uint *act, __global 
 /* Cells of word idx below thr (32 cells from base; n valid), as a bit mask. */
 inline uint below32(uint base, int n, __global const uint *thr, uint k1, uint k2)
 {
+#ifndef SCALAR_DRAWS
     if (n == 32) {
         const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
         return mask16(draws16(iota + base, k1, k2), thr + base) | mask16(draws16(iota + (base + 16), k1, k2), thr + base + 16) << 16;
     }
+#endif
     uint m = 0;
+#ifdef SCALAR_DRAWS
+    NO_VECTORISE
+#endif
     for (int b = 0; b < n; ++b)
         m |= (uint)(cell_draw(k1, k2, base + b) < thr[base + b]) << b;
     return m;
@@ -250,6 +299,9 @@ inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *
     const uint tw = thr_word[idx];
     if (tw == 0 || cell_draw(wk1, wk2, (uint)idx) >= tw)
         return v;
+#ifdef SCALAR_DRAWS
+    return supply_word(v, base, n, thr_first + base, thr + base, k1, k2);
+#else
     const uint16 iota = (uint16)(0u, 1u, 2u, 3u, 4u, 5u, 6u, 7u, 8u, 9u, 10u, 11u, 12u, 13u, 14u, 15u);
     const uint16 d0 = draws16(iota + base, k1, k2), d1 = draws16(iota + (base + 16), k1, k2);
     const uint valid = n == 32 ? ~0u : (1u << n) - 1u;
@@ -272,6 +324,7 @@ inline uint supplied(uint v, size_t idx, uint base, int n, __global const uint *
             v |= 1u << c;
     }
     return v;
+#endif
 }
 
 #ifdef SUPPLY_PROFILES

@@ -34,6 +34,7 @@ NumPy twin: :mod:`flatcloud.server.sim_twin` (``growth``, ``extinction``,
 
 from __future__ import annotations
 
+import os
 
 import numpy as np
 import pyopencl as cl
@@ -62,6 +63,21 @@ AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
 #: Both make the same draws with the same outcome.
 SUPPLY_VARIANTS = ("profiles", "cells")
 SUPPLY_VARIANT_ENV = "FLATCLOUD_SUPPLY"
+
+
+#: How the supply and extinction draws are computed, ``FLATCLOUD_DRAWS`` picks one: "vector" (a word's 32 draws
+#: as two uint16 vectors) or "scalar" (a cell at a time, loops not vectorised: what LLVM 14 on AVX-512 compiles).
+#: Unset, the vector form is used where the device's compiler survives it and the scalar form elsewhere.
+DRAWS_VARIANTS = ("vector", "scalar")
+DRAWS_VARIANT_ENV = "FLATCLOUD_DRAWS"
+DRAWS_DEFINES: dict[str, dict[str, object]] = {"vector": {}, "scalar": {"SCALAR_DRAWS": 1}}
+
+
+def draws_variants() -> tuple[str, ...]:
+    """The draws forms to try in order: ``FLATCLOUD_DRAWS``'s alone, or (unset) vector then scalar."""
+    if not os.environ.get(DRAWS_VARIANT_ENV, "").strip():
+        return DRAWS_VARIANTS
+    return (kernel_variant(DRAWS_VARIANT_ENV, DRAWS_VARIANTS, "a draws"),)
 
 
 def supply_variant() -> str:
@@ -125,6 +141,9 @@ class Automaton:
         self.shifts: cl.Buffer | None = None
         self.growth_active = False
         self.variant = automaton_variant()
+        self.draws_order = draws_variants()
+        #: the draws form each automaton program was built with (program defines: "vector" or "scalar")
+        self.draws: dict[str, str] = {}
         self.supply_variant = supply_variant()
         #: fused kernels, without and with wind (None: separate kernels, or nothing to fuse)
         self.fused: dict[bool, cl.Kernel | None] = {False: None, True: None}
@@ -146,8 +165,14 @@ class Automaton:
         if double and self.spare is None:
             self.spare = [rt.buffer(self.plane_bytes) for _ in range(3)]
         automaton: dict[str, cl.Kernel] = {}
-        if scene.wants(Effect.GROWTH) or scene.wants(Effect.EXTINCTION) or scene.wants(Effect.SUPPLY) or scene.wind_moves():
-            automaton = rt.kernels("automaton.cl", self.grid)
+        profiles = self.supply_variant == "profiles"
+        separate = [name for name, on in (
+            ("growth", scene.wants(Effect.GROWTH)),
+            ("extinction", scene.wants(Effect.EXTINCTION) and thr_ext.any()),
+            ("supply_profiles" if profiles else "supply", scene.wants(Effect.SUPPLY) and (thr_hum.any() or thr_act.any())),
+            ("wind", scene.wind_moves())) if on]
+        if separate:
+            automaton = self._kernels(self.grid, separate)
         if scene.wants(Effect.GROWTH):
             self.growth = automaton["growth"]
             self.act_any = rt.upload(np.zeros(1, np.int32))
@@ -159,7 +184,6 @@ class Automaton:
         self.fired_words = []      # per supplied variable: words expected to draw their cells each tick
         #: per supplied variable: the threshold bytes its supply reads a tick, expected (the bench's traffic model)
         self.supply_traffic: list[int] = []
-        profiles = self.supply_variant == "profiles"
         if scene.wants(Effect.SUPPLY):
             for plane, thr, purpose in ((0, thr_hum, Purpose.SUPPLY_HUM), (1, thr_act, Purpose.SUPPLY_ACT)):
                 box = _nonzero_box(thr)
@@ -191,7 +215,7 @@ class Automaton:
             flags.update({("FUSE_SUPPLY_HUM", "FUSE_SUPPLY_ACT")[plane]: 1 for plane, *_ in self.supplies})
             if self.supplies and profiles:
                 flags["SUPPLY_PROFILES"] = 1
-            self.fused[False] = rt.kernels("automaton.cl", {**self.grid, "FUSED": 1, "FUSED_WORD": 1, **flags})["fused"]
+            self.fused[False] = self._kernels({**self.grid, "FUSED": 1, "FUSED_WORD": 1, **flags}, ["fused"])["fused"]
             self.log.stage("automaton")
         if self.variant == "fused" and (self.growth is not None or self.extinction is not None or self.wind is not None):
             flags = {f"FUSE_{name}": 1 for name, on in (("GROWTH", self.growth), ("EXTINCTION", self.extinction), ("WIND", self.wind)) if on is not None}
@@ -202,13 +226,27 @@ class Automaton:
                 defines = {**self.grid, "FUSED": 1, **flags}
                 if not moves:
                     defines.pop("FUSE_WIND", None)
-                self.fused[moves] = rt.kernels("automaton.cl", defines)["fused"]
+                self.fused[moves] = self._kernels(defines, ["fused"])["fused"]
             self.log.stage("automaton")
         for name, built in (("growth", self.growth), ("extinction", self.extinction), ("supply", self.supply), ("wind", self.wind)):
             if built is not None:
                 self.log.stage(name)
         self.growth_active = self.growth is not None
         self._act_any_read = None
+
+    def _kernels(self, defines: dict[str, object], names: list[str]) -> dict[str, cl.Kernel]:
+        """The kernels of automaton.cl with ``defines``, in the first draws form whose build survives
+        (:meth:`flatcloud.server.opencl.Runtime.build`), the ones this scene launches (``names``)
+        launched first as this grid launches them."""
+        words = self.word_shape[::-1]
+        rows = words if "FUSED_WORD" in defines else words[1:]
+        launches = {name: rows if name == "fused" else words for name in names}
+        nz, ny, nxw = self.word_shape
+        probe_bytes = max(4 * 32 * nxw * ny * nz, 8 * nxw * ny * nz) + 4096   # the per-cell tables, the (q, profile) pairs
+        variants = [(name, {**defines, **DRAWS_DEFINES[name]}) for name in self.draws_order]
+        name, kernels = self.rt.build("automaton.cl", variants, launches, probe_bytes)
+        self.draws[" ".join(f"{k}={v}" for k, v in sorted(defines.items()) if k not in self.grid) or "separate kernels"] = name
+        return kernels
 
     # -- state ----------------------------------------------------------------
     def load(self, state: CloudState) -> None:

@@ -1,14 +1,36 @@
-"""OpenCL runtime: one context and queue, and one program cache.
+"""OpenCL runtime: the device chosen on purpose, one context and queue, and guarded program builds.
 
-PoCL on the CPU is the default; a GPU is used when one is present.  Set
-``PYOPENCL_CTX`` (pyopencl's own convention, e.g. ``0:0``) to pick a device
-explicitly.  Programs are cached per context, keyed on kernel file and
-build options (pyopencl also caches the binaries on disk).
+Which device (:func:`choose_device`)
+-----------------------------------
+``PYOPENCL_CTX`` (pyopencl's own convention, e.g. ``0:0``) names a device and
+is obeyed.  Otherwise every device of every platform is ranked:
+
+1. GPUs first (any driver);
+2. then CPU drivers other than PoCL (Intel's, AMD's);
+3. then PoCL builds, the newest LLVM first (a newer LLVM knows more CPUs: the
+   PoCL that pip brings, 3.0-rc2 with LLVM 14, cannot compile at all for a CPU
+   newer than LLVM 14 knows, such as AMD Zen 5, and miscompiles for Zen 4);
+4. ties in the ICD loader's order.
+
+The first device in that order whose platform passes a smoke build (in a child
+process, :mod:`flatcloud.server.build_guard`) is used, and the choice is logged
+with the devices skipped and why.  ``flatcloud doctor`` prints it all.
+
+Programs (:meth:`Runtime.build`)
+--------------------------------
+Each program is first built and launched once in a child process; only a
+program that survived is built here.  A caller may name fallback variants (the
+automaton's scalar draws, the smoothing's per-cell kernels): the first whose
+child survives is used, and a fallback is logged in one line naming the
+program, the device, the driver and the CPU.  When none survives, the build
+raises :class:`DeviceUnusable` (exit 1, one line), never an abort.  Programs
+are cached per context, keyed on kernel file and build options.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -17,6 +39,15 @@ from pathlib import Path
 
 import numpy as np
 import pyopencl as cl
+
+from flatcloud.errors import Failure
+from flatcloud.server import build_guard
+
+log = logging.getLogger("flatcloud.server")
+
+
+class DeviceUnusable(Failure):
+    """No OpenCL device, or none that can build the programs a scene needs (the message says which and why)."""
 
 
 def kernel_dir() -> Path:
@@ -28,12 +59,81 @@ def kernel_source(name: str) -> str:
     return (kernel_dir() / name).read_text()
 
 
-def _pick_device() -> cl.Device:
-    devices = [d for p in cl.get_platforms() for d in p.get_devices()]
+@functools.cache
+def program_text(name: str) -> str:
+    """The source of ``kernels/name`` with the kernels' own header, as the verdicts hash it (a header edit is a new program)."""
+    return kernel_source(name) + "\n/* flatcloud.h */\n" + kernel_source("flatcloud.h")
+
+
+def _llvm_rank(version: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in version.split(".")) if version else ()
+
+
+def device_rank(device: cl.Device) -> tuple:
+    """The sort key of :func:`choose_device`'s rule: GPUs, other CPU drivers, PoCL by newest LLVM."""
+    pocl = "Portable Computing Language" in device.platform.name or "PoCL" in device.platform.version
+    llvm = _llvm_rank(build_guard.llvm_version(device.platform.version))
+    return (0 if device.type & cl.device_type.GPU else 1, 1 if pocl else 0, tuple(-x for x in llvm))
+
+
+def describe_device(device: cl.Device) -> str:
+    """'PoCL 3.1+debian (LLVM 15.0.6) / pthread-skylake-avx512-AMD EPYC': platform, version, LLVM, device."""
+    plat = device.platform
+    version = plat.version.strip().removeprefix("OpenCL ").split("  ")[0]
+    llvm = build_guard.llvm_version(plat.version)
+    return f"{plat.name.strip()} {version}{f' (LLVM {llvm})' if llvm else ''} / {device.name.strip()}"
+
+
+def smoke_test(device: cl.Device) -> build_guard.Verdict:
+    """Whether ``device``'s compiler builds and runs a trivial kernel (in a child; the verdict is cached)."""
+    if not build_guard.guard_enabled():
+        return build_guard.Verdict(True, "not probed (FLATCLOUD_BUILD_GUARD=0)")
+    return build_guard.probe(device, build_guard.SMOKE_NAME, build_guard.SMOKE_SOURCE, [], {"smoke": (64,)}, 256)
+
+
+@dataclass
+class DeviceChoice:
+    """The device used, why, and every device passed over with its reason."""
+
+    device: cl.Device
+    reason: str
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+
+
+def all_devices() -> list[cl.Device]:
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error as exc:   # the ICD loader finds no platform at all
+        raise DeviceUnusable(f"no OpenCL platform found ({exc}); pip's pocl-binary-distribution or a system ICD "
+                             "such as Debian's pocl-opencl-icd provides one") from None
+    return [d for p in platforms for d in p.get_devices()]
+
+
+def choose_device() -> DeviceChoice:
+    """The device by the module's rule (``PYOPENCL_CTX`` obeyed), smoke-tested; DeviceUnusable when none works."""
+    if os.environ.get("PYOPENCL_CTX"):
+        device = cl.create_some_context(interactive=False).devices[0]
+        verdict = smoke_test(device)
+        if not verdict.ok:
+            raise DeviceUnusable(f"PYOPENCL_CTX={os.environ['PYOPENCL_CTX']} names {describe_device(device)}, "
+                                 f"which cannot build a trivial kernel: {verdict.detail}")
+        return DeviceChoice(device, f"PYOPENCL_CTX={os.environ['PYOPENCL_CTX']}")
+    devices = all_devices()
     if not devices:
-        raise RuntimeError("no OpenCL device found (is pocl-binary-distribution installed?)")
-    gpus = [d for d in devices if d.type & cl.device_type.GPU]
-    return (gpus or devices)[0]
+        raise DeviceUnusable("no OpenCL device found (is pocl-binary-distribution installed?)")
+    ranked = sorted(devices, key=device_rank)      # stable: ties keep the loader's order
+    skipped: list[tuple[str, str]] = []
+    for device in ranked:
+        verdict = smoke_test(device)
+        if verdict.ok:
+            kind = "GPU" if device.type & cl.device_type.GPU else "CPU device"
+            why = f"the first {kind} by the rule (GPU, other CPU drivers, PoCL by newest LLVM) whose compiler works"
+            return DeviceChoice(device, why, skipped)
+        skipped.append((describe_device(device), verdict.detail))
+    cpu = build_guard.host_cpu()
+    raise DeviceUnusable("no OpenCL device can compile a kernel on this host (" + cpu["model"] + "): "
+                         + "; ".join(f"{name}: {why}" for name, why in skipped)
+                         + ". Install a newer OpenCL, e.g. Debian's pocl-opencl-icd (PoCL 3.1, LLVM 15); see flatcloud doctor")
 
 
 @dataclass
@@ -43,13 +143,21 @@ class Runtime:
     ctx: cl.Context
     queue: cl.CommandQueue
     _programs: dict = field(default_factory=dict, repr=False)
+    _probed: dict = field(default_factory=dict, repr=False)       # program key: the kernels launched in a child
+    #: one line per program variant chosen over another (a fallback), for the log and ``flatcloud doctor``
+    fallbacks: list[str] = field(default_factory=list, repr=False)
 
     @classmethod
-    def create(cls) -> "Runtime":
-        if os.environ.get("PYOPENCL_CTX"):
-            ctx = cl.create_some_context(interactive=False)
-        else:
-            ctx = cl.Context([_pick_device()])
+    def create(cls, device: cl.Device | None = None) -> "Runtime":
+        if device is None:
+            choice = choose_device()
+            device = choice.device
+            cpu = build_guard.host_cpu()
+            log.info("OpenCL: %s, driver %s; CPU %s, %s; %s", describe_device(device), device.driver_version.strip(),
+                     cpu["model"] or cpu["machine"], build_guard.vector_features(cpu["flags"]), choice.reason)
+            for name, why in choice.skipped:
+                log.info("OpenCL: skipped %s: %s", name, why)
+        ctx = cl.Context([device])
         queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
         return cls(ctx, queue)
 
@@ -62,21 +170,60 @@ class Runtime:
         d = self.device
         return f"{d.platform.name.strip()} / {d.name.strip()}"
 
-    def program(self, filename: str, defines: dict[str, object]) -> cl.Program:
-        """Build (once) ``kernels/filename`` with ``-D`` defines."""
-        options = tuple(f"-D{k}={v}" for k, v in sorted(defines.items()))
-        key = (filename, options)
-        if key not in self._programs:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", cl.CompilerWarning)
-                self._programs[key] = cl.Program(self.ctx, kernel_source(filename)).build(
-                    options=[*options, "-I", str(kernel_dir())]
-                )
-        return self._programs[key]
+    def _options(self, defines: dict[str, object]) -> list[str]:
+        return [*(f"-D{k}={v}" for k, v in sorted(defines.items())), "-I", str(kernel_dir())]
 
-    def kernels(self, filename: str, defines: dict[str, object]) -> dict[str, cl.Kernel]:
+    def program(self, filename: str, defines: dict[str, object], launches: dict | None = None,
+                probe_bytes: int = 1 << 16) -> cl.Program:
+        """Build (once) ``kernels/filename`` with ``-D`` defines; DeviceUnusable when its compiler crashes on it.
+
+        ``launches`` (kernel name: global size) and ``probe_bytes`` (the largest buffer those sizes index)
+        shape the child's first launch; kernels not named are launched over one work-item."""
+        self.build(filename, [("", defines)], launches, probe_bytes)
+        return self._programs[(filename, tuple(self._options(defines)))]
+
+    def build(self, filename: str, variants: list[tuple[str, dict[str, object]]], launches: dict | None = None,
+              probe_bytes: int = 1 << 16) -> tuple[str, dict[str, cl.Kernel]]:
+        """The first of ``variants`` (name, defines) whose build survives, built here: (its name, its kernels).
+
+        ``launches`` names the kernels the caller will launch and their global sizes.  A variant is
+        first built, and those kernels launched once, in a child process
+        (:func:`flatcloud.server.build_guard.probe`) unless this process did so already; a variant
+        passed over is logged once.
+        """
+        failures: list[str] = []
+        launches = dict(launches or {})
+        for variant, defines in variants:
+            options = self._options(defines)
+            key = (filename, tuple(options))
+            probed = self._probed.setdefault(key, set())
+            if build_guard.guard_enabled() and (key not in self._programs or not set(launches) <= probed):
+                verdict = build_guard.probe(self.device, filename, program_text(filename), options, launches, probe_bytes)
+                if not verdict.ok:
+                    failures.append(f"{filename}{f' ({variant})' if variant else ''}: {verdict.detail}")
+                    continue
+                probed.update(launches)
+            if key not in self._programs:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", cl.CompilerWarning)
+                    self._programs[key] = cl.Program(self.ctx, kernel_source(filename)).build(options=options)
+            if failures:
+                cpu = build_guard.host_cpu()
+                note = (f"{filename}: using the {variant} variant on {describe_device(self.device)} "
+                        f"(driver {self.device.driver_version.strip()}, CPU {cpu['model']}): " + "; ".join(failures))
+                if note not in self.fallbacks:
+                    self.fallbacks.append(note)
+                    log.warning("OpenCL fallback: %s", note)
+            return variant, {k.function_name: k for k in self._programs[key].all_kernels()}
+        cpu = build_guard.host_cpu()
+        raise DeviceUnusable(f"OpenCL cannot build {filename} on {describe_device(self.device)} (driver "
+                             f"{self.device.driver_version.strip()}, CPU {cpu['model']}, {build_guard.vector_features(cpu['flags'])}): "
+                             + "; ".join(failures) + ". Try another device with PYOPENCL_CTX, or see flatcloud doctor")
+
+    def kernels(self, filename: str, defines: dict[str, object], launches: dict | None = None,
+                probe_bytes: int = 1 << 16) -> dict[str, cl.Kernel]:
         """Fresh kernel objects of a cached program, by name (kernels hold their arguments: one set per user)."""
-        return {k.function_name: k for k in self.program(filename, defines).all_kernels()}
+        return self.build(filename, [("", defines)], launches, probe_bytes)[1]
 
     def buffer(self, nbytes: int) -> cl.Buffer:
         return cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))

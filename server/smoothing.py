@@ -133,13 +133,18 @@ class DeviceSmoothing:
             magic = quantise_multiplier(total, layout.max_value) if variant == "swar" else None
             if magic is not None:   # the atlas's quantisation as one 32-bit multiply (exact: checked for every sum)
                 fast.update(QUANT_MUL=f"{magic[0]}u", QUANT_ADD=f"{magic[1]}u", QUANT_SHIFT=magic[2])
-            self.kernels = rt.kernels("smoothing.cl", dict(
-                atlas_defines, **fast, RADIUS=sm.radius, FRAMES=sm.frames, RING=sm.history, SPREAD=sm.spread,
+            window = dict(
+                atlas_defines, RADIUS=sm.radius, FRAMES=sm.frames, RING=sm.history, SPREAD=sm.spread,
                 SUM_T=sum_t, SNAP_T=snap_t, TOTAL_WEIGHT=f"{total}UL",
                 QUANT_T="uint" if total * layout.max_value + total // 2 < 1 << 32 else "ulong",
                 WS_INIT="{" + ",".join(map(str, sm.spatial_weights())) + "}",
                 WT_INIT="{" + ",".join(map(str, sm.temporal_weights())) + "}",
-            ))
+            )
+            # the per-cell kernels are the fallback of the swar ones, should a compiler crash on those
+            variants = [("swar", {**window, **fast}), ("cell", window)] if fast else [("cell", window)]
+            chosen, self.kernels = self._build(variants, sm.history)
+            if chosen == "cell":
+                self.lanes = 1
             self.ring_len, self.spread = sm.history, sm.spread
             self.ring = rt.buffer(self.plane_bytes * self.ring_len)
             if self.spread > 1:
@@ -148,9 +153,27 @@ class DeviceSmoothing:
             self.sums = (rt.buffer(self.cells * sum_size), rt.buffer(self.cells * sum_size))
             self.log.stage("smoothing")
         else:
-            self.kernels = rt.kernels("smoothing.cl", atlas_defines)
+            self.kernels = self._build([("bits", atlas_defines)], 1)[1]
         self.log.stage("atlas")
         self.log.stage("density")
+
+    def _build(self, variants: list, ring_len: int) -> tuple[str, dict[str, cl.Kernel]]:
+        """smoothing.cl in the first of ``variants`` whose build survives, launched first over the grid."""
+        nz, ny, nx = self.shape
+        cells = (nx, ny, nz)
+        if self.window is None:
+            names = ["atlas_from_bits", "density_from_bits"]
+        else:
+            names = ["smooth_x", "smooth_y", *(("smooth_z_sums", "blend_atlas", "blend_density") if self.window.spread > 1
+                                               else ("smooth_z_atlas", "smooth_z_density"))]
+        launches = {name: cells for name in names}
+        if self.window is not None:
+            launches["smooth_t"] = cells    # the swar variant launches smooth_t_swar instead, the cell variant smooth_t
+            if self.lanes > 1:
+                launches["smooth_t_swar"] = (nx // self.lanes, ny, nz)
+        atlas_bytes = int(np.prod(self.layout.shape)) * self.layout.dtype.itemsize
+        probe_bytes = max(self.plane_bytes * ring_len, 4 * self.cells, atlas_bytes) + 4096
+        return self.rt.build("smoothing.cl", variants, launches, probe_bytes)
 
     def restart(self, cld: cl.Buffer, tick: int) -> None:
         """The history (and spread snapshots) start over as ``cld``, the plane of ``tick``."""

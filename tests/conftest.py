@@ -2,9 +2,28 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from helpers import make_scene
+
+
+def pytest_collection_modifyitems(config, items):
+    """The device matrix's second leg (``make test-bundled-pocl``: pip's PoCL alone): where that PoCL cannot
+    compile on this CPU, only the tests marked ``pip_alone`` run (they check that flatcloud says so in one
+    line); the others are skipped with the reason."""
+    if os.environ.get("FLATCLOUD_TEST_LEG") != "bundled-pocl":
+        return
+    from flatcloud.server.opencl import DeviceUnusable, choose_device
+
+    try:
+        choose_device()
+    except DeviceUnusable as exc:
+        skip = pytest.mark.skip(reason=f"pip's PoCL alone cannot compile on this host: {exc}")
+        for item in items:
+            if "pip_alone" not in item.keywords:
+                item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

@@ -257,3 +257,69 @@ def test_a_stream_whose_gl_smoothing_goes_wrong_asks_for_a_keyframe_and_shows_no
         if u.hash_ok:
             np.testing.assert_array_equal(atlas, truth[u.tick])
             np.testing.assert_array_equal(density, normalised(truth[u.tick], viewer.replica.layout))
+
+
+# -- a GL driver whose compiler crashes: the guard's child takes the crash, the replica smooths in NumPy ---------
+
+@pytest.fixture
+def crashing_pass(monkeypatch, tmp_path):
+    """Make the guard's child abort on the given GL smoothing pass (verdicts in a fresh folder)."""
+    from flatcloud import probes
+
+    monkeypatch.setenv(probes.CACHE_ENV, str(tmp_path / "verdicts"))
+
+    def crash(spec: str) -> None:
+        monkeypatch.setenv(probes.FAULT_ENV, spec)
+    yield crash
+    probes.close_workers()
+
+
+def test_a_smoothing_pass_the_driver_crashes_on_is_refused_in_one_line(gl, crashing_pass):
+    from flatcloud.client.gl_guard import GLUnusable
+    from flatcloud.client.gl_smoothing import GLSmoothing
+    from flatcloud.proto.atlas import AtlasLayout
+    from flatcloud.proto.smoothing import Smoothing
+
+    crashing_pass("smoothing.glsl+PASS_Z_ATLAS")
+    with pytest.raises(GLUnusable) as err:
+        GLSmoothing(gl, AtlasLayout(70, 3, 1), Smoothing(0, 1, SmoothingKernel.BOX))
+    text = str(err.value)
+    assert "\n" not in text and "PASS_Z_ATLAS" in text and "SIGABRT" in text and "LLVM ERROR" in text
+
+
+def test_the_gl_replica_falls_back_to_numpy_smoothing_exactly_when_a_pass_crashes(gl, crashing_pass):
+    crashing_pass("smoothing.glsl+PASS_Z_ATLAS")
+    room = Room(small_scene(size=(20, 14, 6)))
+    rep = gl_viewer(room, gl)
+    for _ in range(6):
+        room.tick()                                 # asserts hash_ok and the truth's atlas at every frame
+        np.testing.assert_array_equal(density_of(rep), normalised(room.truth[rep.tick], rep.layout))
+    assert rep.fallback is not None and "PASS_Z_ATLAS" in rep.fallback and rep.gls is None
+    assert room.viewers[0][3] == 1                  # the first keyframe applied in NumPy; deltas since
+
+
+def test_a_pass_that_crashes_after_a_smoothing_change_costs_one_frame_and_a_keyframe(gl, crashing_pass):
+    crashing_pass("smoothing.glsl+PASS_BLEND")      # spread smoothing's blend: only after the change
+    room = Room(small_scene(size=(20, 14, 6)))
+    rep = gl_viewer(room, gl)
+    for _ in range(3):
+        room.tick()
+    assert rep.fallback is None
+    room.change(replace(room.sim.scene, smoothing=replace(room.sim.scene.smoothing, spread=2)))
+    room.viewers.clear()                            # the test feeds it from here
+    room.sim.step()
+    room._push()
+    frame = m.decode(room.encoder.frame_for(rep.tick).data)
+    rep.scene_update(room.timeline[-1][0], summary(room.timeline[-1][1]))
+    with pytest.raises(m.ProtocolError, match="NumPy"):
+        rep.apply(frame)                            # the session asks for a keyframe on this
+    assert not rep.valid and rep.fallback is not None
+    key = m.decode(room.encoder.frame_for(None).data)
+    assert isinstance(key, m.CellKeyframe) and rep.apply(key).hash_ok
+    np.testing.assert_array_equal(density_of(rep), normalised(room.truth[key.tick], rep.layout))
+    for _ in range(3):                              # and deltas apply in NumPy from there
+        room.sim.step()
+        room._push()
+        delta = m.decode(room.encoder.frame_for(rep.tick).data)
+        assert isinstance(delta, m.CellDelta) and rep.apply(delta).hash_ok
+        np.testing.assert_array_equal(density_of(rep), normalised(room.truth[rep.tick], rep.layout))

@@ -17,6 +17,9 @@ until clouds exist, then measures in one run, side by side:
 * the same for supply's threshold layouts (``--supply-variants``, see
   :data:`flatcloud.server.automaton.SUPPLY_VARIANTS`: per-word profiles or
   full-grid per-cell tables);
+* the same for the draws' two forms (``--draws-variants``, see
+  :data:`flatcloud.server.automaton.DRAWS_VARIANTS`: uint16 vectors or a
+  cell at a time, the fallback where a compiler crashes on the vectors);
 * the device's buffer-copy bandwidth, and two floors it puts under a tick:
   the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
   a model of the pipeline's stages as built), and the fewest bytes any tick
@@ -43,7 +46,8 @@ import pyopencl as cl
 
 from flatcloud.commands.args import grid_label
 from flatcloud.files import atomic_write
-from flatcloud.server.automaton import AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS
+from flatcloud.server.automaton import (AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, DRAWS_VARIANT_ENV, DRAWS_VARIANTS,
+                                        SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS)
 from flatcloud.server.opencl import default_runtime
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.scene import Effect, Scene, load_scene
@@ -72,6 +76,8 @@ def add_arguments(p) -> None:
                    help=f"automaton variants to compare, alternated in one run (default {','.join(AUTOMATON_VARIANTS)}; the first is the default)")
     p.add_argument("--supply-variants", type=_supply_variant_list, default=list(SUPPLY_VARIANTS),
                    help=f"supply threshold layouts to compare, alternated in one run (default {','.join(SUPPLY_VARIANTS)}; the first is the default)")
+    p.add_argument("--draws-variants", type=_draws_variant_list, default=list(DRAWS_VARIANTS),
+                   help=f"forms of the supply and extinction draws to compare, alternated in one run (default {','.join(DRAWS_VARIANTS)})")
     p.add_argument("--rounds", type=a.integer(1, 100), default=5, help="alternations of the variants, --ticks split among them (default 5)")
     p.add_argument("--out", default="out/bench/sim.json", help="JSON output (default out/bench/sim.json)")
     p.set_defaults(run=run)
@@ -91,6 +97,11 @@ def _variant_list(text: str, known=SMOOTHING_VARIANTS) -> list[str]:
 def _automaton_variant_list(text: str) -> list[str]:
     """An argparse type: comma-separated automaton variants, each known, none twice."""
     return _variant_list(text, AUTOMATON_VARIANTS)
+
+
+def _draws_variant_list(text: str) -> list[str]:
+    """An argparse type: comma-separated draws forms, each known, none twice."""
+    return _variant_list(text, DRAWS_VARIANTS)
 
 
 def _supply_variant_list(text: str) -> list[str]:
@@ -253,6 +264,8 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     variants = _alternated_variants(scene, warm, args) if scene.wants(Effect.SMOOTHING) else {}
     automaton_variants = _alternated_variants(scene, warm, args, AUTOMATON_VARIANT_ENV, args.automaton_variants)
     supply_variants = _alternated_variants(scene, warm, args, SUPPLY_VARIANT_ENV, args.supply_variants) if scene.wants(Effect.SUPPLY) else {}
+    draws = scene.wants(Effect.SUPPLY) or scene.wants(Effect.EXTINCTION)
+    draws_variants = _alternated_variants(scene, warm, args, DRAWS_VARIANT_ENV, args.draws_variants) if draws else {}
 
     spread = None
     if args.spread > 1 and scene.wants(Effect.SMOOTHING):
@@ -268,13 +281,13 @@ def measure_size(scene: Scene, args, bandwidth: float) -> dict:
     floor_ms = sum(traffic.values()) / bandwidth * 1e3
     minimal = minimal_traffic(pipe)
     minimal_ms = sum(minimal.values()) / bandwidth * 1e3
-    for v in (*variants.values(), *automaton_variants.values(), *supply_variants.values()):
+    for v in (*variants.values(), *automaton_variants.values(), *supply_variants.values(), *draws_variants.values()):
         v.update(times_floor=v["tick_ms"] / floor_ms, times_minimal_floor=v["tick_ms"] / minimal_ms)
     return {
         "size": list(scene.size), "cells": scene.cells, "cloud_cells": int(warm.cld.sum()),
         "opencl_tick_ms": full_ms, "opencl_tick_ms_all": [w * 1e3 for w in walls],
         "stage_device_ms": stage_ms, "numpy_tick_ms": ref_ms, "speedup": ref_ms / full_ms,
-        "effects_off": effects_off, "smoothing_variants": variants, "automaton_variants": automaton_variants, "supply_variants": supply_variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
+        "effects_off": effects_off, "smoothing_variants": variants, "automaton_variants": automaton_variants, "supply_variants": supply_variants, "draws_variants": draws_variants, "spread": spread, "traffic_bytes": traffic, "bandwidth_floor_ms": floor_ms,
         "times_floor": full_ms / floor_ms,
         "minimal_bytes": minimal, "minimal_floor_ms": minimal_ms, "times_minimal_floor": full_ms / minimal_ms,
     }
@@ -316,6 +329,10 @@ def run(args) -> int:
     if any(r["supply_variants"] for r in results):
         _automaton_table(results, "supply_variants", f"supply threshold layouts, alternated {args.rounds} times from the same "
                          "state (FLATCLOUD_SUPPLY; floors of the default)")
+
+    if any(r["draws_variants"] for r in results):
+        _automaton_table(results, "draws_variants", f"supply and extinction draws, alternated {args.rounds} times from the same "
+                         "state (FLATCLOUD_DRAWS; floors of the default)")
 
     if any(r["spread"] for r in results):
         print(f"\nsmoothing spread over {args.spread} ticks (density lags {args.spread - 1}..{2 * args.spread - 2} ticks more):")
