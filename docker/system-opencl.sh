@@ -10,7 +10,12 @@
 # as root, with apt-get, and when no system PoCL is registered yet.  Elsewhere it says what to add.
 # Exit status 0 always: without a system PoCL flatcloud still runs where pip's PoCL compiles.
 set -u
-if [ -e /etc/OpenCL/vendors/pocl.icd ]; then
+if command -v dpkg-query >/dev/null 2>&1; then
+    # Debian keeps /etc/OpenCL/vendors/pocl.icd after a removal (a conffile): ask dpkg
+    if dpkg-query -W -f='${Status}' pocl-opencl-icd 2>/dev/null | grep -q "install ok installed"; then
+        exit 0
+    fi
+elif [ -e /etc/OpenCL/vendors/pocl.icd ]; then
     exit 0
 fi
 if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then

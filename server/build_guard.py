@@ -81,30 +81,42 @@ def pocl_cache_dir() -> Path | None:
 
 
 def _adopt(child_cache: Path, parent_cache: Path) -> None:
-    """Copy the child's PoCL cache files the parent lacks into the parent's cache (PoCL's temp files stay behind)."""
+    """Copy the child's PoCL cache files the parent lacks, or holds otherwise, into the parent's cache (PoCL's
+    temp files stay behind; a worker's cache grows with every build it survives, and only what is new is copied).
+
+    Files are replaced, not only added: the child's build survived, so its files are good, and an entry a
+    crash left behind in the parent's cache (a program without its kernels) is mended by them."""
     for folder, dirs, files in os.walk(child_cache):
         dirs[:] = [d for d in dirs if not d.startswith("tempfile")]
         rel = Path(folder).relative_to(child_cache)
         for name in files:
-            if name.startswith("tempfile") or rel == Path("."):
+            if name.startswith("tempfile") or name == "last_accessed" or rel == Path("."):
                 continue
-            target = parent_cache / rel / name
-            if not target.exists():
-                target.parent.mkdir(parents=True, exist_ok=True)
-                tmp = target.with_name(f".{name}.flatcloud-{os.getpid()}")
-                shutil.copy2(Path(folder) / name, tmp)
-                os.replace(tmp, target)      # whole files only: PoCL never reads a half-copied binary
+            source, target = Path(folder) / name, parent_cache / rel / name
+            st = source.stat()
+            try:
+                tt = target.stat()
+                if (tt.st_mtime_ns, tt.st_size) == (st.st_mtime_ns, st.st_size):
+                    continue                 # copied before (copy2 keeps the time), and untouched since
+            except FileNotFoundError:
+                pass
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{name}.flatcloud-{os.getpid()}")
+            shutil.copy2(source, tmp)
+            os.replace(tmp, target)          # whole files only: PoCL never reads a half-copied binary
 
 
 def probe(device, filename: str, source: str, options: list[str], launches: dict | None = None,
-          probe_bytes: int = 1 << 16) -> Verdict:
+          probe_bytes: int = 1 << 16, includes: str = "") -> Verdict:
     """Build ``source`` (``filename`` names it) with ``options`` for ``device`` and launch the kernels
     ``launches`` names (kernel: global size) once, in a child process; the verdict, from the cache
-    when this exact build was probed before.  ``probe_bytes``: the largest buffer those sizes index."""
+    when this exact build was probed before.  ``probe_bytes``: the largest buffer those sizes index;
+    ``includes``: the text of the headers the source includes (part of the verdict's key, not of the build,
+    so the child's binary is the very one this process would build)."""
     launches = {k: list(v) for k, v in (launches or {}).items()}
     identity = device_identity(device)
     driver = {k: v for k, v in identity.items() if not k.endswith("_index")}
-    key = probes.verdict_key("opencl", driver, filename, source, {"options": options, "launches": launches})
+    key = probes.verdict_key("opencl", driver, filename, source + includes, {"options": options, "launches": launches})
     request = {"identity": identity, "file": filename, "source": source, "options": options,
                "launches": launches, "probe_bytes": int(probe_bytes)}
     parent_cache = pocl_cache_dir()

@@ -59,11 +59,6 @@ def kernel_source(name: str) -> str:
     return (kernel_dir() / name).read_text()
 
 
-@functools.cache
-def program_text(name: str) -> str:
-    """The source of ``kernels/name`` with the kernels' own header, as the verdicts hash it (a header edit is a new program)."""
-    return kernel_source(name) + "\n/* flatcloud.h */\n" + kernel_source("flatcloud.h")
-
 
 def _llvm_rank(version: str) -> tuple[int, ...]:
     return tuple(int(x) for x in version.split(".")) if version else ()
@@ -136,6 +131,19 @@ def choose_device() -> DeviceChoice:
                          + ". Install a newer OpenCL, e.g. Debian's pocl-opencl-icd (PoCL 3.1, LLVM 15); see flatcloud doctor")
 
 
+class _Kernels(dict):
+    """A program's kernels by name; a name it lacks is a driver's broken build (a kernel cache a crash left
+    half-written, say), said in one line."""
+
+    def __init__(self, filename: str, kernels: dict) -> None:
+        super().__init__(kernels)
+        self.filename = filename
+
+    def __missing__(self, name: str):
+        raise DeviceUnusable(f"the OpenCL driver built {self.filename} without its kernel {name!r} (a broken build in "
+                             f"its kernel cache? PoCL keeps it in {build_guard.pocl_cache_dir()}); remove that cache and start again")
+
+
 @dataclass
 class Runtime:
     """A context, an in-order profiling queue and the programs built on them."""
@@ -198,7 +206,8 @@ class Runtime:
             key = (filename, tuple(options))
             probed = self._probed.setdefault(key, set())
             if build_guard.guard_enabled() and (key not in self._programs or not set(launches) <= probed):
-                verdict = build_guard.probe(self.device, filename, program_text(filename), options, launches, probe_bytes)
+                verdict = build_guard.probe(self.device, filename, kernel_source(filename), options, launches, probe_bytes,
+                                            includes=kernel_source("flatcloud.h"))    # a header edit is a new build
                 if not verdict.ok:
                     failures.append(f"{filename}{f' ({variant})' if variant else ''}: {verdict.detail}")
                     continue
@@ -214,7 +223,7 @@ class Runtime:
                 if note not in self.fallbacks:
                     self.fallbacks.append(note)
                     log.warning("OpenCL fallback: %s", note)
-            return variant, {k.function_name: k for k in self._programs[key].all_kernels()}
+            return variant, _Kernels(filename, {k.function_name: k for k in self._programs[key].all_kernels()})
         cpu = build_guard.host_cpu()
         raise DeviceUnusable(f"OpenCL cannot build {filename} on {describe_device(self.device)} (driver "
                              f"{self.device.driver_version.strip()}, CPU {cpu['model']}, {build_guard.vector_features(cpu['flags'])}): "

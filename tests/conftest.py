@@ -20,7 +20,10 @@ def pytest_collection_modifyitems(config, items):
     try:
         choose_device()
     except DeviceUnusable as exc:
-        skip = pytest.mark.skip(reason=f"pip's PoCL alone cannot compile on this host: {exc}")
+        reporter = config.pluginmanager.get_plugin("terminalreporter")
+        if reporter is not None:
+            reporter.write_line(f"device matrix, pip's PoCL alone: {exc}")
+        skip = pytest.mark.skip(reason="pip's PoCL alone cannot compile on this host (the reason is printed above the tests)")
         for item in items:
             if "pip_alone" not in item.keywords:
                 item.add_marker(skip)

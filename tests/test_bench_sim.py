@@ -20,4 +20,6 @@ def test_bench_sim_measures_a_non_cube_grid_and_each_effect_against_the_full_tic
         assert off["tick_ms"] > 0 and off["saved_ms"] == off["full_tick_ms"] - off["tick_ms"]
     assert len({off["full_tick_ms"] for off in r["effects_off"].values()}) == 1
     assert set(r["automaton_variants"]) == {"fused", "words", "separate"} and r["spread"]["spread"] == 2
+    assert set(r["draws_variants"]) == {"vector", "scalar"} and "FLATCLOUD_DRAWS" in printed
+    assert all(v["tick_ms"] > 0 for v in r["draws_variants"].values())
     assert r["opencl_tick_ms"] > 0 and r["numpy_tick_ms"] > 0 and r["times_floor"] > 0

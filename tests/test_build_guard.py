@@ -119,11 +119,17 @@ def test_a_crash_never_reaches_the_parents_kernel_cache_and_a_survivor_is_adopte
     assert not crashed.ok and "SIGABRT" in crashed.detail
     assert files() == before, "a crashed build left files in the parent's PoCL cache"
     monkeypatch.delenv(probes.FAULT_ENV)
-    survived = build_guard.probe(runtime.device, "adopted.cl", unique_kernel(),
-                                 [], {"smoke": (8,)})
+    source = unique_kernel()
+    survived = build_guard.probe(runtime.device, "adopted.cl", source, [], {"smoke": (8,)})
     assert survived.ok
     added = files() - before
-    assert any(p.name == "program.bc" for p in added), "the surviving build's binary was not adopted"
+    programs = [p for p in added if p.name == "program.bc"]
+    assert programs, "the surviving build's binary was not adopted"
+    # an entry a crash left broken is mended by the next survivor of the same build
+    good = programs[0].read_bytes()
+    programs[0].write_bytes(good[:16])
+    assert build_guard.probe(runtime.device, "adopted.cl", source, [], {"smoke": (16,)}).ok
+    assert programs[0].read_bytes() == good
 
 
 def test_a_build_error_is_a_verdict_with_the_compilers_line_not_a_crash(fresh, runtime):
@@ -209,3 +215,28 @@ def test_the_pocl_that_pip_brings_alone_runs_or_fails_in_one_line_never_aborts(t
         errors = [ln for ln in done.stderr.splitlines() if ln.startswith("flatcloud: error:")]
         assert len(errors) == 1 and "pocl-opencl-icd" in errors[0], done.stderr[-2000:]
         assert not Path(tmp_path / "s.npz").exists()
+
+
+@pytest.mark.parametrize("fault, code, want", [
+    ("", 0, ["fallbacks      none", "vector draws"]),
+    ("automaton.cl-SCALAR_DRAWS", 0, ["fallback       automaton.cl: using the scalar variant", "scalar draws"]),
+    ("automaton.cl", 1, ["failed         OpenCL cannot build automaton.cl"]),
+])
+def test_doctor_shows_the_device_chosen_and_the_variant_each_program_got(tmp_path, fault, code, want):
+    env = dict(os.environ, **{probes.FAULT_ENV: fault, probes.CACHE_ENV: str(tmp_path / "verdicts")})
+    done = subprocess.run([sys.executable, "-m", "flatcloud", "doctor", "--no-gl"], capture_output=True, text=True,
+                          env=env, timeout=600)
+    assert done.returncode == code, done.stdout + done.stderr
+    assert "\n  chosen " in done.stdout and "smoke test builds" in done.stdout
+    for text in want:
+        assert text in done.stdout, done.stdout
+    assert "Traceback" not in done.stderr
+
+
+def test_a_kernel_a_program_lacks_is_a_one_line_error_not_a_key_error(fresh):
+    rt = fresh()
+    _, kernels = rt.build("automaton.cl", [("", {"NX": 32, "NY": 2, "NZ": 2, "NXW": 1, "LAST_MASK": "0xffffffffu"})],
+                          {"wind": (1, 2, 2)}, 4096)
+    with pytest.raises(DeviceUnusable, match="without its kernel 'growth_of_nothing'"):
+        kernels["growth_of_nothing"]
+    assert kernels["wind"].function_name == "wind"
