@@ -49,7 +49,10 @@ def run(args) -> int:
             try:
                 port, = wait_for_port_file(port_file, server, START_TIMEOUT_S)
             except ServerDidNotStart:
-                print(f"demo: the server did not start; see {out / 'server.log'}", file=sys.stderr)
+                server_log.flush()
+                said = [ln for ln in (out / "server.log").read_text(errors="replace").splitlines() if ln.startswith("flatcloud: error:")]
+                why = f": {said[-1].removeprefix('flatcloud: error: ')}" if said else ""
+                print(f"demo: the server did not start{why}; see {out / 'server.log'}", file=sys.stderr)
                 return 1
             url = f"ws://127.0.0.1:{port}"
             print(f"demo: server on {url}, streaming the built-in scene for {n} ticks")

@@ -23,3 +23,15 @@ def test_bench_sim_measures_a_non_cube_grid_and_each_effect_against_the_full_tic
     assert set(r["draws_variants"]) == {"vector", "scalar"} and "FLATCLOUD_DRAWS" in printed
     assert all(v["tick_ms"] > 0 for v in r["draws_variants"].values())
     assert r["opencl_tick_ms"] > 0 and r["numpy_tick_ms"] > 0 and r["times_floor"] > 0
+
+
+def test_bench_startup_times_cold_and_warm_starts_with_and_without_the_guard(tmp_path, capsys):
+    scene = tmp_path / "tiny.toml"
+    scene.write_text("[grid]\nsize = [20, 12, 6]\n[sim]\nseed = 3\n")
+    out = tmp_path / "startup.json"
+    assert main(["bench", "startup", str(scene), "--rounds", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "guarded, warm" in printed and "tiny.toml" in printed
+    (r,) = json.loads(out.read_text())["results"]
+    assert set(r["median_s"]) == {"in-process, cold", "guarded, cold", "guarded, warm"}
+    assert all(v > 0 for v in r["median_s"].values())

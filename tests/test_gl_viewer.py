@@ -143,9 +143,11 @@ SCENE = "[grid]\nsize = [24, 20, 10]\n[sim]\nseed = 2\ntick_hz = 50\n[[ellipsoid
 VIEW = ["--size", "40x30", "--camera", "orbit:30,30", "--light", "0.3,0.4,0.8", "--albedo", "0.9", "--extinction", "3"]
 
 
-def test_render_of_a_cells_stream_on_the_gpu_draws_the_atlas_codecs_frames(tmp_path, gl):
+@pytest.mark.parametrize("smoothing", ["", "[smoothing]\nradius = 0\nframes = 1\n"], ids=["default", "radius0"])
+def test_render_of_a_cells_stream_on_the_gpu_draws_the_atlas_codecs_frames(tmp_path, gl, smoothing):
+    # radius 0, frames 1: the window whose GL quantisation llvmpipe aborted on (AVX-512 hosts) before mul_wide
     path = tmp_path / "scene.toml"
-    path.write_text(SCENE)
+    path.write_text(SCENE + smoothing)
     server, (port,) = start_daemon(tmp_path, str(path), "--port", "0")
     runs = {}
     try:

@@ -14,6 +14,7 @@ BENCHMARKS = (
     ("abuse", "abuse", "one flooding connection per kind: the tick rate and a good viewer's missed ticks"),
     ("smoothing", "smoothing", "a viewer's exact NumPy smoothing ms per tick (sums, quantisation, packing) on the built-in scene and the sky"),
     ("gl-smoothing", "gl_smoothing", "a cell-codec viewer's smoothing ms per tick, GL against NumPy, next to the light pass"),
+    ("startup", "startup", "what a start costs with the build guard (cold and warm caches) against building in-process"),
     ("fanout", "fanout", "origin, relays on NATS JetStream and sink viewers: origin and relay CPU, bytes published, latency"),
 )
 
