@@ -14,7 +14,9 @@ once per worker, not per probe).  Its last words on stderr (the compiler's
 Verdicts are kept under ``$FLATCLOUD_CACHE_DIR/builds`` (default
 ``~/.cache/flatcloud/builds``), one JSON file each, keyed by what decides the
 outcome: the driver's identity, the CPU's model and flags, the source's hash
-and the options, so a known build costs one file read.
+and the options, so a known build costs one file read.  Only outcomes of the
+build itself are kept (it survived, the compiler refused it, it died of a
+crash signal); a time-out or a kill from outside is tried again next start.
 
 Users: :mod:`flatcloud.server.build_guard` (OpenCL programs) and
 :mod:`flatcloud.client.gl_guard` (the viewer's GL compute shaders).
@@ -34,6 +36,7 @@ Switches, for both:
 from __future__ import annotations
 
 import atexit
+import functools
 import hashlib
 import json
 import os
@@ -55,6 +58,9 @@ CACHE_ENV = "FLATCLOUD_CACHE_DIR"
 CHILD_TIMEOUT_S = 600.0
 #: The verdict files' format; a change makes every old verdict unknown.
 VERDICT_VERSION = 1
+#: How a crashing compiler ends a process; a child ended otherwise (killed from outside, out of memory, a
+#: time-out) gets a verdict for this start only, not one kept on disk.
+CRASH_SIGNALS = frozenset({signal.SIGABRT, signal.SIGSEGV, signal.SIGILL, signal.SIGBUS, signal.SIGFPE, signal.SIGTRAP})
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,7 @@ def guard_enabled() -> bool:
 
 # -- the host and the device, as the verdict key sees them ---------------------------------------------
 
+@functools.cache
 def host_cpu() -> dict[str, str]:
     """The CPU's model name, vendor, family/model and flags (from /proc/cpuinfo where there is one)."""
     import platform
@@ -184,8 +191,10 @@ class Worker:
         self.proc = subprocess.Popen([sys.executable, "-m", module], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=self.stderr, env={**os.environ, **env(self.folder)}, text=True, bufsize=1)
 
-    def ask(self, request: dict, timeout: float) -> tuple[bool, str]:
-        """(ok, detail) of one probe; a crash or a time-out ends this worker (``alive`` turns False)."""
+    def ask(self, request: dict, timeout: float) -> tuple[bool, str, bool]:
+        """(ok, detail, lasting) of one probe; a crash or a time-out ends this worker (``alive`` turns False).
+        ``lasting``: the outcome is the build's own (it survived, the compiler refused it, or the compiler
+        crashed), not the machine's (a time-out, a kill from outside), so it may be cached."""
         import selectors
 
         start = self.stderr.tell()
@@ -200,16 +209,16 @@ class Worker:
             ready = sel.select(timeout)
         if not ready:
             self.close()
-            return False, f"building and launching {request['file']} took over {timeout:.0f} s (the child was stopped)"
+            return False, f"building and launching {request['file']} took over {timeout:.0f} s (the child was stopped)", False
         line = self.proc.stdout.readline()
         if line:
             answer = json.loads(line)
-            return bool(answer["ok"]), str(answer.get("detail", ""))
+            return bool(answer["ok"]), str(answer.get("detail", "")), True
         code = self.proc.wait()
         self.stderr.seek(start)
         words = self.stderr.read().decode(errors="replace")
         self.close()
-        return False, last_words(words, code)
+        return False, last_words(words, code), -code in CRASH_SIGNALS
 
     @property
     def alive(self) -> bool:
@@ -221,7 +230,10 @@ class Worker:
             self.proc.wait()
         for f in (self.proc.stdin, self.proc.stdout, self.stderr):
             if f is not None:
-                f.close()
+                try:
+                    f.close()
+                except OSError:          # a request still buffered for a worker that died: nothing to flush to
+                    pass
         self.tmp.cleanup()
 
 
@@ -252,7 +264,7 @@ def probe(module: str, key: str, request: dict, env: Callable[[Path], dict[str, 
             if worker is not None:
                 worker.close()
             worker = _workers[module] = Worker(module, env)
-        ok, detail = worker.ask(request, CHILD_TIMEOUT_S)
+        ok, detail, lasting = worker.ask(request, CHILD_TIMEOUT_S)
         if ok and adopt is not None:
             try:
                 adopt(worker.folder)
@@ -262,7 +274,8 @@ def probe(module: str, key: str, request: dict, env: Callable[[Path], dict[str, 
             worker.close()
             del _workers[module]
     verdict = Verdict(ok, detail)
-    write_verdict(key, verdict)
+    if lasting:
+        write_verdict(key, verdict)
     return verdict
 
 

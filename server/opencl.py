@@ -9,7 +9,7 @@ is obeyed.  Otherwise every device of every platform is ranked:
 2. then CPU drivers other than PoCL (Intel's, AMD's);
 3. then PoCL builds, the newest LLVM first (a newer LLVM knows more CPUs: the
    PoCL that pip brings, 3.0-rc2 with LLVM 14, cannot compile at all for a CPU
-   newer than LLVM 14 knows, such as AMD Zen 5, and miscompiles for Zen 4);
+   newer than LLVM 14 knows, such as AMD Zen 5, and aborts on some kernels on Zen 4);
 4. ties in the ICD loader's order.
 
 The first device in that order whose platform passes a smoke build (in a child
@@ -59,14 +59,13 @@ def kernel_source(name: str) -> str:
     return (kernel_dir() / name).read_text()
 
 
-
 def _llvm_rank(version: str) -> tuple[int, ...]:
     return tuple(int(x) for x in version.split(".")) if version else ()
 
 
 def device_rank(device: cl.Device) -> tuple:
     """The sort key of :func:`choose_device`'s rule: GPUs, other CPU drivers, PoCL by newest LLVM."""
-    pocl = "Portable Computing Language" in device.platform.name or "PoCL" in device.platform.version
+    pocl = build_guard.is_pocl({"platform": device.platform.name, "platform_version": device.platform.version})
     llvm = _llvm_rank(build_guard.llvm_version(device.platform.version))
     return (0 if device.type & cl.device_type.GPU else 1, 1 if pocl else 0, tuple(-x for x in llvm))
 
@@ -181,15 +180,6 @@ class Runtime:
     def _options(self, defines: dict[str, object]) -> list[str]:
         return [*(f"-D{k}={v}" for k, v in sorted(defines.items())), "-I", str(kernel_dir())]
 
-    def program(self, filename: str, defines: dict[str, object], launches: dict | None = None,
-                probe_bytes: int = 1 << 16) -> cl.Program:
-        """Build (once) ``kernels/filename`` with ``-D`` defines; DeviceUnusable when its compiler crashes on it.
-
-        ``launches`` (kernel name: global size) and ``probe_bytes`` (the largest buffer those sizes index)
-        shape the child's first launch; kernels not named are launched over one work-item."""
-        self.build(filename, [("", defines)], launches, probe_bytes)
-        return self._programs[(filename, tuple(self._options(defines)))]
-
     def build(self, filename: str, variants: list[tuple[str, dict[str, object]]], launches: dict | None = None,
               probe_bytes: int = 1 << 16) -> tuple[str, dict[str, cl.Kernel]]:
         """The first of ``variants`` (name, defines) whose build survives, built here: (its name, its kernels).
@@ -229,9 +219,9 @@ class Runtime:
                              f"{self.device.driver_version.strip()}, CPU {cpu['model']}, {build_guard.vector_features(cpu['flags'])}): "
                              + "; ".join(failures) + ". Try another device with PYOPENCL_CTX, or see flatcloud doctor")
 
-    def kernels(self, filename: str, defines: dict[str, object], launches: dict | None = None,
-                probe_bytes: int = 1 << 16) -> dict[str, cl.Kernel]:
-        """Fresh kernel objects of a cached program, by name (kernels hold their arguments: one set per user)."""
+    def kernels(self, filename: str, defines: dict[str, object], launches: dict, probe_bytes: int = 1 << 16) -> dict[str, cl.Kernel]:
+        """Fresh kernel objects of a cached program, by name (kernels hold their arguments: one set per user):
+        :meth:`build` with one variant; ``launches`` names the kernels the caller launches (kernel: global size)."""
         return self.build(filename, [("", defines)], launches, probe_bytes)[1]
 
     def buffer(self, nbytes: int) -> cl.Buffer:

@@ -240,3 +240,21 @@ def test_a_kernel_a_program_lacks_is_a_one_line_error_not_a_key_error(fresh):
     with pytest.raises(DeviceUnusable, match="without its kernel 'growth_of_nothing'"):
         kernels["growth_of_nothing"]
     assert kernels["wind"].function_name == "wind"
+
+
+def test_a_child_killed_from_outside_is_not_a_lasting_verdict_but_a_crash_is(fresh, monkeypatch, runtime):
+    """Only the build's own outcome is kept: a worker killed by SIGKILL (the OOM killer, an operator) is tried again."""
+    fresh()
+    worker = probes.Worker(build_guard.MODULE, lambda folder: {})
+    try:
+        worker.proc.kill()
+        worker.proc.wait()
+        ok, detail, lasting = worker.ask({"file": "killed.cl"}, 10)
+    finally:
+        worker.close()
+    assert not ok and "SIGKILL" in detail and not lasting
+    monkeypatch.setenv(probes.FAULT_ENV, "crashed.cl")
+    source = unique_kernel()
+    assert not build_guard.probe(runtime.device, "crashed.cl", source, [], {"smoke": (8,)}).ok
+    again = build_guard.probe(runtime.device, "crashed.cl", source, [], {"smoke": (8,)})
+    assert not again.ok and again.cached and "SIGABRT" in again.detail

@@ -152,7 +152,8 @@ def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx, tables):
     thr = np.rint(p * THRESHOLD_ONE).astype(np.uint32)
     nz, ny, _ = shape
     nxw = bitplanes.words_per_row(nx)
-    k = runtime.kernels("automaton.cl", dict(NX=nx, NY=ny, NZ=nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(nx):#x}u"))
+    k = runtime.kernels("automaton.cl", dict(NX=nx, NY=ny, NZ=nz, NXW=nxw, LAST_MASK=f"{bitplanes.last_word_mask(nx):#x}u"),
+                        {name: (nxw, ny, nz) for name in ("supply", "supply_profiles")}, 4 * 32 * nxw * ny * nz + 4096)
     for tick in range(4):
         start = rng.random(shape) < 0.2
         plane = runtime.upload(bitplanes.pack(start))

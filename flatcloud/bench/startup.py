@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from flatcloud.bench.sim import _print_table
 from flatcloud.files import atomic_write
@@ -60,7 +61,7 @@ def run(args) -> int:
     from importlib import resources
 
     scenes = list(args.scenes) or [None, str(resources.files("flatcloud.server").joinpath("scenes/sky.toml"))]
-    results = []
+    results: list[dict[str, Any]] = []
     for scene in scenes:
         name = scene or "<built-in default scene>"
         print(f"measuring {name} ...", flush=True)
