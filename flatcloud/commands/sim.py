@@ -16,7 +16,7 @@ PROGRESS_MIN_TICKS = 50
 
 def add_arguments(p) -> None:
     p.add_argument("scene", nargs="?", help="scene TOML file (default: the built-in scene)")
-    p.add_argument("--ticks", type=a.ticks, required=True, help="ticks to simulate")
+    p.add_argument("--ticks", type=a.ticks, required=True, help="ticks to simulate from the starting state (with --init or --resume: that many more after its tick)")
     p.add_argument("--init", metavar="STATE.npz", help="start from this state file (its tick and bits)")
     p.add_argument("--out", metavar="STATE.npz", help="write the final state file")
     p.add_argument("--atlas-out", metavar="FILE", help="write the final atlas image (.png/.tif keep the integers, .exr is linear float)")

@@ -38,7 +38,8 @@ def codecs_of(args) -> tuple:
 def add_arguments(p) -> None:
     p.add_argument("url", nargs="+", help="server address, e.g. ws://127.0.0.1:8765; several (an origin and relays): fail over between them")
     add_codec_argument(p)
-    p.add_argument("--ticks", type=a.ticks, help="stop after watching this many ticks")
+    p.add_argument("--ticks", type=a.ticks, help="stop once the replica is this many ticks past the first frame it got (counted from the join, not from "
+                                              "tick 0; --until counts from tick 0)")
     p.add_argument("--until", type=a.ticks, metavar="TICK", help="stop once the replica reaches this tick")
     p.add_argument("--out", metavar="STATE.npz", help="write the replica at the end (atlas, tick, seed, density)")
     p.add_argument("--name", default="watch", help="viewer name in the server's logs")
