@@ -138,9 +138,75 @@ def cell_vector_messages():
         steps = {t: z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1).tolist(), summary.layout.nx), planes[t], summary.layout.nx)
                  for t in range(t0 + 1, t0 + 4)}
         out.append((f"cell_delta_{name}", m.CellDelta(t0, t0 + 1, (steps[t0 + 1],), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
+        # the same step in each payload method (the server sends the smallest; a viewer must decode all four)
+        shifted = shift_plane(planes[t0], rule.shifts(t0).tolist(), summary.layout.nx)
+        for method, payload in sorted(z.delta_payloads(shifted, planes[t0 + 1], summary.layout.nx).items()):
+            out.append((f"cell_delta_{name}_{method.name.lower()}",
+                        m.CellDelta(t0, t0 + 1, (payload,), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
         out.append((f"cell_delta_{name}_two_steps", m.CellDelta(t0 + 1, t0 + 3, (steps[t0 + 2], steps[t0 + 3]),
                                                                 atlas_hash(run["atlases"][t0 + 3]), 1700000000150000)))
     out.append(("scene_update_cells", m.SceneUpdate(12, replace(summary, cells=replace(summary.cells, wind=(1.0, -0.5))))))
+    return out
+
+
+def refused_cell_frames() -> list[dict]:
+    """Frames a viewer must refuse, each after the 8-bit stream's keyframe at tick 7 (README.md, "A failed frame"):
+    its name, bytes, why, and whether the refusal depends on the viewer's own plane (then it must not close)."""
+    import struct
+
+    import zstandard
+
+    from flatcloud.proto import bitplanes
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.cell_stream import StepRule
+    from flatcloud.proto.cells import CellCompressor, Method, shift_plane
+
+    run = cell_run(8, ("box", 1, 2), 1)
+    summary, planes, t0 = run["summary"], run["planes"], run["keyframe_tick"]
+    nx, ny, nz = summary.layout.nx, summary.layout.ny, summary.layout.nz
+    cells = nx * ny * nz
+    z = zstandard.ZstdCompressor(level=1, write_content_size=True)
+
+    def varints(values) -> bytes:
+        out = bytearray()
+        for v in values:
+            while True:
+                byte, v = v & 0x7F, v >> 7
+                out.append(byte | (0x80 if v else 0))
+                if not v:
+                    break
+        return bytes(out)
+
+    def stream(raw_varints: bytes, count: int) -> bytes:
+        frame = z.compress(raw_varints)
+        return struct.pack("<II", count, len(frame)) + frame
+
+    rule = StepRule.of(summary.cells, summary.effects, nz)
+    set_cells = int(bitplanes.unpack(shift_plane(planes[t0], rule.shifts(t0).tolist(), nx), nx).sum())
+    cases = [
+        ("unknown_method", bytes([7]) + struct.pack("<I", 0), "method 7 is not defined", False),
+        ("position_past_the_grid", bytes([Method.POSITIONS]) + stream(varints([cells]), 1),
+         f"position {cells} lies outside the {cells} cells", False),
+        ("varint_not_shortest", bytes([Method.POSITIONS]) + stream(b"\x80\x00", 1),
+         "0 as a two-byte varint: the frame is longer than count x L (L = 1 on 120 cells)", False),
+        ("trailing_bytes", bytes([Method.POSITIONS]) + stream(varints([3]), 1) + b"\x00", "bytes after the last stream", False),
+        ("runs_past_the_grid", bytes([Method.RUNS]) + stream(varints([cells, 0]), 2), "runs cover more cells than the grid", False),
+        ("xor_wrong_size", bytes([Method.XOR]) + z.compress(bytes(4 * bitplanes.words_per_row(nx) * ny * nz - 4)),
+         "the xor plane's content size is not the plane's bytes", False),
+        ("split_death_rank_past_the_set_cells", bytes([Method.SPLIT]) + stream(varints([set_cells]), 1) + struct.pack("<I", 0),
+         f"death rank {set_cells} among the {set_cells} set cells of the viewer's shifted plane", True),
+    ]
+    out = []
+    for name, step, why, state in cases:
+        frame = m.CellDelta(t0, t0 + 1, (step,), bytes(16), 1700000000050000)
+        out.append({"name": name, "after": "cell_keyframe_8bit", "body": "cell_delta", "hex": m.encode(frame).hex(), "reason": why,
+                    "depends_on_the_viewers_plane": state})
+    # a keyframe that carries a spread state the scene (spread 1) does not have: flags 1
+    key = bytearray(CellCompressor(1).keyframe(*run["window"], nx, run["spread_state"]))
+    key[0] = 1
+    frame = m.CellKeyframe(t0, bytes(key), bytes(16), 1700000000000000)
+    out.append({"name": "keyframe_flags_past_the_scenes_spread", "after": None, "body": "cell_keyframe", "hex": m.encode(frame).hex(),
+                "reason": "flags say a spread state follows, the scene's spread is 1", "depends_on_the_viewers_plane": False})
     return out
 
 
@@ -200,6 +266,7 @@ def vectors() -> dict:
         "atlas": {"layout": layout_fields, "base_hex": base.tobytes().hex(), "new_hex": new.tobytes().hex()},
         "frames": frames,
         "cells": {f"{bits}bit": cell_fields(bits, smoothing, spread) for bits, smoothing, spread in ((8, ("box", 1, 2), 1), (16, ("gaussian", 1, 2), 2))},
+        "refused": refused_cell_frames(),
     }
 
 

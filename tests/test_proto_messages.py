@@ -335,3 +335,41 @@ def test_the_weather_light_and_every_viewer_default_are_one_light():
     p = argparse.ArgumentParser()
     add_light_arguments(p)
     assert settings_from(p.parse_args([])) == viewer
+
+
+def test_every_cell_delta_method_of_the_vectors_gives_the_documented_atlas():
+    """cell_delta_{8,16}bit_{xor,positions,runs,split}: the same step in each payload method, each exact."""
+    from flatcloud.client.cell_replica import CellReplica
+    from flatcloud.proto.cells import Method
+
+    frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
+    for name, run in VECTORS["cells"].items():
+        welcome = frames[f"welcome_cells_{name}"]
+        layout = welcome.scene.layout
+        want = np.frombuffer(bytes.fromhex(run["atlases_hex"][8]), layout.dtype).reshape(layout.shape)
+        for method in Method:
+            frame = frames[f"cell_delta_{name}_{method.name.lower()}"]
+            assert frame.steps[0][0] == method
+            rep = CellReplica(layout, welcome.scene)
+            assert rep.apply(frames[f"cell_keyframe_{name}"]).hash_ok
+            assert rep.apply(frame).hash_ok and np.array_equal(rep.atlas, want), (name, method)
+            assert rep.plane.astype("<u4").tobytes().hex() == run["planes_hex"][8]
+
+
+def test_every_refused_cell_vector_is_refused_and_the_last_good_atlas_stays():
+    from flatcloud.client.cell_replica import CellReplica
+
+    frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
+    welcome = frames["welcome_cells_8bit"]
+    assert {r["name"] for r in VECTORS["refused"]} >= {"unknown_method", "split_death_rank_past_the_set_cells",
+                                                       "keyframe_flags_past_the_scenes_spread"}
+    for case in VECTORS["refused"]:
+        rep = CellReplica(welcome.scene.layout, welcome.scene)
+        if case["after"]:
+            assert rep.apply(frames[case["after"]]).hash_ok
+        good, tick = rep.atlas.copy(), rep.tick
+        frame = m.decode(bytes.fromhex(case["hex"]))         # the message decodes: only the payload is refused
+        assert type(frame).__name__ == {"cell_delta": "CellDelta", "cell_keyframe": "CellKeyframe"}[case["body"]]
+        with pytest.raises(m.ProtocolError):
+            rep.apply(frame)
+        assert not rep.valid and rep.tick == tick and np.array_equal(rep.atlas, good), case["name"]

@@ -285,3 +285,36 @@ test('changed tiles: word-wise and byte-wise comparison agree (nx a multiple of 
     }
   }
 });
+
+// -- every payload method, and the frames a viewer must refuse (proto/README.md, "A failed frame") -------
+for (const bits of ['8bit', '16bit']) {
+  test(`${bits}: the same step as XOR, POSITIONS, RUNS and SPLIT gives the documented atlas`, () => {
+    const welcome = decode(`welcome_cells_${bits}`);
+    const run = vectors.cells[bits];
+    for (const [method, byte] of [['xor', 0], ['positions', 1], ['runs', 2], ['split', 3]]) {
+      const frame = decode(`cell_delta_${bits}_${method}`);
+      assert.equal(frame.steps[0][0], byte);
+      const r = new CellReplica(welcome.scene.atlas, welcome.scene);
+      r.apply(decode(`cell_keyframe_${bits}`), 'keyframe');
+      const a = r.apply(frame, 'delta');
+      assert.equal(a.hashOk, true, method);
+      assert.equal(toHex(r.atlas), run.atlases_hex[8], `${method}: atlas`);
+      assert.equal(planeHex(r.plane), run.planes_hex[8], `${method}: plane`);
+    }
+  });
+}
+
+test('every refused vector is refused, and the replica keeps its last good atlas', () => {
+  const welcome = decode('welcome_cells_8bit');
+  assert.ok(vectors.refused.length >= 8);
+  for (const c of vectors.refused) {
+    const r = new CellReplica(welcome.scene.atlas, welcome.scene);
+    if (c.after) assert.equal(r.apply(decode(c.after), 'keyframe').hashOk, true);
+    const good = toHex(r.atlas), tick = r.tick;
+    const frame = codec.decode(fromHex(c.hex)).message;       // the message decodes: only its payload is refused
+    assert.throws(() => r.apply(frame, c.body === 'cell_keyframe' ? 'keyframe' : 'delta'), CodecError, c.name);
+    assert.equal(r.valid, false, c.name);
+    assert.equal(toHex(r.atlas), good, `${c.name}: the last good atlas stays`);
+    assert.equal(r.tick, tick, c.name);
+  }
+});
