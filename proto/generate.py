@@ -202,10 +202,11 @@ def refused_cell_frames() -> list[dict]:
         out.append({"name": name, "after": "cell_keyframe_8bit", "body": "cell_delta", "hex": m.encode(frame).hex(), "reason": why,
                     "depends_on_the_viewers_plane": state})
     # a keyframe that carries a spread state the scene (spread 1) does not have: flags 1
-    key = bytearray(CellCompressor(1).keyframe(*run["window"], nx, run["spread_state"]))
+    window_planes, window_shifts = run["window"]
+    key = bytearray(CellCompressor(1).keyframe(window_planes, window_shifts, nx, run["spread_state"]))
     key[0] = 1
-    frame = m.CellKeyframe(t0, bytes(key), bytes(16), 1700000000000000)
-    out.append({"name": "keyframe_flags_past_the_scenes_spread", "after": None, "body": "cell_keyframe", "hex": m.encode(frame).hex(),
+    keyframe = m.CellKeyframe(t0, bytes(key), bytes(16), 1700000000000000)
+    out.append({"name": "keyframe_flags_past_the_scenes_spread", "after": None, "body": "cell_keyframe", "hex": m.encode(keyframe).hex(),
                 "reason": "flags say a spread state follows, the scene's spread is 1", "depends_on_the_viewers_plane": False})
     return out
 
