@@ -28,6 +28,7 @@ COMMANDS = (
     ("control", "change a running server's weather (admin token)"),
     ("demo", "a server and two watchers over localhost, checked against an offline run"),
     ("bench", "benchmarks: print a table and write JSON"),
+    ("conformance", "hold a cell-codec viewer (a child process) to the protocol: the vectors, then a live stream"),
     ("doctor", "what this host's OpenCL and OpenGL offer, what flatcloud picks and why (probes every build)"),
 )
 
