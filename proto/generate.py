@@ -146,7 +146,62 @@ def cell_vector_messages():
         out.append((f"cell_delta_{name}_two_steps", m.CellDelta(t0 + 1, t0 + 3, (steps[t0 + 2], steps[t0 + 3]),
                                                                 atlas_hash(run["atlases"][t0 + 3]), 1700000000150000)))
     out.append(("scene_update_cells", m.SceneUpdate(12, replace(summary, cells=replace(summary.cells, wind=(1.0, -0.5))))))
+    out += restart_vector_messages() + smoothing_off_vector_messages()
     return out
+
+
+def restart_vector_messages():
+    """A smoothing change inside a multi-step delta: on the 8-bit stream (box r1 f2) after its delta to 8, a
+    SceneUpdate at 9 switches the kernel to gaussian, and one CellDelta carries 8 -> 9 -> 10: the viewer must
+    restart its history at 8 (the plane of 8 at every age) before it pushes 9, then 10 (README.md, Smoothing restart)."""
+    from dataclasses import replace
+
+    from flatcloud.proto import bitplanes
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.cell_stream import StepRule
+    from flatcloud.proto.cells import CellCompressor, shift_plane
+    from flatcloud.proto.delta import atlas_hash
+    from flatcloud.proto.smoothing import SmoothingHistory
+
+    run = cell_run(8, ("box", 1, 2), 1)
+    summary, planes, layout = run["summary"], run["planes"], run["summary"].layout
+    changed = replace(summary, cells=replace(summary.cells, kernel="gaussian"))
+    rule = StepRule.of(changed.cells, changed.effects, layout.nz)
+    history = SmoothingHistory(rule.smoothing, bitplanes.unpack(planes[8], layout.nx), 8)
+    for t in (9, 10):
+        history.push(bitplanes.unpack(planes[t], layout.nx), t)
+    z = CellCompressor(1)
+    steps = tuple(z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1).tolist(), layout.nx), planes[t], layout.nx) for t in (9, 10))
+    return [("scene_update_cells_restart", m.SceneUpdate(9, changed)),
+            ("cell_delta_8bit_restart_inside", m.CellDelta(8, 10, steps, atlas_hash(history.atlas(layout)), 1700000000150000))]
+
+
+def smoothing_off_vector_messages():
+    """A scene without the smoothing effect (its settings still sent, spread 2 among them): the keyframe is one plane
+    with flags 0, and the atlas is cld x max."""
+    from dataclasses import replace
+
+    from flatcloud.proto import bitplanes
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.cell_stream import StepRule
+    from flatcloud.proto.cells import CellCompressor, shift_plane
+    from flatcloud.proto.delta import atlas_hash
+    from flatcloud.proto.smoothing import SmoothingHistory
+
+    run = cell_run(8, ("box", 1, 2), 1)
+    base, planes = run["summary"], run["planes"]
+    summary = replace(base, effects=("growth", "wind"), cells=replace(base.cells, spread=2))
+    layout = summary.layout
+    rule = StepRule.of(summary.cells, summary.effects, layout.nz)
+    assert rule.smoothing is None
+
+    def atlas(t):
+        return SmoothingHistory(None, bitplanes.unpack(planes[t], layout.nx), t).atlas(layout)
+    z = CellCompressor(1)
+    step = z.delta(shift_plane(planes[7], rule.shifts(7).tolist(), layout.nx), planes[8], layout.nx)
+    return [("welcome_cells_no_smoothing", m.Welcome(summary, 44, "flatcloud 0.1.0", 1, m.Codec.CELLS)),
+            ("cell_keyframe_no_smoothing", m.CellKeyframe(7, z.keyframe([planes[7]], [], layout.nx, None), atlas_hash(atlas(7)), 1700000000000000)),
+            ("cell_delta_no_smoothing", m.CellDelta(7, 8, (step,), atlas_hash(atlas(8)), 1700000000050000))]
 
 
 def refused_cell_frames() -> list[dict]:

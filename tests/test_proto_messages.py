@@ -373,3 +373,35 @@ def test_every_refused_cell_vector_is_refused_and_the_last_good_atlas_stays():
         with pytest.raises(m.ProtocolError):
             rep.apply(frame)
         assert not rep.valid and rep.tick == tick and np.array_equal(rep.atlas, good), case["name"]
+
+
+def test_a_restart_inside_a_two_step_delta_and_a_scene_without_smoothing():
+    """cell_delta_8bit_restart_inside: a SceneUpdate at 9 changes the kernel, one CellDelta carries 8 -> 10, the viewer
+    restarts at 8 between the steps; *_no_smoothing: flags 0, one plane, the atlas cld x max, whatever the spread."""
+    from flatcloud.client.cell_replica import CellReplica
+
+    frames = {v["name"]: m.decode(bytes.fromhex(v["hex"])) for v in VECTORS["frames"]}
+    welcome = frames["welcome_cells_8bit"]
+    rep = CellReplica(welcome.scene.layout, welcome.scene)
+    for name in ("cell_keyframe_8bit", "cell_delta_8bit"):
+        assert rep.apply(frames[name]).hash_ok
+    update = frames["scene_update_cells_restart"]
+    assert update.tick == 9 and update.scene.cells.kernel == "gaussian"
+    rep.scene_update(update.tick, update.scene)
+    delta = frames["cell_delta_8bit_restart_inside"]
+    assert (delta.base_tick, delta.tick, len(delta.steps)) == (8, 10, 2)
+    assert rep.apply(delta).hash_ok and rep.tick == 10
+    # without the restart (the update left out) the same steps give another atlas: the vector can fail
+    plain = CellReplica(welcome.scene.layout, welcome.scene)
+    for name in ("cell_keyframe_8bit", "cell_delta_8bit"):
+        plain.apply(frames[name])
+    assert not plain.apply(delta).hash_ok
+
+    off = frames["welcome_cells_no_smoothing"]
+    assert "smoothing" not in off.scene.effects and off.scene.cells.spread == 2
+    key = frames["cell_keyframe_no_smoothing"]
+    assert key.payload[0] == 0 and int.from_bytes(key.payload[1:3], "little") == 1       # flags 0, one plane
+    rep = CellReplica(off.scene.layout, off.scene)
+    for name in ("cell_keyframe_no_smoothing", "cell_delta_no_smoothing"):
+        assert rep.apply(frames[name]).hash_ok
+    assert set(np.unique(rep.atlas)) <= {0, 255}

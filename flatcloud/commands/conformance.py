@@ -115,6 +115,9 @@ def vector_sequences() -> list[tuple[str, list[tuple[bytes, str]]]]:
             out.append((f"{bits} {method}", [item(n) for n in (f"welcome_cells_{bits}", f"cell_keyframe_{bits}",
                                                                 f"cell_delta_{bits}_{method}")]))
     out.append(("scene update", [item("welcome_cells_16bit"), item("cell_keyframe_16bit"), item("scene_update_cells")]))
+    out.append(("a restart inside a two-step delta", [item(n) for n in ("welcome_cells_8bit", "cell_keyframe_8bit", "cell_delta_8bit",
+                                                                         "scene_update_cells_restart", "cell_delta_8bit_restart_inside")]))
+    out.append(("smoothing off", [item(n) for n in ("welcome_cells_no_smoothing", "cell_keyframe_no_smoothing", "cell_delta_no_smoothing")]))
     for case in doc["refused"]:
         seq = [item("welcome_cells_8bit")] + ([item(case["after"])] if case["after"] else [])
         out.append((f"refused {case['name']}", [*seq, (bytes.fromhex(case["hex"]), "refused")]))

@@ -318,3 +318,20 @@ test('every refused vector is refused, and the replica keeps its last good atlas
     assert.equal(r.tick, tick, c.name);
   }
 });
+
+test('a restart inside a two-step delta, and a scene without the smoothing effect (flags 0, one plane)', () => {
+  const welcome = decode('welcome_cells_8bit');
+  const r = new CellReplica(welcome.scene.atlas, welcome.scene);
+  r.apply(decode('cell_keyframe_8bit'), 'keyframe');
+  r.apply(decode('cell_delta_8bit'), 'delta');
+  const update = decode('scene_update_cells_restart');
+  r.sceneUpdate(update.tick, update.scene);
+  const a = r.apply(decode('cell_delta_8bit_restart_inside'), 'delta');
+  assert.deepEqual([a.tick, a.hashOk], [10, true]);
+  const off = decode('welcome_cells_no_smoothing');
+  const s = new CellReplica(off.scene.atlas, off.scene);
+  const key = decode('cell_keyframe_no_smoothing');
+  assert.equal(key.payload[0], 0);
+  assert.equal(s.apply(key, 'keyframe').hashOk, true);
+  assert.equal(s.apply(decode('cell_delta_no_smoothing'), 'delta').hashOk, true);
+});
