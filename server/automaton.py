@@ -28,6 +28,13 @@ bit left and no act supply possible, growth is the identity (hum' = hum,
 cld' = cld, act' = 0), so the kernel flags whether any act' bit was produced
 and the host drops growth from later ticks until the state is loaded again.
 
+Supply and extinction make their draws in one of two forms
+(``FLATCLOUD_DRAWS``): a word's 32 draws as ``uint16`` vectors (the default,
+faster) or a cell at a time (``SCALAR_DRAWS``).  Every program is built and
+launched first in a child process (:meth:`flatcloud.server.opencl.Runtime.build`);
+where the vector build crashes its compiler, the scalar form is used and the
+fallback logged.  Same draws, same outcome.
+
 NumPy twin: :mod:`flatcloud.server.sim_twin` (``growth``, ``extinction``,
 ``supply``, ``wind``), tested bit for bit in tests/test_kernels.py.
 """
@@ -66,7 +73,8 @@ SUPPLY_VARIANT_ENV = "FLATCLOUD_SUPPLY"
 
 
 #: How the supply and extinction draws are computed, ``FLATCLOUD_DRAWS`` picks one: "vector" (a word's 32 draws
-#: as two uint16 vectors) or "scalar" (a cell at a time, loops not vectorised: what LLVM 14 on AVX-512 compiles).
+#: as two uint16 vectors) or "scalar" (a cell at a time, loops not vectorised: the fallback where a compiler
+#: crashes on the vectors, as LLVM 14's x86 back end was reported to on AVX-512).
 #: Unset, the vector form is used where the device's compiler survives it and the scalar form elsewhere.
 DRAWS_VARIANTS = ("vector", "scalar")
 DRAWS_VARIANT_ENV = "FLATCLOUD_DRAWS"
