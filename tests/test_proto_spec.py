@@ -70,3 +70,34 @@ def test_the_specs_smoothing_formulas_are_the_viewers_smoothing(kernel, r, frame
 
 def test_the_specs_example_total():
     assert Smoothing(1, 2, SmoothingKernel.GAUSSIAN).total_weight() == (1 + 1) * (1 + 2 + 1) ** 3 == 128
+
+
+def spec_limit(num: int, den: int, M: int = 10**6):
+    """proto/README.md's wind pseudocode ("Wind shifts"), line for line."""
+    from fractions import Fraction
+
+    if den <= M:
+        return Fraction(num, den)
+    p0, q0, p1, q1 = 0, 1, 1, 0
+    n, d = num, den
+    while True:
+        a = n // d
+        q2 = q0 + a * q1
+        if q2 > M:
+            break
+        p0, q0, p1, q1 = p1, q1, p0 + a * p1, q2
+        n, d = d, n - a * d
+    k = (M - q0) // q1
+    b1, b2 = Fraction(p0 + k * p1, q0 + k * q1), Fraction(p1, q1)
+    v = Fraction(num, den)
+    return b2 if abs(b2 - v) <= abs(b1 - v) else b1
+
+
+def test_the_specs_wind_speeds_are_the_servers():
+    from flatcloud.proto.wind import speed_fraction
+
+    rng = np.random.default_rng(3)
+    speeds = [0.5, -0.25, 1 / 3, 2.25, -7.75, 0.1, 1e-7, -1e-7, 123.456, 0.0, -0.0, 64.0]
+    speeds += [float(x) for x in rng.uniform(-64, 64, 5000)] + [float(x) for x in rng.uniform(-1e-5, 1e-5, 500)]
+    for v in speeds:
+        assert spec_limit(*v.as_integer_ratio()) == speed_fraction(v), v
