@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import pyopencl as cl
 
-from flatcloud.errors import Failure
+from flatcloud.errors import BadInput, Failure
 from flatcloud.server import build_guard
 
 log = logging.getLogger("flatcloud.server")
@@ -106,7 +106,13 @@ def all_devices() -> list[cl.Device]:
 def choose_device() -> DeviceChoice:
     """The device by the module's rule (``PYOPENCL_CTX`` obeyed), smoke-tested; DeviceUnusable when none works."""
     if os.environ.get("PYOPENCL_CTX"):
-        device = cl.create_some_context(interactive=False).devices[0]
+        try:
+            device = cl.create_some_context(interactive=False).devices[0]
+        except (RuntimeError, ValueError, cl.Error) as exc:
+            here = "; ".join(f"{i}:{j} {describe_device(d)}" for i, p in enumerate(cl.get_platforms())
+                             for j, d in enumerate(p.get_devices()))
+            raise BadInput(f"PYOPENCL_CTX={os.environ['PYOPENCL_CTX']!r} names no OpenCL device here ({exc}); "
+                           f"the devices are: {here or 'none'}") from None
         verdict = smoke_test(device)
         if not verdict.ok:
             raise DeviceUnusable(f"PYOPENCL_CTX={os.environ['PYOPENCL_CTX']} names {describe_device(device)}, "

@@ -258,3 +258,12 @@ def test_a_child_killed_from_outside_is_not_a_lasting_verdict_but_a_crash_is(fre
     assert not build_guard.probe(runtime.device, "crashed.cl", source, [], {"smoke": (8,)}).ok
     again = build_guard.probe(runtime.device, "crashed.cl", source, [], {"smoke": (8,)})
     assert not again.ok and again.cached and "SIGABRT" in again.detail
+
+
+def test_a_pyopencl_ctx_that_names_no_device_is_bad_input_in_one_line(tmp_path):
+    env = dict(os.environ, PYOPENCL_CTX="9:9", **{probes.CACHE_ENV: str(tmp_path / "verdicts")})
+    done = subprocess.run([sys.executable, "-m", "flatcloud", "sim", "--ticks", "1"], capture_output=True, text=True,
+                          env=env, timeout=300)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    (line,) = [ln for ln in done.stderr.splitlines() if ln.startswith("flatcloud: error:")]
+    assert "PYOPENCL_CTX='9:9' names no OpenCL device" in line and "0:0 " in line
