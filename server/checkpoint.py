@@ -286,6 +286,26 @@ def newest_valid(directory: str | Path, key: bytes | None = None) -> Checkpoint 
     return None
 
 
+def _check_key_kind(directory: str | Path, key: bytes | None) -> None:
+    """Refuse to start on checkpoints of the other kind: a run without a key would skip keyed checkpoints and
+    start over, and its own checkpoints would then prune them; a keyed run neither reads nor prunes unkeyed ones."""
+    kinds: dict[bytes, Path] = {}
+    for path in list_checkpoints(directory):
+        try:
+            with open(path, "rb") as f:
+                kinds.setdefault(f.read(8), path)
+        except OSError:
+            continue                     # unreadable: newest_valid says why when it gets there
+    if key is None and MAGIC_KEYED in kinds:
+        raise CheckpointError(f"{directory}: its checkpoints ({kinds[MAGIC_KEYED].name} and maybe more) were written with a "
+                              "checkpoint key; start with --checkpoint-key and the key file they were written with (without "
+                              "it they would be skipped, and this run's checkpoints would prune them)")
+    if key is not None and MAGIC in kinds:
+        raise CheckpointError(f"{directory}: {kinds[MAGIC].name} (and maybe more) was written without a checkpoint key, and "
+                              "a run with --checkpoint-key neither reads nor prunes such files; move the unkeyed checkpoints "
+                              f"out of {directory}, or start without the key")
+
+
 def same_scene(a: Scene, b: Scene) -> bool:
     """Equal contents; the source name does not count."""
     return scene_to_dict(a) == scene_to_dict(b)
@@ -297,6 +317,7 @@ def resume_point(directory: str | Path, scene: Scene, scene_was_given: bool, key
     A scene the user gave must be the one the run started from (or its current
     weather); otherwise :class:`CheckpointError` says how to resume or start fresh.
     """
+    _check_key_kind(directory, key)
     found = newest_valid(directory, key)
     if found is None or not scene_was_given:
         return found

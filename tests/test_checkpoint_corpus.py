@@ -280,3 +280,33 @@ def test_key_files_are_checked(tmp_path):
     key.write_bytes(b"short")
     with pytest.raises(CheckpointError, match="16..4096 bytes"):
         load_key(key)
+
+
+def test_a_keyless_start_on_keyed_checkpoints_is_refused_and_loses_nothing(tmp_path, capsys):
+    """Issue 19, item 4: a start without --checkpoint-key used to skip every keyed checkpoint, restart at tick 0 and
+    prune them all with its own; it is bad input now, naming the flag, and the files stay."""
+    keyfile = tmp_path / "key"
+    keyfile.write_bytes(os.urandom(32))
+    keyfile.chmod(0o600)
+    d = tmp_path / "ck"
+    assert main(["sim", "--ticks", "4", "--checkpoint", str(d), "--checkpoint-every", "2", "--checkpoint-key", str(keyfile)]) == 0
+    before = sorted(p.name for p in d.iterdir())
+    capsys.readouterr()
+    assert main(["sim", "--ticks", "4", "--resume", str(d), "--checkpoint", str(d), "--checkpoint-every", "2"]) == 2
+    assert "written with a checkpoint key; start with --checkpoint-key" in capsys.readouterr().err
+    assert sorted(p.name for p in d.iterdir()) == before
+    assert main(["sim", "--ticks", "2", "--resume", str(d), "--checkpoint-key", str(keyfile)]) == 0     # the key still resumes
+
+
+def test_a_keyed_start_on_unkeyed_checkpoints_is_refused_and_loses_nothing(tmp_path, capsys):
+    keyfile = tmp_path / "key"
+    keyfile.write_bytes(os.urandom(32))
+    keyfile.chmod(0o600)
+    d = tmp_path / "ck"
+    assert main(["sim", "--ticks", "4", "--checkpoint", str(d), "--checkpoint-every", "2"]) == 0
+    before = sorted(p.name for p in d.iterdir())
+    capsys.readouterr()
+    assert main(["sim", "--ticks", "4", "--resume", str(d), "--checkpoint", str(d), "--checkpoint-every", "2",
+                 "--checkpoint-key", str(keyfile)]) == 2
+    assert "written without a checkpoint key" in capsys.readouterr().err
+    assert sorted(p.name for p in d.iterdir()) == before
