@@ -141,3 +141,17 @@ def test_console_entry_point_runs_the_default_scene(tmp_path):
     assert proc.returncode == 0, proc.stderr
     with np.load(out) as f:
         assert f["atlas"].shape == default_scene().layout.shape
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["watch", "ws://[::1"], "ws://[::1: not a server address (Invalid IPv6 URL)"),
+    (["watch", "ws://127.0.0.1:99999"], "Port out of range"),
+    (["render", "ws://[::1", "--out", "x.png"], "not a server address"),
+    (["sim", "--ticks", "1", "--out", "/proc/flatcloud-x.npz"], "/proc/flatcloud-x.npz: --out "),
+])
+def test_more_bad_input_is_one_line_and_exit_2(argv, says, tmp_path, monkeypatch, capsys):
+    """Issue 19, item 9: these gave tracebacks (exit 1)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err

@@ -67,6 +67,13 @@ def writable(path: str | None, what: str) -> None:
         raise BadInput(f"{path}: {what} cannot be created: {parent} is not a directory")
     if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise BadInput(f"{path}: {what} is not writable here")
+    import tempfile
+
+    try:                                # access() says yes to root everywhere, /proc included: try it
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".flatcloud-probe-"):
+            pass
+    except OSError as exc:
+        raise BadInput(f"{path}: {what} cannot be written in {parent} ({exc.strerror})") from None
 
 
 def directory(path: str | None, what: str) -> None:
@@ -126,3 +133,24 @@ def grid_label(size) -> str:
     """``64³`` for a cube, ``256×256×32`` otherwise."""
     nx, ny, nz = size
     return f"{nx}³" if nx == ny == nz else f"{nx}×{ny}×{nz}"
+
+
+def server_urls(values) -> list[str]:
+    """Server addresses (each ws://HOST:PORT or wss://HOST:PORT; comma-separated lists are split), checked as URLs
+    before anything connects: BadInput names the first that is not one."""
+    from urllib.parse import urlsplit
+
+    from flatcloud.errors import BadInput
+
+    urls = [u for arg in ([values] if isinstance(values, str) else values) for u in arg.split(",") if u]
+    for u in urls:
+        if not u.startswith(("ws://", "wss://")):
+            raise BadInput(f"{u[:80]}: a server address is ws://HOST:PORT or wss://HOST:PORT")
+        try:
+            parts = urlsplit(u)
+            parts.port                  # a port that is not a number in range raises here
+        except ValueError as exc:
+            raise BadInput(f"{u[:80]}: not a server address ({exc})") from None
+        if not parts.hostname:
+            raise BadInput(f"{u[:80]}: a server address names a host: ws://HOST:PORT")
+    return urls

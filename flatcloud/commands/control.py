@@ -29,6 +29,9 @@ def run(args) -> int:
     from flatcloud.client.control import WeatherControl
     from flatcloud.client.watch import CONNECTION_ERRORS, unreachable
 
+    from flatcloud.commands.args import server_urls
+
+    server_urls(args.url)
     token = read_token(args.token_file)
     try:
         change = json.loads(args.change)

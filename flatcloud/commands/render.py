@@ -162,6 +162,7 @@ def run(args) -> int:
     src = args.source
     gl = None
     if src.startswith(("ws://", "wss://")):
+        a.server_urls(src)                      # every address a URL before a context is made
         if getattr(args, "smoothing_on", "gl") == "gl":        # cell-codec frames smoothed into the renderer's texture
             from flatcloud.client.gl_cell_replica import GLThread
 

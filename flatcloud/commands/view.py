@@ -23,6 +23,7 @@ def run(args) -> int:
     from flatcloud.client.window import run_window
     from flatcloud.files import check_image_path
 
+    a.server_urls(args.url)
     settings, size, background = settings_from(args), _size(args.size), background_from(args)
     check_view(size, args.slices or 1)
     if args.screenshot:

@@ -55,10 +55,7 @@ async def watch(args) -> int:
     if args.out and not args.out.endswith(".npz"):
         raise BadInput(f"{args.out}: state files are .npz")
     a.writable(args.out, "--out")
-    urls = [u for arg in args.url for u in arg.split(",") if u]
-    not_ws = [u for u in urls if not u.startswith(("ws://", "wss://"))]
-    if not_ws:
-        raise BadInput(f"{not_ws[0][:80]}: a server address is ws://HOST:PORT or wss://HOST:PORT")
+    urls = a.server_urls(args.url)
     viewer = StreamViewer(urls, args.name, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
     first = None
     updates = []
