@@ -377,6 +377,10 @@ def write_checkpoint(directory: str | Path, pipeline, epoch: int = 0, keep: int 
     return path
 
 
+#: atomic_write's temporary name for ckpt-TTTTTTTTTTTT.fcp: .ckpt-TTTTTTTTTTTT.<random>.tmp.fcp
+_TEMP_NAME = re.compile(r"^\.ckpt-\d{12}\..+\.tmp\.fcp$")
+
+
 class CheckpointWriter:
     """A checkpoint directory opened for writing: holds ``DIR/.lock`` (flock) until :meth:`close`."""
 
@@ -402,6 +406,18 @@ class CheckpointWriter:
             raise CheckpointError(f"{self.directory}: cannot lock {LOCK_NAME}: {exc.strerror}") from None
         os.ftruncate(self._fd, 0)
         os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+        self._remove_stale_temporaries()
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files a killed writer left (SIGKILL mid-write): with the lock held no write of ours is in flight."""
+        stale = [p for p in self.directory.iterdir() if _TEMP_NAME.match(p.name)]
+        for path in stale:
+            try:
+                path.unlink()
+            except OSError as exc:
+                log.warning("cannot remove stale temporary checkpoint %s: %s", path.name, exc.strerror)
+        if stale:
+            log.info("removed %d temporary checkpoint file(s) a killed run left in %s", len(stale), self.directory)
 
     def resume_point(self, scene: Scene, scene_was_given: bool) -> Checkpoint | None:
         """:func:`resume_point` under this writer's lock; later checkpoints carry the resumed run's base scene."""

@@ -310,3 +310,18 @@ def test_a_keyed_start_on_unkeyed_checkpoints_is_refused_and_loses_nothing(tmp_p
                  "--checkpoint-key", str(keyfile)]) == 2
     assert "written without a checkpoint key" in capsys.readouterr().err
     assert sorted(p.name for p in d.iterdir()) == before
+
+
+def test_temporary_files_a_killed_writer_left_are_removed_at_start(tmp_path):
+    """Issue 19, item 7: SIGKILL mid-write left .ckpt-*.tmp.fcp files that no restart removed."""
+    from flatcloud.server.checkpoint import CheckpointWriter
+
+    d = tmp_path / "ck"
+    d.mkdir()
+    stale = [d / ".ckpt-000000000100.a1b2c3.tmp.fcp", d / ".ckpt-000000000200.zz_9.tmp.fcp"]
+    kept = [d / "notes.txt", d / ".ckpt-000000000100.tmp", d / "ckpt-000000000100.fcp"]
+    for p in stale + kept:
+        p.write_bytes(b"x")
+    with CheckpointWriter(d):
+        assert not any(p.exists() for p in stale)
+        assert all(p.exists() for p in kept)

@@ -155,3 +155,10 @@ def test_more_bad_input_is_one_line_and_exit_2(argv, says, tmp_path, monkeypatch
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert says in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", [["serve"], ["relay", "--nats", "nats://127.0.0.1:4222"]])
+def test_max_viewers_of_zero_is_refused(command, capsys):
+    """Issue 19, item 12: --max-viewers 0 was accepted (a server no viewer can join)."""
+    assert main([*command, "--max-viewers", "0"]) == 2
+    assert "--max-viewers" in capsys.readouterr().err

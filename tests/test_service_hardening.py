@@ -168,7 +168,12 @@ def test_a_failed_checkpoint_is_logged_and_retried(tmp_path, caplog):
             ops = OpsServer(svc, "127.0.0.1", 0)
             await wait_for(lambda: svc.tick >= 3)
             os.rename(folder, moved)                 # the directory replaced by a file
-            folder.write_text("not a directory")
+            while True:
+                try:
+                    folder.write_text("not a directory")
+                    break
+                except IsADirectoryError:            # a checkpoint in flight made it again (atomic_write makes its folder)
+                    shutil.rmtree(folder)
             await wait_for(lambda: svc.stats.checkpoint_failures >= 2)
             degraded = ops.healthy()
             folder.unlink()

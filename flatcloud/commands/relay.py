@@ -15,7 +15,7 @@ def add_arguments(p) -> None:
     add_nats_arguments(p, required=True)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
     p.add_argument("--port", type=a.port, default=8766, help="port for viewers (default 8766; 0 picks a free one and logs it)")
-    p.add_argument("--max-viewers", type=a.integer(0, 1 << 20), default=limits.MAX_VIEWERS,
+    p.add_argument("--max-viewers", type=a.integer(1, 1 << 20), default=limits.MAX_VIEWERS,
                    help=f"viewers served at once (default {limits.MAX_VIEWERS})")
     p.add_argument("--max-per-ip", type=a.integer(1, 1 << 20), default=limits.MAX_PER_IP,
                    help=f"connections at once from one address (default {limits.MAX_PER_IP})")

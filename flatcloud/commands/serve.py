@@ -16,7 +16,7 @@ def add_arguments(p) -> None:
     p.add_argument("--zstd-level", type=a.integer(limits.MIN_ZSTD_LEVEL, limits.MAX_ZSTD_LEVEL), default=1,
                    help=f"zstd level of keyframes and deltas, {limits.MIN_ZSTD_LEVEL}..{limits.MAX_ZSTD_LEVEL} (default 1)")
     p.add_argument("--ticks", type=a.ticks, default=None, help="stop after this many ticks (default: run until SIGINT/SIGTERM)")
-    p.add_argument("--max-viewers", type=a.integer(0, 1 << 20), default=limits.MAX_VIEWERS,
+    p.add_argument("--max-viewers", type=a.integer(1, 1 << 20), default=limits.MAX_VIEWERS,
                    help=f"viewers served at once (default {limits.MAX_VIEWERS})")
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
     p.add_argument("--checkpoint-every", type=a.integer(1, a.MAX_TICKS), default=100,
