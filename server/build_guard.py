@@ -133,11 +133,6 @@ def probe(device, filename: str, source: str, options: list[str], launches: dict
 
 # -- the child's side -------------------------------------------------------------------------------------------
 
-def _build_message(exc: Exception) -> str:
-    """The compiler's first 'error:' line of a failed build (pyopencl puts the build log in the message)."""
-    return probes.last_words(str(exc), None)
-
-
 _contexts: dict = {}     # the worker's contexts, by (platform, device) index
 
 
@@ -147,24 +142,23 @@ def _probe_one(request: dict) -> dict:
     import numpy as np
     import pyopencl as cl
 
-    contexts = _contexts
     ident = request["identity"]
     where = (ident["platform_index"], ident["device_index"])
-    if where not in contexts:
+    if where not in _contexts:
         device = cl.get_platforms()[where[0]].get_devices()[where[1]]
         if device.name.strip() != ident["device"]:
             return {"ok": False, "detail": f"device {where[1]} of platform {where[0]} is {device.name.strip()!r}, "
                                            f"not {ident['device']!r}"}
         ctx = cl.Context([device])
-        contexts[where] = (ctx, cl.CommandQueue(ctx))
-    ctx, queue = contexts[where]
+        _contexts[where] = (ctx, cl.CommandQueue(ctx))
+    ctx, queue = _contexts[where]
     options, source = list(request["options"]), request["source"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", cl.CompilerWarning)
         try:
             program = cl.Program(ctx, source).build(options=options)
         except cl.Error as exc:
-            return {"ok": False, "detail": _build_message(exc)}
+            return {"ok": False, "detail": probes.last_words(str(exc), None)}    # pyopencl's message holds the build log
     probes.crash_if_injected(request, {o[2:].split("=", 1)[0] for o in options if o.startswith("-D")})
     buf = cl.Buffer(ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR,
                     hostbuf=np.zeros(max(int(request["probe_bytes"]), 64) // 4, np.uint32))

@@ -142,7 +142,7 @@ class DeviceSmoothing:
             )
             # the per-cell kernels are the fallback of the swar ones, should a compiler crash on those
             variants = [("swar", {**window, **fast}), ("cell", window)] if fast else [("cell", window)]
-            chosen, self.kernels = self._build(variants, sm.history)
+            chosen, self.kernels = self._build(variants)
             if chosen == "cell":
                 self.lanes = 1
             self.ring_len, self.spread = sm.history, sm.spread
@@ -153,11 +153,11 @@ class DeviceSmoothing:
             self.sums = (rt.buffer(self.cells * sum_size), rt.buffer(self.cells * sum_size))
             self.log.stage("smoothing")
         else:
-            self.kernels = self._build([("bits", atlas_defines)], 1)[1]
+            self.kernels = self._build([("bits", atlas_defines)])[1]
         self.log.stage("atlas")
         self.log.stage("density")
 
-    def _build(self, variants: list, ring_len: int) -> tuple[str, dict[str, cl.Kernel]]:
+    def _build(self, variants: list) -> tuple[str, dict[str, cl.Kernel]]:
         """smoothing.cl in the first of ``variants`` whose build survives, launched first over the grid."""
         nz, ny, nx = self.shape
         cells = (nx, ny, nz)
@@ -172,6 +172,7 @@ class DeviceSmoothing:
             if self.lanes > 1:
                 launches["smooth_t_swar"] = (nx // self.lanes, ny, nz)
         atlas_bytes = int(np.prod(self.layout.shape)) * self.layout.dtype.itemsize
+        ring_len = 1 if self.window is None else self.window.history
         probe_bytes = max(self.plane_bytes * ring_len, 4 * self.cells, atlas_bytes) + 4096
         return self.rt.build("smoothing.cl", variants, launches, probe_bytes)
 

@@ -24,19 +24,19 @@ def _line(label: str, text: str) -> None:
 
 
 def run(args) -> int:
-    from flatcloud import probes as build_guard
+    from flatcloud import probes
     from flatcloud.server.scene import load_scene
 
     scene = load_scene(args.scene)          # a bad scene is bad input before anything is probed
-    cpu = build_guard.host_cpu()
+    cpu = probes.host_cpu()
     print("host")
     _line("cpu", f"{cpu['model'] or cpu['machine']} (vendor {cpu['vendor'] or '?'}, family/model {cpu['family'] or '?'})")
-    _line("vector", build_guard.vector_features(cpu["flags"]))
-    _line("guard", "on: programs are built and launched once in a child process first" if build_guard.guard_enabled()
-          else f"off ({build_guard.GUARD_ENV}=0): programs are built in this process")
-    _line("verdicts", str(build_guard.cache_dir()))
-    if os.environ.get(build_guard.FAULT_ENV):
-        _line("faults", f"{build_guard.FAULT_ENV}={os.environ[build_guard.FAULT_ENV]} (injected crashes)")
+    _line("vector", probes.vector_features(cpu["flags"]))
+    _line("guard", "on: programs are built and launched once in a child process first" if probes.guard_enabled()
+          else f"off ({probes.GUARD_ENV}=0): programs are built in this process")
+    _line("verdicts", str(probes.cache_dir()))
+    if os.environ.get(probes.FAULT_ENV):
+        _line("faults", f"{probes.FAULT_ENV}={os.environ[probes.FAULT_ENV]} (injected crashes)")
     ok = _opencl(scene)
     if not args.no_gl:
         ok = _opengl() and ok
@@ -46,7 +46,7 @@ def run(args) -> int:
 def _opencl(scene) -> bool:
     import pyopencl as cl
 
-    from flatcloud.server import build_guard, opencl
+    from flatcloud.server import opencl
 
     print("opencl")
     try:
@@ -68,10 +68,10 @@ def _opencl(scene) -> bool:
         _line("chosen", f"none: {exc}")
         return False
     _line("chosen", f"{opencl.describe_device(choice.device)}, driver {choice.device.driver_version.strip()}: {choice.reason}")
-    return _programs(scene, opencl.Runtime.create(choice.device), build_guard)
+    return _programs(scene, opencl.Runtime.create(choice.device))
 
 
-def _programs(scene, rt, build_guard) -> bool:
+def _programs(scene, rt) -> bool:
     from flatcloud.server.automaton import draws_variants
     from flatcloud.server.pipeline import Pipeline
 
