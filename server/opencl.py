@@ -41,6 +41,7 @@ import numpy as np
 import pyopencl as cl
 
 from flatcloud.errors import BadInput, Failure
+from flatcloud import probes
 from flatcloud.server import build_guard
 
 log = logging.getLogger("flatcloud.server")
@@ -211,7 +212,12 @@ class Runtime:
             if key not in self._programs:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", cl.CompilerWarning)
-                    self._programs[key] = cl.Program(self.ctx, kernel_source(filename)).build(options=options)
+                    try:
+                        self._programs[key] = cl.Program(self.ctx, kernel_source(filename)).build(options=options)
+                    except cl.Error as exc:     # a refusal, not a crash (with the guard off, the first time it shows)
+                        failures.append(f"{filename}{f' ({variant})' if variant else ''}: "
+                                        f"{probes.last_words(str(exc), None)}")
+                        continue
             if failures:
                 cpu = build_guard.host_cpu()
                 note = (f"{filename}: using the {variant} variant on {describe_device(self.device)} "

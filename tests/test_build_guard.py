@@ -267,3 +267,14 @@ def test_a_pyopencl_ctx_that_names_no_device_is_bad_input_in_one_line(tmp_path):
     assert done.returncode == 2 and "Traceback" not in done.stderr
     (line,) = [ln for ln in done.stderr.splitlines() if ln.startswith("flatcloud: error:")]
     assert "PYOPENCL_CTX='9:9' names no OpenCL device" in line and "0:0 " in line
+
+
+def test_with_the_guard_off_a_refused_build_is_still_one_line(fresh, monkeypatch):
+    """FLATCLOUD_BUILD_GUARD=0 builds in this process: a compiler's refusal (not a crash) fails that variant too,
+    and the last one refused is DeviceUnusable in one line, not pyopencl's traceback."""
+    monkeypatch.setenv(probes.GUARD_ENV, "0")
+    rt = fresh()
+    broken = {"NX": "(", "NY": 2, "NZ": 2, "NXW": 1, "LAST_MASK": "0xffffffffu"}      # NX is not an expression
+    with pytest.raises(DeviceUnusable) as err:
+        rt.kernels("automaton.cl", broken, {"wind": (1, 2, 2)})
+    assert "\n" not in str(err.value) and "cannot build automaton.cl" in str(err.value) and "the build failed" in str(err.value)
