@@ -143,8 +143,8 @@ class CellReplica:
         history, nx = _copy_history(self.history), self.layout.nx
         for s in steps:
             if s.restart:
-                history = SmoothingHistory(s.rule.smoothing, bitplanes.unpack(s.base, nx), s.tick)
-            history.push(bitplanes.unpack(s.plane, nx), s.tick + 1)
+                history = SmoothingHistory(s.rule.smoothing, s.base, s.tick, nx)
+            history.push(s.plane, s.tick + 1)
         return history
 
     def changed_tiles(self, atlas: np.ndarray) -> tuple[int, ...]:

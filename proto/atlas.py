@@ -70,6 +70,14 @@ class AtlasLayout:
         padded[: self.nz] = volume
         return padded.reshape(self.rows, self.cols, self.ny, self.nx).transpose(0, 2, 1, 3).reshape(self.shape)
 
+    def place(self, atlas: np.ndarray, z0: int, layers: np.ndarray) -> None:
+        """Write slices z0.. of a volume (``layers``, shape (n, ny, nx)) into their tiles of ``atlas``."""
+        if atlas.shape != self.shape or layers.shape[1:] != (self.ny, self.nx) or not 0 <= z0 <= self.nz - len(layers):
+            raise ValueError(f"slices {z0}..{z0 + len(layers)} {layers.shape[1:]} do not fit layout {self.nx}x{self.ny}x{self.nz}")
+        for i, layer in enumerate(layers):
+            r, c = self.tile_origin(z0 + i)
+            atlas[r:r + self.ny, c:c + self.nx] = layer
+
     def unpack(self, atlas: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`pack`: the ``(nz, ny, nx)`` volume held by an atlas."""
         if atlas.shape != self.shape:

@@ -45,6 +45,12 @@ def unpack(words: np.ndarray, nx: int) -> np.ndarray:
     return bits[..., :nx].astype(bool)
 
 
+def unpack_bytes(words: np.ndarray, nx: int) -> np.ndarray:
+    """(nz, ny, nxw) uint32 → (nz, ny, nx) uint8 0/1, a view of one unpacked buffer (no copy made to cut the padding)."""
+    bits = np.unpackbits(np.ascontiguousarray(words, dtype="<u4").view(np.uint8), axis=-1, bitorder="little")
+    return bits[..., :nx]
+
+
 def padding_clear(words: np.ndarray, nx: int) -> bool:
     """True when every padding bit (past nx in the last word of each row) is 0."""
     return not (np.asarray(words)[..., -1] & np.uint32(~last_word_mask(nx) & 0xFFFFFFFF)).any()

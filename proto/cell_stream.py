@@ -26,10 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flatcloud.proto import bitplanes
 from flatcloud.proto.cells import CellKeyframe, SpreadState, keyframe_planes
 from flatcloud.proto.messages import CellSettings
-from flatcloud.proto.smoothing import Smoothing, SmoothingHistory, SmoothingKernel, smoothing_sums
+from flatcloud.proto.smoothing import Smoothing, SmoothingHistory, SmoothingKernel
 from flatcloud.proto.wind import layer_fractions, shifts_for
 
 
@@ -115,9 +114,9 @@ def keyframe_window(rule: StepRule, restart_tick: int, tick: int) -> tuple[list[
 
 
 def history_from_keyframe(rule: StepRule, key: CellKeyframe, tick: int, nx: int) -> SmoothingHistory:
-    """The viewer's smoothing history at ``tick`` from a decoded cell keyframe (planes newest first)."""
-    planes = [bitplanes.unpack(p, nx) for p in key.planes]
-    history = SmoothingHistory(None, planes[0], tick)          # filled in below; no sums computed twice
+    """The viewer's smoothing history at ``tick`` from a decoded cell keyframe (planes newest first, kept packed)."""
+    planes = list(key.planes)
+    history = SmoothingHistory(None, planes[0], tick, nx)          # filled in below; no sums computed twice
     history.smoothing = rule.smoothing
     keep = 1 if rule.smoothing is None else rule.smoothing.history
     padded = planes[:keep] + [planes[-1]] * max(0, keep - len(planes))    # planes past the window are never read
@@ -128,8 +127,8 @@ def history_from_keyframe(rule: StepRule, key: CellKeyframe, tick: int, nx: int)
     if rule.spread > 1:
         assert state is not None and rule.smoothing is not None
         f = rule.smoothing.frames
-        history.snapshots = [smoothing_sums(planes[state.older_age:state.older_age + f], rule.smoothing),
-                             smoothing_sums(planes[state.newer_age:state.newer_age + f], rule.smoothing)]
+        history.snapshots = [history.snapshot_of(planes[state.older_age:state.older_age + f]),
+                             history.snapshot_of(planes[state.newer_age:state.newer_age + f])]
         history.published_tick = tick - state.published_age
         # a running job started after the restart; without one, no job may start at or before `tick`
         history.restart_tick = tick if state.job_age is None else tick - state.job_age - 1

@@ -174,8 +174,8 @@ class _Reader:
             raise CellCodecError(f"{self.what}: {len(self.data) - self.pos} bytes of trailing data")
 
 
-def _checked_decompress(frame: bytes, low: int, high: int, what: str) -> bytes:
-    """Decompress one zstd frame whose declared content size must be in [low, high]; checked first."""
+def _declared_size(frame: bytes, low: int, high: int, what: str) -> int:
+    """The content size one zstd frame declares, refused unless in [low, high] (read from its header only)."""
     try:
         declared = zstandard.frame_content_size(frame)
     except zstandard.ZstdError:
@@ -185,6 +185,12 @@ def _checked_decompress(frame: bytes, low: int, high: int, what: str) -> bytes:
     if not low <= declared <= high:
         code = ErrorCode.TOO_LARGE if declared > high else ErrorCode.BAD_FRAME
         raise CellCodecError(f"{what} declares {declared} bytes, the grid allows {low}..{high}", code)
+    return declared
+
+
+def _checked_decompress(frame: bytes, low: int, high: int, what: str) -> bytes:
+    """Decompress one zstd frame whose declared content size must be in [low, high]; checked first."""
+    declared = _declared_size(frame, low, high, what)
     try:
         raw = zstandard.ZstdDecompressor().decompress(frame, max_output_size=declared, allow_extra_data=False)
     except zstandard.ZstdError as exc:
@@ -192,6 +198,72 @@ def _checked_decompress(frame: bytes, low: int, high: int, what: str) -> bytes:
     if len(raw) != declared:
         raise CellCodecError(f"{what} decompressed to {len(raw)} bytes, it declares {declared}")
     return raw
+
+
+#: Compressed bytes of a stream fed to zstd at a time.  A zstd block yields at most 128 KiB and takes at least
+#: 4 bytes, so no piece decompresses to more than 4 MiB: what bounds a decoder's scratch for a stream of any
+#: count (proto/README.md, "Viewer memory").
+STREAM_PIECE_BYTES = 128
+
+
+def _decompressed_pieces(frame: bytes, low: int, high: int, what: str):
+    """The content of one zstd frame (declared size in [low, high], checked first) a bounded piece at a time;
+    a frame that ends short of the payload (trailing data) or holds other than its declared size is refused."""
+    declared = _declared_size(frame, low, high, what)
+    d = zstandard.ZstdDecompressor().decompressobj()
+    got = fed = 0
+    try:
+        while fed < len(frame) and not d.eof:
+            piece = d.decompress(frame[fed:fed + STREAM_PIECE_BYTES])
+            fed += STREAM_PIECE_BYTES
+            got += len(piece)
+            if got > declared:
+                raise CellCodecError(f"{what} decompresses past the {declared} bytes it declares")
+            if piece:
+                yield piece
+    except zstandard.ZstdError as exc:
+        raise CellCodecError(f"{what}: corrupt zstd data ({exc})") from None
+    if not d.eof:
+        raise CellCodecError(f"{what}: zstd frame cut short")
+    if d.unused_data or fed < len(frame):
+        raise CellCodecError(f"{what}: trailing bytes after its zstd frame")
+    if got != declared:
+        raise CellCodecError(f"{what} decompressed to {got} bytes, it declares {declared}")
+
+
+#: Values of a stream parsed at a time (each costs a few dozen bytes of scratch while parsed).
+STREAM_CHUNK_VALUES = 1 << 16
+
+
+def _stream_values(frame: bytes, count: int, limit: int, what: str):
+    """Exactly ``count`` canonical varints each < ``limit`` from one zstd frame, as int64 arrays of at most
+    STREAM_CHUNK_VALUES values: never more than one chunk of them (and one piece of bytes) in memory."""
+    width = _max_varint_bytes(limit)
+    take = max(STREAM_CHUNK_VALUES, width)      # bytes parsed at a time: each holds a terminator, or is refused
+    buf, seen, done = bytearray(), 0, False
+    pieces = _decompressed_pieces(frame, count, count * width, what)
+    while not done:
+        for piece in pieces:
+            buf += piece
+            if len(buf) >= take:
+                break
+        else:
+            done = True
+        while len(buf) >= take or (done and buf):
+            data = bytes(buf[:take])
+            ends = np.flatnonzero(np.frombuffer(data, dtype=np.uint8) < 0x80)
+            cut = int(ends[-1]) + 1 if len(ends) else 0
+            if len(data) - cut >= width:
+                raise CellCodecError(f"{what}: a number longer than {width} bytes, the most the grid allows")
+            if not cut:
+                raise CellCodecError(f"{what}: ends inside a number")
+            del buf[:cut]
+            seen += len(ends)
+            if seen > count:
+                raise CellCodecError(f"{what}: holds more than the {count} numbers it states")
+            yield _parse_varints(data[:cut], len(ends), limit, what)
+    if seen != count:
+        raise CellCodecError(f"{what}: holds {seen} complete numbers, expected {count}")
 
 
 def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray) -> bytes:
@@ -202,28 +274,115 @@ def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray) -> by
     return _U32.pack(len(v)) + _U32.pack(len(frame)) + frame
 
 
-def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = None) -> np.ndarray:
+def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = None):
     """A strictly increasing sequence of values < ``universe`` (positions), or with ``total``
-    given, ``count`` raw non-negative values whose sum is at most ``total`` (runs)."""
+    given, ``count`` raw non-negative values whose sum is at most ``total`` (runs): int64 arrays of
+    consecutive values, a chunk at a time (the header is read, and checked, before the first)."""
     count = r.u32(f"{what} count")
     bound = universe if total is None else total + 1
     max_count = universe if total is None else 2 * universe
     if count > max_count:
         raise CellCodecError(f"{what}: {count} entries, the grid has room for at most {max_count}", ErrorCode.TOO_LARGE)
     if count == 0:
-        return np.zeros(0, dtype=np.int64)
+        return iter(())
     frame_bytes = r.u32(f"{what} frame size")
-    frame = r.take(frame_bytes, f"{what} frame")
-    raw = _checked_decompress(bytes(frame), count, count * _max_varint_bytes(bound), what)
-    values = _parse_varints(raw, count, bound, what)
-    if total is not None:
-        if int(values.sum()) > total:
-            raise CellCodecError(f"{what}: runs cover {int(values.sum())} cells, the grid has {total}")
-        return values
-    positions = np.cumsum(values + 1) - 1
-    if positions[-1] >= universe:
-        raise CellCodecError(f"{what}: position {int(positions[-1])} lies outside the {universe} cells it numbers")
-    return positions
+    frame = bytes(r.take(frame_bytes, f"{what} frame"))
+    _declared_size(frame, count, count * _max_varint_bytes(bound), what)
+
+    def chunks():
+        last, covered = -1, 0
+        for values in _stream_values(frame, count, bound, what):
+            if total is not None:
+                covered += int(values.sum())
+                if covered > total:
+                    raise CellCodecError(f"{what}: runs cover {covered} cells, the grid has {total}")
+                yield values
+                continue
+            positions = np.cumsum(values + 1) + last
+            last = int(positions[-1])
+            if last >= universe:
+                raise CellCodecError(f"{what}: position {last} lies outside the {universe} cells it numbers")
+            yield positions
+    return chunks()
+
+
+# -- changes on packed words ------------------------------------------------------------
+# A delta's changed cells are applied to the packed plane a chunk at a time: the scratch is the chunk's, never
+# one byte per cell of the grid.
+
+def _flip_cells(words: np.ndarray, cells_: np.ndarray, nx: int) -> None:
+    """XOR the (distinct, increasing) flat cell indices ``cells_`` into the packed plane ``words`` (flat)."""
+    nxw = bitplanes.words_per_row(nx)
+    row, i = np.divmod(cells_, nx)
+    w = row * nxw + (i >> 5)
+    bits = np.left_shift(np.uint32(1), (i & 31).astype(np.uint32))
+    first = np.flatnonzero(np.concatenate(([True], w[1:] != w[:-1])))
+    words[w[first]] ^= np.bitwise_or.reduceat(bits, first)
+
+
+def _valid_bits(nx: int) -> np.ndarray:
+    """The bits of a row's words that hold cells (the last word's padding excluded)."""
+    out = np.full(bitplanes.words_per_row(nx), 0xFFFFFFFF, dtype=np.uint32)
+    out[-1] = bitplanes.last_word_mask(nx)
+    return out
+
+
+_BYTE_COUNT = np.array([bin(v).count("1") for v in range(256)], dtype=np.int64)
+#: _NTH_BIT[v, n]: the index of the n-th (0-based) set bit of the byte v.
+_NTH_BIT = np.array([[([b for b in range(8) if v >> b & 1] + [0] * 8)[n] for n in range(8)] for v in range(256)],
+                    dtype=np.int64)
+
+
+def _ranked_cells(words: np.ndarray, counts: np.ndarray, ranks: np.ndarray, nx: int) -> np.ndarray:
+    """Flat cell indices of the set bits of rank ``ranks`` (increasing) in ``words``, whose running
+    ``counts`` of set bits (inclusive, int64) are given: the word by search, then its byte and bit by table."""
+    nxw = bitplanes.words_per_row(nx)
+    w = np.searchsorted(counts, ranks, side="right")
+    k = ranks - (counts[w] - np.bitwise_count(words[w]).astype(np.int64))       # rank among the word's bits
+    octets = np.ascontiguousarray(words[w], dtype="<u4").view(np.uint8).reshape(-1, 4)     # bits 0-7 first
+    sums = np.cumsum(_BYTE_COUNT[octets], axis=1)
+    byte = (sums <= k[:, None]).sum(axis=1)
+    rows = np.arange(len(ranks))
+    k -= sums[rows, byte] - _BYTE_COUNT[octets[rows, byte]]
+    bit = 8 * byte + _NTH_BIT[octets[rows, byte], k]
+    return (w // nxw) * nx + (w % nxw) * 32 + bit
+
+
+def _flip_runs(words: np.ndarray, r: _Reader, shape: tuple[int, int, int]) -> None:
+    """XOR the one-runs of a RUNS stream into ``words`` (flat).  Each run's two edges toggle a bit of a packed
+    marker plane; the running XOR of the markers (within each word by shifts, across words by the words'
+    parities) is the change: scratch of two planes, whatever the runs."""
+    nz, ny, nx = shape
+    cells_ = nz * ny * nx
+    marks = np.zeros_like(words)
+    p, n, parity = 0, 0, 0              # next cell, values read, whether a one-run comes next
+    for values in _decode_stream(r, cells_, "cell delta runs", total=cells_):
+        ones = (np.arange(len(values)) + parity) % 2 == 1
+        lengths = values + ones                                         # one-runs are sent minus 1
+        ends = p + np.cumsum(lengths)
+        if int(ends[-1]) > cells_:
+            raise CellCodecError(f"cell delta runs cover {int(ends[-1])} cells, the grid has {cells_}")
+        edges = np.empty(2 * int(ones.sum()), dtype=np.int64)       # start < end <= the next start: in order
+        edges[0::2], edges[1::2] = (ends - lengths)[ones], ends[ones]
+        twice = np.zeros(len(edges), dtype=bool)                    # an end that is the next start toggles nothing
+        same = edges[1:] == edges[:-1]
+        twice[1:] |= same
+        twice[:-1] |= same
+        edges = edges[~twice & (edges < cells_)]
+        if len(edges):
+            _flip_cells(marks, edges, nx)
+        p, n, parity = int(ends[-1]), n + len(values), (parity + len(values)) % 2
+    if n % 2:
+        raise CellCodecError(f"cell delta runs: {n} run lengths, expected zero-run/one-run pairs")
+    for shift in (1, 2, 4, 8, 16):                  # bit b: the XOR of the word's marks up to b
+        marks ^= marks << np.uint32(shift)
+    odd = (marks >> np.uint32(31)).astype(np.uint8)     # each word's parity; padding bits carry no marks
+    carry = np.bitwise_xor.accumulate(odd) ^ odd         # the XOR of every mark before the word
+    marks[carry == 1] ^= np.uint32(0xFFFFFFFF)
+    del odd, carry
+    rows = marks.reshape(nz * ny, -1)
+    rows[:, -1] &= np.uint32(bitplanes.last_word_mask(nx))
+    words ^= marks
 
 
 # -- cell deltas -----------------------------------------------------------------------
@@ -337,41 +496,29 @@ def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np
             raise CellCodecError(f"cell delta xor plane sets padding bits past x = {nx}")
         r.end()
         return shifted_base ^ changes
+    out = shifted_base.copy()
+    flat = out.reshape(-1)
     if method is Method.POSITIONS:
-        pos = _decode_stream(r, cells, "cell delta positions")
+        for pos in _decode_stream(r, cells, "cell delta positions"):
+            _flip_cells(flat, pos, nx)
         r.end()
-        flat = bitplanes.unpack(shifted_base, nx).ravel()
-        flat[pos] ^= True
     elif method is Method.RUNS:
-        runs = _decode_stream(r, cells, "cell delta runs", total=cells)
+        _flip_runs(flat, r, (nz, ny, nx))
         r.end()
-        if len(runs) % 2:
-            raise CellCodecError(f"cell delta runs: {len(runs)} run lengths, expected zero-run/one-run pairs")
-        lengths = runs.copy()
-        lengths[1::2] += 1
-        if int(lengths.sum()) > cells:
-            raise CellCodecError(f"cell delta runs cover {int(lengths.sum())} cells, the grid has {cells}")
-        flat = bitplanes.unpack(shifted_base, nx).ravel()
-        if len(lengths):
-            ones = lengths[1::2]
-            starts = np.cumsum(lengths)[0::2]                 # each one-run starts where its zero-run ends
-            first = np.cumsum(ones) - ones                    # index of each run's first flip among all flips
-            flat[np.arange(int(ones.sum())) + np.repeat(starts - first, ones)] ^= True
     else:
-        flat = bitplanes.unpack(shifted_base, nx).ravel()
-        set_cells = np.flatnonzero(flat)
-        deaths = _decode_stream(r, len(set_cells), "cell delta deaths")
-        clear = cells - len(set_cells)
-        births = _decode_stream(r, clear, "cell delta births")
+        # deaths and births are ranks among the shifted base's set and clear cells, found in its packed words
+        base = shifted_base.reshape(-1)
+        clear_words = ~base & np.tile(_valid_bits(nx), nz * ny)
+        set_counts = np.cumsum(np.bitwise_count(base), dtype=np.int64)
+        set_cells = int(set_counts[-1]) if len(set_counts) else 0
+        for ranks in _decode_stream(r, set_cells, "cell delta deaths"):
+            _flip_cells(flat, _ranked_cells(base, set_counts, ranks, nx), nx)
+        del set_counts
+        clear_counts = np.cumsum(np.bitwise_count(clear_words), dtype=np.int64)
+        for ranks in _decode_stream(r, cells - set_cells, "cell delta births"):
+            _flip_cells(flat, _ranked_cells(clear_words, clear_counts, ranks, nx), nx)
         r.end()
-        born = births
-        if len(born):
-            # the n-th clear cell: n plus the set cells before it (searchsorted over the clear ranks of set cells)
-            set_rank = set_cells - np.arange(len(set_cells))          # clear cells before each set cell
-            born = births + np.searchsorted(set_rank, births, side="right")
-        flat[set_cells[deaths]] = False
-        flat[born] = True
-    return bitplanes.pack(flat.reshape(nz, ny, nx))
+    return out
 
 
 def apply_delta(plane: np.ndarray, shape: Shape, shifts: Sequence[int], payload: bytes) -> np.ndarray:

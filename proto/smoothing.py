@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flatcloud.proto import bitplanes
 from flatcloud.proto.atlas import AtlasLayout
 
 
@@ -146,7 +147,7 @@ def _last_axis_pass(s: np.ndarray, out: np.ndarray, weights: np.ndarray) -> np.n
     return out
 
 
-def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
+def smoothing_sums(history, smoothing: Smoothing, nx: int | None = None) -> np.ndarray:
     """Integer space-time weighted sum of cld; ``history`` is newest first, ``frames`` long.
 
     Separable: the temporal sum, then x, y and z passes, each with zero outside
@@ -154,18 +155,39 @@ def smoothing_sums(history, smoothing: Smoothing) -> np.ndarray:
     ``kernels/smoothing.cl``).  Weights are integers so the device matches
     exactly; every partial sum is at most the window's total weight, so the
     passes run in the narrowest integer type that holds it (as the device's
-    sums do) and the result is returned as uint32.
+    sums do) and the result is returned as uint32.  Planes are 0/1 fields
+    ``(nz, ny, nx)``, or packed words (proto/bitplanes.py) when ``nx`` is given.
     """
-    return narrow_sums(history, smoothing).astype(np.uint32, copy=False)
+    return narrow_sums(history, smoothing, nx).astype(np.uint32, copy=False)
 
 
-def narrow_sums(history, smoothing: Smoothing) -> np.ndarray:
-    """:func:`smoothing_sums` in the narrowest type that holds them (:func:`sums_dtype`), as the passes leave them."""
+#: Cells one slab of the smoothing works on at a time (plus its halo of ``radius`` layers each side): what
+#: bounds the smoothing's scratch memory, whatever the grid (proto/README.md, "Viewer memory").
+SLAB_CELLS = 1 << 21
+
+
+def slabs(shape: tuple[int, int, int], radius: int) -> list[tuple[int, int]]:
+    """The z ranges [z0, z1) the smoothing of a grid of ``shape`` runs in: at least 2·radius layers each (so
+    the halo at most doubles a slab's work) and about SLAB_CELLS cells; one slab when the grid is small."""
+    nz, ny, nx = shape
+    layers = max(1, 2 * radius, SLAB_CELLS // max(1, ny * nx))
+    return [(z0, min(nz, z0 + layers)) for z0 in range(0, nz, layers)]
+
+
+def _layers(plane, nx: int | None, lo: int, hi: int) -> np.ndarray:
+    """Layers lo..hi of a cld plane as 0/1 bytes: a 0/1 field's own, or packed words (``nx`` given) unpacked."""
+    a = np.asarray(plane)[lo:hi]
+    if nx is not None:
+        return bitplanes.unpack_bytes(a, nx)
+    return a.view(np.uint8) if a.dtype == np.bool_ else a.astype(np.uint8, copy=False)
+
+
+def _window_sums(planes, smoothing: Smoothing, dtype: np.dtype, nx: int | None, lo: int, hi: int) -> np.ndarray:
+    """The smoothing sums of layers lo..hi, the grid's edges being zero (only layers a halo away are exact)."""
     wt, ws = smoothing.temporal_weights(), smoothing.spatial_weights()
-    dtype = sums_dtype(smoothing.total_weight())
     s = None
-    for w, cld in zip(wt, history):
-        plane = np.asarray(cld).view(np.uint8) if np.asarray(cld).dtype == np.bool_ else np.asarray(cld, dtype=np.uint8)
+    for w, cld in zip(wt, planes):
+        plane = _layers(cld, nx, lo, hi)
         if s is None:           # the first plane starts the sums (no zeros to add to)
             s = np.multiply(plane, dtype.type(w), dtype=dtype)
         elif w == 1:
@@ -177,6 +199,42 @@ def narrow_sums(history, smoothing: Smoothing) -> np.ndarray:
     for axis in (_X, _Y, _Z):
         s = _axis_pass(s, axis, ws)
     return s
+
+
+def _grid_of(plane, nx: int | None) -> tuple[int, int, int]:
+    a = np.asarray(plane)
+    return (a.shape[0], a.shape[1], nx if nx is not None else a.shape[2])
+
+
+def iter_sums(history, smoothing: Smoothing, nx: int | None = None):
+    """(z0, z1, sums of layers z0..z1) of :func:`narrow_sums`, a slab at a time (:func:`slabs`)."""
+    planes = list(history)[: smoothing.frames]
+    if not planes:
+        raise ValueError("the smoothing sums need at least one cld plane")
+    shape = _grid_of(planes[0], nx)
+    dtype, r = sums_dtype(smoothing.total_weight()), smoothing.radius
+    for z0, z1 in slabs(shape, r):
+        lo, hi = max(0, z0 - r), min(shape[0], z1 + r)
+        s = _window_sums(planes, smoothing, dtype, nx, lo, hi)
+        yield z0, z1, (s if (lo, hi) == (z0, z1) else s[z0 - lo: z1 - lo])
+        del s                               # before the next slab's sums: one slab's scratch at a time
+
+
+def narrow_sums(history, smoothing: Smoothing, nx: int | None = None, dtype: np.dtype | None = None) -> np.ndarray:
+    """:func:`smoothing_sums` in the narrowest type that holds them (:func:`sums_dtype`), as the passes leave them,
+    or in ``dtype`` (one wide enough), written a slab at a time: no second volume of sums to convert them."""
+    parts = iter_sums(history, smoothing, nx)
+    z0, z1, s = next(parts)
+    nz = _grid_of(next(iter(history)), nx)[0]
+    if z1 == nz:
+        return s if dtype is None else s.astype(dtype, copy=False)      # one slab: the sums themselves
+    out = np.empty((nz,) + s.shape[1:], s.dtype if dtype is None else dtype)
+    out[z0:z1] = s
+    del s
+    for z0, z1, s in parts:
+        out[z0:z1] = s
+        del s
+    return out
 
 
 #: Largest total weight quantised through a lookup table (one entry per possible sum) instead of 64-bit arithmetic.
@@ -232,13 +290,16 @@ class SmoothingHistory:
     ``smoothing`` None means the scene does not smooth: the atlas is the cld
     bit-plane itself (0 or max).  Feed it the cld plane of every tick with
     :meth:`push`; a smoothing change restarts it (:meth:`restart`), on the
-    server and on a viewer at the same tick.
+    server and on a viewer at the same tick.  Planes are 0/1 fields, or with
+    ``nx`` given packed words (proto/bitplanes.py): a viewer keeps them packed,
+    32 cells a word, and unpacks a slab at a time while it smooths.
     """
 
-    def __init__(self, smoothing: Smoothing | None, cld: np.ndarray, tick: int) -> None:
+    def __init__(self, smoothing: Smoothing | None, cld: np.ndarray, tick: int, nx: int | None = None) -> None:
         self.smoothing = smoothing
+        self.nx = nx
         self.history: deque[np.ndarray] = deque()     # cld planes, newest first
-        self.snapshots: list[np.ndarray] | None = None   # spread only: [older, newer] finished sums
+        self.snapshots: list[np.ndarray] | None = None   # spread only: [older, newer] finished sums (snapshot_of)
         self.tick = tick               # the tick of history[0]
         self.published_tick = tick     # tick at which the newer snapshot was finished
         self.restart_tick = tick       # spread jobs count from the first multiple of spread after it
@@ -248,6 +309,11 @@ class SmoothingHistory:
     def spread(self) -> int:
         return 1 if self.smoothing is None else self.smoothing.spread
 
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """The grid (nz, ny, nx)."""
+        return _grid_of(self.history[0], self.nx)
+
     def restart(self, cld: np.ndarray, tick: int) -> None:
         """Start over as if ``cld`` had been the cloud plane at every past tick."""
         keep = 1 if self.smoothing is None else self.smoothing.history
@@ -256,8 +322,15 @@ class SmoothingHistory:
         self.snapshots = None
         sm = self.smoothing
         if sm is not None and sm.spread > 1:
-            first = smoothing_sums(list(self.history)[: sm.frames], sm)
+            first = self.snapshot_of(list(self.history)[: sm.frames])
             self.snapshots = [first, first]          # older, newer
+
+    def snapshot_of(self, planes) -> np.ndarray:
+        """A spread snapshot: the sums of ``planes`` (newest first) in the type the blend of two snapshots
+        needs (:func:`sums_dtype` of total · spread), so the atlas of every tick blends them as they are."""
+        sm = self.smoothing
+        assert sm is not None
+        return narrow_sums(planes, sm, self.nx, sums_dtype(sm.total_weight() * sm.spread))
 
     def push(self, cld: np.ndarray, tick: int) -> None:
         """The cld plane of ``tick`` (the tick just reached); finishes a spread snapshot when one is due."""
@@ -272,29 +345,58 @@ class SmoothingHistory:
         if start > self.restart_tick and start % sm.spread == 0:
             assert self.snapshots is not None, "restart() makes the snapshots of a spread window"
             history = list(self.history)[sm.spread - 1: sm.spread - 1 + sm.frames]
-            self.snapshots = [self.snapshots[1], smoothing_sums(history, sm)]
+            self.snapshots = [self.snapshots[1], self.snapshot_of(history)]
             self.published_tick = tick
+
+    def _blend(self, z0: int, z1: int) -> np.ndarray:
+        """Layers z0..z1 of the spread atlas's sums: m + 1 parts of spread toward the newer snapshot."""
+        sm = self.smoothing
+        assert sm is not None and self.snapshots is not None, "restart() makes the snapshots of a spread window"
+        m = min(self.tick - self.published_tick, sm.spread - 1)
+        dtype = sums_dtype(sm.total_weight() * sm.spread)
+        older, newer = (s[z0:z1] for s in self.snapshots)
+        out = np.multiply(older, dtype.type(sm.spread - 1 - m), dtype=dtype)
+        out += np.multiply(newer, dtype.type(m + 1), dtype=dtype)
+        return out
+
+    def total(self) -> int:
+        """What the current tick's sums are out of."""
+        sm = self.smoothing
+        return 1 if sm is None else sm.total_weight() * sm.spread
+
+    def iter_sums(self):
+        """(z0, z1, integer sums of layers z0..z1 in the narrowest type that holds them) of the current tick, a
+        slab at a time (:func:`slabs`): the atlas is made from these without the whole volume's sums at once."""
+        sm = self.smoothing
+        if sm is None:
+            for z0, z1 in slabs(self.shape, 0):
+                yield z0, z1, _layers(self.history[0], self.nx, z0, z1)
+        elif sm.spread > 1:
+            for z0, z1 in slabs(self.shape, 0):
+                yield z0, z1, self._blend(z0, z1)
+        else:
+            yield from iter_sums(self.history, sm, self.nx)
 
     def sums(self, narrow: bool = False) -> tuple[np.ndarray, int]:
         """Integer sums of the current tick's density and the total they are out of: uint32, or with
-        ``narrow`` unspread sums in the narrowest type that holds them (what :meth:`atlas` quantises)."""
-        sm = self.smoothing
-        if sm is None:
-            return self.history[0].astype(np.uint32), 1
-        if sm.spread > 1:
-            # m + 1 parts of spread toward the newer snapshot
-            m = min(self.tick - self.published_tick, sm.spread - 1)
-            assert self.snapshots is not None, "restart() makes the snapshots of a spread window"
-            older, newer = self.snapshots
-            blended = older * np.uint32(sm.spread - 1 - m) + newer * np.uint32(m + 1)
-            return blended, sm.total_weight() * sm.spread
-        window = list(self.history)[: sm.frames]
-        return (narrow_sums(window, sm) if narrow else smoothing_sums(window, sm)), sm.total_weight()
+        ``narrow`` in the narrowest type that holds them (what :meth:`atlas` quantises)."""
+        out = None
+        for z0, z1, s in self.iter_sums():
+            if out is None:
+                out = np.empty(self.shape, s.dtype if narrow else np.uint32)
+            out[z0:z1] = s
+            del s
+        assert out is not None
+        return out, self.total()
 
     def atlas(self, layout: AtlasLayout) -> np.ndarray:
-        """The flat 3D texture of the current tick, exactly as the server's kernels write it."""
-        sums, total = self.sums(narrow=True)
-        return layout.pack(quantise(sums, total, layout))
+        """The flat 3D texture of the current tick, exactly as the server's kernels write it (a slab at a time)."""
+        out = np.zeros(layout.shape, layout.dtype)
+        total = self.total()
+        for z0, _, s in self.iter_sums():
+            layout.place(out, z0, quantise(s, total, layout))
+            del s
+        return out
 
     def density(self) -> np.ndarray:
         """Continuous density of the current tick in [0, 1], float32 (nz, ny, nx)."""

@@ -209,6 +209,7 @@ MALFORMED = {
     "positions unterminated": b"\x01" + stream(1, zstd(b"\x81\x81")),
     "positions overlong": b"\x01" + stream(1, zstd(b"\x81\x00")),
     "positions trailing": b"\x01" + stream(1, zstd(b"\x01")) + b"x",
+    "positions second zstd frame": b"\x01" + stream(1, zstd(b"\x01") + zstd(bytes(1 << 20))),
     "runs odd": b"\x02" + stream(1, zstd(b"\x01")),
     "runs past the grid": b"\x02" + stream(2, zstd(cells._varints(np.array([CELLS, 0])))),
     "runs ones past the grid": b"\x02" + stream(2, zstd(cells._varints(np.array([CELLS - 1, 1])))),
@@ -225,6 +226,40 @@ def test_malformed_deltas_are_refused(name):
         cells.decode_changes(MALFORMED[name], SHAPE, base)
     assert isinstance(info.value, ProtocolError) and info.value.code in (ErrorCode.BAD_FRAME, ErrorCode.TOO_LARGE)
     assert "cell delta" in str(info.value)
+
+
+def test_streams_read_a_byte_and_three_values_at_a_time_decode_and_refuse_alike(monkeypatch):
+    """Streams are decompressed and parsed in bounded pieces (what bounds a viewer's memory): with pieces of
+    one compressed byte and chunks of three values, every round trip and every refusal above stands."""
+    monkeypatch.setattr(cells, "STREAM_PIECE_BYTES", 1)
+    monkeypatch.setattr(cells, "STREAM_CHUNK_VALUES", 3)
+    for shape in SHAPES:
+        for density in (0.0, 0.01, 0.3, 1.0):
+            test_random_round_trips(shape, density)
+    test_full_flips_and_empty_planes()
+    for name in sorted(MALFORMED):
+        test_malformed_deltas_are_refused(name)
+
+
+def test_a_stream_of_every_cell_costs_a_chunk_of_scratch_not_the_grid():
+    """A positions stream naming every cell of a large grid compresses to a few hundred bytes; decoding it
+    takes scratch of a chunk of values, not bytes per cell (tracemalloc: NumPy reports its buffers)."""
+    import tracemalloc
+
+    shape = (64, 256, 256)
+    cells_ = shape[0] * shape[1] * shape[2]
+    payload = b"\x01" + stream(cells_, zstd(bytes(cells_)))          # every gap 0: every cell flips
+    assert len(payload) < 8192
+    base = np.zeros(bitplanes.plane_shape(shape), np.uint32)
+    tracemalloc.start()
+    try:
+        out = cells.decode_changes(payload, shape, base)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert bitplanes.unpack(out, shape[2]).all()
+    plane = bitplanes.plane_bytes(shape)
+    assert peak < 2 * plane + 64 * cells.STREAM_CHUNK_VALUES + (8 << 20), (peak, plane)
 
 
 def test_bombs_are_refused_as_too_large_before_decompressing():

@@ -51,3 +51,37 @@ def test_atlas_quantises_as_the_division(bits, radius, frames, kernel):
     assert np.array_equal(h.atlas(layout), layout.pack(want.astype(layout.dtype)))
     assert np.array_equal(quantise(np.arange(total + 1, dtype=np.uint32), total, layout),
                           ((np.arange(total + 1) * layout.max_value + total // 2) // total).astype(layout.dtype))
+
+
+# -- slabs and packed planes: what bounds a viewer's memory must not change a texel ------------------------
+
+@pytest.mark.parametrize("slab_cells", [1, 40, 10**9], ids=lambda n: f"slab{n}")
+@pytest.mark.parametrize("radius, frames, kernel, spread", [(0, 1, "box", 1), (1, 2, "box", 1), (2, 3, "gaussian", 1),
+                                                            (3, 2, "box", 3), (1, 2, "gaussian", 4)], ids=str)
+def test_slabs_and_packed_planes_match_the_padded_windows(monkeypatch, slab_cells, radius, frames, kernel, spread):
+    """The sums made a slab of layers at a time (halo included) from packed planes are the whole volume's, and
+    the atlas placed slab by slab is the packed volume: with slabs of one layer, of a few, and of the whole grid."""
+    import flatcloud.proto.smoothing as smoothing
+    from flatcloud.proto import bitplanes
+
+    monkeypatch.setattr(smoothing, "SLAB_CELLS", slab_cells)
+    sm = Smoothing(radius, frames, SmoothingKernel(kernel), spread)
+    shape = (11, 4, 37)
+    if slab_cells < 10**9:
+        assert len(smoothing.slabs(shape, radius)) > 1          # the case under test really is cut in slabs
+    layout = AtlasLayout(shape[2], shape[1], shape[0])
+    rng = np.random.default_rng(radius + 7 * spread + slab_cells % 97)
+    planes = [rng.random(shape) < 0.4 for _ in range(frames + 2 * spread + 3)]     # oldest first
+    dense = SmoothingHistory(sm, planes[0], 0)
+    packed = SmoothingHistory(sm, bitplanes.pack(planes[0]), 0, nx=shape[2])
+    for t, cld in enumerate(planes[1:], start=1):
+        dense.push(cld, t)
+        packed.push(bitplanes.pack(cld), t)
+    newest = planes[::-1][:frames]
+    assert np.array_equal(smoothing_sums(newest, sm), padded_sums(newest, sm))
+    assert np.array_equal(smoothing_sums([bitplanes.pack(p) for p in newest], sm, nx=shape[2]), padded_sums(newest, sm))
+    assert np.array_equal(packed.sums()[0], dense.sums()[0]) and packed.sums()[1] == dense.sums()[1]
+    total = dense.total()
+    want = ((dense.sums()[0].astype(np.int64) * layout.max_value + total // 2) // total).astype(layout.dtype)
+    assert np.array_equal(packed.atlas(layout), layout.pack(want))
+    assert np.array_equal(dense.atlas(layout), layout.pack(want))

@@ -1,0 +1,179 @@
+"""``flatcloud bench viewer-memory``: a cell-codec viewer's peak memory on the largest frames, beside its stated bound.
+
+proto/README.md ("Viewer memory") states what a viewer holds and what a frame
+adds at its peak, as a function of the grid and the smoothing window
+(proto/memory.py evaluates it).  The frames of each case are made here and applied in a fresh process
+(``python -m flatcloud.bench.viewer_memory CASE FRAMES``), so that nothing
+allocated to make them counts:
+
+1. a :class:`~flatcloud.client.cell_replica.CellReplica` applies a first
+   keyframe of the scene (the viewer in its steady state, what it *holds*);
+2. the peak counters are reset (Linux's ``clear_refs`` for the resident set,
+   ``tracemalloc`` for the buffers NumPy and Python allocate);
+3. the second frame arrives as wire bytes: it is parsed (proto/messages.py)
+   and applied.
+
+Reported: the resident set's growth to its peak and tracemalloc's peak, each
+against the stated bound of the frame (held + frame peak + the frame's bytes
+twice), and the seconds the frame took.  The cases: the issue's keyframe bomb
+(a keyframe of empty planes, a few tens of kB, at 512×512×128 with frames 16
+and spread 16), the same window with the gaussian kernel, the bomb on the
+largest grid (512³), and keyframes of random clouds on smaller grids.  Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from flatcloud.bench.sim import _print_table
+from flatcloud.files import atomic_write
+
+#: name: (nz, ny, nx, kernel, radius, frames, spread, planes) with planes "empty" or "random".
+CASES: dict[str, tuple[int, int, int, str, int, int, int, str]] = {
+    "bomb 512x512x128 box": (128, 512, 512, "box", 1, 16, 16, "empty"),
+    "bomb 512x512x128 gaussian r2": (128, 512, 512, "gaussian", 2, 16, 16, "empty"),
+    "bomb 512x512x512 box": (512, 512, 512, "box", 1, 16, 16, "empty"),
+    "random 64x256x256 box r3": (64, 256, 256, "box", 3, 4, 4, "random"),
+    "random 32x256x256 no spread": (32, 256, 256, "box", 1, 2, 1, "random"),
+}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("cases", nargs="*", metavar="CASE",
+                   help=f"cases to run (default: all of {', '.join(CASES)})")
+    p.add_argument("--out", default="out/bench/viewer_memory.json", help="JSON output (default out/bench/viewer_memory.json)")
+    p.set_defaults(run=run)
+
+
+def measure(case: str) -> dict[str, Any]:
+    """One case: its frames made here, applied in a fresh process (see :func:`_child`), whose figures come back."""
+    import pickle
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="flatcloud-viewer-memory-") as tmp:
+        frames = Path(tmp) / "frames.pickle"
+        frames.write_bytes(pickle.dumps(_frames(case)))
+        done = subprocess.run([sys.executable, "-m", "flatcloud.bench.viewer_memory", case, str(frames)],
+                              capture_output=True, text=True, timeout=1800)
+    if done.returncode != 0:
+        from flatcloud.errors import Failure
+
+        said = [ln for ln in done.stderr.splitlines() if ln.strip()]
+        raise Failure(f"viewer-memory case {case!r} failed (exit {done.returncode}): {said[-1] if said else 'no output'}")
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def run(args) -> int:
+    from flatcloud.errors import BadInput
+
+    unknown = [c for c in args.cases if c not in CASES]
+    if unknown:
+        raise BadInput(f"unknown case {unknown[0]!r}; the cases are: {', '.join(CASES)}")
+    results = []
+    for case in args.cases or list(CASES):
+        print(f"measuring {case} ...", flush=True)
+        results.append(measure(case))
+    mib = 1 << 20
+    _print_table(["case", "frame kB", "held MiB (bound)", "peak RSS MiB", "RSS growth MiB", "traced peak MiB", "bound MiB",
+                  "RSS / bound", "traced / bound", "s"],
+                 [[r["case"], f"{r['frame_bytes'] / 1e3:.0f}", f"{r['held_bound'] / mib:.0f}",
+                   f"{r['rss_peak'] / mib:.0f}", f"{r['rss_growth'] / mib:.0f}", f"{r['traced_peak'] / mib:.0f}", f"{r['frame_bound'] / mib:.0f}",
+                   f"{r['rss_growth'] / r['frame_bound']:.2f}", f"{r['traced_peak'] / r['frame_bound']:.2f}",
+                   f"{r['seconds']:.1f}"] for r in results])
+    atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps({"benchmark": "viewer-memory", "results": results},
+                                                                          indent=2)))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+# -- the child -----------------------------------------------------------------------------
+
+def _rss(field: str) -> int:
+    """VmRSS or VmHWM of this process, in bytes."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
+def _frames(case: str):
+    """The scene, and two keyframes (ticks 100 and 200) as wire bytes, with their true atlas hashes."""
+    import numpy as np
+
+    from flatcloud.proto import bitplanes, cells
+    from flatcloud.proto import messages as m
+    from flatcloud.proto.atlas import AtlasLayout
+    from flatcloud.proto.cell_stream import StepRule, history_from_keyframe
+    from flatcloud.proto.delta import atlas_hash
+
+    nz, ny, nx, kernel, radius, frames, spread, kind = CASES[case]
+    layout = AtlasLayout(nx, ny, nz)
+    settings = m.CellSettings(radius, frames, kernel, spread)
+    scene = m.SceneSummary(layout, 20.0, ("smoothing",), cells=settings)
+    rule = StepRule.of(settings, scene.effects, nz)
+    shape = (nz, ny, nx)
+    state = cells.SpreadState(3 * spread - 2, 3 * spread - 2, 3 * spread - 2, None) if spread > 1 else None
+    count = cells.keyframe_planes(frames, state)
+    out = []
+    for tick, seed in ((100, 1), (200, 2)):
+        if kind == "empty":
+            planes = [np.zeros(bitplanes.plane_shape(shape), np.uint32)] * count
+        else:
+            rng = np.random.default_rng(seed)
+            planes = [bitplanes.pack(rng.random(shape) < 0.2) for _ in range(count)]
+        payload = cells.CellCompressor().keyframe(planes, [[0] * nz] * (count - 1), nx, state)
+        key = cells.CellKeyframe(tuple(planes), state)
+        atlas = history_from_keyframe(rule, key, tick, nx).atlas(layout)
+        out.append(m.encode(m.CellKeyframe(tick, payload, atlas_hash(atlas))))
+        del planes, key, atlas
+    return scene, out
+
+
+def _child(case: str, frames: Path) -> dict[str, Any]:
+    import gc
+    import pickle
+    import tracemalloc
+
+    from flatcloud.client.cell_replica import CellReplica
+    from flatcloud.proto import limits, memory
+    from flatcloud.proto import messages as m
+
+    scene, (first, second) = pickle.loads(frames.read_bytes())
+
+    def keyframe(data: bytes) -> m.CellKeyframe:
+        msg = m.decode(data, limits.MAX_FRAME_BYTES)
+        assert isinstance(msg, m.CellKeyframe)
+        return msg
+
+    gc.collect()
+    replica = CellReplica(scene.layout, scene)
+    if not replica.apply(keyframe(first)).hash_ok:
+        raise RuntimeError("the first keyframe did not hash right")
+    gc.collect()
+    tracemalloc.start()
+    Path("/proc/self/clear_refs").write_text("5")          # VmHWM := VmRSS
+    base_rss, base_traced = _rss("VmRSS"), tracemalloc.get_traced_memory()[0]
+    t0 = time.perf_counter()
+    applied = replica.apply(keyframe(second))
+    seconds = time.perf_counter() - t0
+    traced_peak = tracemalloc.get_traced_memory()[1] - base_traced
+    rss_peak = _rss("VmHWM")
+    rss_growth = rss_peak - base_rss
+    tracemalloc.stop()
+    if not applied.hash_ok:
+        raise RuntimeError("the second keyframe did not hash right")
+    assert scene.cells is not None
+    bound = memory.cell_viewer(scene.layout, scene.cells, scene.effects)
+    return {"case": case, "grid": list(CASES[case][:3]), "window": dict(zip(("kernel", "radius", "frames", "spread"), CASES[case][3:7])),
+            "planes": CASES[case][7], "frame_bytes": len(second), "held_bound": bound.held,
+            "frame_bound": bound.frame + 2 * len(second), "bound_parts": bound.parts,
+            "rss_growth": rss_growth, "rss_peak": rss_peak, "traced_peak": traced_peak, "seconds": seconds}
+
+
+if __name__ == "__main__":
+    print(json.dumps(_child(sys.argv[1], Path(sys.argv[2]))))
