@@ -138,6 +138,8 @@ export class CellReplica {
 
   /** `scene` (a SceneUpdate's) governs the step `tick` - 1 -> `tick` and later ones. */
   sceneUpdate(tick, scene) {
+    if (!scene || typeof scene !== 'object' || !scene.atlas) throw new CodecError('BAD_FRAME', 'a scene update without a scene');
+    if (!Number.isSafeInteger(tick) || tick < 0) throw new CodecError('BAD_FRAME', `a scene update at tick ${tick}`);
     if (JSON.stringify(scene.atlas) !== JSON.stringify(this.layout)) throw new CodecError('BAD_FRAME', 'a scene update changed the atlas layout');
     if (this.updates.size >= MAX_UPDATES_AHEAD) throw new CodecError('BAD_FRAME', `more than ${MAX_UPDATES_AHEAD} scene updates ahead of the replica`);
     this.updates.set(tick, ruleOf(scene, this.layout));

@@ -35,6 +35,39 @@ export function zstdContentSize(bytes) {
   return fcsSize === 2 ? size + 256 : size;
 }
 
+/**
+ * Bytes of the zstd frame that starts `bytes` (RFC 8878 3.1.1: its header, each block by its 3-byte header, the
+ * checksum), read from the headers alone; throws when the frame is cut short or a block is malformed.
+ */
+export function zstdFrameLength(bytes) {
+  zstdContentSize(bytes);                               // magic, and a declared size
+  const fhd = bytes[4];
+  if (fhd & 8) throw new CodecError('BAD_FRAME', 'zstd frame header sets its reserved bit');
+  const single = (fhd >> 5) & 1;
+  let p = 5 + (single ? 0 : 1) + [0, 1, 2, 4][fhd & 3] + [single ? 1 : 0, 2, 4, 8][fhd >> 6];
+  for (;;) {
+    if (bytes.length < p + 3) throw new CodecError('BAD_FRAME', 'zstd frame cut short in a block header');
+    const head = bytes[p] | (bytes[p + 1] << 8) | (bytes[p + 2] << 16);
+    const type = (head >> 1) & 3, size = head >>> 3;
+    if (type === 3) throw new CodecError('BAD_FRAME', 'zstd frame holds a block of the reserved type');
+    if (size > 1 << 17) throw new CodecError('BAD_FRAME', `zstd block of ${size} bytes, the most is 128 KiB`);
+    p += 3 + (type === 1 ? 1 : size);
+    if (head & 1) break;
+  }
+  p += (fhd >> 2) & 1 ? 4 : 0;                          // content checksum
+  if (bytes.length < p) throw new CodecError('BAD_FRAME', 'zstd frame cut short');
+  return p;
+}
+
+/**
+ * One zstd frame filling `bytes` exactly (fzstd would go on to decode any frames after the first, allocating
+ * what each declares): refused before anything is allocated when other bytes follow it.
+ */
+function oneFrame(bytes, what) {
+  const n = zstdFrameLength(bytes);
+  if (n !== bytes.length) throw new CodecError('BAD_FRAME', `${what}: ${bytes.length - n} trailing bytes after its zstd frame`);
+}
+
 /** Decompress one zstd frame that must hold exactly `expected` bytes; the size is checked before decompressing. */
 export function decompressExact(bytes, expected, what) {
   const declared = zstdContentSize(bytes);
@@ -42,13 +75,13 @@ export function decompressExact(bytes, expected, what) {
     throw new CodecError(declared > expected ? 'TOO_LARGE' : 'BAD_FRAME',
       `${what}: zstd frame declares ${declared} bytes, expected ${expected}`);
   }
+  oneFrame(bytes, what);
   let out;
   try {
     out = decompress(bytes);
   } catch (e) {
     throw new CodecError('BAD_FRAME', `${what}: corrupt zstd frame (${e.message})`);
   }
-  // fzstd goes on reading frames after the first: anything more than `expected` bytes is trailing data.
   if (out.length !== expected) throw new CodecError('BAD_FRAME', `${what}: zstd data holds ${out.length} bytes, expected ${expected}`);
   return out;
 }

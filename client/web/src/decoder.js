@@ -28,7 +28,8 @@ export class Decoder {
    * One request: {op: 'reset', codec, layout, scene} | {op: 'scene', tick, scene} | {op: 'frame', message, kind}.
    * Returns [reply, transfer list].  A refused payload replies {error: {code, message}}; a frame
    * skipped while waiting for a keyframe {dropped: true}; an applied frame {tick, kind, tiles, hashOk,
-   * hash, decodeMs, densityMs, times, atlasBytes, density} (density null unless hashOk).
+   * hash, decodeMs, densityMs, times, atlasBytes, density} (density null unless hashOk).  Never throws: any
+   * failure replies {error} and the decoder recovers at the next keyframe.
    */
   handle(req) {
     try {
@@ -70,8 +71,11 @@ export class Decoder {
       reply.densityMs = performance.now() - t1;
       return [reply, [reply.density.buffer]];
     } catch (e) {
+      // any failure, the codec's refusal or a fault of this code on a frame it did not foresee, fails that
+      // frame alone: the replica waits for a keyframe, and the next request is served as if none had failed
+      this.needKeyframe = true;
       if (e instanceof CodecError) return [{ error: { code: e.code, message: e.message } }, []];
-      throw e;
+      return [{ error: { code: 'BAD_FRAME', message: `the decoder failed on this ${req && req.op} (${e && e.message ? e.message : e})` } }, []];
     }
   }
 }
@@ -85,8 +89,9 @@ export class InlineDecoder {
   }
 
   request(req) {
-    this.queue = this.queue.then(() => this.decoder.handle(req)[0]);
-    return this.queue;
+    const reply = this.queue.then(() => this.decoder.handle(req)[0]);
+    this.queue = reply.catch(() => {});                 // one rejected request never stops the next
+    return reply;
   }
 
   close() {}

@@ -147,6 +147,7 @@ export class Stream {
       return;
     }
     if (body === 'scene_update') {
+      if (!message.scene) return this._violation('BAD_FRAME', 'a SceneUpdate without a scene');
       // the cell codec's: governs the steps from message.tick on (in order with the frames)
       this._decode({ op: 'scene', tick: message.tick, scene: message.scene }, () => {});
       this.handlers.scene?.(message.scene, message.tick);

@@ -95,7 +95,7 @@ test('zstd frames: the declared size is checked before decompressing', () => {
   assert.throws(() => zstdContentSize(noSize), /does not declare/);
   assert.throws(() => zstdContentSize(fromHex('00112233445566')), /bad magic/);
   const trailing = new Uint8Array([...atlas, ...atlas]);
-  assert.throws(() => decompressExact(trailing, 24, 'x'), /holds 48 bytes/);
+  assert.throws(() => decompressExact(trailing, 24, 'x'), /33 trailing bytes after its zstd frame/);   // before decoding the second
   const cut = atlas.slice(0, atlas.length - 3);
   assert.throws(() => decompressExact(cut, 24, 'x'), (e) => e.code === 'BAD_FRAME');
 });

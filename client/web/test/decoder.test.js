@@ -81,3 +81,59 @@ test('the inline decoder answers in order, as the worker does', async () => {
   assert.equal(replies[2].kind, 'delta');
   assert.equal(replies[2].hashOk, true);
 });
+
+// -- a decoder that cannot be blown up, and that recovers after any failure (issue 19, items 2 and 5) ------
+
+/** A zstd frame declaring `n` bytes (a raw block of them is never sent: only the header matters). */
+function declaring(n) {
+  const head = [0x28, 0xb5, 0x2f, 0xfd, 0xa0, n & 255, (n >>> 8) & 255, (n >>> 16) & 255, n >>> 24];
+  return Uint8Array.from([...head, 0x01, 0x00, 0x00]);   // one empty raw block, last
+}
+
+test('zstd frames followed by frames that each declare 1 GB are refused before anything is allocated', async () => {
+  const { decompressExact, zstdFrameLength } = await import('../src/codec.js');
+  const { decompressChecked } = await import('../src/cells.js');
+  const good = zstdCompress(new Uint8Array(16));
+  assert.equal(zstdFrameLength(good), good.length);
+  const bomb = Uint8Array.from([...good, ...declaring(1 << 30), ...declaring(1 << 30)]);
+  const before = process.memoryUsage().arrayBuffers;
+  const t0 = performance.now();
+  assert.throws(() => decompressExact(bomb, 16, 'keyframe atlas'), (e) => e.code === 'BAD_FRAME' && /trailing bytes/.test(e.message));
+  assert.throws(() => decompressChecked(bomb, 16, 16, 'cell delta xor plane'), (e) => e.code === 'BAD_FRAME' && /trailing bytes/.test(e.message));
+  assert.ok(performance.now() - t0 < 1000, 'refused from the headers, not by decoding');
+  assert.ok(process.memoryUsage().arrayBuffers - before < 64 << 20, 'nothing near a gigabyte was allocated');
+  // a frame cut short, or a block of the reserved type, is refused by its headers as well
+  assert.throws(() => zstdFrameLength(good.subarray(0, good.length - 1)), /cut short/);
+  const reserved = good.slice();
+  reserved[9] |= 6;                                      // block type 3
+  assert.throws(() => zstdFrameLength(reserved), /reserved type/);
+});
+
+test('a 4-byte SceneUpdate without a scene fails that request alone, on the main thread too, and the decoder goes on', async () => {
+  const w = decode('welcome_cells_8bit');
+  const d = new InlineDecoder();
+  assert.deepEqual(await d.request({ op: 'reset', codec: 'CODEC_CELLS', layout: w.scene.atlas, scene: w.scene }), { ok: true });
+  const bad = await d.request({ op: 'scene', tick: 3, scene: undefined });
+  assert.equal(bad.error.code, 'BAD_FRAME');
+  assert.match(bad.error.message, /without a scene/);
+  const k = decode('cell_keyframe_8bit');
+  const after = await d.request({ op: 'frame', message: k, kind: 'keyframe' });
+  assert.equal(after.hashOk, true, 'the next keyframe decodes');
+});
+
+test('a fault inside the decoder (not a codec refusal) is an error reply; the next keyframe decodes, the deltas before it wait', async () => {
+  const w = decode('welcome_cells_8bit');
+  const d = new InlineDecoder();
+  await d.request({ op: 'reset', codec: 'CODEC_CELLS', layout: w.scene.atlas, scene: w.scene });
+  const replica = d.decoder.replica;
+  const apply = replica.apply.bind(replica);
+  replica.apply = () => { throw new TypeError("Cannot read properties of undefined (reading 'atlas')"); };
+  const failed = await d.request({ op: 'frame', message: decode('cell_keyframe_8bit'), kind: 'keyframe' });
+  assert.equal(failed.error.code, 'BAD_FRAME');
+  assert.match(failed.error.message, /decoder failed/);
+  replica.apply = apply;
+  assert.deepEqual(await d.request({ op: 'frame', message: decode('cell_delta_8bit'), kind: 'delta' }), { dropped: true });
+  const k = await d.request({ op: 'frame', message: decode('cell_keyframe_8bit'), kind: 'keyframe' });
+  assert.equal(k.hashOk, true);
+  assert.equal((await d.request({ op: 'frame', message: decode('cell_delta_8bit'), kind: 'delta' })).hashOk, true);
+});
