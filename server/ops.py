@@ -102,8 +102,8 @@ class OpsServer:
                 raise ValueError("request too large")
             parts = head.split(b"\r\n", 1)[0].split()
             method, path = (parts[0], parts[1].split(b"?")[0]) if len(parts) >= 2 else (b"", b"")
-            if method != b"GET":
-                status, body, ctype = "405 Method Not Allowed", b"only GET\n", "text/plain"
+            if method not in (b"GET", b"HEAD"):
+                status, body, ctype = "405 Method Not Allowed", b"only GET and HEAD\n", "text/plain"
             elif path == b"/healthz":
                 ok, text = self.healthy()
                 status, body, ctype = ("200 OK" if ok else "503 Service Unavailable"), (text + "\n").encode(), "text/plain"
@@ -111,7 +111,10 @@ class OpsServer:
                 status, body, ctype = "200 OK", generate_latest(self.registry), "text/plain; version=0.0.4"
             else:
                 status, body, ctype = "404 Not Found", b"see /healthz and /metrics\n", "text/plain"
-            writer.write(f"HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {len(body)}\r\nConnection: close\r\n\r\n".encode() + body)
+            allow = "Allow: GET, HEAD\r\n" if status.startswith("405") else ""
+            # HEAD: the headers GET would get, Content-Length included, and no body (RFC 9110 9.3.2)
+            writer.write(f"HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {len(body)}\r\n{allow}"
+                         f"Connection: close\r\n\r\n".encode() + (b"" if method == b"HEAD" else body))
             await writer.drain()
         except (asyncio.IncompleteReadError, asyncio.LimitOverrunError, TimeoutError, ValueError, ConnectionError):
             pass

@@ -13,6 +13,7 @@ nothing fetched from anywhere else (the page's policy says so to the browser).
 from __future__ import annotations
 
 import posixpath
+import re
 from importlib import resources
 from importlib.resources.abc import Traversable
 from urllib.parse import unquote
@@ -35,10 +36,21 @@ CONTENT_TYPES = {
     ".ico": "image/x-icon",
 }
 #: The page runs only its own script (protobufjs compiles its codecs with Function, hash-wasm its WebAssembly)
-#: and talks only to this server.
+#: and talks only to this server: its WebSocket is named by the Host the page was fetched from.
 POLICY = ("default-src 'none'; script-src 'self' 'unsafe-eval' 'wasm-unsafe-eval'; style-src 'self'; img-src 'self' data:; "
-          "connect-src 'self' ws: wss:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+          "connect-src {connect}; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 MAX_PATH_CHARS = 256
+#: A Host header the policy may name: a DNS name or IPv4 address, or a bracketed IPv6 one, and a port.
+_HOST = re.compile(r"(?:[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?|\[[0-9A-Fa-f:.]{2,45}\])(?::[0-9]{1,5})?")
+
+
+def policy(host: str | None) -> str:
+    """The page's Content-Security-Policy: WebSockets to ``host`` (the request's Host) only; with no Host a
+    policy can trust, 'self' alone (which CSP 3 browsers extend to ws:/wss: of the same host)."""
+    connect = "'self'"
+    if host is not None and _HOST.fullmatch(host):
+        connect = f"'self' ws://{host} wss://{host}"
+    return POLICY.format(connect=connect)
 
 
 def page_root() -> Traversable:
@@ -67,16 +79,16 @@ def resolve(path: str, root: Traversable | None = None) -> Traversable | None:
     return node if node.is_file() else None
 
 
-def _response(status: int, reason: str, body: bytes, content_type: str) -> Response:
+def _response(status: int, reason: str, body: bytes, content_type: str, host: str | None = None) -> Response:
     headers = Headers([("Content-Type", content_type), ("Content-Length", str(len(body))),
                        ("Cache-Control", "no-cache"), ("X-Content-Type-Options", "nosniff"),
-                       ("Content-Security-Policy", POLICY), ("Referrer-Policy", "no-referrer"),
+                       ("Content-Security-Policy", policy(host)), ("Referrer-Policy", "no-referrer"),
                        ("Connection", "close")])
     return Response(status, reason, headers, body)
 
 
-def respond(path: str, root: Traversable | None = None) -> Response:
-    """The HTTP response for a plain GET of ``path``."""
+def respond(path: str, root: Traversable | None = None, host: str | None = None) -> Response:
+    """The HTTP response for a plain GET of ``path`` (``host``: the request's Host header)."""
     root = page_root() if root is None else root
     if not root.joinpath(INDEX).is_file():
         return _response(503, "Service Unavailable",
@@ -85,7 +97,7 @@ def respond(path: str, root: Traversable | None = None) -> Response:
     if node is None:
         return _response(404, "Not Found", b"not part of the viewer page; the page is at /\n", "text/plain; charset=utf-8")
     suffix = posixpath.splitext(node.name)[1].lower()
-    return _response(200, "OK", node.read_bytes(), CONTENT_TYPES.get(suffix, "application/octet-stream"))
+    return _response(200, "OK", node.read_bytes(), CONTENT_TYPES.get(suffix, "application/octet-stream"), host)
 
 
 def is_websocket(request: Request) -> bool:
@@ -96,4 +108,4 @@ def process_request(connection: ServerConnection, request: Request) -> Response 
     """websockets' hook: None lets a WebSocket handshake go on; any other request gets the page."""
     if is_websocket(request):
         return None
-    return respond(request.path)
+    return respond(request.path, host=request.headers.get("Host"))

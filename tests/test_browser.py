@@ -128,7 +128,11 @@ def test_page_served_on_the_stream_port(tmp_path, built_page, scene_file):
         with urllib.request.urlopen(base + "/") as r:
             assert r.headers["Content-Type"].startswith("text/html")
             assert b'src="app.js"' in r.read()
-            assert "default-src 'none'" in r.headers["Content-Security-Policy"]
+            csp = r.headers["Content-Security-Policy"]
+            assert "default-src 'none'" in csp
+            # WebSockets to this server only, not to any host (the policy used to say ws: wss:)
+            assert f"connect-src 'self' ws://127.0.0.1:{port} wss://127.0.0.1:{port};" in csp
+            assert "ws: " not in csp and "wss:;" not in csp
         with urllib.request.urlopen(base + "/app.js") as r:
             assert r.headers["Content-Type"].startswith("text/javascript")
         with urllib.request.urlopen(base + "/style.css") as r:
@@ -155,6 +159,13 @@ def test_resolve_refuses_traversal(tmp_path):
     for bad in ("/../secret", "/%2e%2e/secret", "/./app.js", "//app.js", "/app.js/", "app.js", "/x/../app.js", "/%00", "/.." + "/" * 300):
         assert page_module.resolve(bad, root) is None, bad
     assert page_module.respond("/", tmp_path / "not-built").status_code == 503
+
+
+def test_the_policy_names_only_a_host_it_can_trust():
+    assert "connect-src 'self' ws://[::1]:8765 wss://[::1]:8765;" in page_module.policy("[::1]:8765")
+    assert "connect-src 'self' ws://weather.example:443 wss://weather.example:443;" in page_module.policy("weather.example:443")
+    for bad in (None, "", "evil.example; script-src *", "a b", "x" * 300, "host:99999999", "[::1"):
+        assert "connect-src 'self';" in page_module.policy(bad), bad
 
 
 def _render(tmp_path, scene_file, tick: int, mode: str, normalisation: str) -> np.ndarray:
@@ -241,6 +252,7 @@ def test_wrong_token_shows_a_message_and_no_weather(tmp_path, browser, scene_fil
         page, errors = _open(browser, f"http://127.0.0.1:{port}/#token=a-wrong-token-0123456789")
         state = _wait(page, "s.status === 'refused'", "the refusal shown", errors)
         assert "token" in state["message"]
+        assert "token" not in page.evaluate("() => location.href")      # read once, then out of the address bar
         assert page.is_visible("#message") and page.is_visible("#token-form")
         assert "refused the token" in page.inner_text("#message-text")
         assert state["shownTick"] is None and state["tick"] is None and not state["hashes"]
@@ -249,6 +261,7 @@ def test_wrong_token_shows_a_message_and_no_weather(tmp_path, browser, scene_fil
         page.fill("#token-input", "the-right-token-0123456789")     # the prompt: the right one lets the weather in
         page.click("#token-form button")
         state = _wait(page, "s.shownTick !== null && s.hashOk === true", "the weather after the right token", errors)
+        assert "the-right-token" not in page.evaluate("() => location.href")    # the prompt's token is never in a URL
         assert not page.is_visible("#message")
     finally:
         server.terminate()

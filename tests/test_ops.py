@@ -31,6 +31,13 @@ def test_healthz_and_metrics_of_a_running_daemon(tmp_path):
         with pytest.raises(urllib.error.HTTPError) as info:
             urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/nothing", timeout=10)
         assert info.value.code == 404
+        # HEAD: GET's status and headers, no body; other methods: 405 naming the allowed ones
+        head = _raw(ops_port, b"HEAD /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        status, _, rest = head.partition(b"\r\n")
+        headers, _, body = rest.partition(b"\r\n\r\n")
+        assert status == b"HTTP/1.1 200 OK" and body == b"" and int(re.search(rb"Content-Length: (\d+)", headers)[1]) > 0
+        post = _raw(ops_port, b"POST /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert post.startswith(b"HTTP/1.1 405") and b"Allow: GET, HEAD" in post
     finally:
         server.terminate()
         server.wait(timeout=30)
@@ -51,6 +58,18 @@ def test_healthz_and_metrics_of_a_running_daemon(tmp_path):
     lines = [json.loads(line) for line in log.read_text().splitlines() if line.startswith("{")]
     assert any("viewer 'watch' connected" in e["msg"] for e in lines)
     assert all({"ts", "level", "logger", "msg"} <= set(e) for e in lines)
+
+
+def _raw(port: int, request: bytes) -> bytes:
+    """The whole response to one raw HTTP request (the server closes the connection)."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        sock.sendall(request)
+        out = b""
+        while chunk := sock.recv(65536):
+            out += chunk
+    return out
 
 
 def dockerfile(path: Path) -> list[tuple[str, str]]:

@@ -25,6 +25,13 @@ const DEFAULT_BACKGROUND = [0.35, 0.55, 0.85];         // flatcloud render/view'
 const HASH_HISTORY = 512;
 
 const params = new URLSearchParams(location.hash.slice(1));
+// a #token= the user gave is read once, then taken out of the address bar and this history entry
+if (params.has('token')) {
+  const rest = new URLSearchParams(location.hash.slice(1));
+  rest.delete('token');
+  const fragment = rest.toString();
+  history.replaceState(null, '', `${location.pathname}${location.search}${fragment ? `#${fragment}` : ''}`);
+}
 const $ = (id) => document.getElementById(id);
 const canvas = $('view');
 const hud = $('hud');
@@ -259,8 +266,8 @@ window.addEventListener('keydown', (e) => {
 });
 $('token-form').addEventListener('submit', (e) => {
   e.preventDefault();
-  const token = $('token-input').value;
-  history.replaceState(null, '', `#token=${encodeURIComponent(token)}`);
+  const token = $('token-input').value;                  // kept in this page only: never written into the URL
+  $('token-input').value = '';
   show('connecting', 'wait');
   stream.retry(token);
 });
