@@ -51,7 +51,7 @@ def step_bound(shape: tuple[int, int, int]) -> int:
 
 def keyframe_bound(shape: tuple[int, int, int], frames: int, spread: int) -> int:
     """Largest cell keyframe for ``shape`` and the scene's window: header, spread state, wind steps and records."""
-    planes = frames if spread == 1 else frames + 3 * spread - 2
+    planes = cells.max_keyframe_planes(frames, spread)
     return 3 + 16 + 4 * shape[0] * (planes - 1) + planes * (4 + step_bound(shape))
 
 

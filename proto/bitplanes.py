@@ -41,8 +41,7 @@ def pack(field: np.ndarray) -> np.ndarray:
 
 def unpack(words: np.ndarray, nx: int) -> np.ndarray:
     """(nz, ny, nxw) uint32 → (nz, ny, nx) bool."""
-    bits = np.unpackbits(np.ascontiguousarray(words, dtype="<u4").view(np.uint8), axis=-1, bitorder="little")
-    return bits[..., :nx].astype(bool)
+    return unpack_bytes(words, nx).astype(bool)
 
 
 def unpack_bytes(words: np.ndarray, nx: int) -> np.ndarray:

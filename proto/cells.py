@@ -277,7 +277,7 @@ def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray) -> by
 def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = None):
     """A strictly increasing sequence of values < ``universe`` (positions), or with ``total``
     given, ``count`` raw non-negative values whose sum is at most ``total`` (runs): int64 arrays of
-    consecutive values, a chunk at a time (the header is read, and checked, before the first)."""
+    consecutive values, a chunk at a time (the header is read here, the frame's size checked before the first)."""
     count = r.u32(f"{what} count")
     bound = universe if total is None else total + 1
     max_count = universe if total is None else 2 * universe
@@ -287,9 +287,9 @@ def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = Non
         return iter(())
     frame_bytes = r.u32(f"{what} frame size")
     frame = bytes(r.take(frame_bytes, f"{what} frame"))
-    _declared_size(frame, count, count * _max_varint_bytes(bound), what)
 
-    def chunks():
+    def chunks():                       # the frame's declared size is checked before its first piece
+
         last, covered = -1, 0
         for values in _stream_values(frame, count, bound, what):
             if total is not None:
@@ -310,24 +310,22 @@ def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = Non
 # A delta's changed cells are applied to the packed plane a chunk at a time: the scratch is the chunk's, never
 # one byte per cell of the grid.
 
-def _flip_cells(words: np.ndarray, cells_: np.ndarray, nx: int) -> None:
-    """XOR the (distinct, increasing) flat cell indices ``cells_`` into the packed plane ``words`` (flat)."""
+def _flip_cells(words: np.ndarray, indices: np.ndarray, nx: int) -> None:
+    """XOR the (distinct, increasing) flat cell indices ``indices`` into the packed plane ``words`` (flat)."""
     nxw = bitplanes.words_per_row(nx)
-    row, i = np.divmod(cells_, nx)
+    row, i = np.divmod(indices, nx)
     w = row * nxw + (i >> 5)
     bits = np.left_shift(np.uint32(1), (i & 31).astype(np.uint32))
     first = np.flatnonzero(np.concatenate(([True], w[1:] != w[:-1])))
     words[w[first]] ^= np.bitwise_or.reduceat(bits, first)
 
 
-def _valid_bits(nx: int) -> np.ndarray:
-    """The bits of a row's words that hold cells (the last word's padding excluded)."""
-    out = np.full(bitplanes.words_per_row(nx), 0xFFFFFFFF, dtype=np.uint32)
-    out[-1] = bitplanes.last_word_mask(nx)
-    return out
+def _clear_padding(words: np.ndarray, nx: int) -> None:
+    """Zero, in place, the padding bits past ``nx`` in the last word of each row of the flat plane ``words``."""
+    words.reshape(-1, bitplanes.words_per_row(nx))[:, -1] &= np.uint32(bitplanes.last_word_mask(nx))
 
 
-_BYTE_COUNT = np.array([bin(v).count("1") for v in range(256)], dtype=np.int64)
+_BYTE_COUNT = np.bitwise_count(np.arange(256, dtype=np.uint8)).astype(np.int64)
 #: _NTH_BIT[v, n]: the index of the n-th (0-based) set bit of the byte v.
 _NTH_BIT = np.array([[([b for b in range(8) if v >> b & 1] + [0] * 8)[n] for n in range(8)] for v in range(256)],
                     dtype=np.int64)
@@ -353,22 +351,22 @@ def _flip_runs(words: np.ndarray, r: _Reader, shape: tuple[int, int, int]) -> No
     marker plane; the running XOR of the markers (within each word by shifts, across words by the words'
     parities) is the change: scratch of two planes, whatever the runs."""
     nz, ny, nx = shape
-    cells_ = nz * ny * nx
+    n_cells = nz * ny * nx
     marks = np.zeros_like(words)
     p, n, parity = 0, 0, 0              # next cell, values read, whether a one-run comes next
-    for values in _decode_stream(r, cells_, "cell delta runs", total=cells_):
+    for values in _decode_stream(r, n_cells, "cell delta runs", total=n_cells):
         ones = (np.arange(len(values)) + parity) % 2 == 1
         lengths = values + ones                                         # one-runs are sent minus 1
         ends = p + np.cumsum(lengths)
-        if int(ends[-1]) > cells_:
-            raise CellCodecError(f"cell delta runs cover {int(ends[-1])} cells, the grid has {cells_}")
+        if int(ends[-1]) > n_cells:
+            raise CellCodecError(f"cell delta runs cover {int(ends[-1])} cells, the grid has {n_cells}")
         edges = np.empty(2 * int(ones.sum()), dtype=np.int64)       # start < end <= the next start: in order
         edges[0::2], edges[1::2] = (ends - lengths)[ones], ends[ones]
         twice = np.zeros(len(edges), dtype=bool)                    # an end that is the next start toggles nothing
         same = edges[1:] == edges[:-1]
         twice[1:] |= same
         twice[:-1] |= same
-        edges = edges[~twice & (edges < cells_)]
+        edges = edges[~twice & (edges < n_cells)]
         if len(edges):
             _flip_cells(marks, edges, nx)
         p, n, parity = int(ends[-1]), n + len(values), (parity + len(values)) % 2
@@ -380,8 +378,7 @@ def _flip_runs(words: np.ndarray, r: _Reader, shape: tuple[int, int, int]) -> No
     carry = np.bitwise_xor.accumulate(odd) ^ odd         # the XOR of every mark before the word
     marks[carry == 1] ^= np.uint32(0xFFFFFFFF)
     del odd, carry
-    rows = marks.reshape(nz * ny, -1)
-    rows[:, -1] &= np.uint32(bitplanes.last_word_mask(nx))
+    _clear_padding(marks, nx)
     words ^= marks
 
 
@@ -508,7 +505,8 @@ def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np
     else:
         # deaths and births are ranks among the shifted base's set and clear cells, found in its packed words
         base = shifted_base.reshape(-1)
-        clear_words = ~base & np.tile(_valid_bits(nx), nz * ny)
+        clear_words = ~base
+        _clear_padding(clear_words, nx)
         set_counts = np.cumsum(np.bitwise_count(base), dtype=np.int64)
         set_cells = int(set_counts[-1]) if len(set_counts) else 0
         for ranks in _decode_stream(r, set_cells, "cell delta deaths"):
@@ -567,6 +565,12 @@ def check_spread_state(state: SpreadState, spread: int) -> None:
         ok = ok and state.job_age < min(state.published_age, spread)
     if not ok:
         raise CellCodecError(f"cell keyframe: impossible spread state {state} for spread {spread}")
+
+
+def max_keyframe_planes(frames: int, spread: int) -> int:
+    """Most planes a keyframe of a window of ``frames`` and ``spread`` carries (the older snapshot at most
+    3·spread − 2 ticks back, plus its window; without spread, the window)."""
+    return frames if spread == 1 else frames + 3 * spread - 2
 
 
 def keyframe_planes(frames: int, spread: SpreadState | None) -> int:

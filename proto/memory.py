@@ -28,8 +28,9 @@ from dataclasses import dataclass
 
 from flatcloud.proto import bitplanes, cells
 from flatcloud.proto.atlas import AtlasLayout
+from flatcloud.proto.cell_stream import StepRule
 from flatcloud.proto.messages import CellSettings
-from flatcloud.proto.smoothing import Smoothing, SmoothingKernel, slabs, sums_dtype
+from flatcloud.proto.smoothing import Smoothing, slabs, sums_dtype
 
 
 #: Python's own objects while a frame applies (the parsed message, lists of planes, NumPy's small arrays).
@@ -45,9 +46,13 @@ class ViewerMemory:
     frame: int
     parts: dict[str, int]
 
+    def peak(self, frame_bytes: int = 0) -> int:
+        """What a frame of ``frame_bytes`` bytes adds at its peak to what is held: its scratch, the frame twice."""
+        return self.frame + 2 * frame_bytes
+
     def total(self, frame_bytes: int = 0) -> int:
-        """The bound for a frame of ``frame_bytes`` bytes: what is held, the frame's peak, the frame twice."""
-        return self.held + self.frame + 2 * frame_bytes
+        """The bound for a frame of ``frame_bytes`` bytes: what is held and the frame's :meth:`peak`."""
+        return self.held + self.peak(frame_bytes)
 
 
 def _slab_scratch(layout: AtlasLayout, sm: Smoothing | None) -> tuple[int, int]:
@@ -69,25 +74,25 @@ def _slab_scratch(layout: AtlasLayout, sm: Smoothing | None) -> tuple[int, int]:
 
 
 def _decode_scratch(shape: tuple[int, int, int]) -> int:
-    """Scratch of decoding one cell delta: the wind-shifted copy, the result, and the larger of an XOR plane
-    decompressed, SPLIT's clear words and running counts (3 planes' worth), RUNS's marker plane, or a chunk of
-    stream values and a piece of decompressed bytes."""
+    """Scratch of decoding one cell delta: the wind-shifted copy and the result, then the most any method adds.
+    That is SPLIT's: its clear words and running counts (3 planes' worth) beside a chunk of stream values and a
+    piece of decompressed bytes; an XOR plane decompressed (1 plane) and RUNS's marker plane with a chunk and
+    a piece stay under it."""
     w = bitplanes.plane_bytes(shape)
-    stream = 64 * cells.STREAM_CHUNK_VALUES + (4 << 20)
-    return 2 * w + max(w, 3 * w + stream, w + stream)
+    return 2 * w + 3 * w + 64 * cells.STREAM_CHUNK_VALUES + (4 << 20)
 
 
 def cell_viewer(layout: AtlasLayout, settings: CellSettings, effects) -> ViewerMemory:
-    """The bound of a cell-codec viewer (client/cell_replica.py, the page's cell_replica.js) of this scene."""
+    """The bound of a cell-codec viewer of this scene, as client/cell_replica.py keeps it (the page's decoder,
+    client/web, does not yet: it parses a stream whole and smooths the whole volume at once)."""
     shape = (layout.nz, layout.ny, layout.nx)
     c = layout.nz * layout.ny * layout.nx
     w = bitplanes.plane_bytes(shape)
     a = layout.shape[0] * layout.shape[1] * layout.dtype.itemsize
-    sm = Smoothing(settings.radius, settings.frames, SmoothingKernel(settings.kernel), settings.spread) \
-        if "smoothing" in set(effects) else None
-    frames, spread = (1, 1) if sm is None else (sm.frames, sm.spread)
+    rule = StepRule.of(settings, effects, layout.nz)
+    sm, frames, spread = rule.smoothing, rule.frames, rule.spread
     window = frames + spread - 1
-    planes = frames + 3 * spread - 2 if spread > 1 else frames
+    planes = cells.max_keyframe_planes(frames, spread)
     snapshots = 2 * c * sums_dtype(sm.total_weight() * spread).itemsize if sm is not None and spread > 1 else 0
     sums, atlas = _slab_scratch(layout, sm)
     decode = _decode_scratch(shape)

@@ -220,21 +220,29 @@ def iter_sums(history, smoothing: Smoothing, nx: int | None = None):
         del s                               # before the next slab's sums: one slab's scratch at a time
 
 
-def narrow_sums(history, smoothing: Smoothing, nx: int | None = None, dtype: np.dtype | None = None) -> np.ndarray:
-    """:func:`smoothing_sums` in the narrowest type that holds them (:func:`sums_dtype`), as the passes leave them,
-    or in ``dtype`` (one wide enough), written a slab at a time: no second volume of sums to convert them."""
-    parts = iter_sums(history, smoothing, nx)
+def _volume(parts, nz: int, dtype: np.dtype | None = None) -> np.ndarray:
+    """The volume of ``nz`` layers the slabs ``parts`` ((z0, z1, layers) in order) make, in ``dtype`` (default:
+    the slabs'), each slab written as it comes.  A single slab this call made is the volume itself; a view (of
+    the planes) is copied, so what comes back is never the history's own memory."""
+    parts = iter(parts)
     z0, z1, s = next(parts)
-    nz = _grid_of(next(iter(history)), nx)[0]
-    if z1 == nz:
-        return s if dtype is None else s.astype(dtype, copy=False)      # one slab: the sums themselves
+    if z1 - z0 == nz and s.base is None:
+        return s if dtype is None else s.astype(dtype, copy=False)
     out = np.empty((nz,) + s.shape[1:], s.dtype if dtype is None else dtype)
     out[z0:z1] = s
     del s
     for z0, z1, s in parts:
         out[z0:z1] = s
-        del s
+        del s                               # before the next slab is made
     return out
+
+
+def narrow_sums(history, smoothing: Smoothing, nx: int | None = None, dtype: np.dtype | None = None) -> np.ndarray:
+    """:func:`smoothing_sums` in the narrowest type that holds them (:func:`sums_dtype`), as the passes leave them,
+    or in ``dtype`` (one wide enough), written a slab at a time: no second volume of sums to convert them."""
+    planes = list(history)[: smoothing.frames]
+    nz = np.asarray(planes[0]).shape[0] if planes else 0          # none: iter_sums says so
+    return _volume(iter_sums(planes, smoothing, nx), nz, dtype)
 
 
 #: Largest total weight quantised through a lookup table (one entry per possible sum) instead of 64-bit arithmetic.
@@ -380,14 +388,7 @@ class SmoothingHistory:
     def sums(self, narrow: bool = False) -> tuple[np.ndarray, int]:
         """Integer sums of the current tick's density and the total they are out of: uint32, or with
         ``narrow`` in the narrowest type that holds them (what :meth:`atlas` quantises)."""
-        out = None
-        for z0, z1, s in self.iter_sums():
-            if out is None:
-                out = np.empty(self.shape, s.dtype if narrow else np.uint32)
-            out[z0:z1] = s
-            del s
-        assert out is not None
-        return out, self.total()
+        return _volume(self.iter_sums(), self.shape[0], None if narrow else np.dtype(np.uint32)), self.total()
 
     def atlas(self, layout: AtlasLayout) -> np.ndarray:
         """The flat 3D texture of the current tick, exactly as the server's kernels write it (a slab at a time)."""

@@ -4,10 +4,10 @@ A cell-codec viewer (``watch``, ``CellReplica``) rebuilds the atlas from the
 cloud cells with the very NumPy code the server's kernels are tested against.
 For each scene (default: the built-in one and ``server/scenes/sky.toml``, each
 with its own smoothing window) the OpenCL pipeline runs from tick 0 and a
-``SmoothingHistory`` takes its cld plane every tick; the last ``--ticks`` of
-``--warmup + --ticks`` are timed, medians of: the whole tick (``push`` +
-``atlas``, what a viewer pays), and its parts, the integer sums, the
-quantisation and the atlas packing.  Every atlas is compared with the
+``SmoothingHistory`` takes its cld plane every tick, packed as a viewer holds
+it; the last ``--ticks`` of ``--warmup + --ticks`` are timed, medians of: the
+whole tick (``push`` + ``atlas``, what a viewer pays), and its parts, the
+integer sums, the quantisation and placing the texels in the atlas's tiles.  Every atlas is compared with the
 pipeline's: the table says whether all were exact.  Prints a table and
 writes JSON.
 """
@@ -42,6 +42,7 @@ def run(args) -> int:
     import numpy as np
 
     from flatcloud.errors import Failure
+    from flatcloud.proto import bitplanes
     from flatcloud.proto.smoothing import SmoothingHistory, quantise
     from flatcloud.server.pipeline import Pipeline
     from flatcloud.server.scene import Effect, default_scene, load_scene
@@ -56,14 +57,15 @@ def run(args) -> int:
         smoothing = scene.smoothing if scene.wants(Effect.SMOOTHING) else None
         layout = scene.layout
         pipe = Pipeline(scene)
-        history = SmoothingHistory(smoothing, pipe.state().cld, pipe.tick)
-        times: dict[str, list[float]] = {"tick": [], "sums": [], "quantise": [], "pack": []}
+        history = SmoothingHistory(smoothing, bitplanes.pack(pipe.state().cld), pipe.tick, layout.nx)
+        times: dict[str, list[float]] = {"tick": [], "sums": [], "quantise": [], "place": []}
         exact = True
         for t in range(args.warmup + args.ticks):
             pipe.step()
             cld = pipe.state().cld
+            words = bitplanes.pack(cld)             # as a cell delta leaves it: not a viewer's cost here
             t0 = time.perf_counter()
-            history.push(cld, pipe.tick)
+            history.push(words, pipe.tick)
             atlas = history.atlas(layout)
             t1 = time.perf_counter()
             if t >= args.warmup:
@@ -74,11 +76,11 @@ def run(args) -> int:
                 t3 = time.perf_counter()
                 q = quantise(sums, total, layout)
                 t4 = time.perf_counter()
-                layout.pack(q)
+                layout.place(np.zeros(layout.shape, layout.dtype), 0, q)
                 t5 = time.perf_counter()
                 times["sums"].append(t3 - t2)
                 times["quantise"].append(t4 - t3)
-                times["pack"].append(t5 - t4)
+                times["place"].append(t5 - t4)
                 exact = exact and bool(np.array_equal(atlas, pipe.atlas()))
         sm = smoothing
         results.append({
@@ -87,10 +89,10 @@ def run(args) -> int:
             "atlas_bits": layout.bits, "exact": exact, "cloud_cells": int(cld.sum()),
             **{f"{k}_ms": _median_ms(v) for k, v in times.items()},
         })
-    _print_table(["scene", "grid", "window", "tick ms", "sums ms", "quantise ms", "pack ms", "exact"],
+    _print_table(["scene", "grid", "window", "tick ms", "sums ms", "quantise ms", "place ms", "exact"],
                  [[Path(r["scene"]).name, "x".join(map(str, r["size"])),
                    "none" if r["window"] is None else f"{r['window']['kernel']} r={r['window']['radius']} frames={r['window']['frames']}",
-                   f"{r['tick_ms']:.2f}", f"{r['sums_ms']:.2f}", f"{r['quantise_ms']:.2f}", f"{r['pack_ms']:.2f}",
+                   f"{r['tick_ms']:.2f}", f"{r['sums_ms']:.2f}", f"{r['quantise_ms']:.2f}", f"{r['place_ms']:.2f}",
                    "yes" if r["exact"] else "NO"] for r in results])
     report = {"benchmark": "smoothing", "warmup": args.warmup, "ticks": args.ticks, "results": results}
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2)))

@@ -171,7 +171,7 @@ def _child(case: str, frames: Path) -> dict[str, Any]:
     bound = memory.cell_viewer(scene.layout, scene.cells, scene.effects)
     return {"case": case, "grid": list(CASES[case][:3]), "window": dict(zip(("kernel", "radius", "frames", "spread"), CASES[case][3:7])),
             "planes": CASES[case][7], "frame_bytes": len(second), "held_bound": bound.held,
-            "frame_bound": bound.frame + 2 * len(second), "bound_parts": bound.parts,
+            "frame_bound": bound.peak(len(second)), "bound_parts": bound.parts,
             "rss_growth": rss_growth, "rss_peak": rss_peak, "traced_peak": traced_peak, "seconds": seconds}
 
 

@@ -6,7 +6,7 @@
 // A plane is a Uint32Array of nz·ny·nxw words, rows in (k, j) order, bit b of word w of a
 // row is cell i = 32w + b; the padding bits past nx are always 0.
 import { decompress } from 'fzstd';
-import { CodecError, zstdContentSize, zstdFrameLength } from './codec.js';
+import { CodecError, checkOneFrame, zstdContentSize } from './codec.js';
 
 export const MAX_GRID_CELLS = 512 ** 3;
 export const MAX_SMOOTHING_FRAMES = 16;
@@ -140,13 +140,7 @@ export function decompressChecked(frame, low, high, what) {
   if (!(declared >= low && declared <= high)) {
     throw new CodecError(declared > high ? 'TOO_LARGE' : 'BAD_FRAME', `${what} declares ${declared} bytes, the grid allows ${low}..${high}`);
   }
-  let n;
-  try {
-    n = zstdFrameLength(frame);
-  } catch (e) {
-    throw new CodecError('BAD_FRAME', `${what}: ${e.message}`);
-  }
-  if (n !== frame.length) throw new CodecError('BAD_FRAME', `${what}: ${frame.length - n} trailing bytes after its zstd frame`);
+  checkOneFrame(frame, what);
   let raw;
   try {
     raw = decompress(frame);

@@ -61,10 +61,15 @@ export function zstdFrameLength(bytes) {
 
 /**
  * One zstd frame filling `bytes` exactly (fzstd would go on to decode any frames after the first, allocating
- * what each declares): refused before anything is allocated when other bytes follow it.
+ * what each declares): refused, naming `what`, before anything is allocated when other bytes follow it.
  */
-function oneFrame(bytes, what) {
-  const n = zstdFrameLength(bytes);
+export function checkOneFrame(bytes, what) {
+  let n;
+  try {
+    n = zstdFrameLength(bytes);
+  } catch (e) {
+    throw new CodecError('BAD_FRAME', `${what}: ${e.message}`);
+  }
   if (n !== bytes.length) throw new CodecError('BAD_FRAME', `${what}: ${bytes.length - n} trailing bytes after its zstd frame`);
 }
 
@@ -75,7 +80,7 @@ export function decompressExact(bytes, expected, what) {
     throw new CodecError(declared > expected ? 'TOO_LARGE' : 'BAD_FRAME',
       `${what}: zstd frame declares ${declared} bytes, expected ${expected}`);
   }
-  oneFrame(bytes, what);
+  checkOneFrame(bytes, what);
   let out;
   try {
     out = decompress(bytes);
