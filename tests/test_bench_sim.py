@@ -35,3 +35,19 @@ def test_bench_startup_times_cold_and_warm_starts_with_and_without_the_guard(tmp
     (r,) = json.loads(out.read_text())["results"]
     assert set(r["median_s"]) == {"in-process, cold", "guarded, cold", "guarded, warm"}
     assert all(v > 0 for v in r["median_s"].values())
+
+
+def test_revisions_bench_times_a_revision_beside_the_tree(tmp_path):
+    """``python -m flatcloud.bench.revisions REV`` loads REV's proto/cells.py and proto/smoothing.py beside today's,
+    and every case's outputs agree (HEAD against the tree: the same code, so only the plumbing is under test)."""
+    import json
+
+    from flatcloud.bench import revisions
+
+    out = tmp_path / "revisions.json"
+    assert revisions.main(["HEAD", "--rounds", "1", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    cases = {r["case"] for r in report["results"]}
+    assert len(report["results"]) == 3 * len(revisions.DECODE_CASES) + len(revisions.SMOOTHING_CASES)
+    assert any(c.startswith("decode SPLIT") for c in cases) and any(c.startswith("viewer tick") for c in cases)
+    assert all(r["rev_ms"] > 0 and r["now_ms"] > 0 for r in report["results"])
