@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from dataclasses import replace
 from typing import Any, Callable, Iterable, NamedTuple
 
 import numpy as np
 
 from flatcloud.proto.limits import MAX_CHANGE_DEPTH
-from flatcloud.server.scene import Effect, Ellipsoid, Scene, SceneError, revalidated
+from flatcloud.server.scene import MAX_RADIUS, MIN_RADIUS, Effect, Ellipsoid, Scene, SceneError, revalidated, show_value
 
 # What a refused change raises; the protocol answers ok=false with the message.
 CHANGE_ERRORS = (ValueError, TypeError, KeyError, SceneError)
@@ -66,54 +67,124 @@ def _with_ellipsoids(scene: Scene, by_id: dict[int, Ellipsoid], new_id: int = -1
     return Change(_changed(scene, "ellipsoids", ellipsoids=tuple(by_id.values())), by_id, new_id)
 
 
+# -- strict arguments: a change is JSON from the wire; nothing is coerced ("12" is not 12, true is not 1) --------------
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _number(x, where: str, allowed: str, low: float | None = None, high: float | None = None) -> float:
+    """``x`` as a float if it is a finite JSON number within [low, high]; else ValueError naming field, value and range."""
+    if not _is_number(x):
+        raise ValueError(f"{where}: {show_value(x)} is not a number; {allowed}")
+    try:
+        value = float(x)
+    except OverflowError:                  # an integer of hundreds of digits
+        value = math.inf
+    if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
+        raise ValueError(f"{where}: {show_value(x)} is out of range; {allowed}")
+    return value
+
+
+def _fields(kind: str, arg, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict:
+    """``arg`` as an object with every ``required`` field and no field but those and ``optional``."""
+    names = ", ".join(required + optional)
+    if not isinstance(arg, dict):
+        raise ValueError(f"{kind}: takes an object with the fields {names}, got {show_value(arg)}")
+    missing = [k for k in required if k not in arg]
+    if missing:
+        raise ValueError(f"{kind}: missing field {missing[0]} (fields: {names})")
+    unknown = [k for k in arg if k not in required + optional]
+    if unknown:
+        raise ValueError(f"{kind}: unknown field {show_value(unknown[0])} (fields: {names})")
+    return arg
+
+
+def _xyz(values, where: str, allowed: str, bounds) -> tuple[float, float, float]:
+    """An ellipsoid's center or radii: a list of 3 numbers, each within its axis's (low, high)."""
+    if not isinstance(values, (list, tuple)) or len(values) != 3:
+        raise ValueError(f"{where}: {show_value(values)} is not a list of 3 numbers; {allowed}")
+    return tuple(_number(x, f"{where}[{axis}]", allowed, *b) for axis, (x, b) in enumerate(zip(values, bounds)))  # type: ignore[return-value]
+
+
+def _center(scene: Scene, values, where: str) -> tuple[float, float, float]:
+    nx, ny, nz = scene.size
+    return _xyz(values, where, f"a center is [x, y, z] in cells inside the grid: 0..{nx - 1}, 0..{ny - 1}, 0..{nz - 1}",
+                [(0, n - 1) for n in scene.size])
+
+
+def _probability(x, where: str) -> float:
+    return _number(x, where, "a probability is a number in 0..1", 0.0, 1.0)
+
+
+def _id(ids: EllipsoidIds, x, where: str) -> int:
+    """An ellipsoid id: an integer the ids know (1.0, "0" and true are not ids)."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+        raise ValueError(f"{where}: {show_value(x)} is not an ellipsoid id; ids are integers, now {sorted(ids.by_id) or 'none'}")
+    return ids.known(int(x))
+
+
 def wind(scene: Scene, ids: EllipsoidIds, speeds) -> Change:
     """Wind speeds per layer (cells per tick along +x); one number is one layer."""
-    return Change(_changed(scene, "wind", wind=tuple(float(v) for v in np.atleast_1d(speeds))))
+    nx, nz = scene.nx, scene.nz
+    allowed = f"wind is a number or a list of 1..{nz} numbers (one per layer), each in -{nx}..{nx} cells per tick"
+    values = speeds if isinstance(speeds, (list, tuple)) else [speeds]
+    if not 1 <= len(values) <= nz:
+        raise ValueError(f"wind: {show_value(speeds)} has {len(values)} values; {allowed}")
+    return Change(_changed(scene, "wind", wind=tuple(_number(v, "wind", allowed, -nx, nx) for v in values)))
 
 
 def effects(scene: Scene, ids: EllipsoidIds, names) -> Change:
-    return Change(_changed(scene, "effects", effects=frozenset(Effect(e) for e in names)))
+    known = ", ".join(e.value for e in Effect)
+    if not isinstance(names, (list, tuple)):
+        raise ValueError(f"effects: {show_value(names)} is not a list of effect names (known: {known})")
+    chosen = set()
+    for name in names:
+        if name not in {e.value for e in Effect}:
+            raise ValueError(f"effects: {show_value(name)} is not an effect (known: {known})")
+        chosen.add(Effect(name))
+    return Change(_changed(scene, "effects", effects=frozenset(chosen)))
+
+
+_PROBABILITIES = ("p_ext", "p_hum", "p_act")
 
 
 def set_probabilities(scene: Scene, *, p_ext: float | None = None, p_hum: float | None = None, p_act: float | None = None) -> Scene:
-    given = {k: v for k, v in (("p_ext", p_ext), ("p_hum", p_hum), ("p_act", p_act)) if v is not None}
+    given = {k: _probability(v, f"probabilities.{k}") for k, v in zip(_PROBABILITIES, (p_ext, p_hum, p_act)) if v is not None}
     return _changed(scene, "probabilities", **given)
 
 
 def probabilities(scene: Scene, ids: EllipsoidIds, given) -> Change:
     """Background probabilities ``{"p_ext": ..., "p_hum": ..., "p_act": ...}``; absent or null ones stay."""
-    return Change(set_probabilities(scene, **given))
-
-
-def _xyz(values, what: str) -> tuple[float, float, float]:
-    """An ellipsoid's center or radii; refused as the scene validator refuses them (which would see the same list)."""
-    xs = tuple(map(float, values))
-    if len(xs) != 3:
-        raise SceneError(f"change (ellipsoids): {what}: must be a list of 3 numbers, got {len(xs)}")
-    return xs
+    return Change(set_probabilities(scene, **_fields("probabilities", given, (), _PROBABILITIES)))
 
 
 def add_ellipsoid(scene: Scene, ids: EllipsoidIds, arg) -> Change:
     """``{"center", "radii", "p_ext", "p_hum", "p_act"}``; the change's ``new_id`` names it from then on."""
-    center, radii, p = arg["center"], arg["radii"], (arg["p_ext"], arg["p_hum"], arg["p_act"])
+    arg = _fields("add_ellipsoid", arg, ("center", "radii") + _PROBABILITIES)
+    center = _center(scene, arg["center"], "add_ellipsoid.center")
+    radii = _xyz(arg["radii"], "add_ellipsoid.radii", f"radii are [rx, ry, rz] in cells, each in {MIN_RADIUS}..{MAX_RADIUS:.0f}",
+                 [(MIN_RADIUS, MAX_RADIUS)] * 3)
+    p = [_probability(arg[k], f"add_ellipsoid.{k}") for k in _PROBABILITIES]
     key = ids.new_id()
-    by_id = {**ids.by_id, key: Ellipsoid(_xyz(center, "center"), _xyz(radii, "radii"), *p)}
+    by_id = {**ids.by_id, key: Ellipsoid(center, radii, *p)}
     return _with_ellipsoids(scene, by_id, key)
 
 
 def move_ellipsoid(scene: Scene, ids: EllipsoidIds, arg) -> Change:
     """``{"id", "center"}``."""
-    key, center = int(arg["id"]), arg["center"]
+    arg = _fields("move_ellipsoid", arg, ("id", "center"))
+    key = _id(ids, arg["id"], "move_ellipsoid.id")
     by_id = dict(ids.by_id)
-    by_id[key] = replace(by_id[ids.known(key)], center=_xyz(center, "center"))
+    by_id[key] = replace(by_id[key], center=_center(scene, arg["center"], "move_ellipsoid.center"))
     return _with_ellipsoids(scene, by_id)
 
 
 def remove_ellipsoid(scene: Scene, ids: EllipsoidIds, arg) -> Change:
     """``{"id"}``."""
-    key = int(arg["id"])
+    key = _id(ids, _fields("remove_ellipsoid", arg, ("id",))["id"], "remove_ellipsoid.id")
     by_id = dict(ids.by_id)
-    del by_id[ids.known(key)]
+    del by_id[key]
     return _with_ellipsoids(scene, by_id)
 
 

@@ -304,7 +304,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
     if _too_deep(doc):
         raise SceneError(f"{source}: {_TOO_DEEP}")
     if not isinstance(doc, dict):
-        raise SceneError(f"{source}: a scene is a table of tables, got {_show(doc)}")
+        raise SceneError(f"{source}: a scene is a table of tables, got {show_value(doc)}")
     d = _DEFAULT
     for key, value in doc.items():
         if key not in _KNOWN:
@@ -323,7 +323,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
     grid = doc.get("grid", {})
     size = v.int_list(grid, "grid", "size", 3, minimum=1, default=list(d.size))
     if max(size) > limits.MAX_GRID_SIDE:
-        v.fail("[grid].size", f"{_show(size)} has a side over the limit of {limits.MAX_GRID_SIDE} cells")
+        v.fail("[grid].size", f"{show_value(size)} has a side over the limit of {limits.MAX_GRID_SIDE} cells")
     if math.prod(size) > limits.MAX_GRID_CELLS:
         v.fail("[grid].size", f"{size} is {math.prod(size)} cells, over the limit of {limits.MAX_GRID_CELLS}")
 
@@ -331,16 +331,16 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
     seed = v.integer(sim, "sim", "seed", default=d.seed, minimum=0, maximum=2**64 - 1)
     tick_hz = v.number(sim, "sim", "tick_hz", default=d.tick_hz, minimum=0.0, exclusive_min=True, maximum=limits.MAX_TICK_HZ)
     if tick_hz < MIN_TICK_HZ:
-        v.fail("[sim].tick_hz", f"must be >= {MIN_TICK_HZ} (one tick every {1 / MIN_TICK_HZ:.0f} s), got {_show(tick_hz)}")
+        v.fail("[sim].tick_hz", f"must be >= {MIN_TICK_HZ} (one tick every {1 / MIN_TICK_HZ:.0f} s), got {show_value(tick_hz)}")
     effect_names = sim.get("effects", sorted(e.value for e in d.effects))
     if not isinstance(effect_names, list) or not all(isinstance(e, str) for e in effect_names):
-        v.fail("[sim].effects", f"must be a list of effect names, got {_show(effect_names)}")
+        v.fail("[sim].effects", f"must be a list of effect names, got {show_value(effect_names)}")
     effects = set()
     for name in effect_names:
         try:
             effect = Effect(name)
         except ValueError:
-            v.fail("[sim].effects", f"unknown effect {_show(name)} (known: {', '.join(e.value for e in Effect)})")
+            v.fail("[sim].effects", f"unknown effect {show_value(name)} (known: {', '.join(e.value for e in Effect)})")
         if effect in effects:
             v.fail("[sim].effects", f"effect {name!r} is listed twice")
         effects.add(effect)
@@ -357,10 +357,10 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         center = v.num_list(table, where, "center", 3)
         radii = v.num_list(table, where, "radii", 3, minimum=0.0, exclusive_min=True)
         if not all(MIN_RADIUS <= r <= MAX_RADIUS for r in radii):
-            v.fail(f"[[ellipsoids]] #{n + 1}.radii", f"{_show(radii)}: every radius must be in {MIN_RADIUS}..{MAX_RADIUS:.0f} cells")
+            v.fail(f"[[ellipsoids]] #{n + 1}.radii", f"{show_value(radii)}: every radius must be in {MIN_RADIUS}..{MAX_RADIUS:.0f} cells")
         for axis, (c, extent) in enumerate(zip(center, size)):
             if not 0 <= c <= extent - 1:
-                v.fail(f"[[ellipsoids]] #{n + 1}.center", f"{_show(center)} lies outside the grid {size} (axis {'xyz'[axis]} must be in 0..{extent - 1})")
+                v.fail(f"[[ellipsoids]] #{n + 1}.center", f"{show_value(center)} lies outside the grid {size} (axis {'xyz'[axis]} must be in 0..{extent - 1})")
         p = {name: v.probability(table, where, name, default=bg[name]) for name in ("p_ext", "p_hum", "p_act")}
         if p["p_ext"] > bg["p_ext"]:
             v.fail(f"[[ellipsoids]] #{n + 1}.p_ext", f"{p['p_ext']} is above the background {bg['p_ext']}: an ellipsoid lowers extinction toward its centre")
@@ -380,7 +380,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
         v.fail("[wind].speed", f"has {len(wind)} layers but the grid has only {size[2]}")
     for x in wind:      # faster would carry every cell out of the grid in one tick (and overflow the shifts)
         if abs(x) > size[0]:
-            v.fail("[wind].speed", f"{_show(x)} is faster than the grid is wide: |speed| must be <= nx = {size[0]} cells per tick")
+            v.fail("[wind].speed", f"{show_value(x)} is faster than the grid is wide: |speed| must be <= nx = {size[0]} cells per tick")
 
     sm = doc.get("smoothing", {})
     radius = v.integer(sm, "smoothing", "radius", default=d.smoothing.radius, minimum=0, maximum=limits.MAX_SMOOTHING_RADIUS)
@@ -389,7 +389,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
     try:
         kernel = SmoothingKernel(kernel_name)
     except ValueError:
-        v.fail("[smoothing].kernel", f"unknown kernel {_show(kernel_name)} (known: {', '.join(k.value for k in SmoothingKernel)})")
+        v.fail("[smoothing].kernel", f"unknown kernel {show_value(kernel_name)} (known: {', '.join(k.value for k in SmoothingKernel)})")
     spread = v.integer(sm, "smoothing", "spread", default=d.smoothing.spread, minimum=1, maximum=limits.MAX_SMOOTHING_SPREAD)
     smoothing = Smoothing(radius, frames, kernel, spread)
     if smoothing.total_weight() * spread >= limits.MAX_SMOOTHING_WEIGHT:
@@ -398,7 +398,7 @@ def scene_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Scene:
 
     bits = v.integer(doc.get("atlas", {}), "atlas", "bits", default=d.atlas_bits)
     if bits not in (8, 16):
-        v.fail("[atlas].bits", f"must be 8 or 16, got {_show(bits)}")
+        v.fail("[atlas].bits", f"must be 8 or 16, got {show_value(bits)}")
     nx, ny, nz = size
     layout = AtlasLayout(nx, ny, nz, bits)
     atlas_bytes = layout.shape[0] * layout.shape[1] * layout.dtype.itemsize
@@ -434,14 +434,14 @@ class _Validator:
 
     def _check_number(self, x, where, minimum=None, maximum=None, exclusive_min=False):
         if isinstance(x, bool) or not isinstance(x, (int, float)):
-            self.fail(where, f"must be a number, got {_show(x)}")
+            self.fail(where, f"must be a number, got {show_value(x)}")
         # Integers are exact and may be hundreds of digits long: compared as they are, never made floats.
         if isinstance(x, float) and not math.isfinite(x):
             self.fail(where, f"must be finite, got {x!r}")
         if minimum is not None and (x <= minimum if exclusive_min else x < minimum):
-            self.fail(where, f"must be {'>' if exclusive_min else '>='} {minimum}, got {_show(x)}")
+            self.fail(where, f"must be {'>' if exclusive_min else '>='} {minimum}, got {show_value(x)}")
         if maximum is not None and x > maximum:
-            self.fail(where, f"must be <= {maximum}, got {_show(x)}")
+            self.fail(where, f"must be <= {maximum}, got {show_value(x)}")
         return x
 
     def integer(self, t, table, key, default=None, minimum=None, maximum=None):
@@ -450,7 +450,7 @@ class _Validator:
         if x is None:
             self.fail(where, "is required")
         if isinstance(x, bool) or not isinstance(x, int):
-            self.fail(where, f"must be an integer, got {_show(x)}")
+            self.fail(where, f"must be an integer, got {show_value(x)}")
         return self._check_number(x, where, minimum, maximum)
 
     def probability(self, t, table, key, default):
@@ -462,17 +462,17 @@ class _Validator:
             self.fail(where, "is required")
         xs = t[key]
         if not isinstance(xs, list) or (length is not None and len(xs) != length):
-            self.fail(where, f"must be a list of {length if length else 'some'} numbers, got {_show(xs)}")
+            self.fail(where, f"must be a list of {length if length else 'some'} numbers, got {show_value(xs)}")
         return [self._check_number(x, where, minimum, None, exclusive_min) for x in xs]
 
     def int_list(self, t, table, key, length, minimum=None, default=None):
         where = self._name(table, key)
         xs = t.get(key, default)
         if not isinstance(xs, list) or len(xs) != length or any(isinstance(x, bool) or not isinstance(x, int) for x in xs):
-            self.fail(where, f"must be a list of {length} integers, got {_show(xs)}")
+            self.fail(where, f"must be a list of {length} integers, got {show_value(xs)}")
         for x in xs:
             if minimum is not None and x < minimum:
-                self.fail(where, f"{_show(xs)}: every entry must be >= {minimum}")
+                self.fail(where, f"{show_value(xs)}: every entry must be >= {minimum}")
         return xs
 
 
@@ -480,12 +480,12 @@ def _clip(text: str, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
-def _show(x: Any) -> str:
+def show_value(x: Any) -> str:
     """A value for an error message, bounded: an integer too long to print is given by its size."""
     if isinstance(x, int) and not isinstance(x, bool) and x.bit_length() > 64:
         return f"an integer of {x.bit_length()} bits"
     if isinstance(x, (list, tuple)):
-        return _clip(f"[{', '.join(_show(y) for y in x[:16])}{', ...' if len(x) > 16 else ''}]")
+        return _clip(f"[{', '.join(show_value(y) for y in x[:16])}{', ...' if len(x) > 16 else ''}]")
     if isinstance(x, dict):
-        return _clip("{" + ", ".join(f"{_show(k)}: {_show(y)}" for k, y in list(x.items())[:16]) + "}")
+        return _clip("{" + ", ".join(f"{show_value(k)}: {show_value(y)}" for k, y in list(x.items())[:16]) + "}")
     return _clip(repr(x))

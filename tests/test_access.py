@@ -46,10 +46,12 @@ def test_admin_changes_over_the_protocol_and_viewers_cannot():
             async with WeatherControl(svc.url, ADMIN) as admin:
                 r = await admin.change({"add_ellipsoid": {"center": [5, 5, 3], "radii": [3, 3, 2], "p_ext": 0, "p_hum": 0.5, "p_act": 0.1}})
                 await admin.change({"wind": [0, 2]})
-                with pytest.raises(ChangeRefused, match="outside the grid"):
+                with pytest.raises(ChangeRefused, match=r"move_ellipsoid.center\[0\]: 500 is out of range; .* inside the grid: 0..31"):
                     await admin.change({"move_ellipsoid": {"id": r.ellipsoid_id, "center": [500, 5, 3]}})
                 with pytest.raises(ChangeRefused, match="unknown change 'rain'"):
                     await admin.change({"rain": 1})
+                with pytest.raises(ChangeRefused, match="wind: '12' is not a number; wind is a number or a list of 1..12 numbers"):
+                    await admin.change({"wind": "12"})
                 await admin.change({"remove_ellipsoid": {"id": r.ellipsoid_id}})
             async with WeatherControl(svc.url, VIEWER) as viewer:
                 with pytest.raises(ChangeRefused, match="wrong admin token"):
