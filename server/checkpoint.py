@@ -42,6 +42,15 @@ same directory is refused.  Pruning keeps the newest ``KEEP`` checkpoints at
 or below the tick just written and never deletes one of a higher tick, so a
 run never deletes what it just wrote.  ``sim --checkpoint DIR`` refuses a
 directory that already holds checkpoints unless it resumes from it.
+
+Nothing is lost.  Reading checks the size first and streams the checksum, so
+a file is never held whole.  A directory whose checkpoints are all invalid is
+refused unless the operator asks for a fresh start beside them (``fresh``).
+Pruning removes only files that verify under the run's own key, and a file of
+another run where a new checkpoint goes is renamed aside, never replaced.  On
+a full volume the writer removes its own older checkpoints (all but its
+newest) and tries once more; a write that still fails says how many ticks a
+restart would lose.
 """
 
 from __future__ import annotations
@@ -55,8 +64,10 @@ import logging
 import os
 import re
 import stat
+import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -202,28 +213,61 @@ def _check_padding(npz: NpzReader, name: str, data: np.ndarray, scene: Scene) ->
             npz.fail(name, f"has bits set past x = {scene.nx} (the padding of each row must be 0)")
 
 
-def read_checkpoint(path: str | Path, key: bytes | None = None) -> Checkpoint:
-    """Read and validate one checkpoint; :class:`CheckpointError` says what is wrong."""
-    path = Path(path)
+#: Checkpoints are hashed this much at a time: reading one never holds the whole file.
+_READ_CHUNK = 1 << 20
+_HEADER = len(MAGIC) + 32
+
+
+def _open_checked(path: Path, key: bytes | None) -> tuple[BinaryIO, bool]:
+    """``path`` opened, its size, magic and checksum checked (streamed, never read whole); the file and whether it is keyed."""
     try:
-        size = path.stat().st_size
-        if size > MAX_CHECKPOINT_BYTES:
-            raise CheckpointError(f"{path}: {size} bytes, more than any scene within the limits needs")
-        data = path.read_bytes()
+        f = open(path, "rb")
     except OSError as exc:
         raise CheckpointError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    if len(data) < 40 or data[:8] not in (MAGIC, MAGIC_KEYED):
-        raise CheckpointError(f"{path}: not a flatcloud checkpoint (bad magic)")
-    keyed = data[:8] == MAGIC_KEYED
-    if keyed and key is None:
-        raise CheckpointError(f"{path}: written with a checkpoint key; pass the same --checkpoint-key to read it")
-    if not keyed and key is not None:
-        raise CheckpointError(f"{path}: written without a checkpoint key, refused because a key was given")
-    digest, payload = data[8:40], data[40:]
-    if not hmac.compare_digest(_digest(payload, key if keyed else None), digest):
-        raise CheckpointError(f"{path}: checksum mismatch ({'wrong key, or ' if keyed else ''}truncated or corrupted)")
-    del data
-    with NpzReader(payload, str(path), CheckpointError, kind=_KIND) as npz:
+    try:
+        size = os.fstat(f.fileno()).st_size
+        if size > MAX_CHECKPOINT_BYTES:
+            raise CheckpointError(f"{path}: {size} bytes, more than any scene within the limits needs ({MAX_CHECKPOINT_BYTES})")
+        head = f.read(_HEADER)
+        if len(head) < _HEADER or head[:8] not in (MAGIC, MAGIC_KEYED):
+            raise CheckpointError(f"{path}: not a flatcloud checkpoint (bad magic)")
+        keyed = head[:8] == MAGIC_KEYED
+        if keyed and key is None:
+            raise CheckpointError(f"{path}: written with a checkpoint key; pass the same --checkpoint-key to read it")
+        if not keyed and key is not None:
+            raise CheckpointError(f"{path}: written without a checkpoint key, refused because a key was given")
+        digest = hashlib.blake2b(digest_size=32, key=key or b"")
+        while chunk := f.read(_READ_CHUNK):
+            digest.update(chunk)
+        if not hmac.compare_digest(digest.digest(), head[8:]):
+            raise CheckpointError(f"{path}: checksum mismatch ({'wrong key, or ' if keyed else ''}truncated or corrupted)")
+    except OSError as exc:
+        f.close()
+        raise CheckpointError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except BaseException:
+        f.close()
+        raise
+    return f, keyed
+
+
+def verifies(path: str | Path, key: bytes | None) -> bool:
+    """Whether ``path`` is a whole checkpoint of this run's kind (magic and checksum under ``key``): only such files are pruned."""
+    try:
+        f, _ = _open_checked(Path(path), key)
+    except CheckpointError:
+        return False
+    f.close()
+    return True
+
+
+def read_checkpoint(path: str | Path, key: bytes | None = None) -> Checkpoint:
+    """Read and validate one checkpoint; :class:`CheckpointError` says what is wrong.
+
+    The size is checked before anything is read, the checksum is streamed, and the same open file
+    is then parsed, so only the buffers its scene needs are ever held."""
+    path = Path(path)
+    f, _ = _open_checked(path, key)
+    with f, NpzReader(f, str(path), CheckpointError, kind=_KIND, offset=_HEADER) as npz:
         unknown = sorted(set(npz.members) - set(_BUFFERS) - set(_OTHERS))
         if unknown:
             npz.fail(unknown[0], "is not a member a checkpoint has")
@@ -276,13 +320,16 @@ def _named_tick(path: Path) -> int:
     return int(named.group(1))
 
 
-def newest_valid(directory: str | Path, key: bytes | None = None) -> Checkpoint | None:
-    """The newest checkpoint that reads back whole and valid; the others are logged and skipped."""
+def newest_valid(directory: str | Path, key: bytes | None = None, why: list[str] | None = None) -> Checkpoint | None:
+    """The newest checkpoint that reads back whole and valid; the others are logged and skipped (their reasons
+    appended to ``why``)."""
     for path in list_checkpoints(directory):
         try:
             return read_checkpoint(path, key)
         except CheckpointError as exc:
             log.warning("skipping checkpoint %s: %s; trying the previous one", path.name, exc)
+            if why is not None:
+                why.append(str(exc))
     return None
 
 
@@ -311,15 +358,31 @@ def same_scene(a: Scene, b: Scene) -> bool:
     return scene_to_dict(a) == scene_to_dict(b)
 
 
-def resume_point(directory: str | Path, scene: Scene, scene_was_given: bool, key: bytes | None = None) -> Checkpoint | None:
-    """The checkpoint to resume from, or None to start fresh (no valid checkpoint in ``directory``).
+#: How a server starts over beside checkpoints that are all invalid (``sim`` says its own).
+FRESH_HINT = "or pass --fresh to start over at tick 0 beside them"
 
-    A scene the user gave must be the one the run started from (or its current
-    weather); otherwise :class:`CheckpointError` says how to resume or start fresh.
+
+def resume_point(directory: str | Path, scene: Scene, scene_was_given: bool, key: bytes | None = None,
+                 fresh: bool = False, hint: str = FRESH_HINT) -> Checkpoint | None:
+    """The checkpoint to resume from, or None to start fresh (``directory`` holds no checkpoint).
+
+    A scene the user gave must be the one the run started from (or its current weather); a
+    directory whose checkpoints are all invalid is refused unless ``fresh`` (the operator's
+    ``--fresh``) says to start over beside them.  Otherwise :class:`CheckpointError` says how
+    to resume or start fresh.
     """
     _check_key_kind(directory, key)
-    found = newest_valid(directory, key)
-    if found is None or not scene_was_given:
+    why: list[str] = []
+    found = newest_valid(directory, key, why)
+    if found is not None and fresh:
+        raise CheckpointError(f"{directory}: --fresh, but {found.path.name} (tick {found.tick}) is a valid checkpoint; to resume it, "
+                              "omit --fresh; to start over, use another checkpoint directory")
+    if found is None:
+        if why and not fresh:
+            raise CheckpointError(f"{directory}: none of its {len(why)} checkpoint(s) can be resumed (newest: {why[0]}); "
+                                  f"fix or move them, {hint} (files that cannot be verified are never pruned)")
+        return None
+    if not scene_was_given:
         return found
     base = found.base_scene or found.scene
     if not (same_scene(scene, base) or same_scene(scene, found.scene)):
@@ -347,34 +410,52 @@ def _encode(pipeline, epoch: int, base_scene: Scene | None, key: bytes | None) -
     return tick, (MAGIC_KEYED if key else MAGIC) + _digest(payload, key) + payload
 
 
-def _prune(directory: Path, tick: int, keep: int) -> None:
-    """Keep the newest ``keep`` checkpoints at or below ``tick``; never touch a newer one."""
+def _prune(directory: Path, tick: int, keep: int, key: bytes | None) -> None:
+    """Keep the newest ``keep`` checkpoints at or below ``tick``; never touch a newer one, nor one that does not
+    verify under ``key`` (another run's, a damaged one: evidence the operator decides about)."""
     older = [p for p in list_checkpoints(directory) if _named_tick(p) <= tick]
     for old in older[keep:]:
-        try:
-            old.unlink(missing_ok=True)
-        except OSError as exc:
-            log.warning("cannot prune checkpoint %s: %s", old, exc.strerror)
+        if not verifies(old, key):
+            log.warning("not pruning checkpoint %s: it does not verify %s; move or remove it by hand", old.name,
+                        "under this run's key" if key else "(a keyed or damaged file)")
+            continue
+        _unlink(old)
+
+
+def _unlink(path: Path) -> bool:
+    try:
+        path.unlink(missing_ok=True)
+        return True
+    except OSError as exc:
+        log.warning("cannot prune checkpoint %s: %s", path, exc.strerror)
+        return False
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            f.write(data)
+    atomic_write(path, write)
 
 
 def write_checkpoint(directory: str | Path, pipeline, epoch: int = 0, keep: int = KEEP, *,
                      key: bytes | None = None, base_scene: Scene | None = None) -> Path:
     """Write ``pipeline``'s state to ``directory`` atomically; :class:`CheckpointError` if it cannot
-    be written (no partial file is left).  Prefer :class:`CheckpointWriter`, which also locks."""
+    be written (no partial file is left).  Prefer :class:`CheckpointWriter`, which also locks and
+    makes room on a full volume."""
     directory = Path(directory)
     tick, data = _encode(pipeline, epoch, base_scene, key)
     path = directory / f"ckpt-{tick:012d}.fcp"
-
-    def write(tmp: str) -> None:
-        with open(tmp, "wb") as f:
-            f.write(data)
-
     try:
-        atomic_write(path, write)
+        _write_file(path, data)
     except OSError as exc:
         raise CheckpointError(f"{path}: cannot write checkpoint: {exc.strerror or exc}") from exc
-    _prune(directory, tick, keep)
+    _prune(directory, tick, keep, key)
     return path
+
+
+#: The errors of a volume (or quota) that is full: room can be made by removing older checkpoints.
+_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
 #: atomic_write's temporary name for ckpt-TTTTTTTTTTTT.fcp: .ckpt-TTTTTTTTTTTT.<random>.tmp.fcp
@@ -387,6 +468,9 @@ class CheckpointWriter:
     def __init__(self, directory: str | Path, key: bytes | None = None, keep: int = KEEP) -> None:
         self.directory, self.key, self.keep = Path(directory), key, keep
         self.base_scene: Scene | None = None
+        self.written: list[Path] = []          # this run's checkpoints still on disk, oldest first
+        self.saved_tick: int | None = None     # the newest tick on disk for this run (written or resumed from)
+        self.resumed: Path | None = None       # the checkpoint this run resumed from
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
             self._fd: int | None = os.open(self.directory / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -419,10 +503,12 @@ class CheckpointWriter:
         if stale:
             log.info("removed %d temporary checkpoint file(s) a killed run left in %s", len(stale), self.directory)
 
-    def resume_point(self, scene: Scene, scene_was_given: bool) -> Checkpoint | None:
+    def resume_point(self, scene: Scene, scene_was_given: bool, fresh: bool = False, hint: str = FRESH_HINT) -> Checkpoint | None:
         """:func:`resume_point` under this writer's lock; later checkpoints carry the resumed run's base scene."""
-        found = resume_point(self.directory, scene, scene_was_given, self.key)
+        found = resume_point(self.directory, scene, scene_was_given, self.key, fresh, hint)
         self.base_scene = (found.base_scene or found.scene) if found else scene
+        if found is not None:
+            self.saved_tick, self.resumed = found.tick, found.path
         return found
 
     def start_fresh(self, scene: Scene) -> None:
@@ -434,9 +520,50 @@ class CheckpointWriter:
         self.base_scene = scene
 
     def write(self, pipeline, epoch: int = 0) -> Path:
+        """Write a checkpoint of ``pipeline``, then prune.  On a full volume, this run's own older checkpoints
+        (all but its newest) make room and the write is tried once more.  A failure raises
+        :class:`CheckpointError` saying how many ticks a restart would lose."""
         if self._fd is None:
             raise CheckpointError(f"{self.directory}: checkpoint writer is closed")
-        return write_checkpoint(self.directory, pipeline, epoch, self.keep, key=self.key, base_scene=self.base_scene)
+        tick, data = _encode(pipeline, epoch, self.base_scene, self.key)
+        path = self.directory / f"ckpt-{tick:012d}.fcp"
+        try:
+            self._keep_foreign(path)
+            try:
+                _write_file(path, data)
+            except OSError as exc:
+                if exc.errno not in _FULL or not self._make_room(path):
+                    raise
+                _write_file(path, data)
+        except OSError as exc:
+            raise CheckpointError(f"{path}: cannot write checkpoint: {exc.strerror or exc}; {self.lost(tick)}") from exc
+        self.written = [p for p in self.written if p != path] + [path]
+        self.saved_tick = tick
+        _prune(self.directory, tick, self.keep, self.key)
+        self.written = [p for p in self.written if p.exists()]
+        return path
+
+    def _keep_foreign(self, path: Path) -> None:
+        """A file of another run where this checkpoint goes (``--fresh`` beside invalid ones) is renamed aside, not replaced."""
+        if path.exists() and path not in self.written and path != self.resumed:
+            kept = path.with_name(f"{path.name}.kept-{time.time_ns()}")
+            os.rename(path, kept)
+            log.warning("%s was not written by this run: kept as %s, and this run's checkpoint takes its name", path.name, kept.name)
+
+    def lost(self, tick: int) -> str:
+        """What a restart now would lose, for messages: the ticks since the newest checkpoint on disk."""
+        if self.saved_tick is None:
+            return f"no checkpoint of this run is on disk: a restart would lose all {tick} ticks"
+        return f"a restart would resume from tick {self.saved_tick} and lose {tick - self.saved_tick} ticks"
+
+    def _make_room(self, path: Path) -> int:
+        """Remove this run's own checkpoints but its newest (never another's); how many were removed."""
+        mine = [p for p in self.written if p != path][:-1]
+        removed = sum(_unlink(p) for p in mine)
+        self.written = [p for p in self.written if p.exists()]
+        if removed:
+            log.warning("%s is full: removed %d of this run's older checkpoints to make room, trying again", self.directory, removed)
+        return removed
 
     def close(self) -> None:
         if self._fd is not None:

@@ -96,7 +96,7 @@ class WeatherService:
                  max_per_ip: int = MAX_PER_IP, ssl=None, light: m.Light | None = None,
                  max_ticks: int | None = None, runtime=None, checkpoint_dir: str | None = None,
                  checkpoint_every: int = 100, checkpoint_key: bytes | None = None, scene_was_given: bool = True,
-                 codecs=CODECS, wait_viewers: int = 0, wait_timeout_s: float = 30.0) -> None:
+                 codecs=CODECS, wait_viewers: int = 0, wait_timeout_s: float = 30.0, fresh: bool = False) -> None:
         self.scene = scene
         self.codecs = tuple(m.Codec(c) for c in codecs)   # offered; the cell codec only for scenes it serves exactly
         if not self.codecs or not set(self.codecs) <= {m.Codec.CELLS, m.Codec.ATLAS}:
@@ -110,6 +110,7 @@ class WeatherService:
         self.checkpoint_dir = checkpoint_dir
         self.checkpoint_key = checkpoint_key
         self.scene_was_given = scene_was_given   # False: the built-in default; a checkpoint's scene wins
+        self.fresh = fresh                       # start over beside checkpoints that are all invalid (serve --fresh)
         self._checkpoints: CheckpointWriter | None = None
         self.failure: str | None = None            # why the tick loop stopped, if it failed (the daemon exits 1)
         self.checkpoint_error: str | None = None   # the last checkpoint failure, until one is written again
@@ -156,7 +157,7 @@ class WeatherService:
         resumed = None
         if self.checkpoint_dir:      # the lock is held until stop(); another scene than the checkpoints' is refused
             self._checkpoints = CheckpointWriter(self.checkpoint_dir, self.checkpoint_key)
-            resumed = await asyncio.to_thread(self._checkpoints.resume_point, self.scene, self.scene_was_given)
+            resumed = await asyncio.to_thread(self._checkpoints.resume_point, self.scene, self.scene_was_given, self.fresh)
         if resumed is not None:
             self.scene = self._queued_scene = resumed.scene
             self._ellipsoids = changes.EllipsoidIds(self.scene.ellipsoids)
@@ -198,23 +199,28 @@ class WeatherService:
         await close_viewers(self.viewers, server, "server is shutting down")
         if server is not None:
             if self.checkpoint_dir and self.failure is None:
-                path = await asyncio.to_thread(self._try_checkpoint)
+                path = await asyncio.to_thread(self._try_checkpoint, True)
                 if path is not None:
                     log.info("checkpoint on shutdown: %s", path)
+                else:                          # the daemon exits 1: the operator must know ticks were lost
+                    self.failure = f"the final {self.checkpoint_error}"
             log.info("stopped at tick %d", self.tick)
         if self._checkpoints is not None:
             self._checkpoints.close()
         self.finished.set()
 
-    def _try_checkpoint(self):
-        """Write a checkpoint; a failure is logged, counted and shown on /healthz, and the next one tries again."""
+    def _try_checkpoint(self, final: bool = False):
+        """Write a checkpoint; a failure is logged, counted and shown on /healthz, and the next one tries again
+        (the final one, at shutdown, has no next: :meth:`stop` makes it the service's failure)."""
+        assert self._checkpoints is not None
         try:
             with self._lock:
                 path = self._checkpoints.write(self.pipeline, self.epoch)
         except (CheckpointError, OSError) as exc:
             self.stats.checkpoint_failures += 1
             self.checkpoint_error = f"checkpoint at tick {self.tick} failed: {exc}"
-            log.error("%s; the weather goes on, the next checkpoint tries again", self.checkpoint_error)
+            if not final:
+                log.error("%s; the weather goes on, the next checkpoint tries again", self.checkpoint_error)
             return None
         if self.checkpoint_error is not None:
             log.info("checkpoint written again (%s) after %d failed", path, self.stats.checkpoint_failures)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,13 +108,17 @@ class NpzReader:
     (``"<name>: <member>: <problem>"``); ``error`` is the exception class raised.
     """
 
-    def __init__(self, source: str | Path | bytes, name: str, error: type[Exception] = StateError,
-                 max_file_bytes: int | None = None, kind: str = "a state file is an .npz with hum, act, cld, density, atlas, tick and seed") -> None:
+    def __init__(self, source: str | Path | bytes | IO[bytes], name: str, error: type[Exception] = StateError,
+                 max_file_bytes: int | None = None, kind: str = "a state file is an .npz with hum, act, cld, density, atlas, tick and seed",
+                 offset: int = 0) -> None:
         self.name, self.error, self.kind = name, error, kind
         try:
             if isinstance(source, (bytes, bytearray, memoryview)):
                 fileobj: IO[bytes] = io.BytesIO(source)
                 size = len(source)
+            elif hasattr(source, "read"):          # an open binary file; the npz starts at ``offset`` (zip allows a prefix)
+                fileobj = source                    # type: ignore[assignment]
+                size = os.fstat(fileobj.fileno()).st_size
             else:
                 fileobj = open(source, "rb")
                 size = Path(source).stat().st_size
@@ -127,6 +132,7 @@ class NpzReader:
         try:
             if max_file_bytes is not None and size > max_file_bytes:
                 self.fail(None, f"file is {_size(size)}, more than the {_size(max_file_bytes)} it can need")
+            fileobj.seek(offset)
             start = fileobj.read(8)
             fileobj.seek(0)
             if start.startswith(_NPY_MAGIC):

@@ -70,7 +70,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous(tmp_path, caplog, 
 def test_resume_without_a_valid_checkpoint_is_refused(tmp_path, capsys):
     (tmp_path / "ckpt-000000000007.fcp").write_bytes(b"garbage")
     assert main(["sim", "--resume", str(tmp_path), "--ticks", "3"]) == 2
-    assert "no valid checkpoint" in capsys.readouterr().err
+    assert "none of its 1 checkpoint(s) can be resumed (newest: " in capsys.readouterr().err
     assert main(["sim", "--resume", str(tmp_path / "missing"), "--ticks", "3"]) == 2
 
 

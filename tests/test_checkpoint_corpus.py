@@ -124,7 +124,7 @@ def test_job_outside_the_grid_no_longer_crashes_sim_resume(two):
     proc = subprocess.run([sys.executable, "-m", "flatcloud", "sim", "--resume", str(directory), "--ticks", "5"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr
-    assert "spread job" in proc.stderr and "no valid checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+    assert "spread job" in proc.stderr and "can be resumed" in proc.stderr and "Traceback" not in proc.stderr
 
 
 # -- the directory ------------------------------------------------------------------

@@ -21,6 +21,8 @@ def add_arguments(p) -> None:
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints here and resume from the newest valid one on start")
     p.add_argument("--checkpoint-every", type=a.integer(1, a.MAX_TICKS), default=100,
                    help="ticks between checkpoints (default 100; one more on shutdown)")
+    p.add_argument("--fresh", action="store_true", help="start over at tick 0 when no checkpoint in DIR can be resumed (the "
+                   "files are kept); without it such a directory is refused")
     p.add_argument("--checkpoint-key", metavar="FILE", help="key file (16+ random bytes, mode 600, outside DIR): checkpoints carry a "
                    "keyed checksum and files without it are refused")
     p.add_argument("--token-file", help="TOML file with viewer = [...] and admin = [...] tokens; without it anyone may watch")
@@ -66,6 +68,8 @@ def run(args) -> int:
         if not args.checkpoint:
             raise BadInput("--checkpoint-key goes with --checkpoint DIR")
         checkpoint_key = load_key(args.checkpoint_key, args.checkpoint)
+    if args.fresh and not args.checkpoint:
+        raise BadInput("--fresh goes with --checkpoint DIR")
     tokens = Tokens.load(args.token_file) if args.token_file else None
     if bool(args.tls_cert) != bool(args.tls_key):
         raise BadInput("--tls-cert and --tls-key go together")
@@ -89,7 +93,7 @@ def run(args) -> int:
         max_per_ip=args.max_per_ip, tokens=tokens, ssl_context=context, checkpoint_dir=args.checkpoint,
         checkpoint_every=args.checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=args.scene is not None,
         ops_host=args.ops_host, ops_port=args.ops_port, port_file=args.port_file, publisher=publisher,
-        codecs=codecs_from(args.codecs), wait_viewers=args.wait_viewers, wait_timeout_s=args.wait_timeout))
+        codecs=codecs_from(args.codecs), wait_viewers=args.wait_viewers, wait_timeout_s=args.wait_timeout, fresh=args.fresh))
 
 
 def codecs_from(text: str) -> tuple:

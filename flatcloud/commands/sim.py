@@ -25,6 +25,8 @@ def add_arguments(p) -> None:
     p.add_argument("--checkpoint-every", type=a.integer(1, a.MAX_TICKS), default=50, help="ticks between checkpoints (default 50)")
     p.add_argument("--resume", metavar="DIR", help="continue from the newest valid checkpoint in DIR for --ticks more ticks")
     p.add_argument("--checkpoint-key", metavar="FILE", help="key file of keyed checkpoint checksums (see serve --checkpoint-key)")
+    p.add_argument("--resume-key", metavar="FILE|none", help="the key the checkpoints in --resume DIR were written with, when it is not "
+                   "--checkpoint-key ('none': unkeyed); with --checkpoint NEWDIR this moves a run to a new key")
 
 
 def run(args) -> int:
@@ -52,16 +54,27 @@ def run(args) -> int:
         if not (args.checkpoint or args.resume):
             raise BadInput("--checkpoint-key goes with --checkpoint or --resume")
         key = load_key(args.checkpoint_key, args.checkpoint or args.resume)
+    resume_key = key
+    if args.resume_key:
+        from flatcloud.server.checkpoint import load_key
+
+        if not args.resume:
+            raise BadInput("--resume-key goes with --resume DIR")
+        resume_key = None if args.resume_key == "none" else load_key(args.resume_key, args.resume)
+    same_dir = bool(args.resume and args.checkpoint) and Path(args.resume).resolve() == Path(args.checkpoint).resolve()
+    if same_dir and resume_key != key:
+        raise BadInput(f"{args.checkpoint}: --resume-key differs from --checkpoint-key, and one directory holds checkpoints of one "
+                       "key; write the rekeyed run to a new directory (--checkpoint NEWDIR)")
     if args.checkpoint:
         from flatcloud.server.checkpoint import CheckpointWriter
 
         writer = CheckpointWriter(args.checkpoint, key)     # locked until exit: one writer per directory
-    same_dir = bool(args.resume and args.checkpoint) and Path(args.resume).resolve() == Path(args.checkpoint).resolve()
     if args.resume:
         from flatcloud.server.checkpoint import resume_point
 
-        resumed = writer.resume_point(scene, args.scene is not None) if writer is not None and same_dir \
-            else resume_point(args.resume, scene, args.scene is not None, key)
+        hint = "or simulate without --resume to start over"
+        resumed = writer.resume_point(scene, args.scene is not None, hint=hint) if writer is not None and same_dir \
+            else resume_point(args.resume, scene, args.scene is not None, resume_key, hint=hint)
         if resumed is None:
             raise BadInput(f"{args.resume}: no valid checkpoint to resume from")
         scene = resumed.scene
