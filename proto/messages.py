@@ -346,8 +346,8 @@ def _tiles(values) -> tuple[int, ...]:
     return tiles
 
 
-def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
-    """Parse one frame; raise :class:`ProtocolError` for anything that is not a valid message."""
+def _parse(data: bytes, max_size: int):
+    """The frame's body kind and its protobuf message; sizes checked before parsing."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise _bad("frames are binary messages")
     if len(data) > max_size:
@@ -360,7 +360,25 @@ def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
     kind = f.WhichOneof("body")
     if kind is None:
         raise _bad("empty frame")
-    m = getattr(f, kind)
+    return kind, getattr(f, kind)
+
+
+#: Bodies that carry a tick (and those a base tick), for :func:`frame_kind`.
+_TICKED = {"keyframe", "delta", "cell_keyframe", "cell_delta", "scene_update"}
+_BASED = {"delta", "cell_delta"}
+
+
+def frame_kind(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> tuple[str, int | None, int | None]:
+    """A frame's body kind (the schema's field name: ``keyframe``, ``cell_delta``, ``error``, ...), its tick and
+    its base tick (None where the kind has none), without validating or copying the payload: what a relay
+    checks before it forwards bytes.  :class:`ProtocolError` when ``data`` is no frame."""
+    kind, body = _parse(data, max_size)
+    return kind, body.tick if kind in _TICKED else None, body.base_tick if kind in _BASED else None
+
+
+def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
+    """Parse one frame; raise :class:`ProtocolError` for anything that is not a valid message."""
+    kind, m = _parse(data, max_size)
     match kind:
         case "hello":
             if len(m.codecs) > MAX_HELLO_CODECS:

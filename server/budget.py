@@ -43,8 +43,8 @@ class LogBudget:
     """At most ``lines`` log lines per ``window_s`` for each key; then one line with the count suppressed."""
 
     def __init__(self, logger: logging.Logger, lines: int = 5, window_s: float = 10.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.log, self.lines, self.window_s, self._clock = logger, lines, window_s, clock
+                 clock: Callable[[], float] = time.monotonic, level: int = logging.INFO) -> None:
+        self.log, self.lines, self.window_s, self._clock, self.level = logger, lines, window_s, clock, level
         self._windows: dict[str, tuple[float, int, int]] = {}   # key -> (window start, lines logged, suppressed)
 
     def info(self, key: str, msg: str, *args) -> None:
@@ -52,10 +52,10 @@ class LogBudget:
         start, logged, suppressed = self._windows.get(key, (now, 0, 0))
         if now - start >= self.window_s:
             if suppressed:
-                self.log.info("(%d more %r lines suppressed in the last %.0f s)", suppressed, key, now - start)
+                self.log.log(self.level, "(%d more %r lines suppressed in the last %.0f s)", suppressed, key, now - start)
             start, logged, suppressed = now, 0, 0
         if logged < self.lines:
-            self.log.info(msg, *args)
+            self.log.log(self.level, msg, *args)
             logged += 1
         else:
             suppressed += 1
@@ -65,7 +65,7 @@ class LogBudget:
         """Say what was suppressed (e.g. when the connection closes)."""
         for key, (start, _, suppressed) in self._windows.items():
             if suppressed:
-                self.log.info("(%d more %r lines suppressed in the last %.0f s)", suppressed, key, self._clock() - start)
+                self.log.log(self.level, "(%d more %r lines suppressed in the last %.0f s)", suppressed, key, self._clock() - start)
         self._windows.clear()
 
 

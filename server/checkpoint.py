@@ -84,6 +84,7 @@ MAGIC = b"FLATCKP1"
 MAGIC_KEYED = b"FLATCKK1"
 KEEP = 3
 LOCK_NAME = ".lock"
+EPOCH_NAME = "epoch"       # the origin's epoch counter (CheckpointWriter.next_epoch)
 _NAME = re.compile(r"^ckpt-(\d{12})\.fcp$")
 _U8 = (np.dtype("u1"),)
 _I64 = (np.dtype("<i8"),)
@@ -542,6 +543,29 @@ class CheckpointWriter:
         _prune(self.directory, tick, self.keep, self.key)
         self.written = [p for p in self.written if p.exists()]
         return path
+
+    def next_epoch(self, clock_epoch: int, resumed: Checkpoint | None) -> int:
+        """This start's epoch: one more than any before it in this directory, kept in ``DIR/epoch`` before it is used.
+
+        Epochs order an origin's restarts for relays (server/signing.py), so they must grow even when the clock
+        steps back: the counter file wins over the clock once it exists.  A first start takes ``clock_epoch``."""
+        path = self.directory / EPOCH_NAME
+        try:
+            text = path.read_text()[:64].strip() if path.exists() else None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CheckpointError(f"{path}: cannot read the epoch counter: {getattr(exc, 'strerror', None) or exc}") from None
+        if text is not None and not (text.isdigit() and int(text) < MAX_TICK - 1):
+            raise CheckpointError(f"{path}: the epoch counter holds {text[:20]!r}, not an integer in 0..{MAX_TICK - 2}; "
+                                  "restore it, or remove it to count from the clock again")
+        epoch = int(text) + 1 if text is not None else clock_epoch
+        if resumed is not None:
+            epoch = max(epoch, resumed.epoch + 1)
+        try:
+            atomic_write(path, lambda tmp: Path(tmp).write_text(f"{epoch}\n"))
+        except OSError as exc:
+            raise CheckpointError(f"{path}: cannot keep the epoch counter ({exc.strerror or exc}); a restart could "
+                                  "reuse this epoch") from None
+        return epoch
 
     def _keep_foreign(self, path: Path) -> None:
         """A file of another run where this checkpoint goes (``--fresh`` beside invalid ones) is renamed aside, not replaced."""

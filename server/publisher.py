@@ -24,7 +24,9 @@ The stream keeps one message per subject (``max_msgs_per_subject=1``), so the
 the meta are republished every ``keyframe_every`` ticks, well inside that.
 Every message carries the headers ``Flatcloud-Epoch``, ``Flatcloud-Tick``,
 ``Flatcloud-Weather`` and (deltas) ``Flatcloud-Base``, so a relay routes
-frames without decoding them.
+frames without decoding their payloads, and with ``--nats-signing-key`` the
+origin's Ed25519 signature over them and the payload,
+``Flatcloud-Signature`` (server/signing.py).
 
 Frames and weathers are paired explicitly: ``Flatcloud-Weather`` is the first
 tick of the weather in force at the message's tick (``service.scene_at``),
@@ -64,6 +66,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import re
 from collections import deque
 from dataclasses import dataclass, field
@@ -232,10 +235,11 @@ class FramePublisher:
     """A frame sink of :class:`~flatcloud.server.service.WeatherService`: ``sink(tick, changed_scene)`` in the tick thread."""
 
     def __init__(self, service, opts: NatsOptions, weather: str = DEFAULT_WEATHER, keyframe_every: int = DEFAULT_KEYFRAME_EVERY,
-                 retention_s: float = DEFAULT_RETENTION_S) -> None:
+                 retention_s: float = DEFAULT_RETENTION_S, signer=None) -> None:
         if keyframe_every < 1:
             raise BadInput("the keyframe interval must be at least 1 tick")
         self.service, self.opts, self.weather = service, opts, check_weather(weather)
+        self.signer = signer                 # a server/signing.py Signer: relays with the public key accept only our messages
         self.keyframe_every, self.retention_s = keyframe_every, retention_s
         #: codec name -> a callable giving the object with ``frame_for(baseline)`` (the encoder exists only once started)
         #: (None: not offered; the cell encoder exists only when the origin offers the cell codec for its scene)
@@ -361,6 +365,8 @@ class FramePublisher:
                 headers = {H_EPOCH: epoch, H_TICK: str(tick), H_WEATHER: str(weather)}
                 if base is not None:
                     headers[H_BASE] = str(base)
+                if self.signer is not None:
+                    headers = self.signer.headers(subj, headers, data)
                 try:
                     if not self._stream_ok:
                         await ensure_stream(self._js, self.weather, self.retention_s)
@@ -415,13 +421,16 @@ class LocalNatsServer:
 
     START_TIMEOUT_S = 20.0
 
-    def __init__(self, store_dir, port: int | None = None, max_payload: int = 8 << 20) -> None:
+    def __init__(self, store_dir, port: int | None = None, max_payload: int = 8 << 20, conf: str | None = None,
+                 env: dict[str, str] | None = None) -> None:
         from pathlib import Path
         import subprocess
 
         self.store_dir = Path(store_dir)
         self.port = port
         self.max_payload = max_payload
+        self.conf = conf            # a whole configuration (with its own jetstream block) instead of the default one
+        self.env = env              # extra environment (the variables ``conf`` names)
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -439,10 +448,12 @@ class LocalNatsServer:
         for old in ports_dir.glob("*.ports"):
             old.unlink()
         conf = self.store_dir / "nats.conf"
-        conf.write_text(f"max_payload: {self.max_payload}\n")
-        cmd = [nats_server_binary(), "-c", str(conf), "-js", "-sd", str(self.store_dir / "js"), "-a", "127.0.0.1",
+        conf.write_text(self.conf if self.conf is not None else f"max_payload: {self.max_payload}\n")
+        store = [] if self.conf is not None else ["-js", "-sd", str(self.store_dir / "js")]
+        cmd = [nats_server_binary(), "-c", str(conf), *store, "-a", "127.0.0.1",
                "-p", str(self.port if self.port is not None else -1), "--ports_file_dir", str(ports_dir), "-m", "0"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(self.store_dir / "nats.log", "ab"))
+        env = {**os.environ, **self.env} if self.env else None
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(self.store_dir / "nats.log", "ab"), env=env)
         deadline = time.monotonic() + self.START_TIMEOUT_S
         while True:
             files = list(ports_dir.glob("*.ports"))

@@ -1,4 +1,4 @@
-"""A relay: serves viewers the origin's stream, read from NATS JetStream, without decoding a frame.
+"""A relay: serves viewers the origin's stream, read from NATS JetStream, without decoding a frame's payload.
 
 Theory of operation
 -------------------
@@ -65,6 +65,16 @@ normally paired with the meta read back and served at once.  Nothing falls
 back to the atlas codec: a cell viewer that cannot be brought forward
 exactly waits for a keyframe (at most ``keyframe_every`` ticks).
 
+Only the origin's frames are forwarded.  With the origin's public key
+(``verifier``, server/signing.py) a message whose Ed25519 signature fails is
+dropped; then every message must carry valid routing headers, a meta must be
+a SceneUpdate, and a key or delta must be the frame kind of its codec and
+subject with the headers' ticks (:func:`~flatcloud.proto.messages.frame_kind`),
+so an ``Error`` or any other message never reaches a viewer.  Each drop is
+counted by reason and logged within a :class:`LogBudget`.  Epochs only grow
+(the origin's counter), so an authentic message of an older epoch, replayed,
+is ignored.
+
 A WeatherChange is refused with a ChangeResult that says to send it to the
 origin.  A new epoch (the origin restarted) closes every viewer with
 SHUTTING_DOWN; they reconnect and get the new Welcome.  Until the relay has
@@ -89,13 +99,16 @@ from flatcloud.errors import CannotListen, Unreachable
 from flatcloud.proto import limits
 from flatcloud.proto import messages as m
 from flatcloud.proto.limits import (
-    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S, WRITE_LIMIT_BYTES,
+    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, LOG_LINES_PER_WINDOW, LOG_WINDOW_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S,
+    PING_TIMEOUT_S, WRITE_LIMIT_BYTES,
 )
 from flatcloud.server.access import Tokens
+from flatcloud.server.budget import LogBudget, printable
 from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection, close_viewers
 from flatcloud.server.daemon import start_ops, until_stopped, write_port_file
 from flatcloud.server.ops import OpsServer
 from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, H_WEATHER, NatsOptions, connect, stream_name, subject
+from flatcloud.server.state import MAX_TICK
 from flatcloud.server.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.relay")
@@ -103,6 +116,8 @@ log = logging.getLogger("flatcloud.relay")
 RING_TICKS = 256            # deltas held per codec (a viewer further behind gets the keyframe)
 ATLAS, CELLS = "atlas", "cells"
 CODECS = (ATLAS, CELLS)
+#: codec -> (the keyframe's kind, the delta's kind): the only frames a relay forwards (``messages.frame_kind``)
+FRAME_KINDS = {ATLAS: ("keyframe", "delta"), CELLS: ("cell_keyframe", "cell_delta")}
 SCENE_TIMELINE = 256        # weathers remembered per codec (as the origin's service does)
 SUB_PENDING_BYTES = 256 << 20   # bytes nats-py holds for the subscription before it drops messages (a slow consumer)
 
@@ -289,6 +304,7 @@ class RelayStats:
     epochs: int = 0
     recoveries: int = 0
     stale: int = 0
+    dropped: dict = field(default_factory=dict)   # reason -> messages refused (unsigned, forged, wrong kind, no headers)
     slow_consumer: int = 0              # messages nats-py dropped because the relay was behind
     last_frame_at: float = 0.0
     codec_bytes: dict = field(default_factory=dict)     # codec -> frame bytes received
@@ -300,8 +316,10 @@ class RelayService:
     def __init__(self, nats: NatsOptions, weather: str = "default", host: str = "127.0.0.1", port: int = 8765, *,
                  tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS, max_per_ip: int = MAX_PER_IP, ssl=None,
                  ring_ticks: int = RING_TICKS, pending_msgs_limit: int | None = None,
-                 pending_bytes_limit: int = SUB_PENDING_BYTES) -> None:
+                 pending_bytes_limit: int = SUB_PENDING_BYTES, verifier=None) -> None:
         self.nats, self.weather = nats, weather
+        self.verifier = verifier               # a server/signing.py Verifier: only the origin's signed messages are taken
+        self.logs = LogBudget(log, LOG_LINES_PER_WINDOW, LOG_WINDOW_S, level=logging.WARNING)   # junk from NATS: bounded
         self.host, self.port, self.ssl = host, port, ssl
         self.tokens, self.max_viewers, self.max_per_ip = tokens, max_viewers, max_per_ip
         self.ring_ticks = ring_ticks
@@ -421,6 +439,9 @@ class RelayService:
                                    create_connection=BudgetedConnection)
         self.port = self._server.sockets[0].getsockname()[1]
         log.info("relaying weather %r from NATS %s on %s", self.weather, ",".join(self.nats.servers), self.url)
+        if self.verifier is None:
+            log.warning("no --nats-verify-key: this relay serves whatever anyone who may publish on %s sends (server/signing.py)",
+                        subject(self.weather, ">"))
 
     async def stop(self) -> None:
         await close_viewers(self.viewers, self._server, "relay is shutting down")
@@ -450,14 +471,26 @@ class RelayService:
             return
         self._take(msg.subject, msg.headers or {}, msg.data)
 
+    def _drop(self, reason: str, msg: str, *args) -> None:
+        """Count a refused NATS message and log it within the log budget (a flood gives 5 lines per 10 s, then a count)."""
+        self.relay_stats.dropped[reason] = self.relay_stats.dropped.get(reason, 0) + 1
+        self.logs.info(reason, msg + ": dropped", *args)
+
     def _take(self, subj: str, headers: dict, data: bytes, live: bool = True) -> None:
+        subj_shown = printable(subj, 120)
+        if self.verifier is not None:
+            why = self.verifier.why_not(subj, headers, data)
+            if why is not None:
+                self._drop("signature", "NATS message on %s has %s (not the origin's)", subj_shown, why)
+                return
         try:
             epoch, tick = int(headers[H_EPOCH]), int(headers[H_TICK])
             base = int(headers[H_BASE]) if H_BASE in headers else None
             weather = int(headers[H_WEATHER]) if not subj.endswith(".meta") else tick
+            if not (0 <= epoch < MAX_TICK and 0 <= tick < MAX_TICK and 0 <= weather <= tick and (base is None or 0 <= base < tick)):
+                raise ValueError("out of range")
         except (KeyError, ValueError):
-            self.relay_stats.stale += 1
-            log.warning("NATS message on %s without the Flatcloud headers: ignored", subj)
+            self._drop("headers", "NATS message on %s without valid Flatcloud headers", subj_shown)
             return
         parts = subj.split(".")
         if len(parts) < 3 or parts[1] != self.weather:
@@ -480,20 +513,37 @@ class RelayService:
             if update is not None and ring.take_scene(update.tick, update.scene, data):
                 for v in self.viewers:       # its SceneUpdate (and the frames it pairs) go out next (the sender)
                     v.wake.set()
-        elif parts[3:4] == ["key"] and base is None:
+        elif parts[3:4] == ["key"] and base is None and self._forwardable(subj_shown, ring.codec, data, tick, None):
             self._take_frame(ring, Frame(tick, None, data, weather), live)
-        elif parts[3:4] == ["delta"] and base is not None:
+        elif parts[3:4] == ["delta"] and base is not None and self._forwardable(subj_shown, ring.codec, data, tick, base):
             self._take_frame(ring, Frame(tick, base, data, weather), live)
 
-    @staticmethod
-    def _scene_update(tick: int, data: bytes) -> m.SceneUpdate | None:
+    def _forwardable(self, subj: str, codec: str, data: bytes, tick: int, base: int | None) -> bool:
+        """Whether ``data`` is the frame kind a viewer of ``codec`` may get from a server on this subject, for the
+        headers' ticks: a relay forwards bytes, so an Error (or any other message) must never pass for a frame."""
+        try:
+            kind, frame_tick, frame_base = m.frame_kind(data)
+        except m.ProtocolError as exc:
+            self._drop("kind", "NATS message on %s is not a frame (%s)", subj, exc)
+            return False
+        want = FRAME_KINDS[codec][base is not None]
+        if kind != want:
+            self._drop("kind", "NATS message on %s is a %s, not a %s", subj, kind, want)
+            return False
+        if (frame_tick, frame_base) != (tick, base):
+            self._drop("kind", "NATS message on %s holds tick %s from %s, its headers say %s from %s", subj, frame_tick, frame_base,
+                       tick, base)
+            return False
+        return True
+
+    def _scene_update(self, tick: int, data: bytes) -> m.SceneUpdate | None:
         try:
             update = m.decode(data)
         except m.ProtocolError as exc:
-            log.warning("meta message for tick %d is not a SceneUpdate (%s): ignored", tick, exc)
+            self._drop("kind", "meta message for tick %d is not a SceneUpdate (%s)", tick, exc)
             return None
         if not isinstance(update, m.SceneUpdate):
-            log.warning("meta message for tick %d is a %s, not a SceneUpdate: ignored", tick, type(update).__name__)
+            self._drop("kind", "meta message for tick %d is a %s, not a SceneUpdate", tick, type(update).__name__)
             return None
         return update
 
@@ -699,6 +749,10 @@ class RelayCollector:
         yield CounterMetricFamily("flatcloud_relay_slow_consumer_drops", "Messages nats-py dropped while the relay was behind",
                                   value=rs.slow_consumer)
         yield CounterMetricFamily("flatcloud_relay_recoveries", "Reads of the stream's last values", value=rs.recoveries)
+        dropped = CounterMetricFamily("flatcloud_relay_dropped", "NATS messages refused (signature, headers, kind)", labels=["reason"])
+        for reason in ("signature", "headers", "kind"):
+            dropped.add_metric([reason], rs.dropped.get(reason, 0))
+        yield dropped
         yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
         yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in r.viewers))
         yield CounterMetricFamily("flatcloud_frames_skipped", "Ticks viewers skipped", value=st.skipped + sum(v.skipped for v in r.viewers))
@@ -737,9 +791,11 @@ class RelayOps(OpsServer):
 
 
 async def run_relay(nats: NatsOptions, weather: str, *, host: str, port: int, tokens: Tokens | None, max_viewers: int,
-                    max_per_ip: int, ssl_context, ops_host: str, ops_port: int | None, port_file: str | None) -> int:
+                    max_per_ip: int, ssl_context, ops_host: str, ops_port: int | None, port_file: str | None,
+                    verifier=None) -> int:
     """``flatcloud relay``: serve until SIGINT/SIGTERM."""
-    relay = RelayService(nats, weather, host, port, tokens=tokens, max_viewers=max_viewers, max_per_ip=max_per_ip, ssl=ssl_context)
+    relay = RelayService(nats, weather, host, port, tokens=tokens, max_viewers=max_viewers, max_per_ip=max_per_ip, ssl=ssl_context,
+                         verifier=verifier)
     try:
         await relay.start()
     except OSError as exc:

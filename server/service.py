@@ -158,10 +158,11 @@ class WeatherService:
         if self.checkpoint_dir:      # the lock is held until stop(); another scene than the checkpoints' is refused
             self._checkpoints = CheckpointWriter(self.checkpoint_dir, self.checkpoint_key)
             resumed = await asyncio.to_thread(self._checkpoints.resume_point, self.scene, self.scene_was_given, self.fresh)
+        if self._checkpoints is not None:     # epochs grow across restarts whatever the clock does
+            self.epoch = await asyncio.to_thread(self._checkpoints.next_epoch, self.epoch, resumed)
         if resumed is not None:
             self.scene = self._queued_scene = resumed.scene
             self._ellipsoids = changes.EllipsoidIds(self.scene.ellipsoids)
-            self.epoch = max(self.epoch, resumed.epoch + 1)
         self.pipeline = await asyncio.to_thread(Pipeline, self.scene, None, self._runtime)
         if resumed is not None:
             await asyncio.to_thread(self.pipeline.restore, resumed.snapshot)

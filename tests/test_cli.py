@@ -148,6 +148,11 @@ def test_console_entry_point_runs_the_default_scene(tmp_path):
     (["watch", "ws://127.0.0.1:99999"], "Port out of range"),
     (["render", "ws://[::1", "--out", "x.png"], "not a server address"),
     (["sim", "--ticks", "1", "--out", "/proc/flatcloud-x.npz"], "/proc/flatcloud-x.npz: --out "),
+    (["serve", "--nats-signing-key", "origin.key"], "--nats-signing-key goes with --nats URL"),
+    (["serve", "--nats", "nats://127.0.0.1:1", "--nats-signing-key", "origin.key"], "origin.key: no such signing key file"),
+    (["relay", "--nats", "nats://127.0.0.1:1", "--nats-verify-key", "origin.pub"], "origin.pub: no such verify key file"),
+    (["serve", "--fresh"], "--fresh goes with --checkpoint DIR"),
+    (["sim", "--ticks", "1", "--resume-key", "none"], "--resume-key goes with --resume DIR"),
 ])
 def test_more_bad_input_is_one_line_and_exit_2(argv, says, tmp_path, monkeypatch, capsys):
     """Issue 19, item 9: these gave tracebacks (exit 1)."""

@@ -107,6 +107,13 @@ def test_every_flatcloud_service_runs_a_real_cli_invocation():
         args = parsed(command)
         assert args.command == command[0] and callable(args.run), name
         if getattr(args, "nats", None):
+            secrets = mounted_secrets(svc)
+            for flag in ("nats_password_file", "nats_signing_key", "nats_verify_key"):
+                path = getattr(args, flag, None)
+                assert path is None or path in secrets, f"{name}: --{flag.replace('_', '-')} {path} is no secret it mounts"
+            if args.nats_password_file:                 # the secret's contents exist only in the container
+                assert "environment" in secrets[args.nats_password_file], name
+                args.nats_password_file = str(COMPOSE)
             NatsOptions.from_args(args)             # the URL and credential checks `serve`/`relay` run at start-up
             check_weather(args.weather)
         for url in viewer_urls(args):
@@ -117,13 +124,32 @@ def test_every_flatcloud_service_runs_a_real_cli_invocation():
             parsed(instruction(path, "CMD") or [])
 
 
+NATS_CONF = DOCKER / "nats.conf"
+
+
+def nats_conf_value(key: str) -> str | None:
+    found = re.search(rf"^{key}:\s*(\S+)\s*$", NATS_CONF.read_text(), re.M)
+    return found[1] if found else None
+
+
 def nats_listens() -> tuple[str, int, int | None]:
-    """(service name, client port, monitoring port) of the nats service."""
+    """(service name, client port, monitoring port) of the nats service: its flags, else docker/nats.conf."""
     (name, svc), = [(n, s) for n, s in services().items() if argv(s)[0] == ["nats-server"]]
     cmd = argv(svc)[1]
-    port = int(cmd[cmd.index("-p") + 1]) if "-p" in cmd else NATS_PORT
-    http = int(cmd[cmd.index("-m") + 1]) if "-m" in cmd else None
+    conf_port, conf_http = nats_conf_value("port"), nats_conf_value("http_port")
+    port = int(cmd[cmd.index("-p") + 1]) if "-p" in cmd else int(conf_port or NATS_PORT)
+    http = int(cmd[cmd.index("-m") + 1]) if "-m" in cmd else (int(conf_http) if conf_http else None)
     return name, port, http
+
+
+def mounted_secrets(svc: dict) -> dict[str, dict]:
+    """In-container path -> the top-level secret a service mounts there (compose puts them in /run/secrets)."""
+    top = yaml.safe_load(COMPOSE.read_text()).get("secrets", {})
+    out = {}
+    for name in svc.get("secrets", []):
+        assert name in top, f"secret {name} is not declared"
+        out[f"/run/secrets/{name}"] = top[name]
+    return out
 
 
 def test_the_origin_and_the_relays_point_at_the_nats_service():
@@ -198,6 +224,84 @@ def test_the_nats_service_uses_flags_the_installed_nats_server_has():
     usage = subprocess.run([binary, "--help"], capture_output=True, text=True, timeout=30)
     known = set(re.findall(r"(?<![\w-])(--?[A-Za-z_]+)", usage.stdout + usage.stderr))
     (_, svc), = [(n, s) for n, s in services().items() if argv(s)[0] == ["nats-server"]]
-    flags = [t for t in argv(svc)[1] if t.startswith("-")]
-    assert "-js" in flags and "-sd" in flags
+    cmd = argv(svc)[1]
+    flags = [t for t in cmd if t.startswith("-")]
     assert set(flags) <= known, set(flags) - known
+    conf = cmd[cmd.index("-c") + 1]
+    assert any(v.split(":")[:2] == ["./nats.conf", conf] for v in svc["volumes"])       # docker/nats.conf, mounted
+    assert re.search(r"^jetstream \{", NATS_CONF.read_text(), re.M) and "authorization" in NATS_CONF.read_text()
+    for var in re.findall(r"\$(FLATCLOUD_\w+)", NATS_CONF.read_text()):
+        assert var in svc["environment"], var
+
+
+def test_the_origin_signs_and_the_relays_hold_only_the_public_key():
+    top = yaml.safe_load(COMPOSE.read_text())["secrets"]
+    s = flatcloud_services()
+    origin = parsed(argv(s["server"])[1])
+    key = Path(top[Path(origin.nats_signing_key).name]["file"])
+    for n in ("relay-a", "relay-b"):
+        args = parsed(argv(s[n])[1])
+        pub = Path(top[Path(args.nats_verify_key).name]["file"])
+        assert (pub.stem, pub.suffix, key.suffix) == (key.stem, ".pub", ".key"), n
+        assert not any("key" in str(top[x].get("file", "")).rsplit(".", 1)[-1] for x in s[n]["secrets"]), n
+    assert "keys/" in (DOCKER.parent / ".gitignore").read_text()
+
+
+def test_nats_conf_grants_what_its_comments_say(tmp_path):
+    """docker/nats.conf on a real nats-server: nobody gets in without a password, the origin publishes and the
+    relays read the weather, and a relay cannot publish a frame."""
+    pytest.importorskip("nats")
+    from flatcloud.server.publisher import LocalNatsServer, ensure_stream, nats_server_binary
+
+    try:
+        nats_server_binary()
+    except Exception as exc:
+        pytest.skip(str(exc))
+    import asyncio
+
+    import nats
+    from nats.errors import Error as NatsError
+
+    env = {"FLATCLOUD_NATS_ORIGIN_PASSWORD": "origin-secret-0123", "FLATCLOUD_NATS_RELAY_PASSWORD": "relay-secret-4567"}
+    conf = NATS_CONF.read_text().replace("/var/lib/flatcloud/jetstream", str(tmp_path / "js"))
+    conf = re.sub(r"^(port|http_port):.*$", "", conf, flags=re.M)          # the test's own ports
+    server = LocalNatsServer(tmp_path / "nats", conf=conf, env=env).start()
+
+    async def main():
+        with pytest.raises(NatsError, match="Authorization Violation"):
+            await nats.connect(server.url, allow_reconnect=False, max_reconnect_attempts=0)
+        errors: list = []
+
+        async def on_error(exc):
+            errors.append(str(exc))
+        origin = await nats.connect(server.url, user="origin", password=env["FLATCLOUD_NATS_ORIGIN_PASSWORD"], error_cb=on_error)
+        relay = await nats.connect(server.url, user="relay", password=env["FLATCLOUD_NATS_RELAY_PASSWORD"], error_cb=on_error)
+        try:
+            js = origin.jetstream()
+            await ensure_stream(js, "default", 30)
+            await ensure_stream(js, "default", 60)                 # a restart with another retention updates it
+            live: list = []
+
+            async def take(msg):
+                live.append(msg.data)
+            await relay.subscribe("flatcloud.default.>", cb=take)
+            await relay.flush()                                   # the subscription is in place before the publish
+            await js.publish("flatcloud.default.meta", b"origin's")
+            last = await relay.jetstream().get_last_msg("FLATCLOUD_DEFAULT", "flatcloud.default.meta")
+            await relay.publish("flatcloud.default.atlas.key", b"relay's")
+            await relay.flush()
+            for _ in range(100):
+                if errors and live:
+                    break
+                await asyncio.sleep(0.02)
+            return last.data, live, errors
+        finally:
+            await origin.close()
+            await relay.close()
+
+    try:
+        last, live, errors = asyncio.run(main())
+    finally:
+        server.stop()
+    assert last == b"origin's" and live == [b"origin's"]
+    assert errors == ['nats: permissions violation for publish to "flatcloud.default.atlas.key"']

@@ -43,13 +43,31 @@ def current(r, codec, weather):
 
 def key(r, epoch, tick, weather=None):
     r._take(subject(W, "atlas", "key"), {H_EPOCH: str(epoch), H_TICK: str(tick), H_WEATHER: current(r, "atlas", weather)},
-            b"K%d" % tick)
+            frame(b"K%d" % tick, tick))
 
 
 def delta(r, epoch, tick, base=None, weather=None):
     base = tick - 1 if base is None else base
     r._take(subject(W, "atlas", "delta", tick), {H_EPOCH: str(epoch), H_TICK: str(tick), H_BASE: str(base),
-                                                 H_WEATHER: current(r, "atlas", weather)}, b"D%d" % tick)
+                                                 H_WEATHER: current(r, "atlas", weather)}, frame(b"D%d" % tick, tick, base))
+
+
+HASH = bytes(16)
+
+
+def frame(label: bytes, tick: int, base: int | None = None, cells: bool = False) -> bytes:
+    """A real frame of the kind a relay forwards, its payload the test's label (K10, D11, CK3, ...)."""
+    if cells:
+        msg = m.CellKeyframe(tick, label, HASH, 0) if base is None else m.CellDelta(base, tick, (label,) * (tick - base), HASH, 0)
+    else:
+        msg = m.Keyframe(tick, label, HASH, 0) if base is None else m.Delta(base, tick, (), label, HASH, 0)
+    return m.encode(msg)
+
+
+def label(data: bytes) -> str:
+    msg = m.decode(data)
+    return {m.Keyframe: lambda: msg.atlas, m.Delta: lambda: msg.diffs, m.CellKeyframe: lambda: msg.payload,
+            m.CellDelta: lambda: msg.steps[0]}[type(msg)]().decode()
 
 
 def path(r, baseline):
@@ -59,7 +77,7 @@ def path(r, baseline):
         f = r.next_frame(baseline)
         if f is None:
             return out
-        out.append(f.data.decode())
+        out.append(label(f.data))
         baseline = f.tick
     raise AssertionError("no end")
 
@@ -218,7 +236,8 @@ def cell_frame(r, epoch, tick, keyframe=False, weather=None):
     headers = {H_EPOCH: str(epoch), H_TICK: str(tick), H_WEATHER: current(r, "cells", weather)}
     if not keyframe:
         headers[H_BASE] = str(tick - 1)
-    r._take(subject(W, "cells", *(("key",) if keyframe else ("delta", tick))), headers, b"%s%d" % (b"CK" if keyframe else b"CD", tick))
+    r._take(subject(W, "cells", *(("key",) if keyframe else ("delta", tick))), headers,
+            frame(b"%s%d" % (b"CK" if keyframe else b"CD", tick), tick, None if keyframe else tick - 1, cells=True))
 
 
 def cell_path(r, baseline, told):
@@ -235,7 +254,7 @@ def cell_path(r, baseline, told):
         for e in updates:
             out.append(f"U{e.tick}")
             told = e.tick
-        out.append(f.data.decode())
+        out.append(label(f.data))
         baseline = f.tick
     raise AssertionError("no end")
 
@@ -325,7 +344,7 @@ def test_the_ring_is_bounded_and_an_unjoinable_key_is_forgotten():
 def test_frames_without_headers_are_ignored():
     r = relay()
     r._take(subject(W, "atlas", "key"), {}, b"x")
-    assert r.newest is None and r.relay_stats.stale == 1
+    assert r.newest is None and r.relay_stats.dropped == {"headers": 1}
 
 
 @pytest.mark.parametrize("name", ["", "a.b", "a b", "x" * 65, "*", ">"])
@@ -377,7 +396,7 @@ def test_a_gap_reads_the_retained_values_once_until_a_keyframe_comes_live():
     delta(r, 5, 9)
     assert reads == [True, True, True]
     # what a read brings back is taken like any frame, but it does not re-arm the gap read (it is not live)
-    r._take(subject(W, "atlas", "key"), {H_EPOCH: "5", H_TICK: "9"}, b"K9", live=False)
+    r._take(subject(W, "atlas", "key"), {H_EPOCH: "5", H_TICK: "9", H_WEATHER: "0"}, frame(b"K9", 9), live=False)
     delta(r, 5, 11)
     assert reads == [True, True, True] and path(r, 9) == []
 

@@ -13,6 +13,8 @@ def add_arguments(p) -> None:
     from flatcloud.server.publisher import add_nats_arguments
 
     add_nats_arguments(p, required=True)
+    p.add_argument("--nats-verify-key", metavar="FILE", help="the origin's Ed25519 public key (PEM): messages it did not sign are "
+                   "dropped and counted; without it anyone who may publish on the weather's subjects feeds the viewers")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
     p.add_argument("--port", type=a.port, default=8766, help="port for viewers (default 8766; 0 picks a free one and logs it)")
     p.add_argument("--max-viewers", type=a.integer(1, 1 << 20), default=limits.MAX_VIEWERS,
@@ -45,6 +47,12 @@ def run(args) -> int:
     if bool(args.tls_cert) != bool(args.tls_key):
         raise BadInput("--tls-cert and --tls-key go together")
     context = daemon.tls_context(args.tls_cert, args.tls_key) if args.tls_cert else None
+    verifier = None
+    if args.nats_verify_key:
+        require_extra("relay", "cryptography")
+        from flatcloud.server.signing import Verifier
+
+        verifier = Verifier(args.nats_verify_key)
     return asyncio.run(run_relay(opts, weather, host=args.host, port=args.port, tokens=tokens, max_viewers=args.max_viewers,
                                  max_per_ip=args.max_per_ip, ssl_context=context, ops_host=args.ops_host, ops_port=args.ops_port,
-                                 port_file=args.port_file))
+                                 port_file=args.port_file, verifier=verifier))

@@ -46,6 +46,8 @@ def add_arguments(p) -> None:
     add_nats_arguments(p, required=False)
     p.add_argument("--nats-keyframe-every", type=a.integer(1, 100_000), default=DEFAULT_KEYFRAME_EVERY,
                    help=f"--nats: publish a keyframe (the relays' joiners start there) every N ticks (default {DEFAULT_KEYFRAME_EVERY})")
+    p.add_argument("--nats-signing-key", metavar="FILE", help="--nats: Ed25519 private key (PEM, mode 600) the origin signs every "
+                   "message with; relays given its public key accept nothing else (server/signing.py)")
     p.add_argument("--nats-retention", type=a.real(1, 86400), default=DEFAULT_RETENTION_S,
                    help=f"--nats: seconds the stream keeps frames (default {DEFAULT_RETENTION_S:g})")
 
@@ -68,6 +70,8 @@ def run(args) -> int:
         if not args.checkpoint:
             raise BadInput("--checkpoint-key goes with --checkpoint DIR")
         checkpoint_key = load_key(args.checkpoint_key, args.checkpoint)
+    if args.nats_signing_key and not args.nats:
+        raise BadInput("--nats-signing-key goes with --nats URL")
     if args.fresh and not args.checkpoint:
         raise BadInput("--fresh goes with --checkpoint DIR")
     tokens = Tokens.load(args.token_file) if args.token_file else None
@@ -86,8 +90,15 @@ def run(args) -> int:
             raise BadInput(f"--nats-keyframe-every {args.nats_keyframe_every} ticks at {scene.tick_hz:g} Hz outlasts --nats-retention "
                            f"{args.nats_retention:g} s: the retained keyframe would age out")
 
+        signer = None
+        if args.nats_signing_key:
+            require_extra("relay", "cryptography")
+            from flatcloud.server.signing import Signer
+
+            signer = Signer(args.nats_signing_key)
+
         def publisher(service):
-            return FramePublisher(service, opts, weather, args.nats_keyframe_every, args.nats_retention)
+            return FramePublisher(service, opts, weather, args.nats_keyframe_every, args.nats_retention, signer)
     return asyncio.run(daemon.run_daemon(
         scene, host=args.host, port=args.port, zstd_level=args.zstd_level, max_ticks=args.ticks, max_viewers=args.max_viewers,
         max_per_ip=args.max_per_ip, tokens=tokens, ssl_context=context, checkpoint_dir=args.checkpoint,
