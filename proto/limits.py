@@ -91,6 +91,12 @@ KEYFRAME_REQUEST_BURST = 10
 #: WeatherChanges per second one connection may send, sustained, and at once.
 CHANGES_PER_S = 2.0
 CHANGE_BURST = 20
+#: Plain HTTP requests (the viewer page's files) per second from one address, sustained, and at once; past
+#: them the answer is 429 with Retry-After.  The page is a handful of files, so a reload costs about 5.
+PAGE_GETS_PER_S = 20.0
+PAGE_GET_BURST = 40
+#: Addresses whose page budget is remembered at once (the least recently seen is forgotten first).
+PAGE_BUDGET_ADDRESSES = 4096
 #: Deepest nesting of arrays and objects in a WeatherChange's JSON.
 MAX_CHANGE_DEPTH = 4
 #: Log lines one connection may cause per kind of event, per window.

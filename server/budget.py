@@ -39,6 +39,24 @@ class TokenBucket:
         return True
 
 
+class KeyedBuckets:
+    """One :class:`TokenBucket` per key (a peer's address), at most ``keys`` remembered: the least recently used is
+    forgotten first, so a flood of addresses costs bounded memory (a forgotten key starts with a full burst)."""
+
+    def __init__(self, rate: float, burst: float, keys: int, clock: Callable[[], float] = time.monotonic) -> None:
+        from collections import OrderedDict
+
+        self.rate, self.burst, self.keys, self._clock = rate, burst, keys, clock
+        self._buckets: OrderedDict[str, TokenBucket] = OrderedDict()
+
+    def take(self, key: str, n: float = 1.0) -> bool:
+        bucket = self._buckets.pop(key, None) or TokenBucket(self.rate, self.burst, self._clock)
+        self._buckets[key] = bucket
+        while len(self._buckets) > self.keys:
+            self._buckets.popitem(last=False)
+        return bucket.take(n)
+
+
 class LogBudget:
     """At most ``lines`` log lines per ``window_s`` for each key; then one line with the count suppressed."""
 

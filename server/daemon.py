@@ -22,6 +22,36 @@ from flatcloud.server.service import WeatherService
 
 log = logging.getLogger("flatcloud.server")
 
+_ACCEPT_FAILED = "socket.accept() out of system resource"
+
+
+def guard_accept_errors(stats, logger: logging.Logger = log) -> None:
+    """Bound what a process out of file descriptors logs, in the running loop.
+
+    asyncio stops accepting for a second after accept() fails with EMFILE/ENFILE (its back-off), but logs a
+    traceback for every failed attempt, up to the backlog's worth each time: 3,000 tracebacks in 5 s under
+    ``ulimit -n 64`` with idle connections.  Here each failure is counted (``flatcloud_rejections{reason=
+    "accept_failed"}``) and logged at the per-connection rate (5 lines per 10 s, then a count); any other
+    unhandled loop error still gets asyncio's default report."""
+    import resource
+
+    from flatcloud.proto.limits import LOG_LINES_PER_WINDOW, LOG_WINDOW_S
+    from flatcloud.server.budget import LogBudget
+
+    budget = LogBudget(logger, LOG_LINES_PER_WINDOW, LOG_WINDOW_S, level=logging.ERROR)
+    soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+
+    def handler(loop: asyncio.AbstractEventLoop, context: dict) -> None:
+        exc = context.get("exception")
+        if context.get("message", "").startswith(_ACCEPT_FAILED) and isinstance(exc, OSError):
+            stats.reject("accept_failed")
+            budget.info("accept", "cannot accept connections: %s (open-file limit %d); accepting again in 1 s",
+                        exc.strerror or exc, soft)
+            return
+        loop.default_exception_handler(context)
+
+    asyncio.get_running_loop().set_exception_handler(handler)
+
 
 def tls_context(cert: str, key: str) -> ssl.SSLContext:
     """A server TLS context from a PEM chain and key; BadInput when they cannot be loaded."""
@@ -42,6 +72,7 @@ async def run_daemon(scene: Scene, *, host: str, port: int, zstd_level: int, max
                              max_per_ip=max_per_ip, tokens=tokens, ssl=ssl_context, checkpoint_dir=checkpoint_dir,
                              checkpoint_every=checkpoint_every, checkpoint_key=checkpoint_key, scene_was_given=scene_was_given,
                              **service_options)
+    guard_accept_errors(service.stats)
     try:
         await service.start()
     except OSError as exc:          # e.g. the port is taken

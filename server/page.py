@@ -1,6 +1,6 @@
 """The browser viewer's page, served on the stream's own port.
 
-``serve(..., process_request=process_request)``: websockets calls this for
+``serve(..., process_request=PageServer())``: websockets calls this for
 every request before its opening handshake.  A WebSocket upgrade goes on to
 the stream as before; a plain ``GET`` gets a file of the built page
 (``client/web/dist``, package data of ``flatcloud.client``), so
@@ -104,8 +104,28 @@ def is_websocket(request: Request) -> bool:
     return "websocket" in request.headers.get("Upgrade", "").lower()
 
 
-def process_request(connection: ServerConnection, request: Request) -> Response | None:
-    """websockets' hook: None lets a WebSocket handshake go on; any other request gets the page."""
-    if is_websocket(request):
-        return None
-    return respond(request.path, host=request.headers.get("Host"))
+class PageServer:
+    """websockets' ``process_request`` hook: None lets a WebSocket handshake go on; any other request gets the page,
+    within a per-address budget (``PAGE_GETS_PER_S``, burst ``PAGE_GET_BURST``; past it 429 and Retry-After)."""
+
+    def __init__(self, root: Traversable | None = None, stats=None, clock=None) -> None:
+        import time
+
+        from flatcloud.proto.limits import PAGE_BUDGET_ADDRESSES, PAGE_GET_BURST, PAGE_GETS_PER_S
+        from flatcloud.server.budget import KeyedBuckets
+
+        self.root, self.stats = root, stats
+        self.budget = KeyedBuckets(PAGE_GETS_PER_S, PAGE_GET_BURST, PAGE_BUDGET_ADDRESSES, clock or time.monotonic)
+
+    def __call__(self, connection: ServerConnection, request: Request) -> Response | None:
+        if is_websocket(request):
+            return None
+        peer = connection.remote_address[0] if connection.remote_address else "?"
+        if not self.budget.take(peer):
+            if self.stats is not None:
+                self.stats.reject("page_rate")
+            response = _response(429, "Too Many Requests", b"too many requests for the viewer page from this address; "
+                                 b"try again in a second\n", "text/plain; charset=utf-8")
+            response.headers["Retry-After"] = "1"
+            return response
+        return respond(request.path, self.root, host=request.headers.get("Host"))

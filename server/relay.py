@@ -105,7 +105,7 @@ from flatcloud.proto.limits import (
 from flatcloud.server.access import Tokens
 from flatcloud.server.budget import LogBudget, printable
 from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection, close_viewers
-from flatcloud.server.daemon import start_ops, until_stopped, write_port_file
+from flatcloud.server.daemon import guard_accept_errors, start_ops, until_stopped, write_port_file
 from flatcloud.server.ops import OpsServer
 from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, H_WEATHER, NatsOptions, connect, stream_name, subject
 from flatcloud.server.state import MAX_TICK
@@ -796,6 +796,7 @@ async def run_relay(nats: NatsOptions, weather: str, *, host: str, port: int, to
     """``flatcloud relay``: serve until SIGINT/SIGTERM."""
     relay = RelayService(nats, weather, host, port, tokens=tokens, max_viewers=max_viewers, max_per_ip=max_per_ip, ssl=ssl_context,
                          verifier=verifier)
+    guard_accept_errors(relay.stats, log)
     try:
         await relay.start()
     except OSError as exc:

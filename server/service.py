@@ -50,7 +50,7 @@ from flatcloud.server.cell_encoder import CellEncoder
 from flatcloud.server.checkpoint import CheckpointError, CheckpointWriter
 from flatcloud.server.connection import BudgetedConnection, Viewer, ViewerConnection, close_viewers
 from flatcloud.server.encoder import DeltaEncoder
-from flatcloud.server.page import process_request as serve_page
+from flatcloud.server.page import PageServer
 from flatcloud.server.pipeline import Pipeline
 from flatcloud.server.sampling import trilinear
 from flatcloud.server.scene import Effect, Scene
@@ -181,7 +181,7 @@ class WeatherService:
         self._server = server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
                                    ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
                                    open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
-                                   create_connection=BudgetedConnection, process_request=serve_page)   # GET /: the browser viewer
+                                   create_connection=BudgetedConnection, process_request=PageServer(stats=self.stats))   # GET /: the page
         self.port = server.sockets[0].getsockname()[1]   # port 0 picks a free one
         self._tick_task = asyncio.create_task(self._tick_loop(), name="flatcloud-tick")
         log.info("serving %s on %s (%dx%dx%d, %.3g Hz, effects %s)", self.scene.source, self.url, *self.scene.size,

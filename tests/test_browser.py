@@ -161,6 +161,36 @@ def test_resolve_refuses_traversal(tmp_path):
     assert page_module.respond("/", tmp_path / "not-built").status_code == 503
 
 
+def test_page_gets_have_a_budget_per_address(tmp_path):
+    """Issue 19, item 12: page GETs had no limit (1.3 GB in 8 s from one client)."""
+    from types import SimpleNamespace
+
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    from flatcloud.proto import limits
+    from flatcloud.server.stats import ServiceStats
+
+    root = tmp_path / "dist"
+    root.mkdir()
+    (root / "index.html").write_text("page")
+    now = [0.0]
+    stats = ServiceStats()
+    pages = page_module.PageServer(root, stats, clock=lambda: now[0])
+    get = Request("/", Headers([("Host", "127.0.0.1:1")]))
+    a, b = SimpleNamespace(remote_address=("10.0.0.1", 5)), SimpleNamespace(remote_address=("10.0.0.2", 5))
+    codes = [pages(a, get).status_code for _ in range(limits.PAGE_GET_BURST + 5)]
+    assert codes == [200] * limits.PAGE_GET_BURST + [429] * 5
+    refused = pages(a, get)
+    assert refused.headers["Retry-After"] == "1" and b"too many requests" in refused.body
+    assert pages(b, get).status_code == 200                         # another address has its own budget
+    now[0] += 1.0                                                   # a second later: the sustained rate again
+    assert [pages(a, get).status_code for _ in range(int(limits.PAGE_GETS_PER_S) + 1)] == [200] * 20 + [429]
+    assert stats.rejected == {"page_rate": 7}
+    upgrade = Request("/", Headers([("Host", "x"), ("Upgrade", "websocket")]))
+    assert pages(a, upgrade) is None                                # the stream is never refused here (its own budgets)
+
+
 def test_the_policy_names_only_a_host_it_can_trust():
     assert "connect-src 'self' ws://[::1]:8765 wss://[::1]:8765;" in page_module.policy("[::1]:8765")
     assert "connect-src 'self' ws://weather.example:443 wss://weather.example:443;" in page_module.policy("weather.example:443")
@@ -402,7 +432,7 @@ class _VectorServer:
                 await ws.send(await self.outbox.get())
 
         async def main():
-            async with serve(handler, "127.0.0.1", 0, process_request=page_module.process_request, compression=None) as srv:
+            async with serve(handler, "127.0.0.1", 0, process_request=page_module.PageServer(), compression=None) as srv:
                 self.port = srv.sockets[0].getsockname()[1]
                 started.set()
                 await self.asyncio.Future()

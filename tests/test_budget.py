@@ -67,3 +67,16 @@ def test_printable_escapes_newlines_and_bounds_length():
     assert printable("hash mismatch\n2026-01-01 flatcloud.server INFO forged") == "hash mismatch\\n2026-01-01 flatcloud.server INFO forged"
     assert "\n" not in printable("a\r\nb\x1b[31m")
     assert len(printable("x" * 1000, limit=50)) == 51
+
+
+def test_keyed_buckets_forget_the_least_recently_seen_key_first():
+    from flatcloud.server.budget import KeyedBuckets
+
+    now = [0.0]
+    buckets = KeyedBuckets(rate=1.0, burst=2, keys=2, clock=lambda: now[0])
+    assert [buckets.take("a") for _ in range(3)] == [True, True, False]
+    assert buckets.take("b") and buckets.take("a") is False     # a is still remembered: still empty
+    buckets.take("c")                                           # three keys: b, seen least recently, is forgotten
+    assert list(buckets._buckets) == ["a", "c"]
+    now[0] += 1.0
+    assert buckets.take("a") and not buckets.take("a")

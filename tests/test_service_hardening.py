@@ -6,6 +6,7 @@ import asyncio
 import json
 import logging
 import os
+import re
 import shutil
 import sys
 import time
@@ -189,3 +190,53 @@ def test_a_failed_checkpoint_is_logged_and_retried(tmp_path, caplog):
     assert failure is None and failures >= 2
     assert any("written again" in r.getMessage() for r in caplog.records)
     assert sorted(p.name for p in folder.iterdir() if p.name.startswith("ckpt-"))      # checkpoints exist again
+
+
+def test_out_of_file_descriptors_the_daemon_logs_a_bounded_count_and_recovers(tmp_path):
+    """Issue 19, item 8: with ``ulimit -n 64`` and idle connections asyncio logged 3,000 accept() tracebacks in 5 s."""
+    import resource
+    import socket
+    import subprocess
+
+    def low_fd_limit():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (64, 64))
+
+    log_path = tmp_path / "serve.log"
+    port_file = tmp_path / "ports"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "serve", "--port", "0", "--ops-port", "0", "--port-file",
+                                 str(port_file)], stdout=log, stderr=subprocess.STDOUT,
+                                preexec_fn=low_fd_limit)
+    socks = []
+    try:
+        from flatcloud.ports import wait_for_port_file
+
+        port, ops_port = wait_for_port_file(port_file, proc, 120)
+        for _ in range(80):                             # more idle connections than the process has descriptors
+            try:
+                socks.append(socket.create_connection(("127.0.0.1", port), timeout=2))
+            except OSError:
+                break
+        time.sleep(4)
+        text = log_path.read_text()
+        assert proc.poll() is None, text[-2000:]
+        lines = [line for line in text.splitlines() if "cannot accept connections" in line]
+        assert 1 <= len(lines) <= limits.LOG_LINES_PER_WINDOW, text[-2000:]
+        assert "Too many open files (open-file limit 64); accepting again in 1 s" in lines[0]
+        assert "Traceback" not in text and len(text) < 20_000
+        for s in socks:
+            s.close()
+        socks.clear()
+
+        async def one_frame():
+            async for update in StreamViewer(f"ws://127.0.0.1:{port}", "after", reconnect=False).updates():
+                return update
+        assert asyncio.run(asyncio.wait_for(one_frame(), 30)).hash_ok      # accepting again once descriptors are free
+        import urllib.request
+        metrics = urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/metrics", timeout=10).read().decode()
+        assert float(re.search(r'flatcloud_rejections_total\{reason="accept_failed"\} (\S+)', metrics)[1]) > len(lines)
+    finally:
+        for s in socks:
+            s.close()
+        proc.terminate()
+        proc.wait(30)
