@@ -72,8 +72,9 @@ WRITE_LIMIT_BYTES = 256 << 10
 CLOSE_TIMEOUT_S = 2.0
 #: Connections at once from one IP address.
 MAX_PER_IP = 16
-#: Seconds stop() gives senders to deliver the shutdown notice.
-SHUTDOWN_GRACE_S = 1.0
+#: Seconds a shutdown gives every viewer, all at once, to take its last frames and then Error{SHUTTING_DOWN};
+#: a connection still open after that is cut (and logged), so a stalled viewer cannot hold the exit.
+SHUTDOWN_DRAIN_S = 2.0
 
 # -- what one connection may cost (server/connection.py enforces them) -------------
 # A viewer sends a Hello, now and then a KeyframeRequest or a Ping; an admin tool a

@@ -68,6 +68,7 @@ def _with_ellipsoids(scene: Scene, by_id: dict[int, Ellipsoid], new_id: int = -1
 
 
 # -- strict arguments: a change is JSON from the wire; nothing is coerced ("12" is not 12, true is not 1) --------------
+# A refusal is a SceneError (as the scene validator's are) naming the field, the value and what is allowed.
 
 def _is_number(x) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
@@ -76,13 +77,13 @@ def _is_number(x) -> bool:
 def _number(x, where: str, allowed: str, low: float | None = None, high: float | None = None) -> float:
     """``x`` as a float if it is a finite JSON number within [low, high]; else ValueError naming field, value and range."""
     if not _is_number(x):
-        raise ValueError(f"{where}: {show_value(x)} is not a number; {allowed}")
+        raise SceneError(f"{where}: {show_value(x)} is not a number; {allowed}")
     try:
         value = float(x)
     except OverflowError:                  # an integer of hundreds of digits
         value = math.inf
     if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
-        raise ValueError(f"{where}: {show_value(x)} is out of range; {allowed}")
+        raise SceneError(f"{where}: {show_value(x)} is out of range; {allowed}")
     return value
 
 
@@ -90,20 +91,20 @@ def _fields(kind: str, arg, required: tuple[str, ...], optional: tuple[str, ...]
     """``arg`` as an object with every ``required`` field and no field but those and ``optional``."""
     names = ", ".join(required + optional)
     if not isinstance(arg, dict):
-        raise ValueError(f"{kind}: takes an object with the fields {names}, got {show_value(arg)}")
+        raise SceneError(f"{kind}: takes an object with the fields {names}, got {show_value(arg)}")
     missing = [k for k in required if k not in arg]
     if missing:
-        raise ValueError(f"{kind}: missing field {missing[0]} (fields: {names})")
+        raise SceneError(f"{kind}: missing field {missing[0]} (fields: {names})")
     unknown = [k for k in arg if k not in required + optional]
     if unknown:
-        raise ValueError(f"{kind}: unknown field {show_value(unknown[0])} (fields: {names})")
+        raise SceneError(f"{kind}: unknown field {show_value(unknown[0])} (fields: {names})")
     return arg
 
 
 def _xyz(values, where: str, allowed: str, bounds) -> tuple[float, float, float]:
     """An ellipsoid's center or radii: a list of 3 numbers, each within its axis's (low, high)."""
     if not isinstance(values, (list, tuple)) or len(values) != 3:
-        raise ValueError(f"{where}: {show_value(values)} is not a list of 3 numbers; {allowed}")
+        raise SceneError(f"{where}: {show_value(values)} is not a list of 3 numbers; {allowed}")
     return tuple(_number(x, f"{where}[{axis}]", allowed, *b) for axis, (x, b) in enumerate(zip(values, bounds)))  # type: ignore[return-value]
 
 
@@ -120,7 +121,7 @@ def _probability(x, where: str) -> float:
 def _id(ids: EllipsoidIds, x, where: str) -> int:
     """An ellipsoid id: an integer the ids know (1.0, "0" and true are not ids)."""
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
-        raise ValueError(f"{where}: {show_value(x)} is not an ellipsoid id; ids are integers, now {sorted(ids.by_id) or 'none'}")
+        raise SceneError(f"{where}: {show_value(x)} is not an ellipsoid id; ids are integers, now {sorted(ids.by_id) or 'none'}")
     return ids.known(int(x))
 
 
@@ -130,18 +131,18 @@ def wind(scene: Scene, ids: EllipsoidIds, speeds) -> Change:
     allowed = f"wind is a number or a list of 1..{nz} numbers (one per layer), each in -{nx}..{nx} cells per tick"
     values = speeds if isinstance(speeds, (list, tuple)) else [speeds]
     if not 1 <= len(values) <= nz:
-        raise ValueError(f"wind: {show_value(speeds)} has {len(values)} values; {allowed}")
+        raise SceneError(f"wind: {show_value(speeds)} has {len(values)} values; {allowed}")
     return Change(_changed(scene, "wind", wind=tuple(_number(v, "wind", allowed, -nx, nx) for v in values)))
 
 
 def effects(scene: Scene, ids: EllipsoidIds, names) -> Change:
     known = ", ".join(e.value for e in Effect)
     if not isinstance(names, (list, tuple)):
-        raise ValueError(f"effects: {show_value(names)} is not a list of effect names (known: {known})")
+        raise SceneError(f"effects: {show_value(names)} is not a list of effect names (known: {known})")
     chosen = set()
     for name in names:
         if name not in {e.value for e in Effect}:
-            raise ValueError(f"effects: {show_value(name)} is not an effect (known: {known})")
+            raise SceneError(f"effects: {show_value(name)} is not an effect (known: {known})")
         chosen.add(Effect(name))
     return Change(_changed(scene, "effects", effects=frozenset(chosen)))
 

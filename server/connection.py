@@ -44,7 +44,7 @@ import flatcloud
 from flatcloud.proto import messages as m
 from flatcloud.proto.limits import (
     CHANGE_BURST, CHANGES_PER_S, HANDSHAKE_TIMEOUT_S, KEYFRAME_REQUEST_BURST, KEYFRAME_REQUESTS_PER_S, LOG_LINES_PER_WINDOW,
-    LOG_WINDOW_S, SHUTDOWN_GRACE_S, VIEWER_BYTE_BURST, VIEWER_BYTES_PER_S, VIEWER_MESSAGE_BURST, VIEWER_MESSAGES_PER_S,
+    LOG_WINDOW_S, SHUTDOWN_DRAIN_S, VIEWER_BYTE_BURST, VIEWER_BYTES_PER_S, VIEWER_MESSAGE_BURST, VIEWER_MESSAGES_PER_S,
 )
 from flatcloud.proto.session import Closed, ServerSession, Violation, pick_codec
 from flatcloud.server import changes
@@ -213,9 +213,10 @@ class ViewerConnection:
         except websockets.ConnectionClosed as exc:
             reason = f"connection lost ({exc.rcvd.reason if exc.rcvd and exc.rcvd.reason else 'no close frame'})"
         finally:
-            if session.closed and not sender.done():
+            if session.closed and not sender.done():      # its last frames and the Error go out first, within the bound
+                deadline = svc.drain_deadline or time.monotonic() + SHUTDOWN_DRAIN_S
                 try:
-                    await asyncio.wait_for(asyncio.shield(sender), SHUTDOWN_GRACE_S)
+                    await asyncio.wait_for(asyncio.shield(sender), max(0.0, deadline - time.monotonic()))
                 except (TimeoutError, asyncio.TimeoutError):
                     pass
             sender.cancel()
@@ -328,16 +329,23 @@ def _feed(session: ServerSession, data: bytes | str) -> list:
     return session.receive(data)
 
 
-async def close_viewers(viewers: set[Viewer], server, why: str) -> None:
-    """Send every viewer ``Error{SHUTTING_DOWN, why}``, give the senders ``SHUTDOWN_GRACE_S`` to deliver it,
-    then close the listener ``server`` (None: there is none)."""
+async def close_viewers(viewers: set[Viewer], server, why: str, deadline: float | None = None) -> None:
+    """Send every viewer ``Error{SHUTTING_DOWN, why}`` after what it is still owed, wait until each connection has
+    closed or ``deadline`` (default: ``SHUTDOWN_DRAIN_S`` from now), cut the ones still open, then close the
+    listener ``server`` (None: there is none)."""
+    if deadline is None:
+        deadline = time.monotonic() + SHUTDOWN_DRAIN_S
     for v in list(viewers):
         v.session.close_with(m.ErrorCode.SHUTTING_DOWN, why)
         v.wake.set()
     if server is None:
         return
-    deadline = time.monotonic() + SHUTDOWN_GRACE_S
     while viewers and time.monotonic() < deadline:
         await asyncio.sleep(0.02)
+    for v in list(viewers):
+        log.warning("viewer %r from %s did not take its last frames and the shutdown notice within %g s: cut", v.name, v.peer,
+                    SHUTDOWN_DRAIN_S)
+        if v.ws is not None and v.ws.transport is not None:
+            v.ws.transport.abort()
     server.close()
     await server.wait_closed()

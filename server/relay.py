@@ -382,6 +382,7 @@ class RelayService:
     # -- what ViewerConnection asks of its service ----------------------------------------
     cells = None                   # no cell encoder here: the origin's cell frames are forwarded
     cell_viewers = 0
+    drain_deadline: float | None = None    # close_viewers' own bound applies at a relay's stop
 
     @property
     def codecs(self) -> tuple[m.Codec, ...]:

@@ -42,7 +42,7 @@ from flatcloud.proto import messages as m
 from flatcloud.proto.cell_stream import StepRule, settings_of
 from flatcloud.proto.limits import (
     CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S,
-    SHUTDOWN_GRACE_S, WRITE_LIMIT_BYTES,
+    SHUTDOWN_DRAIN_S, WRITE_LIMIT_BYTES,
 )
 from flatcloud.server import changes
 from flatcloud.server.access import Tokens
@@ -113,6 +113,7 @@ class WeatherService:
         self.fresh = fresh                       # start over beside checkpoints that are all invalid (serve --fresh)
         self._checkpoints: CheckpointWriter | None = None
         self.failure: str | None = None            # why the tick loop stopped, if it failed (the daemon exits 1)
+        self.drain_deadline: float | None = None   # set by stop(): when connections still open are cut
         self.checkpoint_error: str | None = None   # the last checkpoint failure, until one is written again
         self.checkpoint_every = checkpoint_every
         self.host, self.port = host, port
@@ -193,11 +194,11 @@ class WeatherService:
             self._tick_task.cancel()
             await asyncio.gather(self._tick_task, return_exceptions=True)
             self._tick_task = None
-        deadline = time.monotonic() + SHUTDOWN_GRACE_S
+        self.drain_deadline = deadline = time.monotonic() + SHUTDOWN_DRAIN_S   # one bound for every viewer's last frames
         while any(v.baseline != self.newest_for(v.codec) for v in self.viewers) and time.monotonic() < deadline:
             await asyncio.sleep(0.01)          # let viewers receive the last tick first
         server, self._server = self._server, None
-        await close_viewers(self.viewers, server, "server is shutting down")
+        await close_viewers(self.viewers, server, "server is shutting down", deadline)
         if server is not None:
             if self.checkpoint_dir and self.failure is None:
                 path = await asyncio.to_thread(self._try_checkpoint, True)

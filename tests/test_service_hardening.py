@@ -240,3 +240,65 @@ def test_out_of_file_descriptors_the_daemon_logs_a_bounded_count_and_recovers(tm
             s.close()
         proc.terminate()
         proc.wait(30)
+
+
+async def _raw_viewer(url: str, rcvbuf: int, keyframes: int = 0):
+    """A websockets client with a small receive buffer (so the server's buffers fill), Hello sent, ``keyframes`` asked."""
+    import socket
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    sock.connect((u.hostname, u.port))
+    ws = await connect(url, max_size=None, compression=None, sock=sock)
+    await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "raw", (m.Codec.ATLAS,))))
+    for _ in range(keyframes):
+        await ws.send(m.encode(m.KeyframeRequest("fill the buffers")))
+    return ws
+
+
+def test_a_viewer_behind_at_shutdown_gets_the_last_tick_then_shutting_down():
+    """Issue 19, item 11: the protocol promises the last tick, then SHUTTING_DOWN, to a viewer still reading."""
+    async def main():
+        svc = WeatherService(small_scene(200.0, size=(96, 96, 24)), port=0, max_ticks=120)
+        await svc.start()
+        ws = await _raw_viewer(svc.url, 4096)
+        got = []
+
+        async def read():
+            try:
+                async for data in ws:
+                    got.append(m.decode(data))
+                    await asyncio.sleep(0.004)          # slower than 200 Hz: behind when the run ends
+            except Exception as exc:                       # noqa: BLE001 - the test reports what ended the stream
+                got.append(exc)
+        reader = asyncio.create_task(read())
+        await svc.finished.wait()
+        await svc.stop()
+        await asyncio.wait_for(reader, 30)
+        return svc.tick, got, ws.close_code
+
+    last, got, code = asyncio.run(main())
+    frames = [g.tick for g in got if isinstance(g, (m.Keyframe, m.Delta))]
+    assert frames[-1] == last and isinstance(got[-1], m.Error) and got[-1].code is m.ErrorCode.SHUTTING_DOWN
+    assert code == 1000
+
+
+def test_a_stalled_viewer_is_cut_when_the_drain_runs_out(caplog):
+    """A viewer that never reads cannot hold the shutdown: after SHUTDOWN_DRAIN_S it is cut, and said so."""
+    async def main():
+        svc = WeatherService(small_scene(50.0, size=(256, 256, 32)), port=0)
+        await svc.start()
+        ws = await _raw_viewer(svc.url, 4096, keyframes=limits.KEYFRAME_REQUEST_BURST)
+        await wait_for(lambda: svc.tick >= 30)
+        t0 = time.monotonic()
+        await svc.stop()
+        took = time.monotonic() - t0
+        ws.transport.abort()
+        return took
+
+    with caplog.at_level(logging.INFO, logger="flatcloud.server"):
+        took = asyncio.run(main())
+    assert f"did not take its last frames and the shutdown notice within {limits.SHUTDOWN_DRAIN_S:g} s: cut" in caplog.text
+    assert took < limits.SHUTDOWN_DRAIN_S + limits.CLOSE_TIMEOUT_S + 2, f"stop took {took:.1f} s"

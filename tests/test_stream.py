@@ -255,7 +255,7 @@ def test_embedding_api_changes_reach_every_viewer():
             await wait_for(lambda: all(s for s in sinks))
             assert all(not a.any() for s in sinks for _, a, _ in s)
             key = svc.add_ellipsoid((15.5, 11.5, 4), (8, 8, 3), p_ext=0.0, p_hum=0.5, p_act=0.2)
-            with pytest.raises(SceneError, match="outside the grid"):
+            with pytest.raises(SceneError, match=r"add_ellipsoid.center\[0\]: 100 is out of range; .*inside the grid"):
                 svc.add_ellipsoid((100, 0, 0), (1, 1, 1), p_ext=0.0, p_hum=0.5, p_act=0.2)
             with pytest.raises(KeyError, match="no ellipsoid with id 99"):
                 svc.move_ellipsoid(99, (1, 1, 1))
