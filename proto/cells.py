@@ -208,9 +208,14 @@ STREAM_PIECE_BYTES = 128
 
 def _decompressed_pieces(frame: bytes, low: int, high: int, what: str):
     """The content of one zstd frame (declared size in [low, high], checked first) a bounded piece at a time;
-    a frame that ends short of the payload (trailing data) or holds other than its declared size is refused."""
+    a frame that ends short of the payload (trailing data) or holds other than its declared size is refused,
+    and so is one whose window (what streaming allocates) is over ``MAX_STREAM_WINDOW_BYTES``."""
     declared = _declared_size(frame, low, high, what)
-    d = zstandard.ZstdDecompressor().decompressobj()
+    window = min(zstandard.get_frame_parameters(frame).window_size, declared)
+    if window > limits.MAX_STREAM_WINDOW_BYTES:
+        raise CellCodecError(f"{what}: its zstd frame needs a window of {window} bytes, a stream may need at most "
+                             f"{limits.MAX_STREAM_WINDOW_BYTES}", ErrorCode.TOO_LARGE)
+    d = zstandard.ZstdDecompressor(max_window_size=limits.MAX_STREAM_WINDOW_BYTES).decompressobj()
     got = fed = 0
     try:
         while fed < len(frame) and not d.eof:
@@ -266,11 +271,20 @@ def _stream_values(frame: bytes, count: int, limit: int, what: str):
         raise CellCodecError(f"{what}: holds {seen} complete numbers, expected {count}")
 
 
-def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray) -> bytes:
+def _compress_stream(z: zstandard.ZstdCompressor, level: int, content: bytes) -> bytes:
+    """One stream frame; content past ``MAX_STREAM_WINDOW_BYTES`` gets a window capped there (viewers refuse more)."""
+    if len(content) <= limits.MAX_STREAM_WINDOW_BYTES:
+        return z.compress(content)          # zstd's window never exceeds the content it knows
+    params = zstandard.ZstdCompressionParameters.from_level(level, source_size=len(content), write_content_size=1,
+                                                            window_log=limits.MAX_STREAM_WINDOW_BYTES.bit_length() - 1)
+    return zstandard.ZstdCompressor(compression_params=params).compress(content)
+
+
+def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray, level: int = DEFAULT_ZSTD_LEVEL) -> bytes:
     v = np.asarray(sorted_values, dtype=np.int64)
     if v.size == 0:
         return _U32.pack(0)
-    frame = z.compress(_varints(np.diff(v, prepend=-1) - 1))
+    frame = _compress_stream(z, level, _varints(np.diff(v, prepend=-1) - 1))
     return _U32.pack(len(v)) + _U32.pack(len(frame)) + frame
 
 
@@ -408,7 +422,7 @@ class CellCompressor:
             flat = bitplanes.unpack(changes, nx).ravel()
             pos = np.flatnonzero(flat)
             if Method.POSITIONS in methods:
-                out[Method.POSITIONS] = bytes([Method.POSITIONS]) + _encode_stream(self._z, pos)
+                out[Method.POSITIONS] = bytes([Method.POSITIONS]) + _encode_stream(self._z, pos, self.level)
             if Method.RUNS in methods:
                 out[Method.RUNS] = bytes([Method.RUNS]) + self._encode_runs(pos)
             if Method.SPLIT in methods:
@@ -418,7 +432,7 @@ class CellCompressor:
                 deaths = np.searchsorted(set_cells, pos[was_set])
                 born = pos[~was_set]
                 births = born - np.searchsorted(set_cells, born)
-                out[Method.SPLIT] = bytes([Method.SPLIT]) + _encode_stream(self._z, deaths) + _encode_stream(self._z, births)
+                out[Method.SPLIT] = bytes([Method.SPLIT]) + _encode_stream(self._z, deaths, self.level) + _encode_stream(self._z, births, self.level)
         return out
 
     def _encode_runs(self, pos: np.ndarray) -> bytes:
@@ -430,7 +444,7 @@ class CellCompressor:
         zeros = starts - np.concatenate(([0], ends[:-1]))
         runs = np.empty(2 * len(starts), dtype=np.int64)
         runs[0::2], runs[1::2] = zeros, ends - starts - 1
-        frame = self._z.compress(_varints(runs))
+        frame = _compress_stream(self._z, self.level, _varints(runs))
         return _U32.pack(len(runs)) + _U32.pack(len(frame)) + frame
 
     def delta(self, shifted_base: np.ndarray, new: np.ndarray, nx: int,

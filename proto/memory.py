@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from flatcloud.proto import bitplanes, cells
+from flatcloud.proto import bitplanes, cells, limits
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.cell_stream import StepRule
 from flatcloud.proto.messages import CellSettings
@@ -77,9 +77,10 @@ def _decode_scratch(shape: tuple[int, int, int]) -> int:
     """Scratch of decoding one cell delta: the wind-shifted copy and the result, then the most any method adds.
     That is SPLIT's: its clear words and running counts (3 planes' worth) beside a chunk of stream values and a
     piece of decompressed bytes; an XOR plane decompressed (1 plane) and RUNS's marker plane with a chunk and
-    a piece stay under it."""
+    a piece stay under it.  A streaming zstd decoder also holds the frame's window, at most
+    ``MAX_STREAM_WINDOW_BYTES`` (larger windows are refused)."""
     w = bitplanes.plane_bytes(shape)
-    return 2 * w + 3 * w + 64 * cells.STREAM_CHUNK_VALUES + (4 << 20)
+    return 2 * w + 3 * w + 64 * cells.STREAM_CHUNK_VALUES + (4 << 20) + limits.MAX_STREAM_WINDOW_BYTES
 
 
 def cell_viewer(layout: AtlasLayout, settings: CellSettings, effects) -> ViewerMemory:

@@ -323,3 +323,25 @@ def test_encoder_refuses_what_it_cannot_describe():
         c.keyframe([np.zeros((1, 1, 1), np.uint32)] * 2, [], 1)
     with pytest.raises(ValueError, match="do not match"):
         c.delta(np.zeros((1, 1, 1), np.uint32), np.zeros((1, 1, 2), np.uint32), 1)
+
+
+def test_a_stream_frame_that_needs_a_large_window_is_refused_before_decompressing():
+    """fzstd and libzstd allocate a streaming frame's window (its content size when single-segment): capped at 8 MiB."""
+    import zstandard
+
+    from flatcloud.proto import limits
+
+    nz, ny, nx = 160, 256, 256
+    n = nz * ny * nx                                     # every cell flips: gaps of 0, one byte each (10 MiB)
+    huge = zstandard.ZstdCompressor(level=22, write_content_size=True).compress(bytes(n))
+    assert zstandard.get_frame_parameters(huge).window_size > limits.MAX_STREAM_WINDOW_BYTES
+    payload = b"\x01" + n.to_bytes(4, "little") + len(huge).to_bytes(4, "little") + huge
+    base = np.zeros(bitplanes.plane_shape((nz, ny, nx)), np.uint32)
+    with pytest.raises(cells.CellCodecError, match="needs a window of 10485760 bytes, a stream may need at most 8388608") as err:
+        cells.decode_changes(payload, (nz, ny, nx), base)
+    assert err.value.code is ErrorCode.TOO_LARGE
+    # the server caps the window of such a stream, and it decodes
+    flat = cells.CellCompressor(22).delta_payloads(base, ~base & np.uint32(0xFFFFFFFF), nx, [cells.Method.POSITIONS])
+    frame = flat[cells.Method.POSITIONS][9:]
+    assert zstandard.get_frame_parameters(frame).window_size <= limits.MAX_STREAM_WINDOW_BYTES
+    assert bitplanes.unpack(cells.decode_changes(flat[cells.Method.POSITIONS], (nz, ny, nx), base), nx).all()
