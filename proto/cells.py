@@ -211,9 +211,9 @@ def _decompressed_pieces(frame: bytes, low: int, high: int, what: str):
     a frame that ends short of the payload (trailing data) or holds other than its declared size is refused,
     and so is one whose window (what streaming allocates) is over ``MAX_STREAM_WINDOW_BYTES``."""
     declared = _declared_size(frame, low, high, what)
-    window = min(zstandard.get_frame_parameters(frame).window_size, declared)
+    window = zstandard.get_frame_parameters(frame).window_size      # single-segment frames: the content size
     if window > limits.MAX_STREAM_WINDOW_BYTES:
-        raise CellCodecError(f"{what}: its zstd frame needs a window of {window} bytes, a stream may need at most "
+        raise CellCodecError(f"{what}: its zstd frame has a window of {window} bytes, a stream may have at most "
                              f"{limits.MAX_STREAM_WINDOW_BYTES}", ErrorCode.TOO_LARGE)
     d = zstandard.ZstdDecompressor(max_window_size=limits.MAX_STREAM_WINDOW_BYTES).decompressobj()
     got = fed = 0

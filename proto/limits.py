@@ -92,8 +92,8 @@ KEYFRAME_REQUEST_BURST = 10
 #: WeatherChanges per second one connection may send, sustained, and at once.
 CHANGES_PER_S = 2.0
 CHANGE_BURST = 20
-#: The most a cell-codec stream's zstd frame may need as its window (min(window, content size)): what a
-#: streaming decoder allocates.  Servers cap the window of larger streams (zstd level 22 would take the
+#: The largest window a cell-codec stream's zstd frame may have (a single-segment frame's is its content
+#: size): what a streaming decoder allocates.  Servers cap the window of larger streams (zstd level 22 would take the
 #: whole content); a viewer refuses a frame that needs more as TOO_LARGE.
 MAX_STREAM_WINDOW_BYTES = 8 << 20
 #: Plain HTTP requests (the viewer page's files) per second from one address, sustained, and at once; past

@@ -337,7 +337,7 @@ def test_a_stream_frame_that_needs_a_large_window_is_refused_before_decompressin
     assert zstandard.get_frame_parameters(huge).window_size > limits.MAX_STREAM_WINDOW_BYTES
     payload = b"\x01" + n.to_bytes(4, "little") + len(huge).to_bytes(4, "little") + huge
     base = np.zeros(bitplanes.plane_shape((nz, ny, nx)), np.uint32)
-    with pytest.raises(cells.CellCodecError, match="needs a window of 10485760 bytes, a stream may need at most 8388608") as err:
+    with pytest.raises(cells.CellCodecError, match="has a window of 10485760 bytes, a stream may have at most 8388608") as err:
         cells.decode_changes(payload, (nz, ny, nx), base)
     assert err.value.code is ErrorCode.TOO_LARGE
     # the server caps the window of such a stream, and it decodes
