@@ -83,9 +83,16 @@ def _decode_scratch(shape: tuple[int, int, int]) -> int:
     return 2 * w + 3 * w + 64 * cells.STREAM_CHUNK_VALUES + (4 << 20) + limits.MAX_STREAM_WINDOW_BYTES
 
 
-def cell_viewer(layout: AtlasLayout, settings: CellSettings, effects) -> ViewerMemory:
-    """The bound of a cell-codec viewer of this scene, as client/cell_replica.py keeps it (the page's decoder,
-    client/web, does not yet: it parses a stream whole and smooths the whole volume at once)."""
+#: A JavaScript engine's own heap while a frame applies: V8's young generation (semi-spaces of up to 16 MiB)
+#: fills with the parsed message and the decoder's small objects before a scavenge frees them.
+JS_HEAP = 16 << 20
+
+
+def cell_viewer(layout: AtlasLayout, settings: CellSettings, effects, page: bool = False) -> ViewerMemory:
+    """The bound of a cell-codec viewer of this scene, as client/cell_replica.py and the page's decoder
+    (client/web/src) keep it.  ``page``: the page's decoder, which also hands on the new atlas as float32
+    densities for its renderer (4 bytes a texel beside the new atlas) and runs in a JS engine (:data:`JS_HEAP`
+    instead of :data:`BOOKKEEPING`)."""
     shape = (layout.nz, layout.ny, layout.nx)
     c = layout.nz * layout.ny * layout.nx
     w = bitplanes.plane_bytes(shape)
@@ -99,8 +106,10 @@ def cell_viewer(layout: AtlasLayout, settings: CellSettings, effects) -> ViewerM
     decode = _decode_scratch(shape)
     held = window * w + snapshots + a
     # decoding (every plane of the keyframe), the snapshots' sums (every plane still), the atlas (the window's)
-    frame = max(planes * w + decode, planes * w + snapshots + sums, window * w + snapshots + a + atlas) + BOOKKEEPING
+    floats = 4 * layout.shape[0] * layout.shape[1] if page else 0
+    own = JS_HEAP if page else BOOKKEEPING
+    frame = max(planes * w + decode, planes * w + snapshots + sums, window * w + snapshots + a + max(atlas, floats)) + own
     return ViewerMemory(held, frame, {
         "window planes": window * w, "keyframe planes": planes * w, "snapshots": snapshots, "atlas": a,
-        "decode scratch": decode, "sums scratch": sums, "atlas scratch": atlas, "bookkeeping": BOOKKEEPING})
+        "decode scratch": decode, "sums scratch": sums, "atlas scratch": atlas, "density": floats, "bookkeeping": own})
 

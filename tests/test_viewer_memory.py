@@ -7,7 +7,10 @@ resident set's growth (Linux's VmHWM after clear_refs).
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
+import pytest
 
 from flatcloud.bench import viewer_memory
 from flatcloud.proto import memory
@@ -55,3 +58,33 @@ def test_an_unknown_case_is_refused_by_name(capsys):
 
     assert main(["bench", "viewer-memory", "nope"]) == 2
     assert "unknown case 'nope'" in capsys.readouterr().err
+
+
+needs_node = pytest.mark.skipif(shutil.which("node") is None or not (viewer_memory.PAGE / "node_modules" / "fzstd").is_dir(),
+                                reason="the page's decoder runs under node with its packages (make web)")
+
+
+@needs_node
+def test_the_pages_decoder_holds_the_bomb_within_its_bound():
+    """Issue 19, item 1: the page took +2.4 GB for this frame; its decoder now keeps planes packed, streams, slabs."""
+    r = viewer_memory.measure("bomb 512x512x128 box", "page")
+    assert r["rss_peak"] < GIB, r
+    assert 0.6 * r["frame_bound"] <= r["rss_growth"] <= r["frame_bound"], r
+
+
+@needs_node
+def test_the_pages_decoder_holds_a_keyframe_of_random_clouds_within_its_bound():
+    r = viewer_memory.measure("random 64x256x256 box r3", "page")
+    assert r["rss_growth"] <= r["frame_bound"], r
+
+
+@needs_node
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None and shutil.which("chromium-browser") is None, reason="Debian's chromium is not installed")
+@pytest.mark.parametrize("where", ["page-worker", "page-main"])
+def test_the_page_in_chromium_holds_the_bomb_within_its_bound(where):
+    pytest.importorskip("playwright.sync_api")
+    r = viewer_memory.measure("bomb 512x512x128 box", where)
+    assert r["decoder"] == {"page-worker": "worker", "page-main": "main thread"}[where]
+    assert r["rss_peak"] < GIB, r                                    # the page's renderer process, its worker included
+    assert r["rss_growth"] <= r["frame_bound"], r

@@ -43,29 +43,67 @@ CASES: dict[str, tuple[int, int, int, str, int, int, int, str]] = {
 }
 
 
+VIEWERS = ("python", "page", "page-worker", "page-main")
+PAGE = Path(__file__).resolve().parents[2] / "client" / "web"
+
+
 def add_arguments(p) -> None:
     p.add_argument("cases", nargs="*", metavar="CASE",
                    help=f"cases to run (default: all of {', '.join(CASES)})")
+    p.add_argument("--viewer", choices=VIEWERS + ("both",), default="both",
+                   help="python: client/cell_replica.py; page: the page's decoder (client/web/src/decoder.js, the code its "
+                        "worker and its main thread run) under node; page-worker, page-main: the same in Chromium (Debian's "
+                        "chromium and playwright), in the page's worker or on its main thread; both (default): python and page")
     p.add_argument("--out", default="out/bench/viewer_memory.json", help="JSON output (default out/bench/viewer_memory.json)")
     p.set_defaults(run=run)
 
 
-def measure(case: str) -> dict[str, Any]:
-    """One case: its frames made here, applied in a fresh process (see :func:`_child`), whose figures come back."""
+def measure(case: str, viewer: str = "python") -> dict[str, Any]:
+    """One case: its frames made here, applied in a fresh process (see :func:`_child`, or the page's
+    client/web/bench/viewer_memory.mjs under node), whose figures come back."""
     import pickle
+    import shutil
     import tempfile
 
+    scene, frames = _frames(case)
+    frame_bytes = len(frames[1])
     with tempfile.TemporaryDirectory(prefix="flatcloud-viewer-memory-") as tmp:
-        frames = Path(tmp) / "frames.pickle"
-        frames.write_bytes(pickle.dumps(_frames(case)))
-        done = subprocess.run([sys.executable, "-m", "flatcloud.bench.viewer_memory", case, str(frames)],
-                              capture_output=True, text=True, timeout=1800)
-    if done.returncode != 0:
-        from flatcloud.errors import Failure
+        if viewer == "python":
+            path = Path(tmp) / "frames.pickle"
+            path.write_bytes(pickle.dumps((scene, frames)))
+            command = [sys.executable, "-m", "flatcloud.bench.viewer_memory", case, str(path)]
+        elif viewer in ("page-worker", "page-main"):
+            result = _chromium(viewer.removeprefix("page-"), scene, frames, Path(tmp))
+            command = None
+        else:
+            from flatcloud.errors import MissingExtra
+            from flatcloud.proto import messages as m
 
-        said = [ln for ln in done.stderr.splitlines() if ln.strip()]
-        raise Failure(f"viewer-memory case {case!r} failed (exit {done.returncode}): {said[-1] if said else 'no output'}")
-    return json.loads(done.stdout.splitlines()[-1])
+            node = shutil.which("node")
+            if node is None:
+                raise MissingExtra("the page's viewer runs under node, which is not on PATH")
+            welcome = m.encode(m.Welcome(scene, 1, "bench", m.PROTOCOL_VERSION, m.Codec.CELLS))
+            path = Path(tmp) / "frames.bin"
+            path.write_bytes(b"".join(len(f).to_bytes(4, "little") + f for f in (welcome, *frames)))
+            command = [node, "--expose-gc", "--max-old-space-size=8192", str(PAGE / "bench" / "viewer_memory.mjs"), str(path)]
+        del frames
+        if command is not None:
+            done = subprocess.run(command, capture_output=True, text=True, timeout=1800)
+            if done.returncode != 0:
+                from flatcloud.errors import Failure
+
+                said = [ln for ln in done.stderr.splitlines() if ln.strip()]
+                raise Failure(f"viewer-memory case {case!r} ({viewer}) failed (exit {done.returncode}): {said[-1] if said else 'no output'}")
+            result = json.loads(done.stdout.splitlines()[-1])
+    if viewer != "python":
+        from flatcloud.proto import memory
+
+        assert scene.cells is not None
+        bound = memory.cell_viewer(scene.layout, scene.cells, scene.effects, page=True)
+        result.update(case=case, grid=list(CASES[case][:3]), window=dict(zip(("kernel", "radius", "frames", "spread"), CASES[case][3:7])),
+                      planes=CASES[case][7], frame_bytes=frame_bytes, held_bound=bound.held, frame_bound=bound.peak(frame_bytes),
+                      bound_parts=bound.parts, traced_peak=None)
+    return {**result, "viewer": viewer}
 
 
 def run(args) -> int:
@@ -75,20 +113,99 @@ def run(args) -> int:
     if unknown:
         raise BadInput(f"unknown case {unknown[0]!r}; the cases are: {', '.join(CASES)}")
     results = []
+    viewers = ("python", "page") if args.viewer == "both" else (args.viewer,)
     for case in args.cases or list(CASES):
-        print(f"measuring {case} ...", flush=True)
-        results.append(measure(case))
+        for viewer in viewers:
+            print(f"measuring {case} ({viewer}) ...", flush=True)
+            results.append(measure(case, viewer))
     mib = 1 << 20
-    _print_table(["case", "frame kB", "held MiB (bound)", "peak RSS MiB", "RSS growth MiB", "traced peak MiB", "bound MiB",
+    traced = lambda r, f: "-" if r["traced_peak"] is None else f(r)  # noqa: E731
+    _print_table(["case", "viewer", "frame kB", "held MiB (bound)", "peak RSS MiB", "RSS growth MiB", "traced peak MiB", "bound MiB",
                   "RSS / bound", "traced / bound", "s"],
-                 [[r["case"], f"{r['frame_bytes'] / 1e3:.0f}", f"{r['held_bound'] / mib:.0f}",
-                   f"{r['rss_peak'] / mib:.0f}", f"{r['rss_growth'] / mib:.0f}", f"{r['traced_peak'] / mib:.0f}", f"{r['frame_bound'] / mib:.0f}",
-                   f"{r['rss_growth'] / r['frame_bound']:.2f}", f"{r['traced_peak'] / r['frame_bound']:.2f}",
-                   f"{r['seconds']:.1f}"] for r in results])
+                 [[r["case"], r["viewer"], f"{r['frame_bytes'] / 1e3:.0f}", f"{r['held_bound'] / mib:.0f}",
+                   f"{r['rss_peak'] / mib:.0f}", f"{r['rss_growth'] / mib:.0f}", traced(r, lambda r: f"{r['traced_peak'] / mib:.0f}"),
+                   f"{r['frame_bound'] / mib:.0f}", f"{r['rss_growth'] / r['frame_bound']:.2f}",
+                   traced(r, lambda r: f"{r['traced_peak'] / r['frame_bound']:.2f}"), f"{r['seconds']:.1f}"] for r in results])
     atomic_write(args.out, lambda tmp: Path(tmp).write_text(json.dumps({"benchmark": "viewer-memory", "results": results},
                                                                           indent=2)))
     print(f"\nwrote {args.out}")
     return 0
+
+
+# -- the page in Chromium --------------------------------------------------------------------
+
+def _chromium(where: str, scene, frames: list[bytes], folder: Path) -> dict[str, Any]:
+    """The page's decoder in Chromium (``where``: "worker" or "main"), on client/web/bench/memory_harness: the
+    first keyframe applied, then the resident set of every Chromium process sampled every 5 ms while the second
+    is parsed and applied.  ``rss_growth``: of their sum to its peak; ``rss_peak``: the page's renderer process
+    (its worker runs there too); ``chromium_rss_peak``: all of Chromium's processes."""
+    import functools
+    import http.server
+    import shutil
+    import threading
+
+    import psutil
+
+    from flatcloud.errors import MissingExtra
+    from flatcloud.proto import messages as m
+
+    chromium, node = shutil.which("chromium") or shutil.which("chromium-browser"), shutil.which("node")
+    if chromium is None or node is None:
+        raise MissingExtra("the page in Chromium needs Debian's chromium and node on PATH")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        raise MissingExtra("the page in Chromium needs playwright (the test extra)") from None
+    site = folder / "site"
+    subprocess.run([node, str(PAGE / "bench" / "memory_harness" / "build.mjs"), str(site)], check=True, capture_output=True, timeout=120)
+    welcome = m.encode(m.Welcome(scene, 1, "bench", m.PROTOCOL_VERSION, m.Codec.CELLS))
+    (site / "frames.bin").write_bytes(b"".join(len(f).to_bytes(4, "little") + f for f in (welcome, *frames)))
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
+    handler.log_message = lambda *a: None  # type: ignore[attr-defined]
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    me = psutil.Process()
+
+    def chromium_rss() -> tuple[int, int]:
+        """The resident sets of Chromium's processes: their sum, and the largest (the page's renderer)."""
+        sizes = []
+        for proc in me.children(recursive=True):
+            try:
+                if "chrom" in proc.name():
+                    sizes.append(proc.memory_info().rss)
+            except psutil.Error:
+                pass
+        return sum(sizes), max(sizes, default=0)
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--js-flags=--expose-gc", "--no-first-run",
+                                                                         "--disable-background-networking", "--disable-component-update"])
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{server.server_port}/index.html")
+            ran = page.evaluate(f"prepare({where!r})")
+            page.evaluate("globalThis.gc && gc()")
+            time.sleep(0.5)
+            base, renderer_base = chromium_rss()
+            peak, renderer_peak = [base], [renderer_base]
+            done = threading.Event()
+
+            def sample() -> None:
+                while not done.is_set():
+                    both, one = chromium_rss()
+                    peak[0], renderer_peak[0] = max(peak[0], both), max(renderer_peak[0], one)
+                    time.sleep(0.005)
+            sampler = threading.Thread(target=sample)
+            sampler.start()
+            try:
+                out = page.evaluate("second()")
+            finally:
+                done.set()
+                sampler.join()
+            browser.close()
+    finally:
+        server.shutdown()
+    return {"rss_growth": peak[0] - base, "rss_peak": renderer_peak[0], "rss_base": renderer_base, "chromium_rss_peak": peak[0],
+            "seconds": out["seconds"], "density_bytes": out["density"], "decoder": ran}
 
 
 # -- the child -----------------------------------------------------------------------------

@@ -5,8 +5,8 @@
 //
 // A plane is a Uint32Array of nz·ny·nxw words, rows in (k, j) order, bit b of word w of a
 // row is cell i = 32w + b; the padding bits past nx are always 0.
-import { decompress } from 'fzstd';
-import { CodecError, checkOneFrame, zstdContentSize } from './codec.js';
+import { Decompress, decompress } from 'fzstd';
+import { CodecError, checkOneFrame, zstdContentSize, zstdWindowSize } from './codec.js';
 
 export const MAX_GRID_CELLS = 512 ** 3;
 export const MAX_SMOOTHING_FRAMES = 16;
@@ -129,8 +129,8 @@ class Reader {
   }
 }
 
-/** One zstd frame whose declared content size must lie in [low, high]; checked before decompressing. */
-export function decompressChecked(frame, low, high, what) {
+/** The content size one zstd frame declares, refused unless in [low, high] (read from its header only). */
+function declaredIn(frame, low, high, what) {
   let declared;
   try {
     declared = zstdContentSize(frame);
@@ -141,6 +141,12 @@ export function decompressChecked(frame, low, high, what) {
     throw new CodecError(declared > high ? 'TOO_LARGE' : 'BAD_FRAME', `${what} declares ${declared} bytes, the grid allows ${low}..${high}`);
   }
   checkOneFrame(frame, what);
+  return declared;
+}
+
+/** One zstd frame whose declared content size must lie in [low, high], decompressed whole; checked before decompressing. */
+export function decompressChecked(frame, low, high, what) {
+  const declared = declaredIn(frame, low, high, what);
   let raw;
   try {
     raw = decompress(frame);
@@ -151,61 +157,117 @@ export function decompressChecked(frame, low, high, what) {
   return raw;
 }
 
+/** Values of a stream handed on at a time. */
+export const STREAM_CHUNK_VALUES = 1 << 16;
+/** The largest window a stream's zstd frame may have (proto/README.md; fzstd allocates it before the first block). */
+export const MAX_STREAM_WINDOW_BYTES = 8 << 20;
+
+/**
+ * The content of one zstd frame (declared size in [low, high], one frame, a window of at most 8 MiB: all checked
+ * before anything is allocated), handed to `onPiece` a block at a time (at most 128 KiB; fzstd's Decompress hands
+ * on each block as it decodes it, beside its window): the stream is never held whole.
+ */
+export function decompressPieces(frame, low, high, what, onPiece) {
+  const declared = declaredIn(frame, low, high, what);
+  const window = zstdWindowSize(frame);
+  if (window > MAX_STREAM_WINDOW_BYTES) {
+    throw new CodecError('TOO_LARGE', `${what}: its zstd frame has a window of ${window} bytes, a stream may have at most ${MAX_STREAM_WINDOW_BYTES}`);
+  }
+  let got = 0;
+  const d = new Decompress((piece) => {
+    got += piece.length;
+    if (got > declared) throw new CodecError('BAD_FRAME', `${what} decompresses past the ${declared} bytes it declares`);
+    if (piece.length) onPiece(piece);
+  });
+  try {
+    d.push(frame, true);
+  } catch (e) {
+    if (e instanceof CodecError) throw e;
+    throw new CodecError('BAD_FRAME', `${what}: corrupt zstd data (${e.message})`);
+  }
+  if (got !== declared) throw new CodecError('BAD_FRAME', `${what} decompressed to ${got} bytes, it declares ${declared}`);
+}
+
 /** Bytes of the longest varint of a value < limit. */
 export function maxVarintBytes(limit) {
   const top = Math.max(limit - 1, 1);
   return Math.max(1, Math.ceil(top.toString(2).length / 7));
 }
 
-/** Exactly `count` shortest-form LEB128 varints, each < `limit`, filling `raw`. */
-function parseVarints(raw, count, limit, what) {
-  const width = maxVarintBytes(limit);
-  const out = new Float64Array(count);
-  let n = 0;
-  for (let i = 0; i < raw.length;) {
-    if (n === count) throw new CodecError('BAD_FRAME', `${what}: holds more than the ${count} numbers it states`);
-    let v = 0, scale = 1, len = 0, b;
-    do {
-      if (i >= raw.length) throw new CodecError('BAD_FRAME', `${what}: ends inside a number`);
-      b = raw[i++];
+/**
+ * Exactly `count` shortest-form LEB128 varints, each < `limit`, from the frame's pieces (a varint may span two),
+ * handed to `onValues(values, n)` at most STREAM_CHUNK_VALUES at a time (the array is reused).
+ */
+class VarintReader {
+  constructor(count, limit, what, onValues) {
+    Object.assign(this, { count, limit, what, onValues, width: maxVarintBytes(limit) });
+    this.values = new Float64Array(Math.min(count, STREAM_CHUNK_VALUES));
+    this.n = 0;                 // values in `values`
+    this.total = 0;             // values read
+    this.v = 0; this.scale = 1; this.len = 0;
+  }
+
+  feed(raw) {
+    const { what, width, limit, values } = this;
+    let { v, scale, len } = this;
+    for (let i = 0; i < raw.length; i++) {
+      const b = raw[i];
+      if (this.total === this.count) throw new CodecError('BAD_FRAME', `${what}: holds more than the ${this.count} numbers it states`);
       if (++len > width) throw new CodecError('BAD_FRAME', `${what}: a number longer than ${width} bytes, the most the grid allows`);
       v += (b & 0x7f) * scale;
       scale *= 128;
-    } while (b & 0x80);
-    if (len > 1 && b === 0) throw new CodecError('BAD_FRAME', `${what}: a number is not in its shortest form`);
-    if (v >= limit) throw new CodecError('BAD_FRAME', `${what}: a value of ${v}, the grid allows less than ${limit}`);
-    out[n++] = v;
+      if (b & 0x80) continue;
+      if (len > 1 && b === 0) throw new CodecError('BAD_FRAME', `${what}: a number is not in its shortest form`);
+      if (v >= limit) throw new CodecError('BAD_FRAME', `${what}: a value of ${v}, the grid allows less than ${limit}`);
+      values[this.n++] = v;
+      this.total++;
+      if (this.n === values.length) this.flush();
+      v = 0; scale = 1; len = 0;
+    }
+    Object.assign(this, { v, scale, len });
   }
-  if (n !== count) throw new CodecError('BAD_FRAME', `${what}: holds ${n} complete numbers, expected ${count}`);
-  return out;
+
+  flush() {
+    if (this.n) this.onValues(this.values, this.n);
+    this.n = 0;
+  }
+
+  finish() {
+    if (this.len) throw new CodecError('BAD_FRAME', `${this.what}: ends inside a number`);
+    this.flush();
+    if (this.total !== this.count) throw new CodecError('BAD_FRAME', `${this.what}: holds ${this.total} complete numbers, expected ${this.count}`);
+  }
 }
 
 /**
- * A stream (proto/README.md "Cell delta"): a strictly increasing sequence of values < `universe`
- * (positions), or with `total` given, `count` raw run lengths whose sum is at most `total`.
+ * A stream (proto/README.md "Cell delta"), its values handed to `onValues(values, n)` a chunk at a time: the
+ * gaps of a strictly increasing sequence of values < `universe` turned into the values (positions, ranks), or
+ * with `total` given, `count` raw run lengths whose sum is at most `total`.  Returns the count.
  */
-function decodeStream(r, universe, what, total = null) {
+function decodeStream(r, universe, what, onValues, total = null) {
   const count = r.u32(`${what} count`);
   const bound = total === null ? universe : total + 1;
   const maxCount = total === null ? universe : 2 * universe;
   if (count > maxCount) throw new CodecError('TOO_LARGE', `${what}: ${count} entries, the grid has room for at most ${maxCount}`);
-  if (count === 0) return new Float64Array(0);
+  if (count === 0) return 0;
   const frameBytes = r.u32(`${what} frame size`);
   const frame = r.take(frameBytes, `${what} frame`);
-  const raw = decompressChecked(frame, count, count * maxVarintBytes(bound), what);
-  const values = parseVarints(raw, count, bound, what);
-  if (total !== null) {
-    let sum = 0;
-    for (const v of values) if ((sum += v) > total) throw new CodecError('BAD_FRAME', `${what}: runs cover more than the ${total} cells of the grid`);
-    return values;
-  }
-  let p = -1;
-  for (let i = 0; i < count; i++) {
-    p += values[i] + 1;
-    if (p >= universe) throw new CodecError('BAD_FRAME', `${what}: position ${p} lies outside the ${universe} cells it numbers`);
-    values[i] = p;
-  }
-  return values;
+  let p = -1, sum = 0;
+  const reader = new VarintReader(count, bound, what, (values, n) => {
+    if (total !== null) {
+      for (let i = 0; i < n; i++) if ((sum += values[i]) > total) throw new CodecError('BAD_FRAME', `${what}: runs cover more than the ${total} cells of the grid`);
+    } else {
+      for (let i = 0; i < n; i++) {
+        p += values[i] + 1;
+        if (p >= universe) throw new CodecError('BAD_FRAME', `${what}: position ${p} lies outside the ${universe} cells it numbers`);
+        values[i] = p;
+      }
+    }
+    onValues(values, n);
+  });
+  decompressPieces(frame, count, count * maxVarintBytes(bound), what, (piece) => reader.feed(piece));
+  reader.finish();
+  return count;
 }
 
 function flip(out, g, pos) {
@@ -214,9 +276,48 @@ function flip(out, g, pos) {
   out[row * g.nxw + (i >>> 5)] ^= 1 << (i & 31);
 }
 
+/** Flip the `n` cells from flat index `p` on (rows of nx cells, a word at a time). */
+function flipRange(out, g, p, n) {
+  const { nx, nxw } = g;
+  while (n > 0) {
+    const row = Math.floor(p / nx), i = p - row * nx, take = Math.min(n, nx - i), base = row * nxw;
+    for (let a = i, end = i + take; a < end;) {
+      const w = a >>> 5, lo = a & 31, hi = Math.min(32, end - (w << 5));
+      out[base + w] ^= hi - lo === 32 ? 0xffffffff : (((1 << (hi - lo)) - 1) << lo);
+      a = (w << 5) + hi;
+    }
+    p += take;
+    n -= take;
+  }
+}
+
+/**
+ * Sorted ranks among the set cells of `words` (set: true) or among its clear cells, turned into flips of the
+ * plane `target()` gives: a cursor walks the words once, across the chunks of a stream.
+ */
+function rankFlipper(words, target, g, set) {
+  const { nxw, mask } = g;
+  let q = -1, seen = 0, x = 0, c = 0;
+  return (ranks, n) => {
+    const out = target();
+    for (let k = 0; k < n; k++) {
+      const rank = ranks[k];
+      while (rank >= seen + c) {          // the universe check keeps rank below the count: q stays in the plane
+        seen += c;
+        q++;
+        x = set ? words[q] : ~words[q] & ((q % nxw) === nxw - 1 ? mask : 0xffffffff);
+        c = popcount(x);
+      }
+      out[q] ^= 1 << nthBit(x, rank - seen);
+    }
+  };
+}
+
 /**
  * The packed plane `shiftedBase XOR changes` a cell delta describes (proto/cells.py decode_changes):
  * `shiftedBase` is the plane of tick t after the step's wind shift; the result is the plane of t + 1.
+ * Streams are decompressed and applied a piece at a time (proto/README.md "Viewer memory"); a refused payload
+ * throws and leaves `shiftedBase` as it was (the changes go into a copy; with none, the result is `shiftedBase`).
  */
 export function decodeChanges(payload, g, shiftedBase) {
   if (shiftedBase.length !== g.words) throw new CodecError('BAD_FRAME', `base plane of ${shiftedBase.length} words, the grid has ${g.words}`);
@@ -227,62 +328,49 @@ export function decodeChanges(payload, g, shiftedBase) {
     const raw = decompressChecked(r.take(payload.length - r.pos, 'frame'), need, need, 'cell delta xor plane');
     const aligned = raw.byteOffset % 4 ? raw.slice() : raw;
     const changes = new Uint32Array(aligned.buffer, aligned.byteOffset, g.words);
-    const out = new Uint32Array(g.words);
     const pad = ~g.mask;
     for (let row = 0, q = g.nxw - 1; row < g.rows; row++, q += g.nxw) {
       if (changes[q] & pad) throw new CodecError('BAD_FRAME', `cell delta xor plane sets padding bits past x = ${g.nx}`);
     }
-    for (let i = 0; i < g.words; i++) out[i] = shiftedBase[i] ^ changes[i];
+    for (let i = 0; i < g.words; i++) changes[i] ^= shiftedBase[i];
     r.end();
-    return out;
+    return changes;
   }
+  // the changes go into a copy made at the first change: a step that changes nothing shares its base (planes are
+  // never written in place), so a keyframe of empty planes holds one plane's worth, not one per record
+  let copy = null;
+  const target = () => copy ?? (copy = shiftedBase.slice());
   if (method === 1) {                                    // POSITIONS
-    const pos = decodeStream(r, g.cells, 'cell delta positions');
+    decodeStream(r, g.cells, 'cell delta positions', (pos, n) => { const out = target(); for (let i = 0; i < n; i++) flip(out, g, pos[i]); });
     r.end();
-    const out = shiftedBase.slice();
-    for (const p of pos) flip(out, g, p);
-    return out;
+    return copy ?? shiftedBase;
   }
-  if (method === 2) {                                    // RUNS
-    const runs = decodeStream(r, g.cells, 'cell delta runs', g.cells);
+  if (method === 2) {                                    // RUNS: zero-run, one-run - 1, ...
+    let p = 0, k = 0;
+    const count = decodeStream(r, g.cells, 'cell delta runs', (runs, n) => {
+      const out = target();
+      for (let i = 0; i < n; i++, k++) {
+        if (k % 2 === 0) p += runs[i];
+        else {
+          const len = runs[i] + 1;
+          if (p + len > g.cells) throw new CodecError('BAD_FRAME', `cell delta runs cover ${p + len} cells, the grid has ${g.cells}`);
+          flipRange(out, g, p, len);
+          p += len;
+        }
+      }
+    }, g.cells);
     r.end();
-    if (runs.length % 2) throw new CodecError('BAD_FRAME', `cell delta runs: ${runs.length} run lengths, expected zero-run/one-run pairs`);
-    let covered = 0;
-    for (let i = 0; i < runs.length; i++) covered += runs[i] + (i % 2);
-    if (covered > g.cells) throw new CodecError('BAD_FRAME', `cell delta runs cover ${covered} cells, the grid has ${g.cells}`);
-    const out = shiftedBase.slice();
-    let p = 0;
-    for (let i = 0; i < runs.length; i += 2) {
-      p += runs[i];
-      for (let n = runs[i + 1] + 1; n > 0; n--, p++) flip(out, g, p);
-    }
-    return out;
+    if (count % 2) throw new CodecError('BAD_FRAME', `cell delta runs: ${count} run lengths, expected zero-run/one-run pairs`);
+    if (p > g.cells) throw new CodecError('BAD_FRAME', `cell delta runs cover ${p} cells, the grid has ${g.cells}`);
+    return copy ?? shiftedBase;
   }
-  if (method === 3) {                                    // SPLIT
+  if (method === 3) {                                    // SPLIT: deaths among the set cells, births among the clear
     let set = 0;
     for (let i = 0; i < g.words; i++) set += popcount(shiftedBase[i]);
-    const deaths = decodeStream(r, set, 'cell delta deaths');
-    const births = decodeStream(r, g.cells - set, 'cell delta births');
+    decodeStream(r, set, 'cell delta deaths', rankFlipper(shiftedBase, target, g, true));
+    decodeStream(r, g.cells - set, 'cell delta births', rankFlipper(shiftedBase, target, g, false));
     r.end();
-    const out = shiftedBase.slice();
-    const { nxw, mask } = g;
-    // walk the words once per list: both are sorted ranks among the base's set (clear) cells
-    let d = 0, seen = 0;
-    for (let q = 0; q < g.words && d < deaths.length; q++) {
-      const x = shiftedBase[q];
-      const c = popcount(x);
-      while (d < deaths.length && deaths[d] < seen + c) out[q] &= ~(1 << nthBit(x, deaths[d++] - seen));
-      seen += c;
-    }
-    let b = 0;
-    seen = 0;
-    for (let q = 0; q < g.words && b < births.length; q++) {
-      const x = ~shiftedBase[q] & ((q % nxw) === nxw - 1 ? mask : 0xffffffff);
-      const c = popcount(x);
-      while (b < births.length && births[b] < seen + c) out[q] |= 1 << nthBit(x, births[b++] - seen);
-      seen += c;
-    }
-    return out;
+    return copy ?? shiftedBase;
   }
   throw new CodecError('BAD_FRAME', `cell delta: unknown method ${method} (known: ${METHODS.map((m, i) => `${i} ${m}`).join(', ')})`);
 }

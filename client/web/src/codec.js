@@ -36,6 +36,19 @@ export function zstdContentSize(bytes) {
 }
 
 /**
+ * The window size of the zstd frame that starts `bytes` (RFC 8878 3.1.1.1.2): a single-segment frame's is its
+ * content size.  A streaming decoder (fzstd's Decompress) allocates this much before the first block.
+ */
+export function zstdWindowSize(bytes) {
+  const content = zstdContentSize(bytes);               // magic, a declared size, a whole header
+  const fhd = bytes[4];
+  if ((fhd >> 5) & 1) return content;
+  const wd = bytes[5];
+  const base = 2 ** (10 + (wd >> 3));
+  return base + (base / 8) * (wd & 7);
+}
+
+/**
  * Bytes of the zstd frame that starts `bytes` (RFC 8878 3.1.1: its header, each block by its 3-byte header, the
  * checksum), read from the headers alone; throws when the frame is cut short or a block is malformed.
  */

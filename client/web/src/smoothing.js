@@ -4,8 +4,6 @@
 // two finished snapshots).  Every partial sum is at most the window's total weight (< 2^32 by
 // the scene limits), so typed Uint32 arrays and JS numbers hold them exactly.  Pure, no DOM.
 
-import { unpack } from './cells.js';
-
 /** Integer weights of `taps` taps: box ones, gaussian binomial coefficients (the integer Gaussian). */
 export function weights(kernel, taps) {
   if (kernel === 'box') return new Array(taps).fill(1);
@@ -34,13 +32,6 @@ export class Smoothing {
 /** The narrowest typed array that holds every partial sum of a window of `total` (each is at most the total). */
 export function sumsArray(total) {
   return total <= 0xffff ? Uint16Array : total <= 0x7fffffff ? Int32Array : Uint32Array;
-}
-
-const scratch = new Map();
-function scratchOf(T, n) {
-  let a = scratch.get(T);
-  if (!a || a.length !== n) scratch.set(T, (a = new T(n)));
-  return a;
 }
 
 /**
@@ -115,50 +106,110 @@ function passStrided(src, dst, n, st, blocks, w) {
   }
 }
 
+/** Cells of a slab: the smoothing and the atlas work about this many cells at a time (proto/smoothing.py SLAB_CELLS). */
+export const SLAB_CELLS = 1 << 21;
+/** The slab size in use (tests make it small, to run many slabs on a small grid). */
+export const slabTuning = { cells: SLAB_CELLS };
+
+/** The z ranges [z0, z1) the smoothing runs in: at least 2·radius layers each and about SLAB_CELLS cells (proto/smoothing.py slabs). */
+export function slabs(g, radius) {
+  const layers = Math.max(1, 2 * radius, Math.floor(slabTuning.cells / Math.max(1, g.ny * g.nx)));
+  const out = [];
+  for (let z0 = 0; z0 < g.nz; z0 += layers) out.push([z0, Math.min(g.nz, z0 + layers)]);
+  return out;
+}
+
+/** A slab's scratch for `sm` on grid `g`: two buffers of its layers and halo, and its sums. */
+function slabScratch(sm, g) {
+  const T = sumsArray(sm.total);
+  const layer = g.nx * g.ny;
+  const [z0, z1] = slabs(g, sm.radius)[0];
+  const depth = Math.min(g.nz, z1 - z0 + 2 * sm.radius);
+  return { a: new T(depth * layer), b: new T(depth * layer), sums: new T((z1 - z0) * layer), row: new Int32Array(g.nxw * 32) };
+}
+
 /**
- * Integer space-time weighted sum of cld over `planes` (newest first, `frames` of them): the
- * temporal sum, then x, y and z passes, zero outside the grid (proto/smoothing.py smoothing_sums).
- * The temporal sum and the x pass run a row at a time; the result is a fresh typed array.
- * `planes` are packed (cells.js); `g` is the grid (cells.js gridOf).
+ * The sums of layers [z0, z1) of the window `planes` (newest first, `frames` of them) into `out` (from its start):
+ * the temporal sum and the x pass a row at a time over the slab and its halo of radius layers, then the y pass,
+ * then the z pass into the slab alone, zero outside the grid (proto/smoothing.py smoothing_sums, by slabs).
+ */
+function slabSums(planes, sm, g, z0, z1, scratch, out) {
+  const { nx, ny, nz, nxw } = g;
+  const r = sm.radius, w = sm.spatial, layer = nx * ny;
+  const lo = Math.max(0, z0 - r), hi = Math.min(nz, z1 + r), depth = hi - lo;
+  const { a, b, row } = scratch;
+  a.fill(0, 0, depth * layer);
+  for (let q = lo * ny, base = 0; q < hi * ny; q++, base += nx) {
+    if (temporalRow(planes, sm.temporal, q, nxw, row)) passXRow(row, a, base, nx, w);
+  }
+  passStrided(a, b, ny, nx, depth, w);
+  for (let z = z0; z < z1; z++) {
+    const d = (z - z0) * layer, c = (z - lo) * layer;
+    const from = Math.max(lo, z - r), to = Math.min(hi - 1, z + r);
+    if (r === 1 && from === z - 1 && to === z + 1) {       // the common interior case, one loop
+      const wa = w[0], wc = w[1], wb = w[2];
+      for (let k = 0; k < layer; k++) out[d + k] = wa * b[c - layer + k] + wc * b[c + k] + wb * b[c + layer + k];
+      continue;
+    }
+    const p0 = (from - lo) * layer, w0 = w[r + from - z];
+    for (let k = 0; k < layer; k++) out[d + k] = w0 * b[p0 + k];
+    for (let zz = from + 1; zz <= to; zz++) {
+      const p = (zz - lo) * layer, wz = w[r + zz - z];
+      for (let k = 0; k < layer; k++) out[d + k] += wz * b[p + k];
+    }
+  }
+}
+
+/**
+ * Integer space-time weighted sum of cld over `planes` (newest first, `frames` of them) for the whole grid,
+ * computed a slab at a time (its scratch is one slab's): what a spread snapshot holds.  A fresh typed array of
+ * the narrowest type its values fit.  `planes` are packed (cells.js); `g` is the grid (cells.js gridOf).
  */
 export function smoothingSums(planes, sm, g) {
-  const { nx, ny, nz, cells } = g;
-  const T = sumsArray(sm.total);
+  const layer = g.nx * g.ny;
+  const out = new (sumsArray(sm.total))(g.cells);
+  const scratch = slabScratch(sm, g);
   const window = planes.slice(0, sm.frames);
-  const row = scratchOf(Int32Array, g.nxw * 32);
-  const a = scratchOf(T, cells);
-  const out = new T(cells);
-  for (let q = 0, base = 0; q < ny * nz; q++, base += nx) {
-    if (temporalRow(window, sm.temporal, q, g.nxw, row)) passXRow(row, out, base, nx, sm.spatial);
-  }
-  passStrided(out, a, ny, nx, nz, sm.spatial);
-  passStrided(a, out, nz, nx * ny, 1, sm.spatial);
+  for (const [z0, z1] of slabs(g, sm.radius)) slabSums(window, sm, g, z0, z1, scratch, out.subarray(z0 * layer, z1 * layer));
   return out;
 }
 
 /**
- * The raw atlas bytes of integer `sums` out of `total`: texel = (sums·max + total/2) // total
- * (proto/smoothing.py quantise), laid out as the flat 3D texture (tiles past nz stay 0).
+ * The quantisation q(v) = (v·max + total/2) // total (proto/smoothing.py quantise): {total, max, half, table},
+ * `table` holding q of every v of 0..total when that is small, else null (then computed: exact, v·max < 2^48).
  */
-export function atlasFromSums(sums, total, layout, sizes) {
-  const { nx, ny, nz, cols } = layout;
-  const { width, atlasBytes, bpt, max } = sizes;
-  const bytes = new Uint8Array(atlasBytes);
-  const texels = bpt === 1 ? bytes : new Uint16Array(bytes.buffer);
+function quantiser(total, max, bpt) {
   const half = Math.floor(total / 2);
-  // the quotient of exact integers below 2^53 whose floor is exact: q·total < 2^48 (q <= 65535, total < 2^32)
-  const table = total <= (1 << 20) ? new (bpt === 1 ? Uint8Array : Uint16Array)(total + 1) : null;
-  if (table) for (let v = 0; v <= total; v++) table[v] = Math.floor((v * max + half) / total);
-  for (let z = 0; z < nz; z++) {
-    const r0 = Math.floor(z / cols) * ny;
-    const c0 = (z % cols) * nx;
+  let table = null;
+  if (total <= (1 << 20)) {
+    table = new (bpt === 1 ? Uint8Array : Uint16Array)(total + 1);
+    for (let v = 0; v <= total; v++) table[v] = Math.floor((v * max + half) / total);
+  }
+  return { total, max, half, table };
+}
+
+/** Layers [z0, z1) of the atlas `bytes` from `sums` (layer z0 first), quantised by `q`, as the flat 3D texture. */
+function placeLayers(sums, q, layout, sizes, bytes, z0, z1) {
+  const { nx, ny, cols } = layout;
+  const { total, max, half, table } = q;
+  const texels = sizes.bpt === 1 ? bytes : new Uint16Array(bytes.buffer, bytes.byteOffset, bytes.length >> 1);
+  for (let z = z0; z < z1; z++) {
+    const r0 = Math.floor(z / cols) * ny, c0 = (z % cols) * nx;
     for (let j = 0; j < ny; j++) {
-      const src = (z * ny + j) * nx;
-      const dst = (r0 + j) * width + c0;
+      const src = ((z - z0) * ny + j) * nx, dst = (r0 + j) * sizes.width + c0;
       if (table) for (let i = 0; i < nx; i++) texels[dst + i] = table[sums[src + i]];
       else for (let i = 0; i < nx; i++) texels[dst + i] = Math.floor((sums[src + i] * max + half) / total);
     }
   }
+}
+
+/**
+ * The raw atlas bytes of integer `sums` (the whole grid) out of `total`: texel = (sums·max + total/2) // total
+ * (proto/smoothing.py quantise), laid out as the flat 3D texture (tiles past nz stay 0).
+ */
+export function atlasFromSums(sums, total, layout, sizes) {
+  const bytes = new Uint8Array(sizes.atlasBytes);
+  placeLayers(sums, quantiser(total, sizes.max, sizes.bpt), layout, sizes, bytes, 0, layout.nz);
   return bytes;
 }
 
@@ -213,24 +264,46 @@ export class SmoothingHistory {
     return out;
   }
 
-  /** [integer sums of the current tick's density, the total they are out of]. */
-  sums() {
-    const sm = this.smoothing;
-    if (!sm) return [unpack(this.planes[0], this.g), 1];
+  /**
+   * The raw atlas bytes of the current tick, exactly as the server's kernels write them, computed a slab at a
+   * time: the only whole-grid arrays are the atlas and (spread) the two snapshots (proto/README.md "Viewer memory").
+   */
+  atlas(layout, sizes) {
+    const sm = this.smoothing, g = this.g;
+    const bytes = new Uint8Array(sizes.atlasBytes);
+    const layer = g.nx * g.ny;
+    if (!sm) {                                            // the cld plane itself: 0 or max
+      const texels = sizes.bpt === 1 ? bytes : new Uint16Array(bytes.buffer);
+      const plane = this.planes[0], { nx, ny, nxw } = g, { cols } = layout;
+      for (let z = 0; z < g.nz; z++) {
+        const r0 = Math.floor(z / cols) * ny, c0 = (z % cols) * nx;
+        for (let j = 0; j < ny; j++) {
+          const w0 = (z * ny + j) * nxw, dst = (r0 + j) * sizes.width + c0;
+          for (let i = 0; i < nx; i++) if ((plane[w0 + (i >>> 5)] >>> (i & 31)) & 1) texels[dst + i] = sizes.max;
+        }
+      }
+      return bytes;
+    }
     if (sm.spread > 1) {
       const m = Math.min(this.tick - this.publishedTick, sm.spread - 1);
       const [older, newer] = this.snapshots;
       const a = sm.spread - 1 - m, b = m + 1;
-      const out = new Uint32Array(older.length);
-      for (let i = 0; i < out.length; i++) out[i] = older[i] * a + newer[i] * b;
-      return [out, sm.total * sm.spread];
+      const q = quantiser(sm.total * sm.spread, sizes.max, sizes.bpt);
+      const [s0, s1] = slabs(g, sm.radius)[0];
+      const blend = new Uint32Array((s1 - s0) * layer);
+      for (const [z0, z1] of slabs(g, sm.radius)) {
+        for (let k = 0, o = z0 * layer, n = (z1 - z0) * layer; k < n; k++) blend[k] = older[o + k] * a + newer[o + k] * b;
+        placeLayers(blend, q, layout, sizes, bytes, z0, z1);
+      }
+      return bytes;
     }
-    return [smoothingSums(this.planes.slice(0, sm.frames), sm, this.g), sm.total];
-  }
-
-  /** The raw atlas bytes of the current tick, exactly as the server's kernels write them. */
-  atlas(layout, sizes) {
-    const [sums, total] = this.sums();
-    return atlasFromSums(sums, total, layout, sizes);
+    const q = quantiser(sm.total, sizes.max, sizes.bpt);
+    const scratch = slabScratch(sm, g);
+    const window = this.planes.slice(0, sm.frames);
+    for (const [z0, z1] of slabs(g, sm.radius)) {
+      slabSums(window, sm, g, z0, z1, scratch, scratch.sums);
+      placeLayers(scratch.sums, q, layout, sizes, bytes, z0, z1);
+    }
+    return bytes;
   }
 }

@@ -335,3 +335,96 @@ test('a restart inside a two-step delta, and a scene without the smoothing effec
   assert.equal(s.apply(key, 'keyframe').hashOk, true);
   assert.equal(s.apply(decode('cell_delta_no_smoothing'), 'delta').hashOk, true);
 });
+
+for (const density of [0.4, 0.004]) test(`streams split across pieces, chunks and blocks decode as the whole (every method, ${density} of the cells change)`, () => {
+  const g = gridOf(100, 64, 60);                         // 384,000 cells; rows of 100 cells: padding in each row's last word
+  let seed = 7;
+  const rnd = () => ((seed = (Math.imul(seed, 1103515245) + 12345) >>> 0) / 2 ** 32);
+  const baseCells = Uint8Array.from({ length: g.cells }, () => (rnd() < 0.3 ? 1 : 0));
+  const base = pack(baseCells, g);
+  const changed = [];
+  for (let i = 0; i < g.cells; i++) if (rnd() < density) changed.push(i);          // ~154,000 values: three chunks, two blocks
+  const wantCells = baseCells.slice();
+  for (const p of changed) wantCells[p] ^= 1;
+  const want = pack(wantCells, g);
+  const u32 = (v) => [v & 255, (v >>> 8) & 255, (v >>> 16) & 255, v >>> 24];
+  const varints = (vals) => { const o = []; for (let v of vals) { do { o.push((v & 127) | (v > 127 ? 128 : 0)); v = Math.floor(v / 128); } while (v); } return o; };
+  const stream = (vals) => {
+    const f = zstdCompress(Uint8Array.from(varints(vals)), null, density > 0.1 ? 1 << 17 : 101);   // odd blocks split numbers
+    return [...u32(vals.length), ...u32(f.length), ...f];
+  };
+  const gaps = (ps) => ps.map((p, i) => p - (i ? ps[i - 1] : -1) - 1);
+  const runs = [];
+  for (let i = 0, last = 0; i < changed.length;) {
+    let j = i;
+    while (j + 1 < changed.length && changed[j + 1] === changed[j] + 1) j++;
+    runs.push(changed[i] - last, j - i);
+    last = changed[j] + 1;
+    i = j + 1;
+  }
+  const setRank = new Int32Array(g.cells), clearRank = new Int32Array(g.cells);
+  for (let i = 0, s = 0, c = 0; i < g.cells; i++) if (baseCells[i]) setRank[i] = s++; else clearRank[i] = c++;
+  const deaths = changed.filter((p) => baseCells[p]).map((p) => setRank[p]);
+  const births = changed.filter((p) => !baseCells[p]).map((p) => clearRank[p]);
+  if (density > 0.1) assert.ok(changed.length > 65536 && varints(gaps(changed)).length > 1 << 17);
+  else assert.ok(varints(gaps(changed)).length > 1.5 * changed.length);    // mostly two-byte numbers, split across pieces
+  for (const [name, p] of [['POSITIONS', [1, ...stream(gaps(changed))]], ['RUNS', [2, ...stream(runs)]],
+    ['SPLIT', [3, ...stream(gaps(deaths)), ...stream(gaps(births))]]]) {
+    assert.deepEqual(Array.from(decodeChanges(Uint8Array.from(p), g, base)), Array.from(want), name);
+  }
+});
+
+test('a stream frame whose zstd window is over 8 MiB is refused before anything is allocated', () => {
+  const g = gridOf(8, 3, 5);
+  const base = new Uint32Array(g.words);
+  const u32 = (v) => [v & 255, (v >>> 8) & 255, (v >>> 16) & 255, v >>> 24];
+  const framed = (f) => Uint8Array.from([1, ...u32(1), ...u32(f.length), ...f]);
+  const ok = zstdCompress(Uint8Array.from([5]), 13);                      // a declared window of 8 MiB: the most
+  assert.equal(decodeChanges(framed(ok), g, base)[0], 1 << 5);
+  for (const exponent of [14, 21]) {                                      // 16 MiB, 2 GiB: fzstd would allocate them
+    assert.throws(() => decodeChanges(framed(zstdCompress(Uint8Array.from([5]), exponent)), g, base),
+      (e) => e instanceof CodecError && e.code === 'TOO_LARGE' && /has a window of \d+ bytes, a stream may have at most 8388608/.test(e.message));
+  }
+});
+
+test('the smoothing by slabs equals the whole-grid sums, for every slab size (radius, kernel, spread)', async () => {
+  const { slabTuning, smoothingSums, slabs } = await import('../src/smoothing.js');
+  const { layoutSizes } = await import('../src/codec.js');
+  const g = gridOf(13, 11, 17);
+  let seed = 3;
+  const rnd = () => ((seed = (Math.imul(seed, 1103515245) + 12345) >>> 0) / 2 ** 32);
+  const planes = Array.from({ length: 8 }, () => pack(Uint8Array.from({ length: g.cells }, () => (rnd() < 0.35 ? 1 : 0)), g));
+  const cells = planes.map((p) => unpack(p, g));
+  const at = (c, i, j, k) => (i < 0 || j < 0 || k < 0 || i >= g.nx || j >= g.ny || k >= g.nz ? 0 : c[(k * g.ny + j) * g.nx + i]);
+  const rows = Math.floor(Math.sqrt(g.nz));
+  const layout = { nx: g.nx, ny: g.ny, nz: g.nz, bits: 16, cols: Math.ceil(g.nz / rows), rows };
+  const sizes = layoutSizes(layout);
+  for (const [kernel, radius, frames, spread] of [['box', 1, 2, 1], ['gaussian', 2, 3, 1], ['box', 3, 1, 3], ['gaussian', 1, 2, 4]]) {
+    const sm = new Smoothing(radius, frames, kernel, spread);
+    const want = new Float64Array(g.cells);                // the definition, tap by tap
+    for (let k = 0; k < g.nz; k++) for (let j = 0; j < g.ny; j++) for (let i = 0; i < g.nx; i++) {
+      let acc = 0;
+      for (let a = 0; a < frames; a++) for (let dz = -radius; dz <= radius; dz++) for (let dy = -radius; dy <= radius; dy++) {
+        for (let dx = -radius; dx <= radius; dx++) {
+          acc += sm.temporal[a] * sm.spatial[dx + radius] * sm.spatial[dy + radius] * sm.spatial[dz + radius] * at(cells[a], i + dx, j + dy, k + dz);
+        }
+      }
+      want[(k * g.ny + j) * g.nx + i] = acc;
+    }
+    const atlases = [];
+    for (const slabCells of [1 << 21, 200, 1]) {
+      slabTuning.cells = slabCells;
+      try {
+        assert.deepEqual(Array.from(smoothingSums(planes, sm, g)), Array.from(want), `${kernel} r${radius}: sums with slabs of ${slabCells} cells`);
+        const h = new SmoothingHistory(sm, planes[planes.length - 1], 0, g);
+        planes.slice().reverse().forEach((p, t) => h.push(p, t + 1));
+        atlases.push(Array.from(h.atlas(layout, sizes)));
+        if (slabCells === 1) assert.ok(slabs(g, radius).length > 2);
+      } finally {
+        slabTuning.cells = 1 << 21;
+      }
+    }
+    assert.deepEqual(atlases[1], atlases[0], `${kernel} r${radius} spread ${spread}: the atlas by slabs`);
+    assert.deepEqual(atlases[2], atlases[0], `${kernel} r${radius} spread ${spread}: the atlas by the thinnest slabs`);
+  }
+});
