@@ -1,18 +1,23 @@
-"""Abuse test: 10,000 malformed or hostile inputs against a live daemon while a good viewer stays in sync."""
+"""Abuse test: 10,000 malformed or hostile inputs against a live daemon while a good viewer stays in sync; floods on NATS
+against a relay (``flatcloud bench abuse``'s NATS kinds)."""
 
 from __future__ import annotations
 
 import asyncio
 import base64
 import contextlib
+import json
+import math
 import os
 import time
 import urllib.request
 
 import numpy as np
 import psutil
+import pytest
 
 from flatcloud.client.session import StreamViewer
+from flatcloud.commands import main
 from flatcloud.proto import messages as m
 from helpers import start_daemon
 
@@ -154,3 +159,26 @@ async def attack(port: int, proc: psutil.Process):
     follower.cancel()
     await asyncio.gather(follower, return_exceptions=True)
     return outcomes, [u for u in good], rss_before, rss_after, slow_closed, elapsed
+
+
+def test_floods_on_nats_are_dropped_by_the_relay_at_a_bounded_log_rate(tmp_path):
+    """``flatcloud bench abuse``'s NATS kinds, briefly: junk, unsigned frames and an Error on the keyframe subject, each
+    published as fast as nats-py can at a relay with a good viewer; every one is dropped for its reason, logged
+    within the relay's log budget, and neither the relay nor the viewer falls over."""
+    pytest.importorskip("nats")
+    pytest.importorskip("cryptography")
+    seconds = 1.5
+    out = tmp_path / "a.json"
+    assert main(["bench", "abuse", "--kinds", "nats_junk,nats_unsigned,nats_error", "--seconds", str(seconds), "--out", str(out)]) == 0
+    results = {r["kind"]: r for r in json.loads(out.read_text())["results"]}
+    assert set(results) == {"nats_junk", "nats_unsigned", "nats_error"}
+    for kind, reason in (("nats_junk", "headers"), ("nats_unsigned", "signature"), ("nats_error", "kind")):
+        r = results[kind]
+        windows = math.ceil((seconds + r["relay_drain_s"] + 1.0) / 10) + 1     # flood and backlog; a window may straddle
+        assert r["relay_alive"] and r["relay_healthy"], r
+        assert r["viewer_alive"] and r["viewer_error"] is None, r
+        assert r["viewer_frames"] + r["viewer_frames_catch_up"] > 0, r
+        assert r["viewer_hash_failures"] == 0, r
+        assert r["sent"] > 0 and r["dropped"][reason] > 0, r
+        assert all(n == 0 for other, n in r["dropped"].items() if other != reason), r
+        assert r["relay_log_lines"] <= windows * (5 + 1), r      # 5 lines per 10 s, then one "suppressed" summary
