@@ -109,3 +109,12 @@ def test_a_wrong_number_fails():
         check([{"limit": "frame from a viewer", "value": "4 KiB", "constant": "`MAX_CLIENT_FRAME_BYTES`"}])
     with pytest.raises(AssertionError, match=r"max_frame_bytes\(atlas\) says"):
         check([{"limit": "frame", "value": "atlas + atlas/128 + 4 KiB", "constant": "`max_frame_bytes(atlas)`"}])
+
+
+def test_the_protocol_readme_states_the_default_light_the_code_has():
+    from flatcloud.proto import messages as m
+
+    text = (ROOT / "proto" / "README.md").read_text()
+    direction = ", ".join(f"{v:g}" for v in m.DEFAULT_LIGHT_DIRECTION)
+    assert (f"is the direction ({direction}) made unit length, albedo {m.DEFAULT_ALBEDO:g} and\nextinction {m.DEFAULT_EXTINCTION:.1f}"
+            in text)
