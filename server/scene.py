@@ -32,8 +32,6 @@ from flatcloud.proto.smoothing import Smoothing, SmoothingKernel
 #: ``(hash >> 8) < round(p * 2**24)``.  p = 1 is exactly 2**24 and always fires.
 THRESHOLD_BITS = 24
 THRESHOLD_ONE = 1 << THRESHOLD_BITS
-#: Wind speeds are read as the nearest fraction with at most this denominator.
-WIND_DENOMINATOR = 10**6
 
 # Bounds the scene's own values need beyond proto/limits.py; every one is checked where a value enters a
 # Scene (a file, a dictionary, a change at run time), so nothing downstream sees a value outside them.
