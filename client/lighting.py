@@ -258,3 +258,9 @@ def octave_phases(cos_theta, settings: LightSettings) -> list:
     w = settings.phase_mix
     return [(1 - w) * hg_4pi(cos_theta, settings.phase_g * cs) + w * hg_4pi(cos_theta, settings.phase_g2 * cs)
             for _, _, cs in settings.octave_weights()]
+
+
+def slice_positions(n_m: int, slices: int) -> np.ndarray:
+    """Where ``slices`` object-aligned slices cut an axis of ``n_m`` cells: the middle of each of ``slices`` equal parts
+    (the renderer and its twin draw the same planes)."""
+    return (np.arange(slices) + 0.5) * n_m / slices

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from flatcloud.client.camera import Camera
-from flatcloud.client.lighting import PROJECT_BIAS, LightGeometry, LightSettings, major_axis, octave_phases
+from flatcloud.client.lighting import PROJECT_BIAS, LightGeometry, LightSettings, major_axis, octave_phases, slice_positions
 
 
 def opacity(density: np.ndarray, extinction: float, path: float = 1.0) -> np.ndarray:
@@ -163,10 +163,6 @@ def _trilinear_clamped(lit: np.ndarray, p: np.ndarray) -> np.ndarray:
                 out = out + (wz * wy * wx)[:, None] * lit[z, y, x]
     assert isinstance(out, np.ndarray)     # the eight corners were added
     return out
-
-
-def slice_positions(n_m: int, slices: int) -> np.ndarray:
-    return (np.arange(slices) + 0.5) * n_m / slices
 
 
 def view_pass(volume: np.ndarray, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,

@@ -15,8 +15,7 @@ import numpy as np
 
 from flatcloud.client import shaders
 from flatcloud.client.camera import Camera
-from flatcloud.client.lighting import LightGeometry, LightSettings, SettingsError, major_axis
-from flatcloud.client.render_twin import slice_positions
+from flatcloud.client.lighting import LightGeometry, LightSettings, SettingsError, major_axis, slice_positions
 from flatcloud.proto.atlas import AtlasLayout
 
 GL_REQUIRE = 430

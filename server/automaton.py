@@ -19,7 +19,7 @@ above.  All three make the same draws with the same outcome.
 
 Supply reads its thresholds (``FLATCLOUD_SUPPLY``) as per-word profiles by
 default (``profiles``: a (q, profile) pair per word, background words sharing
-one row of 64 thresholds, :func:`~flatcloud.server.sim_twin.supply_profiles`),
+one row of 64 thresholds, :func:`~flatcloud.server.supply.supply_profiles`),
 or from the full-grid per-cell tables (``cells``, kept to measure against):
 again the same draws and outcome.
 
@@ -51,7 +51,7 @@ from flatcloud.server.launches import LaunchLog
 from flatcloud.server.opencl import Runtime, kernel_variant
 from flatcloud.server.rng import Purpose, tick_keys
 from flatcloud.server.scene import Effect, Scene
-from flatcloud.server.sim_twin import supply_profiles, supply_tables, word_keys
+from flatcloud.server.supply import supply_profiles, supply_tables, word_keys
 from flatcloud.server.state import CloudState
 
 
@@ -65,7 +65,7 @@ AUTOMATON_VARIANT_ENV = "FLATCLOUD_AUTOMATON"
 
 #: How supply reads its thresholds, the first the default; ``FLATCLOUD_SUPPLY`` picks one.
 #: "profiles": a per-word (q, profile) pair and a table of the distinct word profiles
-#: (background words share one), :func:`flatcloud.server.sim_twin.supply_profiles`;
+#: (background words share one), :func:`flatcloud.server.supply.supply_profiles`;
 #: "cells": full-grid per-cell tables of first-hit and cell thresholds (kept to measure against).
 #: Both make the same draws with the same outcome.
 SUPPLY_VARIANTS = ("profiles", "cells")

@@ -141,7 +141,8 @@ def test_supply_kernel_skip_samples_exactly_as_the_twin(runtime, nx, tables):
     from flatcloud.server import bitplanes
     from flatcloud.server.rng import Purpose, tick_keys
     from flatcloud.server.scene import THRESHOLD_ONE
-    from flatcloud.server.sim_twin import supply_profiles, supply_tables, supply_variable, word_keys
+    from flatcloud.server.sim_twin import supply_variable
+    from flatcloud.server.supply import supply_profiles, supply_tables, word_keys
 
     shape = (4, 6, nx)
     rng = np.random.default_rng(nx)

@@ -10,6 +10,7 @@ from flatcloud.proto import smoothing as smooth
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.smoothing import Smoothing, SmoothingKernel
 from flatcloud.server import sim_twin as ref
+from flatcloud.server import supply
 from flatcloud.server.rng import Purpose, cell_random, lowbias32, tick_keys
 
 
@@ -118,7 +119,7 @@ def test_supply_tables_word_and_first_hit_thresholds():
     thr = np.zeros((1, 1, 40), np.uint32)
     thr[0, 0, 3] = 1 << 23                                   # p = 1/2 in word 0, nothing else
     thr[0, 0, 33] = 1 << 24                                  # p = 1 in word 1
-    word, first = ref.supply_tables(thr)
+    word, first = supply.supply_tables(thr)
     assert word.tolist() == [[[1 << 23, 1 << 24]]]
     assert first[0, 0, 3] == 1 << 24 and first[0, 0, 33] == 1 << 24     # given a hit in the word, it is this cell
     assert first.sum() == 2 << 24
@@ -132,9 +133,9 @@ def test_supply_profiles_hold_exactly_the_supply_tables(nx):
     thr[1, 2, 3] = 1 << 20                                   # one word that mixes two values
     thr[2, :, :] = 0                                         # a layer that never fires: no profile
     thr[3, 4, :] = 1 << 22                                   # a row of another uniform value
-    words, profiles = ref.supply_profiles(thr)
+    words, profiles = supply.supply_profiles(thr)
     q, first, cell = ref.profile_thresholds(words, profiles, nx)
-    word_thr, first_thr = ref.supply_tables(thr)
+    word_thr, first_thr = supply.supply_tables(thr)
     assert np.array_equal(q, word_thr) and np.array_equal(first, first_thr) and np.array_equal(cell, thr)
     nxw = -(-nx // 32)
     kinds = 2 if nx % 32 == 0 or nx < 32 else 4             # (value, cells) pairs: partial last words are their own kind

@@ -292,7 +292,7 @@ def test_readme_quotes_the_brick_size():
 def test_the_view_work_is_counted_as_the_quads_would_be_built(gl):
     """The view pass decides from counts (Renderer._view_work) before building its quads: the same number,
     the same area, on every axis, and the cells those come from are _cells' voxel slices."""
-    from flatcloud.client.render_twin import slice_positions
+    from flatcloud.client.lighting import slice_positions
     from flatcloud.client.renderer import _dilate
 
     r = renderer(gl, volumes()["two clouds"])
