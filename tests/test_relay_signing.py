@@ -280,3 +280,15 @@ def test_junk_on_nats_is_logged_at_a_bounded_rate(tmp_path, nats_server, caplog)
         dropped = asyncio.run(main())
     lines = [r for r in caplog.records if "without valid Flatcloud headers" in r.getMessage()]
     assert dropped == {"headers": 2000} and len(lines) == 5
+
+
+def test_bench_signing_measures_sign_and_verify_per_message(tmp_path):
+    import json
+
+    from flatcloud.commands import main
+
+    out = tmp_path / "signing.json"
+    assert main(["bench", "signing", "--repeats", "1", "--batch", "3", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert {r["message"] for r in doc["results"]} >= {"cell delta (sky)", "atlas keyframe (sky)"}
+    assert all(r["sign_us"] > 0 and r["verify_us"] > 0 for r in doc["results"]) and doc["tick_verify_us"] > 0

@@ -16,6 +16,7 @@ BENCHMARKS = (
     ("gl-smoothing", "gl_smoothing", "a cell-codec viewer's smoothing ms per tick, GL against NumPy, next to the light pass"),
     ("startup", "startup", "what a start costs with the build guard (cold and warm caches) against building in-process"),
     ("viewer-memory", "viewer_memory", "a cell-codec viewer's peak memory on the largest keyframes against proto/README.md's stated bound"),
+    ("signing", "signing", "what the origin's Ed25519 signatures of NATS messages cost: sign and verify µs per message size"),
     ("fanout", "fanout", "origin, relays on NATS JetStream and sink viewers: origin and relay CPU, bytes published, latency"),
 )
 
