@@ -34,3 +34,14 @@ def wait_for_port_file(path: str | Path, proc: subprocess.Popen, timeout: float)
                                     else f"the server wrote no port file within {timeout:g} s")
         time.sleep(POLL_S)
     return [int(p) for p in path.read_text().split()]
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """SIGTERM ``proc`` (a daemon started for a benchmark or a run) and wait; SIGKILL it if it outlasts ``timeout``."""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

@@ -7,6 +7,7 @@ NATS without auth).  Each case is something such a client could do to every rela
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 
 import numpy as np
@@ -137,20 +138,34 @@ class Watch:
         return self.ticks[-1] if self.ticks else -1
 
 
+@contextlib.asynccontextmanager
+async def rigged(scene, url, offline=None, signer=None, verifier=None):
+    """An origin and a relay on ``url``'s nats-server, a rogue client there and (with ``offline``) a relay viewer
+    that has applied a few ticks: (origin, relay, rogue, viewer or None)."""
+    svc, pub = await origin(scene, url, signer)
+    relay = RelayService(NatsOptions((url,)), WEATHER, port=0, verifier=verifier)
+    await relay.start()
+    nc = await rogue(url)
+    try:
+        await wait_for(lambda: relay.ready)
+        watch = None
+        if offline is not None:
+            watch = Watch(relay.url, offline)
+            await wait_for(lambda: watch.tick >= 5)
+        yield svc, relay, nc, watch
+    finally:
+        await nc.close()
+        await relay.stop()
+        await stop(svc, pub)
+
+
 def test_a_signed_relay_drops_a_rogue_keyframe_meta_and_error(tmp_path, nats_server, caplog):
     scene = small_scene(TICK_HZ)
     key, pub_key = key_pair(tmp_path)
     offline = offline_atlases(scene, 400)
 
     async def main():
-        svc, pub = await origin(scene, nats_server.url, Signer(key))
-        relay = RelayService(NatsOptions((nats_server.url,)), WEATHER, port=0, verifier=Verifier(pub_key))
-        await relay.start()
-        nc = await rogue(nats_server.url)
-        try:
-            await wait_for(lambda: relay.ready)
-            watch = Watch(relay.url, offline)
-            await wait_for(lambda: watch.tick >= 5)
+        async with rigged(scene, nats_server.url, offline, Signer(key), Verifier(pub_key)) as (svc, relay, nc, watch):
             epoch, t = str(relay.epoch), relay.newest + 2
             attacks = [
                 (subject(WEATHER, "atlas", "key"), {H_EPOCH: epoch, H_TICK: str(t), H_WEATHER: "0"}, forged_keyframe(scene, t)),
@@ -166,10 +181,6 @@ def test_a_signed_relay_drops_a_rogue_keyframe_meta_and_error(tmp_path, nats_ser
             seen = watch.tick
             await wait_for(lambda: watch.tick >= seen + 10)
             return watch, relay.epoch, svc.epoch, dict(relay.relay_stats.dropped)
-        finally:
-            await nc.close()
-            await relay.stop()
-            await stop(svc, pub)
 
     with caplog.at_level(logging.WARNING, logger="flatcloud.relay"):
         watch, relay_epoch, origin_epoch, dropped = asyncio.run(main())
@@ -184,14 +195,7 @@ def test_an_unsigned_relay_never_forwards_an_error_or_a_mislabelled_frame(tmp_pa
     offline = offline_atlases(scene, 400)
 
     async def main():
-        svc, pub = await origin(scene, nats_server.url)
-        relay = RelayService(NatsOptions((nats_server.url,)), WEATHER, port=0)
-        await relay.start()
-        nc = await rogue(nats_server.url)
-        try:
-            await wait_for(lambda: relay.ready)
-            watch = Watch(relay.url, offline)
-            await wait_for(lambda: watch.tick >= 5)
+        async with rigged(scene, nats_server.url, offline) as (svc, relay, nc, watch):
             epoch, t = str(relay.epoch), relay.newest + 1
             error = m.encode(m.Error(m.ErrorCode.UNAUTHORIZED, "you are not welcome"))
             await nc.publish(subject(WEATHER, "atlas", "key"), error, headers={H_EPOCH: epoch, H_TICK: str(t), H_WEATHER: "0"})
@@ -206,10 +210,6 @@ def test_an_unsigned_relay_never_forwards_an_error_or_a_mislabelled_frame(tmp_pa
             seen = watch.tick
             await wait_for(lambda: watch.tick >= seen + 10)
             return watch, dict(relay.relay_stats.dropped)
-        finally:
-            await nc.close()
-            await relay.stop()
-            await stop(svc, pub)
 
     watch, dropped = asyncio.run(main())
     assert watch.wrong == [] and dropped == {"kind": 4}
@@ -260,21 +260,12 @@ def test_junk_on_nats_is_logged_at_a_bounded_rate(tmp_path, nats_server, caplog)
     scene = small_scene(TICK_HZ)
 
     async def main():
-        svc, pub = await origin(scene, nats_server.url)
-        relay = RelayService(NatsOptions((nats_server.url,)), WEATHER, port=0)
-        await relay.start()
-        nc = await rogue(nats_server.url)
-        try:
-            await wait_for(lambda: relay.ready)
+        async with rigged(scene, nats_server.url) as (svc, relay, nc, _):
             for n in range(2000):
                 await nc.publish(subject(WEATHER, "atlas", "delta", n), b"junk %d" % n, headers={"X": "1"} if n % 2 else None)
             await nc.flush()
             await wait_for(lambda: relay.relay_stats.dropped.get("headers", 0) >= 2000)
             return dict(relay.relay_stats.dropped)
-        finally:
-            await nc.close()
-            await relay.stop()
-            await stop(svc, pub)
 
     with caplog.at_level(logging.INFO, logger="flatcloud.relay"):
         dropped = asyncio.run(main())

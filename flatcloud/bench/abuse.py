@@ -363,6 +363,7 @@ async def _ports(what: str, port_file: Path, proc: subprocess.Popen, log_path: P
 
 async def _one_nats(kind: str, seconds: float, folder: Path) -> dict:
     """A nats-server, an origin publishing to it, a relay with a good viewer, and a flooder publishing ``kind`` on NATS."""
+    from flatcloud.ports import stop_process
     from flatcloud.server.publisher import LocalNatsServer
 
     work = folder / kind
@@ -441,13 +442,7 @@ async def _one_nats(kind: str, seconds: float, folder: Path) -> dict:
             flooder.kill()
             await flooder.wait()
         for proc in reversed(procs):
-            proc.terminate()
-        for proc in reversed(procs):
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc)
         nats_server.stop()
     with open(relay_log, "rb") as f:            # every line the relay logged from "go" to its end
         f.seek(log_offset)

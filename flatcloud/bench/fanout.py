@@ -167,13 +167,9 @@ def _start(folder: Path, name: str, *args: str) -> tuple[subprocess.Popen, list[
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    from flatcloud.ports import stop_process
+
+    stop_process(proc, 20)
 
 
 def _measure(origin, relays, n: int, seconds: float, codec: str) -> dict:

@@ -163,12 +163,9 @@ def live_frames(ticks: int):
                     elif isinstance(msg, m.Error):
                         raise Failure(f"the daemon closed the stream: {msg.code.name} {msg.message}")
         finally:
-            server.terminate()
-            try:
-                server.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                server.kill()
-                server.wait()
+            from flatcloud.ports import stop_process
+
+            stop_process(server)
             log.close()
 
 
