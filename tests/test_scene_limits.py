@@ -199,16 +199,16 @@ def test_wind_faster_than_the_grid_is_refused_as_a_change(speeds):
     with pytest.raises(SceneError) as info:
         svc.set_wind(speeds)
     message = str(info.value)
-    assert message.startswith("change (wind): [wind].speed: ")
-    assert ("nx = 16" in message) or ("finite" in message)
+    assert message.startswith(f"wind: {speeds[-1]!r}"[:10]) and "is out of range" in message
+    assert message.endswith("wind is a number or a list of 1..6 numbers (one per layer), each in -16..16 cells per tick")
     assert queued(svc) is before            # nothing queued: the tick loop never sees it
 
 
 def test_a_refused_change_is_answered_by_its_message():
     svc = service()
-    with pytest.raises(SceneError, match=r"change \(ellipsoids\): \[\[ellipsoids\]\] #1.radii: .*every radius"):
+    with pytest.raises(SceneError, match=r"add_ellipsoid.radii\[0\]: 1e-300 is out of range; radii are \[rx, ry, rz\] in cells, each in 0.001"):
         svc.add_ellipsoid([5, 5, 2], [1e-300, 1, 1], p_ext=0.0, p_hum=0.5, p_act=0.0)
-    with pytest.raises(SceneError, match=r"change \(probabilities\): \[probabilities\].p_hum: must be finite"):
+    with pytest.raises(SceneError, match=r"probabilities.p_hum: nan is out of range; a probability is a number in 0..1"):
         svc.set_probabilities(p_hum=float("nan"))
 
 

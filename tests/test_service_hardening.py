@@ -300,5 +300,8 @@ def test_a_stalled_viewer_is_cut_when_the_drain_runs_out(caplog):
 
     with caplog.at_level(logging.INFO, logger="flatcloud.server"):
         took = asyncio.run(main())
-    assert f"did not take its last frames and the shutdown notice within {limits.SHUTDOWN_DRAIN_S:g} s: cut" in caplog.text
+    # cut at the drain's end (logged so), or dropped by the closing handshake's own timeout just before it
+    assert (f"did not take its last frames and the shutdown notice within {limits.SHUTDOWN_DRAIN_S:g} s: cut" in caplog.text
+            or "viewer 'raw' from" in caplog.text and "closed: connection lost (no close frame)" in caplog.text), caplog.text[-2000:]
+    assert "closed: connection closed by the viewer" not in caplog.text       # it never took its frames
     assert took < limits.SHUTDOWN_DRAIN_S + limits.CLOSE_TIMEOUT_S + 2, f"stop took {took:.1f} s"
