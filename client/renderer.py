@@ -36,7 +36,7 @@ assert BRICK & (BRICK - 1) == 0 and BRICK <= 8, "the gather indexes a brick's vo
 #: 5,10,...,100 --forced` (clustered bricks, 64³, 64 slices) at 256² and 512², two camera distances: a
 #: DrawSlice run costs about as much as gathering 15 to 24 voxels (the light pass's crossover on 64³ lies
 #: between 66% and 75% of the bricks reached, ~3700-4200 runs), a view quad about 110 fragments (least
-#: squares over 48 passes); 20 and 100 taken.  README "Skipping only where it pays" has the sweep.
+#: squares over 48 passes); 20 and 100 taken.  docs/benchmarks.md "Skipping only where it pays" has the sweep.
 LIGHT_QUAD_VOXELS = 20.0
 VIEW_QUAD_FRAGMENTS = 100.0
 

@@ -89,7 +89,7 @@ __kernel void extinction(__global uint *cld, __global const uint *thr_ext, uint 
  *   SCALAR_DRAWS: a cell at a time in loops the compiler must not vectorise
  *     (FLATCLOUD_DRAWS=scalar, or chosen when the vector build crashed its
  *     compiler: LLVM 14's x86 back end was reported to abort on the uint16
- *     compares and reductions on AVX-512, see the README's device matrix).
+ *     compares and reductions on AVX-512, see docs/devices.md).
  * Same draws, same outcome, bit for bit. */
 #ifdef SCALAR_DRAWS
 #define NO_VECTORISE _Pragma("clang loop vectorize(disable) interleave(disable) unroll(disable)")

@@ -145,7 +145,7 @@ __kernel void smooth_z_density(__global const SUM_T *sy, __global float *density
  * non-negative, so lanes never carry into each other.  A work-item spreads
  * LANES bits of its bit-plane word into lanes with a few shifts and stores 4
  * bytes (PoCL: half the time of smooth_t at 256³; the x, y and z passes in this
- * form measured slower than per cell, see README "Simulation"). */
+ * form measured slower than per cell, see docs/benchmarks.md "Simulation"). */
 #define LANE_BITS (32 / LANES)
 #define XW (NX / LANES)                                   /* sum words per row */
 #define ROW_WORD(j, k) (((size_t)(k) * NY + (j)) * XW)

@@ -88,10 +88,10 @@ def check(rows: list[dict[str, str]]) -> set[str]:
 
 
 def test_readme_limits_table_is_the_code():
-    named = check(table(ROOT / "README.md", "### Limits"))
+    named = check(table(ROOT / "docs" / "operations.md", "### Limits"))
     own = {n for n, v in vars(limits).items() if n.isupper()}
     derived = {"MAX_FRAME_BYTES", "FRAME_OVERHEAD_BYTES"}             # max_frame_bytes's row gives both
-    assert own - derived <= named, f"limits not in README's table: {sorted(own - derived - named)}"
+    assert own - derived <= named, f"limits not in docs/operations.md's table: {sorted(own - derived - named)}"
 
 
 def test_protocol_readme_limits_table_is_the_code():
@@ -118,3 +118,12 @@ def test_the_protocol_readme_states_the_default_light_the_code_has():
     direction = ", ".join(f"{v:g}" for v in m.DEFAULT_LIGHT_DIRECTION)
     assert (f"is the direction ({direction}) made unit length, albedo {m.DEFAULT_ALBEDO:g} and\nextinction {m.DEFAULT_EXTINCTION:.1f}"
             in text)
+
+
+@pytest.mark.parametrize("doc", ["README.md", "proto/README.md", *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md"))])
+def test_every_relative_link_of_the_docs_resolves(doc):
+    """The README is the front door and docs/ holds the rest: a page or image a link names must exist beside it."""
+    path = ROOT / doc
+    targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text()) + re.findall(r'src="([^"]+)"', path.read_text())
+    missing = [t for t in targets if not t.startswith(("http://", "https://", "mailto:")) and not (path.parent / t).exists()]
+    assert not missing, f"{doc} links to what is not there: {missing}"

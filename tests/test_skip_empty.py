@@ -283,9 +283,9 @@ def test_skip_empty_must_be_a_bool():
 
 
 def test_readme_quotes_the_brick_size():
-    """README's account of skipping names the brick the renderer uses (a number quoted twice drifts)."""
+    """docs/viewing.md's account of skipping names the brick the renderer uses (a number quoted twice drifts)."""
     from pathlib import Path
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "viewing.md").read_text()
     assert f"(`BRICK`² = {BRICK}×{BRICK} voxels of a tile" in readme
 
 

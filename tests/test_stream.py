@@ -312,10 +312,10 @@ def test_trilinear_sampling():
 def test_readme_embedding_example_runs(capsys):
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "streaming.md").read_text()
     section = readme.split("### Embedding in a game backend", 1)[1]
     code = section.split("```python", 1)[1].split("```", 1)[0]
-    exec(compile(code, "README.md", "exec"), {"__name__": "readme_example"})
+    exec(compile(code, "docs/streaming.md", "exec"), {"__name__": "readme_example"})
     out = capsys.readouterr().out
     assert "viewers connect to ws://127.0.0.1:" in out and "density where the players stand:" in out
 

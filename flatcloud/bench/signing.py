@@ -2,7 +2,7 @@
 
 The origin signs every message it publishes and each relay verifies every message it takes, in their event
 loops.  Measured here on messages of the sizes the stream carries (by default a cell delta of the sky, an
-atlas delta of the sky and an atlas keyframe of the sky, from proto/README.md's and README.md's tables), the
+atlas delta of the sky and an atlas keyframe of the sky, from proto/README.md's and docs/benchmarks.md's tables), the
 median of ``--repeats`` timed batches: sign and verify per message in microseconds, and what that is per
 tick for one origin publishing both codecs at 20 Hz.  Prints a table and writes JSON.
 """
@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-#: name: bytes of a message of that kind (the sky scene's, README.md "Benchmarks" and proto/README.md "Sizes").
+#: name: bytes of a message of that kind (the sky scene's, docs/benchmarks.md and proto/README.md "Sizes").
 SIZES = {"cell delta (sky)": 4_000, "atlas delta (sky)": 118_000, "atlas keyframe (sky)": 150_000, "cell keyframe (sky)": 25_000}
 
 

@@ -1,6 +1,6 @@
 // When the page relights: a light pass costs the sky's page a few hundred ms on SwiftShader, and the
 // ticks come every 50 ms, so a light pass for every tick left no frame for anything else (0.6 fps
-// in the README's table: a camera drag answered a frame of 1.5 s later).  The RelightGate lets a new
+// in docs/viewing.md's table: a camera drag answered a frame of 1.5 s later).  The RelightGate lets a new
 // tick in only when the time since the last lit frame ended is at least RELIGHT_RATIO times what
 // that frame took (its upload, light pass and view pass; and at least RELIGHT_MIN_MS): at most 1 / (1 + RELIGHT_RATIO) of the time goes to light passes, the frames
 // between them redraw the view pass (camera moves at full rate).  Latest-only: the ticks that came
