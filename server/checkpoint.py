@@ -138,8 +138,15 @@ def load_key(path: str | Path, directory: str | Path | None = None) -> bytes:
     return hashlib.blake2b(data, digest_size=64, person=b"flatcloud-ckpt").digest()
 
 
+def _hasher(key: bytes | None):
+    """The checkpoint checksum: BLAKE2b-256, keyed with the checkpoint key when there is one."""
+    return hashlib.blake2b(digest_size=32, key=key or b"")
+
+
 def _digest(payload: bytes, key: bytes | None) -> bytes:
-    return hashlib.blake2b(payload, digest_size=32, key=key or b"").digest()
+    h = _hasher(key)
+    h.update(payload)
+    return h.digest()
 
 
 # -- what a scene's snapshot must hold ----------------------------------------------
@@ -237,7 +244,7 @@ def _open_checked(path: Path, key: bytes | None) -> tuple[BinaryIO, bool]:
             raise CheckpointError(f"{path}: written with a checkpoint key; pass the same --checkpoint-key to read it")
         if not keyed and key is not None:
             raise CheckpointError(f"{path}: written without a checkpoint key, refused because a key was given")
-        digest = hashlib.blake2b(digest_size=32, key=key or b"")
+        digest = _hasher(key)
         while chunk := f.read(_READ_CHUNK):
             digest.update(chunk)
         if not hmac.compare_digest(digest.digest(), head[8:]):
@@ -311,6 +318,11 @@ def list_checkpoints(directory: str | Path) -> list[Path]:
         return []
     found = [p for p in directory.iterdir() if _NAME.match(p.name)]
     return sorted(found, key=_named_tick, reverse=True)
+
+
+def _path_of(directory: Path, tick: int) -> Path:
+    """Where the checkpoint of ``tick`` lives (the name :data:`_NAME` reads back)."""
+    return directory / f"ckpt-{tick:012d}.fcp"
 
 
 def _named_tick(path: Path) -> int:
@@ -446,7 +458,7 @@ def write_checkpoint(directory: str | Path, pipeline, epoch: int = 0, keep: int 
     makes room on a full volume."""
     directory = Path(directory)
     tick, data = _encode(pipeline, epoch, base_scene, key)
-    path = directory / f"ckpt-{tick:012d}.fcp"
+    path = _path_of(directory, tick)
     try:
         _write_file(path, data)
     except OSError as exc:
@@ -527,7 +539,7 @@ class CheckpointWriter:
         if self._fd is None:
             raise CheckpointError(f"{self.directory}: checkpoint writer is closed")
         tick, data = _encode(pipeline, epoch, self.base_scene, self.key)
-        path = self.directory / f"ckpt-{tick:012d}.fcp"
+        path = _path_of(self.directory, tick)
         try:
             self._keep_foreign(path)
             try:

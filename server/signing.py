@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import os
 import stat
 from pathlib import Path
 from typing import Mapping
@@ -69,6 +70,22 @@ def _read_key_file(path: str | Path, private: bool) -> bytes:
         raise SigningKeyError(f"{path}: no such {what} key file") from None
     except OSError as exc:
         raise SigningKeyError(f"{path}: cannot read the {what} key: {exc.strerror}") from None
+
+
+def write_key_pair(folder: str | Path, name: str = "weather", private=None) -> tuple[Path, Path]:
+    """A new signing key ``folder/NAME.key`` (PEM PKCS#8, created mode 600 before the key is in it) and its public
+    key ``folder/NAME.pub`` (PEM SubjectPublicKeyInfo); ``private``: that key instead of a new Ed25519 one."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    private = private if private is not None else Ed25519PrivateKey.generate()
+    key, pub = Path(folder) / f"{name}.key", Path(folder) / f"{name}.pub"
+    fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        os.fchmod(f.fileno(), 0o600)             # an existing file keeps its mode under O_CREAT
+        f.write(private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+    pub.write_bytes(private.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    return key, pub
 
 
 class Signer:

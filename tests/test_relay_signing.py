@@ -18,8 +18,7 @@ from helpers import offline_atlases, small_scene, wait_for
 pytest.importorskip("nats")
 pytest.importorskip("cryptography")
 
-from cryptography.hazmat.primitives import serialization  # noqa: E402
-from cryptography.hazmat.primitives.asymmetric import ec, ed25519  # noqa: E402
+from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
 
 from flatcloud.client.session import StreamViewer  # noqa: E402
 from flatcloud.proto import messages as m  # noqa: E402
@@ -29,7 +28,7 @@ from flatcloud.server.publisher import (  # noqa: E402
 )
 from flatcloud.server.relay import RelayService  # noqa: E402
 from flatcloud.server.service import WeatherService  # noqa: E402
-from flatcloud.server.signing import H_SIGNATURE, Signer, SigningKeyError, Verifier, signed_bytes  # noqa: E402
+from flatcloud.server.signing import H_SIGNATURE, Signer, SigningKeyError, Verifier, signed_bytes, write_key_pair  # noqa: E402
 
 WEATHER = "rogue"
 TICK_HZ = 20.0
@@ -42,14 +41,8 @@ def nats_server(tmp_path):
     server.stop()
 
 
-def key_pair(folder, name="origin", make=ed25519.Ed25519PrivateKey.generate):
-    private = make()
-    key, pub = folder / f"{name}.key", folder / f"{name}.pub"
-    key.write_bytes(private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                          serialization.NoEncryption()))
-    key.chmod(0o600)
-    pub.write_bytes(private.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
-    return key, pub
+def key_pair(folder, name="origin", make=None):
+    return write_key_pair(folder, name, make() if make is not None else None)
 
 
 # -- the signature itself -------------------------------------------------------------------

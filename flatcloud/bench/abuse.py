@@ -238,20 +238,6 @@ def _origin_scrape(ops_port: int) -> tuple[float, float, float]:
     return _metric(text, "flatcloud_ticks_total"), _metric(text, "flatcloud_tick"), time.monotonic()
 
 
-def _key_pair(folder: Path) -> tuple[Path, Path]:
-    """An Ed25519 signing key (PEM PKCS8, mode 600) and its public key (PEM SubjectPublicKeyInfo) in ``folder``."""
-    from cryptography.hazmat.primitives import serialization
-    from cryptography.hazmat.primitives.asymmetric import ed25519
-
-    private = ed25519.Ed25519PrivateKey.generate()
-    key, pub = folder / "origin.key", folder / "origin.pub"
-    key.touch(0o600)
-    key.chmod(0o600)                         # before the key is in it (touch's mode is under the umask)
-    key.write_bytes(private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
-    pub.write_bytes(private.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
-    return key, pub
-
-
 def _healthz(ops_port: int) -> tuple[int, int] | None:
     """(newest tick, epoch) from a relay's ``/healthz`` (``ok tick T epoch E viewers N``); None while it is not healthy."""
     try:
@@ -371,7 +357,9 @@ async def _one_nats(kind: str, seconds: float, folder: Path) -> dict:
     signing: list[str] = []
     verify: list[str] = []
     if kind == "nats_unsigned":
-        key, pub = _key_pair(work)
+        from flatcloud.server.signing import write_key_pair
+
+        key, pub = write_key_pair(work, "origin")
         signing, verify = ["--nats-signing-key", str(key)], ["--nats-verify-key", str(pub)]
     nats_server = LocalNatsServer(work / "nats").start()
     procs: list[subprocess.Popen] = []

@@ -29,18 +29,6 @@ def add_arguments(p) -> None:
     p.set_defaults(run=run)
 
 
-def _keys(folder: Path) -> tuple[Path, Path]:
-    from cryptography.hazmat.primitives import serialization
-    from cryptography.hazmat.primitives.asymmetric import ed25519
-
-    private = ed25519.Ed25519PrivateKey.generate()
-    key, pub = folder / "bench.key", folder / "bench.pub"
-    key.write_bytes(private.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
-    key.chmod(0o600)
-    pub.write_bytes(private.public_key().public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
-    return key, pub
-
-
 def _median_us(fn, batch: int, repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -58,10 +46,10 @@ def run(args) -> int:
 
     require_extra("relay", "cryptography")
     from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, H_WEATHER
-    from flatcloud.server.signing import Signer, Verifier
+    from flatcloud.server.signing import Signer, Verifier, write_key_pair
 
     with tempfile.TemporaryDirectory(prefix="flatcloud-signing-") as tmp:
-        key, pub = _keys(Path(tmp))
+        key, pub = write_key_pair(tmp, "bench")
         signer, verifier = Signer(key), Verifier(pub)
     headers = {H_EPOCH: "1766300000000000", H_TICK: "12345", H_BASE: "12344", H_WEATHER: "12000"}
     rows, results = [], []

@@ -77,14 +77,11 @@ def measure(case: str, viewer: str = "python") -> dict[str, Any]:
             command = None
         else:
             from flatcloud.errors import MissingExtra
-            from flatcloud.proto import messages as m
 
             node = shutil.which("node")
             if node is None:
                 raise MissingExtra("the page's viewer runs under node, which is not on PATH")
-            welcome = m.encode(m.Welcome(scene, 1, "bench", m.PROTOCOL_VERSION, m.Codec.CELLS))
-            path = Path(tmp) / "frames.bin"
-            path.write_bytes(b"".join(len(f).to_bytes(4, "little") + f for f in (welcome, *frames)))
+            path = _write_page_frames(Path(tmp) / "frames.bin", scene, frames)
             command = [node, "--expose-gc", "--max-old-space-size=8192", str(PAGE / "bench" / "viewer_memory.mjs"), str(path)]
         del frames
         if command is not None:
@@ -134,6 +131,15 @@ def run(args) -> int:
 
 # -- the page in Chromium --------------------------------------------------------------------
 
+def _write_page_frames(path: Path, scene, frames: list[bytes]) -> Path:
+    """What the page's probes read: u32-LE-length-prefixed Frames, a cell-codec Welcome of ``scene``, then ``frames``."""
+    from flatcloud.proto import messages as m
+
+    welcome = m.encode(m.Welcome(scene, 1, "bench", m.PROTOCOL_VERSION, m.Codec.CELLS))
+    path.write_bytes(b"".join(len(f).to_bytes(4, "little") + f for f in (welcome, *frames)))
+    return path
+
+
 def _chromium(where: str, scene, frames: list[bytes], folder: Path) -> dict[str, Any]:
     """The page's decoder in Chromium (``where``: "worker" or "main"), on client/web/bench/memory_harness: the
     first keyframe applied, then the resident set of every Chromium process sampled every 5 ms while the second
@@ -147,7 +153,6 @@ def _chromium(where: str, scene, frames: list[bytes], folder: Path) -> dict[str,
     import psutil
 
     from flatcloud.errors import MissingExtra
-    from flatcloud.proto import messages as m
 
     chromium, node = shutil.which("chromium") or shutil.which("chromium-browser"), shutil.which("node")
     if chromium is None or node is None:
@@ -158,8 +163,7 @@ def _chromium(where: str, scene, frames: list[bytes], folder: Path) -> dict[str,
         raise MissingExtra("the page in Chromium needs playwright (the test extra)") from None
     site = folder / "site"
     subprocess.run([node, str(PAGE / "bench" / "memory_harness" / "build.mjs"), str(site)], check=True, capture_output=True, timeout=120)
-    welcome = m.encode(m.Welcome(scene, 1, "bench", m.PROTOCOL_VERSION, m.Codec.CELLS))
-    (site / "frames.bin").write_bytes(b"".join(len(f).to_bytes(4, "little") + f for f in (welcome, *frames)))
+    _write_page_frames(site / "frames.bin", scene, frames)
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
     handler.log_message = lambda *a: None  # type: ignore[attr-defined]
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
