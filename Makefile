@@ -29,8 +29,8 @@ demo: $(STAMP) $(OPENCL) web
 # ICDs hidden (what a user gets from pip alone); where that PoCL cannot compile on this CPU, its leg
 # checks that flatcloud says so in one line, and skips the rest with the reason.
 NO_ICDS := build/no-icd-vendors
-BUNDLED_TESTS := tests/test_kernels.py tests/test_pipeline.py tests/test_smoothing_variants.py tests/test_build_guard.py \
-	tests/test_stream.py tests/test_stream_cells.py
+BUNDLED_TESTS := tests/server/sim/test_kernels.py tests/server/sim/test_pipeline.py tests/server/sim/test_smoothing_variants.py tests/server/sim/test_build_guard.py \
+	tests/server/serve/test_stream.py tests/server/serve/test_stream_cells.py
 test: typecheck web $(OPENCL)
 	cd $(WEB) && node --test test/*.test.js
 	$(BIN)/python -m pytest
@@ -58,7 +58,7 @@ WEB := client/web
 $(WEB)/node_modules/.package-lock.json: $(WEB)/package-lock.json
 	cd $(WEB) && npm ci --no-audit --no-fund --ignore-scripts
 $(WEB)/dist/index.html: $(WEB)/node_modules/.package-lock.json $(WEB)/build.mjs $(wildcard $(WEB)/src/* $(WEB)/src/glsl/*) \
-		proto/flatcloud.proto kernels/flat3d.glsl kernels/view_pass.glsl kernels/light_draw_slice.glsl
+		proto/flatcloud.proto kernels/glsl/flat3d.glsl kernels/glsl/view_pass.glsl kernels/glsl/light_draw_slice.glsl
 	cd $(WEB) && node build.mjs
 web: $(WEB)/dist/index.html
 

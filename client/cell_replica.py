@@ -33,13 +33,13 @@ import numpy as np
 
 from flatcloud.client.replica import Applied
 from flatcloud.proto import bitplanes, cells
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.cell_stream import StepRule, history_from_keyframe, restarts
 from flatcloud.proto.delta import atlas_bytes, atlas_hash
 from flatcloud.proto.smoothing import SmoothingHistory
 
-Weather = tuple[m.CellSettings, tuple[str, ...]]     # (cell settings, effects) of one scene
+Weather = tuple[messages.CellSettings, tuple[str, ...]]     # (cell settings, effects) of one scene
 
 
 def step_bound(shape: tuple[int, int, int]) -> int:
@@ -60,7 +60,7 @@ def max_frame_bytes(shape: tuple[int, int, int]) -> int:
     largest window the scene format allows, each with the frame's overhead."""
     from flatcloud.proto import limits
 
-    most = max(m.MAX_CELL_STEPS * (step_bound(shape) + 8),
+    most = max(messages.MAX_CELL_STEPS * (step_bound(shape) + 8),
                keyframe_bound(shape, limits.MAX_SMOOTHING_FRAMES, limits.MAX_SMOOTHING_SPREAD))
     return most + limits.FRAME_OVERHEAD_BYTES
 
@@ -90,7 +90,7 @@ class CellReplica:
     ``valid``, ``raw_bytes``), plus :meth:`scene_update` for the weather timeline.
     """
 
-    def __init__(self, layout: AtlasLayout, scene: m.SceneSummary) -> None:
+    def __init__(self, layout: AtlasLayout, scene: messages.SceneSummary) -> None:
         if scene.cells is None:
             raise ValueError("the cell codec needs a scene summary with cell settings")
         self.layout = layout
@@ -105,14 +105,14 @@ class CellReplica:
         self._updates: dict[int, Weather] = {}
 
     # -- the weather timeline ---------------------------------------------------
-    def scene_update(self, tick: int, scene: m.SceneSummary) -> None:
+    def scene_update(self, tick: int, scene: messages.SceneSummary) -> None:
         """``scene`` governs the step ``tick`` − 1 → ``tick`` and later ones."""
         if scene.cells is None:
-            raise m.ProtocolError(m.ErrorCode.BAD_FRAME, "a scene update for a cell-codec viewer without cell settings")
+            raise messages.ProtocolError(messages.ErrorCode.BAD_FRAME, "a scene update for a cell-codec viewer without cell settings")
         if scene.layout != self.layout:
-            raise m.ProtocolError(m.ErrorCode.BAD_FRAME, "a scene update changed the atlas layout")
+            raise messages.ProtocolError(messages.ErrorCode.BAD_FRAME, "a scene update changed the atlas layout")
         if len(self._updates) >= 1024:
-            raise m.ProtocolError(m.ErrorCode.BAD_FRAME, "more than 1024 scene updates ahead of the replica")
+            raise messages.ProtocolError(messages.ErrorCode.BAD_FRAME, "more than 1024 scene updates ahead of the replica")
         self._updates[tick] = (scene.cells, tuple(scene.effects))
 
     def weather_at(self, tick: int) -> Weather:
@@ -151,7 +151,7 @@ class CellReplica:
         """Slices whose texels differ between the replica's atlas and ``atlas`` (the next one)."""
         return changed_tiles(self.layout, self.atlas, atlas)
 
-    def apply(self, frame: m.CellKeyframe | m.CellDelta) -> Applied:
+    def apply(self, frame: messages.CellKeyframe | messages.CellDelta) -> Applied:
         """Apply a cell keyframe, or a cell delta whose base is this replica's tick.
 
         Raises ProtocolError for frames that do not fit the grid or are corrupt and ValueError for a
@@ -159,7 +159,7 @@ class CellReplica:
         hash_ok=False when the atlas is not the server's (the last good atlas stays, ``valid`` False).
         """
         try:
-            if isinstance(frame, m.CellKeyframe):
+            if isinstance(frame, messages.CellKeyframe):
                 plane, history, kind = self._keyframe(frame)
             else:
                 plane, history, kind = self._delta(frame)
@@ -175,25 +175,25 @@ class CellReplica:
         self._forget_until(frame.tick)
         return Applied(frame.tick, kind, tiles, True)
 
-    def _keyframe(self, frame: m.CellKeyframe):
+    def _keyframe(self, frame: messages.CellKeyframe):
         rule = self.rule_at(frame.tick)
         bound = keyframe_bound(self.shape, rule.frames, rule.spread)
         if len(frame.payload) > bound:
             raise cells.CellCodecError(f"cell keyframe of {len(frame.payload)} bytes, the grid and window need at most {bound}",
-                                       m.ErrorCode.TOO_LARGE)
+                                       messages.ErrorCode.TOO_LARGE)
         key = cells.decode_keyframe(frame.payload, self.shape, rule.frames, rule.spread)
         return key.planes[0], self.history_of_keyframe(rule, key, frame.tick), "keyframe"
 
-    def _delta(self, frame: m.CellDelta):
+    def _delta(self, frame: messages.CellDelta):
         if not self.valid or frame.base_tick != self.tick or self.plane is None or self.history is None:
             raise ValueError(f"cell delta from tick {frame.base_tick} does not apply to replica at tick {self.tick}")
         if len(frame.steps) != frame.tick - frame.base_tick:
-            raise m.ProtocolError(m.ErrorCode.BAD_FRAME, f"cell delta {frame.base_tick} -> {frame.tick} carries {len(frame.steps)} steps")
+            raise messages.ProtocolError(messages.ErrorCode.BAD_FRAME, f"cell delta {frame.base_tick} -> {frame.tick} carries {len(frame.steps)} steps")
         bound = step_bound(self.shape)
         for n, step in enumerate(frame.steps):          # every size before anything is decompressed
             if len(step) > bound:
                 raise cells.CellCodecError(f"cell delta step {n} of {len(step)} bytes, a step of this grid needs at most {bound}",
-                                           m.ErrorCode.TOO_LARGE)
+                                           messages.ErrorCode.TOO_LARGE)
         last: list[np.ndarray] = [self.plane]
 
         def steps() -> Iterator[Step]:

@@ -22,28 +22,28 @@ import sys
 from typing import BinaryIO, TextIO
 
 from flatcloud.client.cell_replica import CellReplica
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.delta import atlas_hash
 
 
 def answer(replica: CellReplica | None, msg) -> tuple[CellReplica | None, str]:
     """The replica after ``msg`` and the line that answers it."""
-    if isinstance(msg, m.Welcome):
+    if isinstance(msg, messages.Welcome):
         return CellReplica(msg.scene.layout, msg.scene), "welcome"
-    if isinstance(msg, m.SceneUpdate):
+    if isinstance(msg, messages.SceneUpdate):
         if replica is None:
             return None, "refused a SceneUpdate before any Welcome"
         try:
             replica.scene_update(msg.tick, msg.scene)
-        except m.ProtocolError as exc:
+        except messages.ProtocolError as exc:
             return replica, f"refused {exc.message}"
         return replica, f"scene {msg.tick}"
-    if isinstance(msg, (m.CellKeyframe, m.CellDelta)):
+    if isinstance(msg, (messages.CellKeyframe, messages.CellDelta)):
         if replica is None:
             return None, "refused a frame before any Welcome"
         try:
             replica.apply(msg)
-        except (m.ProtocolError, ValueError) as exc:
+        except (messages.ProtocolError, ValueError) as exc:
             return replica, "refused " + " ".join(str(exc).split())[:200]
         return replica, f"{msg.tick} {atlas_hash(replica.atlas).hex()}"
     return replica, "ignored"
@@ -58,8 +58,8 @@ def serve(stdin: BinaryIO, stdout: TextIO) -> None:
         (size,) = struct.unpack(">I", head)
         data = stdin.read(size)
         try:
-            msg = m.decode(data, len(data) + 1)
-        except m.ProtocolError as exc:
+            msg = messages.decode(data, len(data) + 1)
+        except messages.ProtocolError as exc:
             line = f"refused {exc.message}"
         else:
             replica, line = answer(replica, msg)

@@ -15,9 +15,9 @@ import json
 
 from websockets.asyncio.client import connect
 
-from flatcloud.errors import Refused
+from flatcloud.core.errors import Refused
 from flatcloud.proto import limits
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.session import Closed, Event, ViewerSession, Violation
 
 
@@ -38,7 +38,7 @@ class WeatherControl:
         while self._session.welcome is None:                # changes are sent once welcomed
             data = await asyncio.wait_for(self._ws.recv(), self.timeout)
             if isinstance(data, str):                       # what receive() answers a text message
-                events: list[Event] = [self._session.close_with(m.ErrorCode.BAD_FRAME, "frames are binary messages")]
+                events: list[Event] = [self._session.close_with(messages.ErrorCode.BAD_FRAME, "frames are binary messages")]
             else:
                 events = self._session.receive(data)
             for event in events:
@@ -63,7 +63,7 @@ class WeatherControl:
         try:
             async for data in self._ws:
                 for event in self._session.receive(data if isinstance(data, bytes) else b""):
-                    if isinstance(event, m.ChangeResult) and event.request_id in self._waiting:
+                    if isinstance(event, messages.ChangeResult) and event.request_id in self._waiting:
                         self._waiting.pop(event.request_id).set_result(event)
                     elif isinstance(event, (Closed, Violation)):
                         error = ChangeRefused(f"server closed the connection: {event.code.name}: {event.message}")
@@ -73,7 +73,7 @@ class WeatherControl:
                 if not fut.done():
                     fut.set_exception(error)
 
-    async def change(self, change: dict) -> m.ChangeResult:
+    async def change(self, change: dict) -> messages.ChangeResult:
         """Apply one change (see WeatherChange in flatcloud.proto); raises ChangeRefused with the server's reason."""
         request_id = next(self._ids)
         fut = asyncio.get_running_loop().create_future()

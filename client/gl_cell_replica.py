@@ -48,7 +48,7 @@ from flatcloud.client.gl_guard import GLUnusable
 from flatcloud.client.replica import Applied
 from flatcloud.client.session import StreamViewer
 from flatcloud.proto import cells
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.cell_stream import StepRule
 from flatcloud.proto.smoothing import SmoothingHistory
@@ -132,7 +132,7 @@ class GLThread:
 class GLCellReplica(CellReplica):
     """A cell replica smoothing into the renderer's density texture (``gl.renderer_for(layout).density``)."""
 
-    def __init__(self, layout: AtlasLayout, scene: m.SceneSummary, gl: GLThread) -> None:
+    def __init__(self, layout: AtlasLayout, scene: messages.SceneSummary, gl: GLThread) -> None:
         super().__init__(layout, scene)
         self.gl = gl
         self.gls: Any = None                # the GLSmoothing, made on the GL thread by the first keyframe
@@ -213,7 +213,7 @@ class GLCellReplica(CellReplica):
             if self.fallback is not None:
                 if kind == "load":
                     return self._numpy_atlas(job, keyframe=True)
-                raise m.ProtocolError(m.ErrorCode.BAD_FRAME, "the GL smoothing fell back to NumPy after this delta was walked")
+                raise messages.ProtocolError(messages.ErrorCode.BAD_FRAME, "the GL smoothing fell back to NumPy after this delta was walked")
             try:
                 gls = self._smoothing()
                 if kind == "load":
@@ -227,7 +227,7 @@ class GLCellReplica(CellReplica):
                 self._fall_back(exc)
                 if kind == "load":
                     return self._numpy_atlas(job, keyframe=True)
-                raise m.ProtocolError(m.ErrorCode.BAD_FRAME, f"the GL smoothing is unusable ({exc}); "
+                raise messages.ProtocolError(messages.ErrorCode.BAD_FRAME, f"the GL smoothing is unusable ({exc}); "
                                       "smoothing in NumPy from the next keyframe") from None
             atlas = gls.atlas()
             self._tiles = gls.changed_tiles()
@@ -238,7 +238,7 @@ class GLCellReplica(CellReplica):
     def changed_tiles(self, atlas: np.ndarray) -> tuple[int, ...]:
         return self._tiles
 
-    def apply(self, frame: m.CellKeyframe | m.CellDelta) -> Applied:
+    def apply(self, frame: messages.CellKeyframe | messages.CellDelta) -> Applied:
         try:
             applied = super().apply(frame)
         except GLClosed:
@@ -261,10 +261,10 @@ class GLStreamViewer(StreamViewer):
         super().__init__(*args, **kwargs)
         self.gl = gl
 
-    def _welcomed(self, welcome: m.Welcome, ws, session) -> None:
+    def _welcomed(self, welcome: messages.Welcome, ws, session) -> None:
         old = self.replica
         super()._welcomed(welcome, ws, session)
         if isinstance(old, GLCellReplica) and old is not self.replica:
             old.release()
-        if welcome.codec is m.Codec.CELLS:
+        if welcome.codec is messages.Codec.CELLS:
             self.replica = GLCellReplica(welcome.scene.layout, welcome.scene, self.gl)

@@ -5,7 +5,7 @@ the viewer's process; an LLVM abort there (``LLVM ERROR: Cannot emit physreg
 copy instruction``, seen on AVX-512 hosts) would end the viewer.  So
 :class:`~flatcloud.client.gl_smoothing.GLSmoothing` asks :func:`check` about
 each program it builds: a worker process (``python -m flatcloud.client.gl_guard``,
-:mod:`flatcloud.probes`) compiles it in a headless EGL context of its own,
+:mod:`flatcloud.core.probes`) compiles it in a headless EGL context of its own,
 binds zeroed buffers and images, dispatches one work group and waits; the
 verdict is kept on disk, keyed by the GL renderer, version and vendor, the CPU
 and the source.  A program that did not survive raises :class:`GLUnusable`,
@@ -14,8 +14,8 @@ and the cell viewer smooths in NumPy instead (client/gl_cell_replica.py).
 
 from __future__ import annotations
 
-from flatcloud import probes
-from flatcloud.errors import Failure
+from flatcloud.core import probes
+from flatcloud.core.errors import Failure
 
 MODULE = "flatcloud.client.gl_guard"
 
@@ -52,7 +52,7 @@ _context: list = []
 def _probe_one(request: dict) -> dict:
     import moderngl
 
-    from flatcloud.client.renderer import create_headless_context
+    from flatcloud.client.gl_support import create_headless_context
 
     if not _context:
         _context.append(create_headless_context())

@@ -1,4 +1,4 @@
-"""The viewer's smoothing on the GPU: cld bit-planes in, the exact atlas out (``kernels/smoothing.glsl``).
+"""The viewer's smoothing on the GPU: cld bit-planes in, the exact atlas out (``kernels/glsl/smoothing.glsl``).
 
 Theory of operation
 -------------------
@@ -43,14 +43,14 @@ from __future__ import annotations
 import numpy as np
 
 from flatcloud.client import gl_guard, shaders
-from flatcloud.errors import BadInput
+from flatcloud.core.errors import BadInput
 from flatcloud.proto import bitplanes, limits
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.smoothing import Smoothing
 
 #: Weight sums (times spread) must stay below this: the 32-bit sums hold no more (the scene format's limit).
 MAX_TOTAL_WEIGHT = limits.MAX_SMOOTHING_WEIGHT
-_GROUP = (8, 8)          # local size of kernels/smoothing.glsl
+_GROUP = (8, 8)          # local size of kernels/glsl/smoothing.glsl
 
 
 class GLSmoothing:
@@ -294,7 +294,7 @@ class GLSmoothing:
 
 
 def gl_quantise(ctx, sums, totals, bits: int) -> np.ndarray:
-    """``quantise()`` of kernels/smoothing.glsl over pairs (sums[n], totals[n]), on the GPU: its exactness tests.
+    """``quantise()`` of kernels/glsl/smoothing.glsl over pairs (sums[n], totals[n]), on the GPU: its exactness tests.
 
     Each sum must be at most its total, and 1 <= total < 2^32 (as in the atlas passes).
     """

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flatcloud.files import atomic_write, write_image
+from flatcloud.core.files import atomic_write, write_image
 
 
 def to_srgb8(linear: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Light and view settings, and the geometry of Algorithm 1 (Domanski 2006) shared by the GL
-renderer (``kernels/light_gather.glsl``, ``kernels/light_draw_slice.glsl``) and its NumPy twin
-(``client/render_twin.py``).
+renderer (``kernels/glsl/light_gather.glsl``, ``kernels/glsl/light_draw_slice.glsl``) and its NumPy twin
+(``client/reference/render_twin.py``).
 
 Conventions
 -----------
@@ -54,7 +54,7 @@ pass does with it.
   The four O_i are stored in a second RGBA texture (the octave atlas).
 * Sky light: the sky (radiance ``sky``, RGB, uniform over the sphere like
   the path tracer's ``constant`` emitter) reaches each voxel along the six
-  axis directions (a cheap column march per axis, ``kernels/light_sky.glsl``);
+  axis directions (a cheap column march per axis, ``kernels/glsl/light_sky.glsl``);
   the ambient light is S = Σ_i b_ms^i · mean_dirs exp(−a_ms^i·τ_dir), τ_dir
   the optical depth from the voxel centre (half its own voxel) to the box
   edge along each direction (``sky_directions``: ``axes``, all six; ``vertical``,
@@ -74,7 +74,7 @@ from typing import Iterable, TypeVar
 
 import numpy as np
 
-from flatcloud.errors import BadInput
+from flatcloud.core.errors import BadInput
 from flatcloud.proto.messages import DEFAULT_ALBEDO, DEFAULT_EXTINCTION, DEFAULT_LIGHT_DIRECTION
 
 MODES = ("unlit", "shadows", "forward", "single", "ms")

@@ -14,63 +14,12 @@ import moderngl
 import numpy as np
 
 from flatcloud.client import shaders
+from flatcloud.client import skip as skipping
+from flatcloud.client.gl_support import check_view, composited, create_headless_context, set_uniform
 from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import LightGeometry, LightSettings, SettingsError, major_axis, slice_positions
 from flatcloud.proto.atlas import AtlasLayout
 
-GL_REQUIRE = 430
-#: Largest render target a frame may ask for (per side).
-MAX_IMAGE_SIDE = 8192
-MAX_SLICES = 4096
-#: Occupancy bricks: BRICK x BRICK voxels in x and y, one voxel (one tile) in z (2 rather than 4: the
-#: grown bricks hug the cloud closer, ~10% less light and view work on the built-in scene, measured).
-BRICK = 2
-assert BRICK & (BRICK - 1) == 0 and BRICK <= 8, "the gather indexes a brick's voxels by shifts (kernels/light_gather.glsl)"
-#: Skipping what is empty (``LightSettings.skip_empty``) pays only while the work it leaves out is worth
-#: more than its bookkeeping: each quad it draws instead of a whole slice costs a set-up and a draw of its
-#: own.  A pass skips when (share of the whole pass's work it still does) x (that work) + (its quads) x
-#: (a quad's cost in the same work) is less than the whole pass's work, and takes the whole-slice path (the
-#: same picture) otherwise: the light pass counts voxels gathered, the share of bricks its gather reaches
-#: and DrawSlice's runs; the view pass counts fragments, the share of the slices' area its quads cover and
-#: their number.  The costs were fitted on llvmpipe (2 cores) over `flatcloud bench render --occupancy
-#: 5,10,...,100 --forced` (clustered bricks, 64³, 64 slices) at 256² and 512², two camera distances: a
-#: DrawSlice run costs about as much as gathering 15 to 24 voxels (the light pass's crossover on 64³ lies
-#: between 66% and 75% of the bricks reached, ~3700-4200 runs), a view quad about 110 fragments (least
-#: squares over 48 passes); 20 and 100 taken.  docs/benchmarks.md "Skipping only where it pays" has the sweep.
-LIGHT_QUAD_VOXELS = 20.0
-VIEW_QUAD_FRAGMENTS = 100.0
-
-
-@dataclass(frozen=True)
-class SkipRule:
-    """What skipping costs against what it saves, in units of the whole path's work (measured)."""
-    light_quad_voxels: float = LIGHT_QUAD_VOXELS     # one DrawSlice quad costs as much as gathering this many voxels
-    view_quad_fragments: float = VIEW_QUAD_FRAGMENTS  # one view quad costs as much as this many fragments
-    always: bool = False                             # skip whatever it costs (the benchmarks' "forced")
-
-
-def light_skip_pays(reach: float, quads: int, voxels: int, rule: SkipRule) -> bool:
-    """Whether a light pass that gathers the ``reach`` share of ``voxels`` and draws ``quads`` is cheaper than the whole pass."""
-    return rule.always or reach * voxels + rule.light_quad_voxels * quads < voxels
-
-
-def view_skip_pays(area: float, quads: int, fragments: float, rule: SkipRule) -> bool:
-    """Whether a view pass over the ``area`` share of the whole slices (``fragments``), in ``quads``, is cheaper than the whole pass."""
-    return rule.always or area * fragments + rule.view_quad_fragments * quads < fragments
-
-
-def check_view(size: tuple[int, int], slices: int) -> None:
-    w, h = size
-    if not (1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE):
-        raise SettingsError(f"image size {w}x{h} outside 1..{MAX_IMAGE_SIDE} per side")
-    if not 1 <= slices <= MAX_SLICES:
-        raise SettingsError(f"slice count {slices} outside 1..{MAX_SLICES}")
-
-
-def create_headless_context() -> moderngl.Context:
-    """An OpenGL 4.3+ context without a window (EGL)."""
-    # moderngl's stub annotates **settings as Dict[str, Any], typing every keyword as a dict; backend is a name
-    return moderngl.create_context(standalone=True, backend="egl", require=GL_REQUIRE)  # type: ignore[arg-type]
 
 
 @dataclass
@@ -83,50 +32,6 @@ class RenderStats:
     light_path: str = ""        # the last light pass's: "skip", "whole" (skipping would not pay) or "off" (skip_empty=False)
     view_path: str = ""         # the last view pass's, the same
     gl_calls: dict = field(default_factory=dict)
-
-
-def _dilate(mask: np.ndarray, axes=(0, 1, 2)) -> np.ndarray:
-    """``mask`` grown by one cell along ``axes`` (all three: the 26-neighbourhood): the cells a
-    trilinear fetch next to an occupied one can reach."""
-    out = mask.copy()
-    for axis in axes:
-        lo, hi = [slice(None)] * mask.ndim, [slice(None)] * mask.ndim
-        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-        grown = out.copy()
-        grown[tuple(lo)] |= out[tuple(hi)]
-        grown[tuple(hi)] |= out[tuple(lo)]
-        out = grown
-    return out
-
-
-def _ranges(occupied: np.ndarray, cell: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per row of ``occupied`` (rows, cells), the voxel range [lo, hi) its occupied cells span (lo == hi: none)."""
-    has = occupied.any(axis=1)
-    first = np.argmax(occupied, axis=1)
-    last = occupied.shape[1] - np.argmax(occupied[:, ::-1], axis=1)
-    return np.where(has, first * cell, 0), np.where(has, np.minimum(last * cell, n), 0)
-
-
-def _set(program, name: str, value) -> None:
-    """Set a uniform if the compiled program kept it (unused uniforms are optimised away)."""
-    member = program.get(name, None)        # not ``name in program``: that walks every member (2 ms a light pass)
-    if member is not None:
-        member.value = value
-
-
-def _composited(pixels: bytes, size: tuple[int, int], background) -> np.ndarray:
-    """A read-back RGBA float32 target (rows bottom-up) as an image (H, W, 4), row 0 at the top, its
-    premultiplied colour over ``background``: rgb + (1 - alpha)·background, alpha kept.  Contiguous
-    passes over all four channels, the background's alpha 0 (a + (1 - a)·0 = a), rather than a strided
-    update of rgb: the same float32 operations and bits in 2.7 ms instead of 7.0 at 512² here."""
-    h, w = size
-    src = np.frombuffer(pixels, dtype="f4").reshape(h, w, 4)[::-1]
-    bg = np.asarray(tuple(background) + (0.0,), dtype="f4")
-    if not bg.any():
-        return src.copy()                       # + (1 - a)·0 changes nothing
-    image = np.multiply(np.float32(1.0) - src[..., 3:4], bg)
-    image += src
-    return image
 
 
 class Renderer:
@@ -146,7 +51,7 @@ class Renderer:
             tex.repeat_x = tex.repeat_y = False
         self.lit_valid = False
         # max density per brick (nz, ceil(ny/BRICK), ceil(nx/BRICK)), normalised; what both passes skip by
-        self.occupancy = np.zeros((layout.nz, -(-layout.ny // BRICK), -(-layout.nx // BRICK)), np.float32)
+        self.occupancy = np.zeros((layout.nz, -(-layout.ny // skipping.BRICK), -(-layout.nx // skipping.BRICK)), np.float32)
         #: per (view axis, slice count): _view_cells in slice_positions order and their _view_work (the
         #: occupancy's alone; cleared whenever it changes)
         self._view_cache: dict[tuple[int, int], tuple[tuple, tuple[int, float]]] = {}
@@ -156,7 +61,7 @@ class Renderer:
         self._partial: LightSettings | None = None     # the settings of the last light pass, when it skipped
         self._blocks = ctx.buffer(reserve=8)              # the 8x8 blocks a skipping dispatch computes
         grid = (layout.nx, layout.ny, layout.nz)
-        atlas: dict[str, object] = {"ATLAS_COLS": layout.cols}         # kernels/flat3d.glsl: the tile lookup's divisor a constant
+        atlas: dict[str, object] = {"ATLAS_COLS": layout.cols}         # kernels/glsl/flat3d.glsl: the tile lookup's divisor a constant
         self._gather = ctx.compute_shader(shaders.source("light_gather.glsl", "COMPUTE", atlas))
         self._draw_slice = ctx.program(vertex_shader=shaders.source("light_draw_slice.glsl", "VERTEX", atlas),
                                        fragment_shader=shaders.source("light_draw_slice.glsl", "FRAGMENT", atlas))
@@ -168,12 +73,12 @@ class Renderer:
             self._views[mode] = ctx.program(vertex_shader=shaders.source("view_pass.glsl", "VERTEX", defines),
                                             fragment_shader=shaders.source("view_pass.glsl", "FRAGMENT", defines))
         for prog in (self._gather, self._draw_slice, self._sky, *self._views.values()):
-            _set(prog, "u_grid", grid)
-            _set(prog, "u_cols", layout.cols)
+            set_uniform(prog, "u_grid", grid)
+            set_uniform(prog, "u_cols", layout.cols)
         self._raymarch = ctx.program(vertex_shader=shaders.source("raymarch.glsl", "VERTEX", atlas),
                                      fragment_shader=shaders.source("raymarch.glsl", "FRAGMENT", atlas))
-        _set(self._raymarch, "u_grid", grid)
-        _set(self._raymarch, "u_cols", layout.cols)
+        set_uniform(self._raymarch, "u_grid", grid)
+        set_uniform(self._raymarch, "u_cols", layout.cols)
         quad = np.array([-1, -1, 1, -1, -1, 1, -1, 1, 1, -1, 1, 1], dtype="f4")
         quad_buffer = ctx.buffer(quad.tobytes())
         self._quad = ctx.vertex_array(self._draw_slice, [(quad_buffer, "2f", "in_corner")])
@@ -182,26 +87,19 @@ class Renderer:
         self._targets: dict[tuple[int, int], moderngl.Framebuffer] = {}                           # view targets by size
         self._slice_vbo = None
         #: when skipping what is empty pays (SkipRule(always=True): whatever it costs, as the benchmarks' "forced")
-        self.skip_rule = SkipRule()
+        self.skip_rule = skipping.SkipRule()
 
     # -- the atlas ------------------------------------------------------------
     def _normalised(self, pixels: np.ndarray) -> np.ndarray:
         return (pixels.astype(np.float32) / np.float32(self.layout.max_value)).astype("f4")
 
-    def _brick_max(self, slices: np.ndarray) -> np.ndarray:
-        """Max per brick of density slices (k, ny, nx) -> (k, ceil(ny/BRICK), ceil(nx/BRICK))."""
-        k, ny, nx = slices.shape
-        by, bx = self.occupancy.shape[1:]
-        padded = np.zeros((k, by * BRICK, bx * BRICK), np.float32)
-        padded[:, :ny, :nx] = slices
-        return padded.reshape(k, by, BRICK, bx, BRICK).max(axis=(2, 4))
 
     def upload_atlas(self, atlas: np.ndarray) -> None:
         if atlas.shape != self.layout.shape:
             raise ValueError(f"atlas shape {atlas.shape} does not match the layout {self.layout.shape}")
         pixels = self._normalised(atlas)
         self.density.write(pixels.tobytes())
-        self.occupancy[:] = self._brick_max(self.layout.unpack(pixels))
+        self.occupancy[:] = skipping.brick_max(self.layout.unpack(pixels), self.occupancy.shape[1:])
         self._view_cache.clear()
         self.stats.uploads += 1
         self.lit_valid = False
@@ -217,7 +115,7 @@ class Renderer:
         for z in tiles:
             r, c = lay.tile_origin(z)
             tile = np.frombuffer(self._density_fbo.read(viewport=(c, r, lay.nx, lay.ny), components=1, dtype="f4"), "f4")
-            self.occupancy[z] = self._brick_max(tile.reshape(1, lay.ny, lay.nx))[0]
+            self.occupancy[z] = skipping.brick_max(tile.reshape(1, lay.ny, lay.nx), self.occupancy.shape[1:])[0]
             self._view_cache.clear()
         if tiles:
             self.lit_valid = False
@@ -229,31 +127,14 @@ class Renderer:
             r, c = lay.tile_origin(z)
             pixels = self._normalised(atlas[r:r + lay.ny, c:c + lay.nx])
             self.density.write(pixels.tobytes(), viewport=(c, r, lay.nx, lay.ny))
-            self.occupancy[z] = self._brick_max(pixels[None])[0]
+            self.occupancy[z] = skipping.brick_max(pixels[None], self.occupancy.shape[1:])[0]
             self._view_cache.clear()
         self.stats.tile_uploads += len(tiles)
         if len(tiles):
             self.lit_valid = False
 
     # -- skipping what is empty ---------------------------------------------------
-    def _cells(self, mask: np.ndarray, m: int) -> tuple[np.ndarray, tuple[int, int]]:
-        """A brick mask (nz, by, bx) as voxel slices along axis m: (n_m, cells along others[0], cells along
-        others[1]), and the cells' sizes in voxels along those two axes."""
-        lay = self.layout
-        if m == 2:
-            return mask.transpose(0, 2, 1), (BRICK, BRICK)
-        if m == 0:
-            return np.repeat(mask.transpose(2, 1, 0), BRICK, axis=0)[:lay.nx], (BRICK, 1)
-        return np.repeat(mask.transpose(1, 2, 0), BRICK, axis=0)[:lay.ny], (BRICK, 1)
 
-    def _rects(self, cells: np.ndarray, size: tuple[int, int], m: int) -> np.ndarray:
-        """(slices, 4): lo1, hi1, lo2, hi2, the voxel rectangle of each slice's occupied cells (empty: lo == hi)."""
-        others = [a for a in range(3) if a != m]
-        n = (self.layout.nx, self.layout.ny, self.layout.nz)
-        lo1, hi1 = _ranges(np.any(cells, axis=2), size[0], n[others[0]])
-        lo2, hi2 = _ranges(np.any(cells, axis=1), size[1], n[others[1]])
-        empty = (hi1 <= lo1) | (hi2 <= lo2)
-        return np.stack([lo1, np.where(empty, lo1, hi1), lo2, np.where(empty, lo2, hi2)], axis=1)
 
     def _block_list(self, cells: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
         """The 8x8-voxel blocks (the compute shaders' work groups) of each slice that hold a cell of
@@ -286,14 +167,14 @@ class Renderer:
 
     def reach_share(self) -> float:
         """The share of bricks a skipping light pass gathers: the occupied ones and their neighbours."""
-        return float(_dilate(self.occupancy > 0).mean())
+        return float(skipping.dilate(self.occupancy > 0).mean())
 
     def reach(self) -> np.ndarray:
         """Voxels (nz, ny, nx) whose lit texel can reach an image: the occupied bricks and their
         neighbours.  A skipping light pass computes these exactly and leaves the others (0, 0, 0, 0)."""
         lay = self.layout
-        grown = _dilate(self.occupancy > 0)
-        return np.repeat(np.repeat(grown, BRICK, axis=1), BRICK, axis=2)[:, :lay.ny, :lay.nx]
+        grown = skipping.dilate(self.occupancy > 0)
+        return np.repeat(np.repeat(grown, skipping.BRICK, axis=1), skipping.BRICK, axis=2)[:, :lay.ny, :lay.nx]
 
     # -- light pass: Algorithm 1 ------------------------------------------------
     def _light_buffer(self, size) -> tuple[moderngl.Texture, moderngl.Framebuffer]:
@@ -313,22 +194,22 @@ class Renderer:
         skip = settings.skip_empty
         if skip:        # does it pay?  The gather's voxels and DrawSlice's quads against the whole slices'
             occupied = self.occupancy > 0
-            reach = _dilate(occupied)
-            cells, cell_size = self._cells(occupied, g.axis)
-            runs = self._draw_runs(cells)
-            skip = light_skip_pays(float(reach.mean()), len(runs[0]), lay.nx * lay.ny * lay.nz, self.skip_rule)
+            reach = skipping.dilate(occupied)
+            cells, cell_size = skipping.cells_along(self.layout, occupied, g.axis)
+            runs = skipping.draw_runs(cells)
+            skip = skipping.light_skip_pays(float(reach.mean()), len(runs[0]), lay.nx * lay.ny * lay.nz, self.skip_rule)
         self.stats.light_path = "skip" if skip else "whole" if settings.skip_empty else "off"
         if skip:        # what is not gathered stays (0, 0, 0, 0): alpha 0 is every empty voxel's
             cleared = self._lit_fbo if settings.mode == "ms" else self._lit_only_fbo     # only ms writes octaves
             cleared.use()
             cleared.clear(0.0, 0.0, 0.0, 0.0)
             draw_vao, draw_vbo, draw_offsets = self._draw_cells(g, runs, cells.shape[0], cell_size)
-            reach_cells, cell_size = self._cells(reach, g.axis)
+            reach_cells, cell_size = skipping.cells_along(self.layout, reach, g.axis)
             whole = np.all(reach_cells, axis=(1, 2))          # slices gathered whole: no list to build and upload
             cell_offsets = self._cell_list(reach_cells & ~whole[:, None, None], cell_size)
             per_group = 64 // (cell_size[0] * cell_size[1])
             self._blocks.bind_to_storage_buffer(0)
-            _set(self._gather, "u_cell_shift", tuple(int(c).bit_length() - 1 for c in cell_size))
+            set_uniform(self._gather, "u_cell_shift", tuple(int(c).bit_length() - 1 for c in cell_size))
         fbo.use()
         fbo.viewport = (0, 0, *g.size)
         fbo.clear(1.0, 1.0, 1.0, 1.0)                      # CreateAndFillBuffer(b, c): transmittance 1
@@ -337,52 +218,52 @@ class Renderer:
                       u_extinction=settings.extinction)
         for prog in (gather, draw):
             for key, v in common.items():
-                _set(prog, key, v)
-        _set(gather, "u_buffer_size", g.size)
-        _set(gather, "u_radius", settings.radius)
-        _set(gather, "u_factor", settings.scale_factor())
-        _set(gather, "u_color", tuple(settings.color))
-        _set(gather, "u_shadows_only", settings.mode == "shadows")
+                set_uniform(prog, key, v)
+        set_uniform(gather, "u_buffer_size", g.size)
+        set_uniform(gather, "u_radius", settings.radius)
+        set_uniform(gather, "u_factor", settings.scale_factor())
+        set_uniform(gather, "u_color", tuple(settings.color))
+        set_uniform(gather, "u_shadows_only", settings.mode == "shadows")
         ms = settings.mode == "ms"
         weights = settings.octave_weights()
         ms_extinction = tuple(weights[i][0] if i < len(weights) else 0.0 for i in range(4))
         ms_scattering = tuple(weights[i][1] if i < len(weights) else 0.0 for i in range(4))
-        _set(gather, "u_ms", ms)
-        _set(gather, "u_ms_extinction", ms_extinction)
-        _set(gather, "u_ms_scattering", ms_scattering)
-        _set(gather, "u_octave_count", settings.octaves)
-        _set(gather, "u_density", 0)
-        _set(gather, "u_light_buffer", 1)
-        _set(gather, "u_lit", 0)
-        _set(gather, "u_octaves", 1)
-        _set(draw, "u_density", 0)
-        _set(draw, "u_path", g.path)
+        set_uniform(gather, "u_ms", ms)
+        set_uniform(gather, "u_ms_extinction", ms_extinction)
+        set_uniform(gather, "u_ms_scattering", ms_scattering)
+        set_uniform(gather, "u_octave_count", settings.octaves)
+        set_uniform(gather, "u_density", 0)
+        set_uniform(gather, "u_light_buffer", 1)
+        set_uniform(gather, "u_lit", 0)
+        set_uniform(gather, "u_octaves", 1)
+        set_uniform(draw, "u_density", 0)
+        set_uniform(draw, "u_path", g.path)
         self.density.use(0)
         buffer.use(1)
         self.lit.bind_to_image(0, read=False, write=True)
         self.octaves.bind_to_image(1, read=False, write=True)
         n1, n2 = ((lay.nx, lay.ny, lay.nz)[a] for a in g.others)
         groups = (math.ceil(n1 / 8), math.ceil(n2 / 8), 1)
-        _set(gather, "u_block_offset", -1)
+        set_uniform(gather, "u_block_offset", -1)
         ctx.blend_func = moderngl.ZERO, moderngl.ONE_MINUS_SRC_ALPHA
         drawn = 0
         for s in range(g.count):
             k = g.slice_index(s)
             for prog in (gather, draw):
-                _set(prog, "u_slice", k)
-                _set(prog, "u_step", float(s))
+                set_uniform(prog, "u_slice", k)
+                set_uniform(prog, "u_step", float(s))
             if not skip:
                 gather.run(*groups)                         # lines 4-10: gather and SetPixelColor
                 ctx.memory_barrier()
             else:       # only where the lit texel can reach an image (the transmittance read is the same)
                 first, end = int(cell_offsets[k]), int(cell_offsets[k + 1])
                 if whole[k]:                                # all of it: the plane, without the list
-                    _set(gather, "u_block_offset", -1)
+                    set_uniform(gather, "u_block_offset", -1)
                     gather.run(*groups)
                     ctx.memory_barrier()
                 elif end > first:
-                    _set(gather, "u_block_offset", first)
-                    _set(gather, "u_block_end", end)
+                    set_uniform(gather, "u_block_offset", first)
+                    set_uniform(gather, "u_block_end", end)
                     gather.run(-(-(end - first) // per_group), 1, 1)
                     ctx.memory_barrier()
                 first, end = int(draw_offsets[k]), int(draw_offsets[k + 1])
@@ -407,17 +288,6 @@ class Renderer:
         self.lit_valid = True
         self._partial = settings if skip else None
 
-    @staticmethod
-    def _draw_runs(cells: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The runs DrawSlice draws when skipping (see _draw_cells): (k, lo1, hi1, lo2, hi2) per run, in
-        cells of the unpadded slice, sorted by slice k."""
-        grown = _dilate(np.pad(cells, ((0, 0), (1, 1), (1, 1))), axes=(1, 2)).transpose(0, 2, 1)   # (k, row, run axis)
-        edge = np.zeros(grown.shape[:2] + (1,), bool)
-        starts = grown & ~np.concatenate([edge, grown[:, :, :-1]], axis=2)
-        ends = grown & ~np.concatenate([grown[:, :, 1:], edge], axis=2)
-        k, b2, b1 = np.nonzero(starts)
-        _, _, e1 = np.nonzero(ends)             # the same rows in the same order: run i is starts[i]..ends[i]
-        return k, b1 - 1, e1, b2 - 1, b2        # [lo, hi)
 
     def _draw_cells(self, g: LightGeometry, runs: tuple[np.ndarray, ...], slices: int, size: tuple[int, int]):
         """DrawSlice's geometry when skipping: for each slice k, buffer-space quads over the occupied
@@ -438,7 +308,7 @@ class Renderer:
         return vao, vbo, np.searchsorted(k, np.arange(slices + 1))
 
     def _sky_pass(self, settings: LightSettings, ms_extinction, ms_scattering, reach=None) -> None:
-        """The ms mode's sky light into the lit atlas: one column march per axis (kernels/light_sky.glsl)."""
+        """The ms mode's sky light into the lit atlas: one column march per axis (kernels/glsl/light_sky.glsl)."""
         lay, sky = self.layout, self._sky
         n = (lay.nx, lay.ny, lay.nz)
         w = settings.sky_weights()
@@ -446,7 +316,7 @@ class Renderer:
                      ("u_sky", tuple(settings.albedo * c for c in settings.sky)), ("u_density", 0), ("u_lit", 0),
                      ("u_octave_count", settings.octaves), ("u_fold_sun", settings.isotropic),
                      ("u_sun", tuple(settings.albedo * c for c in settings.color)), ("u_octaves", 1)):
-            _set(sky, k, v)
+            set_uniform(sky, k, v)
         self.density.use(0)
         self.octaves.use(1)
         self.lit.bind_to_image(0, read=True, write=True)
@@ -456,20 +326,20 @@ class Renderer:
             others = tuple(a for a in range(3) if a != axis)
             for k, v in (("u_axis", axis), ("u_others", others), ("u_weights", (w[2 * axis], w[2 * axis + 1])),
                          ("u_first", axis == axes[0]), ("u_last", axis == 2)):
-                _set(sky, k, v)
+                set_uniform(sky, k, v)
             groups = (math.ceil(n[others[0]] / 8), math.ceil(n[others[1]] / 8), 1)
             blocks = None
             if reach is not None:   # only the columns through a voxel whose lit texel can reach an image
-                cells, size = self._cells(reach, axis)
+                cells, size = skipping.cells_along(self.layout, reach, axis)
                 _, blocks = self._block_list(np.any(cells, axis=0)[None], size)
                 if not len(blocks):
                     continue
             if blocks is None or 2 * len(blocks) > groups[0] * groups[1]:     # mostly occupied: the whole plane
-                _set(sky, "u_block_offset", -1)
+                set_uniform(sky, "u_block_offset", -1)
                 sky.run(*groups)
             else:
                 self._blocks.bind_to_storage_buffer(0)
-                _set(sky, "u_block_offset", 0)
+                set_uniform(sky, "u_block_offset", 0)
                 sky.run(len(blocks), 1, 1)
             self.ctx.memory_barrier()
 
@@ -522,14 +392,14 @@ class Renderer:
         self.stats.view_path = "off"
         if settings.skip_empty:
             if (m, slices) not in self._view_cache:    # what skipping would draw, counted before it is built
-                view = self._view_cells(positions, m)
-                self._view_cache[m, slices] = view, self._view_work(view, m)
+                view = skipping.view_cells(self.layout, self.occupancy, positions, m)
+                self._view_cache[m, slices] = view, skipping.view_work(self.layout, view, m)
             (seen, box, whole, cell), (quads, area) = self._view_cache[m, slices]
-            skip = view_skip_pays(area / (slices * n[others[0]] * n[others[1]]), quads,
-                                  self._fragments(camera, size, planes, m), self.skip_rule)
+            skip = skipping.view_skip_pays(area / (slices * n[others[0]] * n[others[1]]), quads,
+                                           skipping.fragments(self.layout, camera, size, planes, m), self.skip_rule)
             self.stats.view_path = "skip" if skip else "whole"
             if skip:
-                planes, rect = self._view_quads(planes, m, (seen[order], box[order], whole[order], cell))
+                planes, rect = skipping.view_quads(self.layout, planes, m, (seen[order], box[order], whole[order], cell))
         corners = np.zeros((len(planes), 6, 3), dtype="f4")
         square = [(0, 0), (1, 0), (0, 1), (0, 1), (1, 0), (1, 1)]
         for v, (c1, c2) in enumerate(square):
@@ -543,19 +413,19 @@ class Renderer:
             return
         vbo = ctx.buffer(corners.tobytes())
         vao = ctx.vertex_array(prog, [(vbo, "3f", "in_position")])
-        _set(prog, "u_view_projection", tuple(camera.view_projection(w, h).T.astype("f4").ravel()))
-        _set(prog, "u_eye", tuple(float(x) for x in eye))
-        _set(prog, "u_axis", m)
-        _set(prog, "u_spacing", n[m] / slices)
-        _set(prog, "u_light_dir", tuple(settings.direction))
-        _set(prog, "u_extinction", settings.extinction)
-        _set(prog, "u_volume", 0)
+        set_uniform(prog, "u_view_projection", tuple(camera.view_projection(w, h).T.astype("f4").ravel()))
+        set_uniform(prog, "u_eye", tuple(float(x) for x in eye))
+        set_uniform(prog, "u_axis", m)
+        set_uniform(prog, "u_spacing", n[m] / slices)
+        set_uniform(prog, "u_light_dir", tuple(settings.direction))
+        set_uniform(prog, "u_extinction", settings.extinction)
+        set_uniform(prog, "u_volume", 0)
         if ms_phase:
-            _set(prog, "u_octaves", 1)
-            _set(prog, "u_sun", tuple(settings.albedo * c for c in settings.color))
+            set_uniform(prog, "u_octaves", 1)
+            set_uniform(prog, "u_sun", tuple(settings.albedo * c for c in settings.color))
             cs = [w[2] for w in settings.octave_weights()]
-            _set(prog, "u_ms_eccentricity", tuple(cs[i] if i < len(cs) else 0.0 for i in range(4)))
-            _set(prog, "u_phase", (settings.phase_g, settings.phase_g2, settings.phase_mix))
+            set_uniform(prog, "u_ms_eccentricity", tuple(cs[i] if i < len(cs) else 0.0 for i in range(4)))
+            set_uniform(prog, "u_phase", (settings.phase_g, settings.phase_g2, settings.phase_mix))
             self.octaves.use(1)
         (self.density if not settings.lit else self.lit).use(0)
         ctx.enable(moderngl.BLEND)
@@ -565,78 +435,6 @@ class Renderer:
         vao.release()
         vbo.release()
         self.stats.view_passes += 1
-
-    def _fragments(self, camera: Camera, size: tuple[int, int], planes: np.ndarray, m: int) -> float:
-        """About how many fragments the whole view slices at ``planes`` (along axis m) draw into an image
-        of ``size``: each slice's projected area in pixels, at most the image's (a slice reaching behind
-        the eye: the image's)."""
-        lay = self.layout
-        n = (lay.nx, lay.ny, lay.nz)
-        others = [a for a in range(3) if a != m]
-        w, h = size
-        corners = np.ones((len(planes), 4, 4))
-        corners[:, :, m] = planes[:, None]
-        for v, (c1, c2) in enumerate([(0, 0), (1, 0), (1, 1), (0, 1)]):      # around the quad
-            corners[:, v, others[0]] = c1 * n[others[0]]
-            corners[:, v, others[1]] = c2 * n[others[1]]
-        clip = corners @ camera.view_projection(w, h).T
-        behind = np.any(clip[..., 3] <= camera.near, axis=1)
-        xy = clip[..., :2] / np.where(clip[..., 3:] > camera.near, clip[..., 3:], 1.0) * (np.array([w, h]) / 2)
-        x, y = xy[..., 0], xy[..., 1]
-        area = np.abs(np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)) / 2     # shoelace
-        return float(np.where(behind, w * h, np.minimum(area, w * h)).sum())
-
-    def _view_cells(self, planes: np.ndarray, m: int):
-        """What the skipping view pass would draw for the slices at ``planes`` (along axis m): the cells a
-        trilinear fetch can see an occupied voxel through, the occupied cells of the two voxel slices a
-        plane samples grown by a cell, (slices, cells1, cells2); each slice's box around them (slices, 4);
-        whether a slice is one quad over its box (its cells fill most of it); the cells' sizes."""
-        lay = self.layout
-        n = (lay.nx, lay.ny, lay.nz)
-        k0 = np.clip(np.floor(planes - 0.5).astype(int), 0, n[m] - 1)
-        k1 = np.minimum(k0 + 1, n[m] - 1)
-        occupied = self.occupancy > 0
-        if m == 2:
-            cells, (s1, s2) = self._cells(occupied, m)
-        else:           # _cells(occupied, m)[k] without repeating every brick BRICK times first: brick k // BRICK
-            cells, (s1, s2) = occupied.transpose(2, 1, 0) if m == 0 else occupied.transpose(1, 2, 0), (BRICK, 1)
-            k0, k1 = k0 // BRICK, k1 // BRICK
-        seen = _dilate(cells[k0] | cells[k1], axes=(1, 2))
-        box = self._rects(seen, (s1, s2), m)
-        count = seen.sum(axis=(1, 2))
-        box_cells = -(-(box[:, 1] - box[:, 0]) // s1) * -(-(box[:, 3] - box[:, 2]) // s2)
-        whole = (count > 0) & (2 * count >= box_cells)
-        return seen, box, whole, (s1, s2)
-
-    def _view_work(self, view, m: int) -> tuple[int, float]:
-        """(quads, voxel area) the skipping view pass would draw, from _view_cells, without building them."""
-        seen, box, whole, (s1, s2) = view
-        lay = self.layout
-        n = (lay.nx, lay.ny, lay.nz)
-        others = [a for a in range(3) if a != m]
-        apart = seen[~whole]
-        quads = int(whole.sum()) + int(apart.sum())
-        w1 = np.minimum(np.arange(1, seen.shape[1] + 1) * s1, n[others[0]]) - np.arange(seen.shape[1]) * s1
-        w2 = np.minimum(np.arange(1, seen.shape[2] + 1) * s2, n[others[1]]) - np.arange(seen.shape[2]) * s2
-        boxes = ((box[:, 1] - box[:, 0]) * (box[:, 3] - box[:, 2]))[whole].sum()
-        return quads, float(boxes + w1 @ apart.sum(axis=0) @ w2)
-
-    def _view_quads(self, planes: np.ndarray, m: int, view=None) -> tuple[np.ndarray, np.ndarray]:
-        """The view slices (plane positions back to front) as quads over only where a trilinear fetch can
-        see an occupied voxel (_view_cells; ``view``: its result for these planes, if at hand).  A slice
-        whose cells fill most of their box is one quad around them; another, one quad per cell
-        (neighbours share their corners exactly, so no fragment is drawn twice or missed).  Returns each
-        quad's plane and voxel rectangle (lo1, hi1, lo2, hi2), in drawing order."""
-        lay = self.layout
-        n = (lay.nx, lay.ny, lay.nz)
-        others = [a for a in range(3) if a != m]
-        seen, box, whole, (s1, s2) = view if view is not None else self._view_cells(planes, m)
-        one = np.nonzero(whole)[0]
-        sl, a, b = np.nonzero(seen & ~whole[:, None, None])
-        pieces = np.stack([a * s1, np.minimum((a + 1) * s1, n[others[0]]), b * s2, np.minimum((b + 1) * s2, n[others[1]])], axis=1)
-        index = np.concatenate([one, sl])
-        order = np.argsort(index, kind="stable")       # back to front, slice by slice
-        return planes[index][order], np.concatenate([box[one], pieces])[order]
 
     def view_pass(self, camera: Camera, size: tuple[int, int], slices: int, settings: LightSettings,
                   background=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -650,12 +448,12 @@ class Renderer:
         fbo.viewport = (0, 0, w, h)
         fbo.clear(0.0, 0.0, 0.0, 0.0)
         self.draw_view(camera, size, slices, settings)
-        return _composited(fbo.read(components=4, dtype="f4"), (h, w), background)
+        return composited(fbo.read(components=4, dtype="f4"), (h, w), background)
 
     # -- the ray-marched baseline --------------------------------------------------
     def raymarch(self, camera: Camera, size: tuple[int, int], steps: int, shadow_steps: int, settings: LightSettings,
                  background=(0.0, 0.0, 0.0)) -> np.ndarray:
-        """What modern engines do instead of slicing: view rays with shadow rays (kernels/raymarch.glsl)."""
+        """What modern engines do instead of slicing: view rays with shadow rays (kernels/glsl/raymarch.glsl)."""
         check_view(size, 1)
         if not (1 <= steps <= 4096 and 1 <= shadow_steps <= 4096):
             raise SettingsError(f"ray-march steps must be 1..4096, got {steps} and {shadow_steps}")
@@ -670,11 +468,11 @@ class Renderer:
                             ("u_light_dir", tuple(settings.direction)), ("u_color", tuple(map(float, colour))),
                             ("u_extinction", settings.extinction), ("u_unlit", not settings.lit),
                             ("u_single", settings.mode == "single"), ("u_density", 0)):
-            _set(prog, name, value)
+            set_uniform(prog, name, value)
         self.density.use(0)
         fbo = self._target((w, h))
         fbo.use()
         fbo.viewport = (0, 0, w, h)
         fbo.clear(0.0, 0.0, 0.0, 0.0)
         self._raymarch_quad.render(moderngl.TRIANGLES)
-        return _composited(fbo.read(components=4, dtype="f4"), (h, w), background)
+        return composited(fbo.read(components=4, dtype="f4"), (h, w), background)

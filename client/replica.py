@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.delta import apply_delta, atlas_bytes, atlas_hash, decode_keyframe
 
@@ -31,7 +31,7 @@ class AtlasReplica:
         self.valid = False
         self.raw_bytes = atlas_bytes(layout)
 
-    def apply(self, frame: m.Keyframe | m.Delta) -> Applied:
+    def apply(self, frame: messages.Keyframe | messages.Delta) -> Applied:
         """Apply a keyframe, or a delta whose base is this replica's tick.
 
         Raises ProtocolError for malformed payloads (the replica is untouched)
@@ -39,7 +39,7 @@ class AtlasReplica:
         (replica now invalid: ask for a keyframe) when the result is not the
         server's atlas.
         """
-        if isinstance(frame, m.Keyframe):
+        if isinstance(frame, messages.Keyframe):
             self.atlas = decode_keyframe(frame.atlas, self.layout)
             tiles = tuple(range(self.layout.nz))
         else:
@@ -49,4 +49,4 @@ class AtlasReplica:
             tiles = frame.tiles
         self.tick = frame.tick
         self.valid = atlas_hash(self.atlas) == frame.atlas_hash
-        return Applied(frame.tick, "keyframe" if isinstance(frame, m.Keyframe) else "delta", tiles, self.valid)
+        return Applied(frame.tick, "keyframe" if isinstance(frame, messages.Keyframe) else "delta", tiles, self.valid)

@@ -24,9 +24,9 @@ from websockets.asyncio.client import connect
 from flatcloud.client.cell_replica import CellReplica
 from flatcloud.client.cell_replica import max_frame_bytes as cell_max_frame
 from flatcloud.client.replica import AtlasReplica
-from flatcloud.errors import Refused
+from flatcloud.core.errors import Refused
 from flatcloud.proto import limits
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.delta import atlas_bytes
 from flatcloud.proto.session import Closed, ViewerSession, Violation
 
@@ -62,17 +62,17 @@ class Update:
 class ServerRefused(Refused):
     """The server answered with an Error the viewer cannot fix by reconnecting (token, version, full)."""
 
-    def __init__(self, code: m.ErrorCode, message: str) -> None:
+    def __init__(self, code: messages.ErrorCode, message: str) -> None:
         super().__init__(f"server refused: {code.name}: {message}")
         self.code = code
 
 
-FATAL = {m.ErrorCode.UNAUTHORIZED, m.ErrorCode.UNSUPPORTED_VERSION}
+FATAL = {messages.ErrorCode.UNAUTHORIZED, messages.ErrorCode.UNSUPPORTED_VERSION}
 
 #: What a viewer offers unless told otherwise: both codecs, the cell codec preferred.
-DEFAULT_CODECS = (m.Codec.CELLS, m.Codec.ATLAS)
+DEFAULT_CODECS = (messages.Codec.CELLS, messages.Codec.ATLAS)
 #: ``--codec`` names.
-CODEC_NAMES = {"atlas": (m.Codec.ATLAS,), "cells": (m.Codec.CELLS,), "auto": DEFAULT_CODECS}
+CODEC_NAMES = {"atlas": (messages.Codec.ATLAS,), "cells": (messages.Codec.CELLS,), "auto": DEFAULT_CODECS}
 
 
 class StreamViewer:
@@ -80,16 +80,16 @@ class StreamViewer:
     connection fails over to the next at once; only after a whole round of failures does it back off."""
 
     def __init__(self, url: str | Sequence[str], name: str = "viewer", token: str = "", reconnect: bool = True,
-                 codecs: tuple[m.Codec, ...] = DEFAULT_CODECS) -> None:
+                 codecs: tuple[messages.Codec, ...] = DEFAULT_CODECS) -> None:
         self.urls = [u.strip() for u in url.split(",") if u.strip()] if isinstance(url, str) else list(url)   # "ws://a,ws://b" too
         if not self.urls:
             raise ValueError("StreamViewer needs at least one server URL")
         self.url, self.name, self.token, self.reconnect = self.urls[0], name, token, reconnect
         self.codecs = tuple(codecs)
         self._at = 0                     # index of self.url in self.urls
-        self.welcome: m.Welcome | None = None
+        self.welcome: messages.Welcome | None = None
         self.replica: AtlasReplica | CellReplica | None = None
-        self.scene: m.SceneSummary | None = None
+        self.scene: messages.SceneSummary | None = None
         self.resyncs = 0
         self.reconnects = 0
 
@@ -133,22 +133,22 @@ class StreamViewer:
                 await ws.send(hello)
             async for data in ws:
                 if isinstance(data, str):
-                    session.close_with(m.ErrorCode.BAD_FRAME, "text messages are not part of the protocol")
+                    session.close_with(messages.ErrorCode.BAD_FRAME, "text messages are not part of the protocol")
                     events = []
                 else:
                     events = session.receive(data)
                 received_at = time.time()
                 for event in events:
-                    if isinstance(event, m.Welcome):
+                    if isinstance(event, messages.Welcome):
                         self._welcomed(event, ws, session)
-                    elif isinstance(event, m.SceneUpdate):
+                    elif isinstance(event, messages.SceneUpdate):
                         self.scene = event.scene
                         if isinstance(self.replica, CellReplica):
                             try:
                                 self.replica.scene_update(event.tick, event.scene)
-                            except m.ProtocolError as exc:
+                            except messages.ProtocolError as exc:
                                 session.close_with(exc.code, exc.message)
-                    elif isinstance(event, (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)):
+                    elif isinstance(event, (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)):
                         update = self._apply(event, len(data), received_at, session)
                         if update is not None:
                             yield update
@@ -169,9 +169,9 @@ class StreamViewer:
         """The codec of the current connection: "cells" or "atlas"."""
         return "cells" if isinstance(self.replica, CellReplica) else "atlas"
 
-    def _welcomed(self, welcome: m.Welcome, ws, session: ViewerSession) -> None:
+    def _welcomed(self, welcome: messages.Welcome, ws, session: ViewerSession) -> None:
         layout = welcome.scene.layout
-        if welcome.codec is m.Codec.CELLS:
+        if welcome.codec is messages.Codec.CELLS:
             self.replica = CellReplica(layout, welcome.scene)     # a new connection: a new weather timeline
         elif self.replica is None or self.replica.layout != layout or isinstance(self.replica, CellReplica):
             self.replica = AtlasReplica(layout)
@@ -181,7 +181,7 @@ class StreamViewer:
             log.info("%s: server restarted (epoch %d -> %d)", self.name, self.welcome.epoch, welcome.epoch)
         self.welcome, self.scene = welcome, welcome.scene
         limit = max_frame_for(layout)
-        if welcome.codec is m.Codec.CELLS:     # 64 steps or the largest window may outgrow an atlas keyframe
+        if welcome.codec is messages.Codec.CELLS:     # 64 steps or the largest window may outgrow an atlas keyframe
             limit = max(limit, cell_max_frame((layout.nz, layout.ny, layout.nx)))
         ws.protocol.max_message_size = session.max_frame = limit
 
@@ -190,7 +190,7 @@ class StreamViewer:
         assert replica is not None, "frames come only once welcomed, and the Welcome sets the replica"
         try:
             applied = replica.apply(frame)
-        except (m.ProtocolError, ValueError) as exc:
+        except (messages.ProtocolError, ValueError) as exc:
             log.warning("%s: cannot apply %s for tick %d (%s); asking for a keyframe", self.name, type(frame).__name__, frame.tick, exc)
             replica.valid = False
             self.resyncs += 1

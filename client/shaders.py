@@ -13,7 +13,7 @@ _INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.MULTILINE)
 
 @functools.cache
 def _text(name: str) -> str:
-    return resources.files("flatcloud.kernels").joinpath(name).read_text()
+    return resources.files("flatcloud.kernels").joinpath("glsl", name).read_text()
 
 
 def _expand(text: str, seen: tuple[str, ...] = ()) -> str:

@@ -10,7 +10,7 @@ import numpy as np
 import websockets
 
 from flatcloud.client.session import StreamViewer
-from flatcloud.errors import Unreachable
+from flatcloud.core.errors import Unreachable
 
 #: What a dropped or refused connection raises (a closed port, a failed handshake, a timeout).
 CONNECTION_ERRORS = (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed, TimeoutError)
@@ -22,7 +22,7 @@ def unreachable(url: str, exc: BaseException) -> Unreachable:
 
 
 def save_replica(path: str, viewer: StreamViewer) -> None:
-    from flatcloud.files import atomic_write
+    from flatcloud.core.files import atomic_write
 
     replica, scene = viewer.replica, viewer.scene
     if replica is None or scene is None or replica.tick is None:

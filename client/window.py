@@ -31,7 +31,7 @@ from flatcloud.client.camera import Camera
 from flatcloud.client.lighting import MODES, LightSettings
 from flatcloud.client.gl_cell_replica import GLCellReplica, GLThread, GLStreamViewer
 from flatcloud.client.session import DEFAULT_CODECS, StreamViewer
-from flatcloud.errors import FlatcloudError, Unreachable
+from flatcloud.core.errors import FlatcloudError, Unreachable
 from flatcloud.proto.atlas import AtlasLayout
 
 #: How long the window waits for the first frame before giving up.
@@ -124,7 +124,8 @@ def run_window(url: str, settings: LightSettings, camera_text: str, slices: int 
     import glfw
     import moderngl
 
-    from flatcloud.client.renderer import GL_REQUIRE, Renderer
+    from flatcloud.client.gl_support import GL_REQUIRE
+    from flatcloud.client.renderer import Renderer
 
     glfw.ERROR_REPORTING = "ignore"         # failures are reported below, as errors with a message
     if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):

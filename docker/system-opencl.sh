@@ -4,7 +4,7 @@
 # pip's pyopencl[pocl] bundles PoCL 3.0-rc2 with LLVM 14, which cannot compile a single kernel for a
 # CPU newer than LLVM 14 knows (AMD Zen 5: "unknown target CPU 'generic'") and whose x86 back end aborts
 # on some kernels when it targets AVX-512 (AMD Zen 4).  flatcloud picks the newest LLVM that works
-# (server/opencl.py) and says what it chose in `flatcloud doctor`.
+# (server/sim/opencl.py) and says what it chose in `flatcloud doctor`.
 #
 # Used by `make` (first set-up), .ci/run and docker/Dockerfile.server.  It installs only where it can:
 # as root, with apt-get, and when no system PoCL is registered yet.  Elsewhere it says what to add.

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flatcloud.errors import Failure
-from flatcloud.ports import ServerDidNotStart, wait_for_port_file
+from flatcloud.core.errors import Failure
+from flatcloud.core.ports import ServerDidNotStart, wait_for_port_file
 
 START_TIMEOUT_S = 60.0
 #: The demo's viewers: the server waits for all of them before its first tick.

@@ -1,4 +1,4 @@
-"""Device code only: OpenCL ``.cl`` programs with their ``.h`` header, and GLSL ``.glsl`` programs.
+"""Device code only: OpenCL programs with their header in ``cl/``, GLSL programs in ``glsl/``.
 
 This file exists so the folder is a package that ``importlib.resources`` can
 read; nothing here is Python code to import.

@@ -3,7 +3,7 @@
 Shape of a plane: (nz, ny, nxw) with nxw = ceil(nx / 32); the padding bits past
 nx are always 0 (the kernels rely on it, and a decoder refuses planes that
 break it).  Words are little-endian on the wire.  This is the device layout
-(kernels/flatcloud.h): word (w, j, k) at ((k·ny + j)·nxw + w).
+(kernels/cl/flatcloud.h): word (w, j, k) at ((k·ny + j)·nxw + w).
 """
 
 from __future__ import annotations

@@ -47,9 +47,10 @@ import numpy as np
 import zstandard
 
 from flatcloud.proto import bitplanes, limits
-from flatcloud.proto.messages import ErrorCode, ProtocolError
+from flatcloud.proto.varint_streams import (  # noqa: F401  (CellCodecError, DEFAULT_ZSTD_LEVEL: this module's too)
+    DEFAULT_ZSTD_LEVEL, CellCodecError, Reader, checked_decompress, compress_stream, decode_stream, encode_stream, varints,
+)
 
-DEFAULT_ZSTD_LEVEL = 1
 #: Most planes a keyframe may carry: the older snapshot of a spread smoothing is at most 3·spread − 2 ticks old, plus its window.
 MAX_KEYFRAME_PLANES = 3 * limits.MAX_SMOOTHING_SPREAD - 2 + limits.MAX_SMOOTHING_FRAMES
 #: ``job_age`` meaning "no spread job is running".
@@ -58,13 +59,6 @@ NO_JOB = 0xFFFFFFFF
 _U32 = struct.Struct("<I")
 _KEY_HEAD = struct.Struct("<BH")        # flags, plane count
 _SPREAD = struct.Struct("<IIII")        # older_age, newer_age, published_age, job_age
-
-
-class CellCodecError(ProtocolError):
-    """A cell payload that does not fit the known grid or is corrupt."""
-
-    def __init__(self, message: str, code: ErrorCode = ErrorCode.BAD_FRAME) -> None:
-        super().__init__(code, message)
 
 
 class Method(enum.IntEnum):
@@ -89,7 +83,7 @@ def _check_shape(shape: Shape) -> tuple[int, int, int]:
 def shift_plane(words: np.ndarray, shifts: Sequence[int] | np.ndarray, nx: int) -> np.ndarray:
     """The wind step on a packed plane: layer k moves ``shifts[k]`` cells along +x; cells entering are 0.
 
-    The NumPy twin of kernels/automaton.cl ``wind`` (and of server/sim_twin.py ``wind``), on words.
+    The NumPy twin of kernels/cl/automaton.cl ``wind`` (and of server/sim/twin.py ``wind``), on words.
     """
     words = np.asarray(words, dtype=np.uint32)
     by_layer = np.asarray(shifts, dtype=np.int64)
@@ -112,212 +106,6 @@ def shift_plane(words: np.ndarray, shifts: Sequence[int] | np.ndarray, nx: int) 
 
 
 # -- varint streams ------------------------------------------------------------------
-
-def _varints(values: np.ndarray) -> bytes:
-    """LEB128 of non-negative integers (vectorised)."""
-    v = np.asarray(values, dtype=np.uint64)
-    if v.size == 0:
-        return b""
-    nbytes = np.ones(v.shape, dtype=np.int64)
-    for j in range(1, 10):
-        nbytes += v >= np.uint64(1 << (7 * j))
-    width = int(nbytes.max())
-    cols = np.arange(width, dtype=np.uint64)
-    digits = ((v[:, None] >> (np.uint64(7) * cols)) & np.uint64(0x7F)).astype(np.uint8)
-    digits[np.arange(width)[None, :] < (nbytes[:, None] - 1)] |= 0x80
-    return digits[np.arange(width)[None, :] < nbytes[:, None]].tobytes()
-
-
-def _max_varint_bytes(limit: int) -> int:
-    """Bytes of the longest varint of a value < limit."""
-    return max(1, -(-max(limit - 1, 1).bit_length() // 7))
-
-
-def _parse_varints(raw: bytes, count: int, limit: int, what: str) -> np.ndarray:
-    """Exactly ``count`` canonical varints each < ``limit`` filling ``raw`` (int64)."""
-    b = np.frombuffer(raw, dtype=np.uint8)
-    ends = np.flatnonzero(b < 0x80)
-    if len(ends) != count or (count and ends[-1] != len(b) - 1):
-        raise CellCodecError(f"{what}: holds {len(ends)} complete numbers in {len(b)} bytes, expected {count}")
-    starts = np.concatenate(([0], ends[:-1] + 1))
-    lengths = ends - starts + 1
-    width = _max_varint_bytes(limit)
-    if lengths.max() > width:
-        raise CellCodecError(f"{what}: a number of {int(lengths.max())} bytes, the grid allows at most {width}")
-    if (b[ends[lengths > 1]] == 0).any():
-        raise CellCodecError(f"{what}: a number is not in its shortest form")
-    out = np.zeros(count, dtype=np.int64)
-    for j in range(int(lengths.max())):
-        sel = lengths > j
-        out[sel] |= (b[starts[sel] + j] & 0x7F).astype(np.int64) << (7 * j)
-    if (out >= limit).any():
-        raise CellCodecError(f"{what}: a value of {int(out.max())}, the grid allows less than {limit}")
-    return out
-
-
-class _Reader:
-    def __init__(self, payload: bytes, what: str) -> None:
-        self.data, self.pos, self.what = memoryview(payload), 0, what
-
-    def take(self, n: int, what: str) -> memoryview:
-        if n > len(self.data) - self.pos:
-            raise CellCodecError(f"{self.what}: truncated in {what} ({len(self.data) - self.pos} bytes left, {n} needed)")
-        out = self.data[self.pos:self.pos + n]
-        self.pos += n
-        return out
-
-    def u32(self, what: str) -> int:
-        return _U32.unpack(self.take(4, what))[0]
-
-    def end(self) -> None:
-        if self.pos != len(self.data):
-            raise CellCodecError(f"{self.what}: {len(self.data) - self.pos} bytes of trailing data")
-
-
-def _declared_size(frame: bytes, low: int, high: int, what: str) -> int:
-    """The content size one zstd frame declares, refused unless in [low, high] (read from its header only)."""
-    try:
-        declared = zstandard.frame_content_size(frame)
-    except zstandard.ZstdError:
-        raise CellCodecError(f"{what} is not a zstd frame") from None
-    if declared < 0:
-        raise CellCodecError(f"{what}: zstd frame does not state its content size")
-    if not low <= declared <= high:
-        code = ErrorCode.TOO_LARGE if declared > high else ErrorCode.BAD_FRAME
-        raise CellCodecError(f"{what} declares {declared} bytes, the grid allows {low}..{high}", code)
-    return declared
-
-
-def _checked_decompress(frame: bytes, low: int, high: int, what: str) -> bytes:
-    """Decompress one zstd frame whose declared content size must be in [low, high]; checked first."""
-    declared = _declared_size(frame, low, high, what)
-    try:
-        raw = zstandard.ZstdDecompressor().decompress(frame, max_output_size=declared, allow_extra_data=False)
-    except zstandard.ZstdError as exc:
-        raise CellCodecError(f"{what}: corrupt zstd data ({exc})") from None
-    if len(raw) != declared:
-        raise CellCodecError(f"{what} decompressed to {len(raw)} bytes, it declares {declared}")
-    return raw
-
-
-#: Compressed bytes of a stream fed to zstd at a time.  A zstd block yields at most 128 KiB and takes at least
-#: 4 bytes, so no piece decompresses to more than 4 MiB: what bounds a decoder's scratch for a stream of any
-#: count (proto/README.md, "Viewer memory").
-STREAM_PIECE_BYTES = 128
-
-
-def _decompressed_pieces(frame: bytes, low: int, high: int, what: str):
-    """The content of one zstd frame (declared size in [low, high], checked first) a bounded piece at a time;
-    a frame that ends short of the payload (trailing data) or holds other than its declared size is refused,
-    and so is one whose window (what streaming allocates) is over ``MAX_STREAM_WINDOW_BYTES``."""
-    declared = _declared_size(frame, low, high, what)
-    window = zstandard.get_frame_parameters(frame).window_size      # single-segment frames: the content size
-    if window > limits.MAX_STREAM_WINDOW_BYTES:
-        raise CellCodecError(f"{what}: its zstd frame has a window of {window} bytes, a stream may have at most "
-                             f"{limits.MAX_STREAM_WINDOW_BYTES}", ErrorCode.TOO_LARGE)
-    d = zstandard.ZstdDecompressor(max_window_size=limits.MAX_STREAM_WINDOW_BYTES).decompressobj()
-    got = fed = 0
-    try:
-        while fed < len(frame) and not d.eof:
-            piece = d.decompress(frame[fed:fed + STREAM_PIECE_BYTES])
-            fed += STREAM_PIECE_BYTES
-            got += len(piece)
-            if got > declared:
-                raise CellCodecError(f"{what} decompresses past the {declared} bytes it declares")
-            if piece:
-                yield piece
-    except zstandard.ZstdError as exc:
-        raise CellCodecError(f"{what}: corrupt zstd data ({exc})") from None
-    if not d.eof:
-        raise CellCodecError(f"{what}: zstd frame cut short")
-    if d.unused_data or fed < len(frame):
-        raise CellCodecError(f"{what}: trailing bytes after its zstd frame")
-    if got != declared:
-        raise CellCodecError(f"{what} decompressed to {got} bytes, it declares {declared}")
-
-
-#: Values of a stream parsed at a time (each costs a few dozen bytes of scratch while parsed).
-STREAM_CHUNK_VALUES = 1 << 16
-
-
-def _stream_values(frame: bytes, count: int, limit: int, what: str):
-    """Exactly ``count`` canonical varints each < ``limit`` from one zstd frame, as int64 arrays of at most
-    STREAM_CHUNK_VALUES values: never more than one chunk of them (and one piece of bytes) in memory."""
-    width = _max_varint_bytes(limit)
-    take = max(STREAM_CHUNK_VALUES, width)      # bytes parsed at a time: each holds a terminator, or is refused
-    buf, seen, done = bytearray(), 0, False
-    pieces = _decompressed_pieces(frame, count, count * width, what)
-    while not done:
-        for piece in pieces:
-            buf += piece
-            if len(buf) >= take:
-                break
-        else:
-            done = True
-        while len(buf) >= take or (done and buf):
-            data = bytes(buf[:take])
-            ends = np.flatnonzero(np.frombuffer(data, dtype=np.uint8) < 0x80)
-            cut = int(ends[-1]) + 1 if len(ends) else 0
-            if len(data) - cut >= width:
-                raise CellCodecError(f"{what}: a number longer than {width} bytes, the most the grid allows")
-            if not cut:
-                raise CellCodecError(f"{what}: ends inside a number")
-            del buf[:cut]
-            seen += len(ends)
-            if seen > count:
-                raise CellCodecError(f"{what}: holds more than the {count} numbers it states")
-            yield _parse_varints(data[:cut], len(ends), limit, what)
-    if seen != count:
-        raise CellCodecError(f"{what}: holds {seen} complete numbers, expected {count}")
-
-
-def _compress_stream(z: zstandard.ZstdCompressor, level: int, content: bytes) -> bytes:
-    """One stream frame; content past ``MAX_STREAM_WINDOW_BYTES`` gets a window capped there (viewers refuse more)."""
-    if len(content) <= limits.MAX_STREAM_WINDOW_BYTES:
-        return z.compress(content)          # zstd's window never exceeds the content it knows
-    params = zstandard.ZstdCompressionParameters.from_level(level, source_size=len(content), write_content_size=1,
-                                                            window_log=limits.MAX_STREAM_WINDOW_BYTES.bit_length() - 1)
-    return zstandard.ZstdCompressor(compression_params=params).compress(content)
-
-
-def _encode_stream(z: zstandard.ZstdCompressor, sorted_values: np.ndarray, level: int = DEFAULT_ZSTD_LEVEL) -> bytes:
-    v = np.asarray(sorted_values, dtype=np.int64)
-    if v.size == 0:
-        return _U32.pack(0)
-    frame = _compress_stream(z, level, _varints(np.diff(v, prepend=-1) - 1))
-    return _U32.pack(len(v)) + _U32.pack(len(frame)) + frame
-
-
-def _decode_stream(r: _Reader, universe: int, what: str, total: int | None = None):
-    """A strictly increasing sequence of values < ``universe`` (positions), or with ``total``
-    given, ``count`` raw non-negative values whose sum is at most ``total`` (runs): int64 arrays of
-    consecutive values, a chunk at a time (the header is read here, the frame's size checked before the first)."""
-    count = r.u32(f"{what} count")
-    bound = universe if total is None else total + 1
-    max_count = universe if total is None else 2 * universe
-    if count > max_count:
-        raise CellCodecError(f"{what}: {count} entries, the grid has room for at most {max_count}", ErrorCode.TOO_LARGE)
-    if count == 0:
-        return iter(())
-    frame_bytes = r.u32(f"{what} frame size")
-    frame = bytes(r.take(frame_bytes, f"{what} frame"))
-
-    def chunks():                       # the frame's declared size is checked before its first piece
-
-        last, covered = -1, 0
-        for values in _stream_values(frame, count, bound, what):
-            if total is not None:
-                covered += int(values.sum())
-                if covered > total:
-                    raise CellCodecError(f"{what}: runs cover {covered} cells, the grid has {total}")
-                yield values
-                continue
-            positions = np.cumsum(values + 1) + last
-            last = int(positions[-1])
-            if last >= universe:
-                raise CellCodecError(f"{what}: position {last} lies outside the {universe} cells it numbers")
-            yield positions
-    return chunks()
 
 
 # -- changes on packed words ------------------------------------------------------------
@@ -360,7 +148,7 @@ def _ranked_cells(words: np.ndarray, counts: np.ndarray, ranks: np.ndarray, nx: 
     return (w // nxw) * nx + (w % nxw) * 32 + bit
 
 
-def _flip_runs(words: np.ndarray, r: _Reader, shape: tuple[int, int, int]) -> None:
+def _flip_runs(words: np.ndarray, r: Reader, shape: tuple[int, int, int]) -> None:
     """XOR the one-runs of a RUNS stream into ``words`` (flat).  Each run's two edges toggle a bit of a packed
     marker plane; the running XOR of the markers (within each word by shifts, across words by the words'
     parities) is the change: scratch of two planes, whatever the runs."""
@@ -368,7 +156,7 @@ def _flip_runs(words: np.ndarray, r: _Reader, shape: tuple[int, int, int]) -> No
     n_cells = nz * ny * nx
     marks = np.zeros_like(words)
     p, n, parity = 0, 0, 0              # next cell, values read, whether a one-run comes next
-    for values in _decode_stream(r, n_cells, "cell delta runs", total=n_cells):
+    for values in decode_stream(r, n_cells, "cell delta runs", total=n_cells):
         ones = (np.arange(len(values)) + parity) % 2 == 1
         lengths = values + ones                                         # one-runs are sent minus 1
         ends = p + np.cumsum(lengths)
@@ -422,7 +210,7 @@ class CellCompressor:
             flat = bitplanes.unpack(changes, nx).ravel()
             pos = np.flatnonzero(flat)
             if Method.POSITIONS in methods:
-                out[Method.POSITIONS] = bytes([Method.POSITIONS]) + _encode_stream(self._z, pos, self.level)
+                out[Method.POSITIONS] = bytes([Method.POSITIONS]) + encode_stream(self._z, pos, self.level)
             if Method.RUNS in methods:
                 out[Method.RUNS] = bytes([Method.RUNS]) + self._encode_runs(pos)
             if Method.SPLIT in methods:
@@ -432,7 +220,7 @@ class CellCompressor:
                 deaths = np.searchsorted(set_cells, pos[was_set])
                 born = pos[~was_set]
                 births = born - np.searchsorted(set_cells, born)
-                out[Method.SPLIT] = bytes([Method.SPLIT]) + _encode_stream(self._z, deaths, self.level) + _encode_stream(self._z, births, self.level)
+                out[Method.SPLIT] = bytes([Method.SPLIT]) + encode_stream(self._z, deaths, self.level) + encode_stream(self._z, births, self.level)
         return out
 
     def _encode_runs(self, pos: np.ndarray) -> bytes:
@@ -444,7 +232,7 @@ class CellCompressor:
         zeros = starts - np.concatenate(([0], ends[:-1]))
         runs = np.empty(2 * len(starts), dtype=np.int64)
         runs[0::2], runs[1::2] = zeros, ends - starts - 1
-        frame = _compress_stream(self._z, self.level, _varints(runs))
+        frame = compress_stream(self._z, self.level, varints(runs))
         return _U32.pack(len(runs)) + _U32.pack(len(frame)) + frame
 
     def delta(self, shifted_base: np.ndarray, new: np.ndarray, nx: int,
@@ -493,7 +281,7 @@ def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np
     shifted_base = np.asarray(shifted_base, dtype=np.uint32)
     if shifted_base.shape != words_shape:
         raise ValueError(f"base plane {shifted_base.shape} does not match the grid's {words_shape}")
-    r = _Reader(payload, "cell delta")
+    r = Reader(payload, "cell delta")
     method_byte = r.take(1, "method")[0]
     try:
         method = Method(method_byte)
@@ -501,7 +289,7 @@ def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np
         raise CellCodecError(f"cell delta: unknown method {method_byte} (known: {', '.join(f'{m.value} {m.name}' for m in Method)})") from None
     if method is Method.XOR:
         need = bitplanes.plane_bytes((nz, ny, nx))
-        raw = _checked_decompress(bytes(r.take(len(r.data) - r.pos, "frame")), need, need, "cell delta xor plane")
+        raw = checked_decompress(bytes(r.take(len(r.data) - r.pos, "frame")), need, need, "cell delta xor plane")
         changes = np.frombuffer(raw, dtype="<u4").reshape(words_shape)
         if not bitplanes.padding_clear(changes, nx):
             raise CellCodecError(f"cell delta xor plane sets padding bits past x = {nx}")
@@ -510,7 +298,7 @@ def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np
     out = shifted_base.copy()
     flat = out.reshape(-1)
     if method is Method.POSITIONS:
-        for pos in _decode_stream(r, cells, "cell delta positions"):
+        for pos in decode_stream(r, cells, "cell delta positions"):
             _flip_cells(flat, pos, nx)
         r.end()
     elif method is Method.RUNS:
@@ -523,11 +311,11 @@ def decode_changes(payload: bytes, shape: Shape, shifted_base: np.ndarray) -> np
         _clear_padding(clear_words, nx)
         set_counts = np.cumsum(np.bitwise_count(base), dtype=np.int64)
         set_cells = int(set_counts[-1]) if len(set_counts) else 0
-        for ranks in _decode_stream(r, set_cells, "cell delta deaths"):
+        for ranks in decode_stream(r, set_cells, "cell delta deaths"):
             _flip_cells(flat, _ranked_cells(base, set_counts, ranks, nx), nx)
         del set_counts
         clear_counts = np.cumsum(np.bitwise_count(clear_words), dtype=np.int64)
-        for ranks in _decode_stream(r, cells - set_cells, "cell delta births"):
+        for ranks in decode_stream(r, cells - set_cells, "cell delta births"):
             _flip_cells(flat, _ranked_cells(clear_words, clear_counts, ranks, nx), nx)
         r.end()
     return out
@@ -598,7 +386,7 @@ def decode_keyframe(payload: bytes, shape: Shape, frames: int = 1, spread: int =
     nz, ny, nx = _check_shape(shape)
     if not 1 <= frames <= limits.MAX_SMOOTHING_FRAMES or not 1 <= spread <= limits.MAX_SMOOTHING_SPREAD:
         raise ValueError(f"smoothing frames {frames} / spread {spread} outside the scene limits")
-    r = _Reader(payload, "cell keyframe")
+    r = Reader(payload, "cell keyframe")
     flags, count = _KEY_HEAD.unpack(r.take(_KEY_HEAD.size, "header"))
     if flags not in (0, 1):
         raise CellCodecError(f"cell keyframe: unknown flags {flags:#x}")

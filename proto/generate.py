@@ -5,7 +5,7 @@ and the test vectors ``vectors/frames.json`` from the messages below.
     python proto/generate.py vectors    # vectors/frames.json
 
 Both outputs are committed so that installing flatcloud needs no protobuf
-compiler; ``tests/test_proto_messages.py`` fails when either is stale.
+compiler; ``tests/proto/test_proto_messages.py`` fails when either is stale.
 
 The vectors give each message by the schema's own names (``flatcloud.proto``):
 field names as written there, enum values by their names, ``bytes`` as
@@ -81,7 +81,7 @@ def vector_messages():
     """(name, message) of every vector, and the atlas pair the keyframe and delta vectors carry."""
     import numpy as np
 
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.atlas import AtlasLayout
     from flatcloud.proto.delta import Compressor, atlas_hash
 
@@ -93,23 +93,23 @@ def vector_messages():
     tiles, diffs = z.delta(base, new, layout)
     h = atlas_hash(new)
     tiny = dict(layout=layout, seed=7, name="tiny")
-    messages = [
-        ("hello", m.Hello(1, "secret", "viewer-a")),
-        ("hello_no_token", m.Hello(1, "", "")),
-        ("welcome", m.Welcome(m.SceneSummary(tick_hz=20.0, effects=("growth", "wind"), light=m.Light((0.0, 0.6, 0.8), 0.9, 80.0), **tiny),
+    wire_messages = [
+        ("hello", messages.Hello(1, "secret", "viewer-a")),
+        ("hello_no_token", messages.Hello(1, "", "")),
+        ("welcome", messages.Welcome(messages.SceneSummary(tick_hz=20.0, effects=("growth", "wind"), light=messages.Light((0.0, 0.6, 0.8), 0.9, 80.0), **tiny),
                               42, "flatcloud 0.1.0", 1)),
-        ("keyframe", m.Keyframe(3, z.keyframe(new), h, 1700000000000000)),
-        ("delta", m.Delta(2, 3, tiles, diffs, h, 1700000000050000)),
-        ("delta_empty", m.Delta(3, 4, (), z.delta(new, new, layout)[1], h, 0)),
-        ("error", m.Error(m.ErrorCode.UNAUTHORIZED, "wrong or missing token")),
-        ("ping", m.Ping(99, 1700000000000000)),
-        ("pong", m.Pong(99, 1700000000000000)),
-        ("keyframe_request", m.KeyframeRequest("hash mismatch")),
-        ("scene_update", m.SceneUpdate(10, m.SceneSummary(tick_hz=10.0, effects=("smoothing",), light=m.Light((0.0, 0.0, 1.0), 0.9, 80.0), **tiny))),
-        ("weather_change", m.WeatherChange("admin-secret", 7, '{"wind": [0, 1, 2]}')),
-        ("change_result", m.ChangeResult(7, True, "", -1, 120)),
+        ("keyframe", messages.Keyframe(3, z.keyframe(new), h, 1700000000000000)),
+        ("delta", messages.Delta(2, 3, tiles, diffs, h, 1700000000050000)),
+        ("delta_empty", messages.Delta(3, 4, (), z.delta(new, new, layout)[1], h, 0)),
+        ("error", messages.Error(messages.ErrorCode.UNAUTHORIZED, "wrong or missing token")),
+        ("ping", messages.Ping(99, 1700000000000000)),
+        ("pong", messages.Pong(99, 1700000000000000)),
+        ("keyframe_request", messages.KeyframeRequest("hash mismatch")),
+        ("scene_update", messages.SceneUpdate(10, messages.SceneSummary(tick_hz=10.0, effects=("smoothing",), light=messages.Light((0.0, 0.0, 1.0), 0.9, 80.0), **tiny))),
+        ("weather_change", messages.WeatherChange("admin-secret", 7, '{"wind": [0, 1, 2]}')),
+        ("change_result", messages.ChangeResult(7, True, "", -1, 120)),
     ]
-    return messages + cell_vector_messages(), layout, base, new
+    return wire_messages + cell_vector_messages(), layout, base, new
 
 
 def cell_vector_messages():
@@ -118,34 +118,34 @@ def cell_vector_messages():
     spread smoothing on the 16-bit one), a CellDelta carrying two steps, and a SceneUpdate changing the wind."""
     from dataclasses import replace
 
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.cell_stream import StepRule
     from flatcloud.proto.cells import CellCompressor
     from flatcloud.proto.delta import atlas_hash
 
-    out = [("hello_codecs", m.Hello(1, "", "viewer-c", (m.Codec.CELLS, m.Codec.ATLAS)))]
+    out = [("hello_codecs", messages.Hello(1, "", "viewer-c", (messages.Codec.CELLS, messages.Codec.ATLAS)))]
     for bits, smoothing, spread in ((8, ("box", 1, 2), 1), (16, ("gaussian", 1, 2), 2)):
         run = cell_run(bits, smoothing, spread)
         name = f"{bits}bit"
         summary = run["summary"]
-        out.append((f"welcome_cells_{name}", m.Welcome(summary, 43, "flatcloud 0.1.0", 1, m.Codec.CELLS)))
+        out.append((f"welcome_cells_{name}", messages.Welcome(summary, 43, "flatcloud 0.1.0", 1, messages.Codec.CELLS)))
         z = CellCompressor(1)
         t0, planes = run["keyframe_tick"], run["planes"]
-        out.append((f"cell_keyframe_{name}", m.CellKeyframe(t0, z.keyframe(*run["window"], summary.layout.nx, run["spread_state"]),
+        out.append((f"cell_keyframe_{name}", messages.CellKeyframe(t0, z.keyframe(*run["window"], summary.layout.nx, run["spread_state"]),
                                                            atlas_hash(run["atlases"][t0]), 1700000000000000)))
         rule = StepRule.of(summary.cells, summary.effects, summary.layout.nz)
         from flatcloud.proto.cells import shift_plane
         steps = {t: z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1).tolist(), summary.layout.nx), planes[t], summary.layout.nx)
                  for t in range(t0 + 1, t0 + 4)}
-        out.append((f"cell_delta_{name}", m.CellDelta(t0, t0 + 1, (steps[t0 + 1],), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
+        out.append((f"cell_delta_{name}", messages.CellDelta(t0, t0 + 1, (steps[t0 + 1],), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
         # the same step in each payload method (the server sends the smallest; a viewer must decode all four)
         shifted = shift_plane(planes[t0], rule.shifts(t0).tolist(), summary.layout.nx)
         for method, payload in sorted(z.delta_payloads(shifted, planes[t0 + 1], summary.layout.nx).items()):
             out.append((f"cell_delta_{name}_{method.name.lower()}",
-                        m.CellDelta(t0, t0 + 1, (payload,), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
-        out.append((f"cell_delta_{name}_two_steps", m.CellDelta(t0 + 1, t0 + 3, (steps[t0 + 2], steps[t0 + 3]),
+                        messages.CellDelta(t0, t0 + 1, (payload,), atlas_hash(run["atlases"][t0 + 1]), 1700000000050000)))
+        out.append((f"cell_delta_{name}_two_steps", messages.CellDelta(t0 + 1, t0 + 3, (steps[t0 + 2], steps[t0 + 3]),
                                                                 atlas_hash(run["atlases"][t0 + 3]), 1700000000150000)))
-    out.append(("scene_update_cells", m.SceneUpdate(12, replace(summary, cells=replace(summary.cells, wind=(1.0, -0.5))))))
+    out.append(("scene_update_cells", messages.SceneUpdate(12, replace(summary, cells=replace(summary.cells, wind=(1.0, -0.5))))))
     out += restart_vector_messages() + smoothing_off_vector_messages()
     return out
 
@@ -157,7 +157,7 @@ def restart_vector_messages():
     from dataclasses import replace
 
     from flatcloud.proto import bitplanes
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.cell_stream import StepRule
     from flatcloud.proto.cells import CellCompressor, shift_plane
     from flatcloud.proto.delta import atlas_hash
@@ -172,8 +172,8 @@ def restart_vector_messages():
         history.push(bitplanes.unpack(planes[t], layout.nx), t)
     z = CellCompressor(1)
     steps = tuple(z.delta(shift_plane(planes[t - 1], rule.shifts(t - 1).tolist(), layout.nx), planes[t], layout.nx) for t in (9, 10))
-    return [("scene_update_cells_restart", m.SceneUpdate(9, changed)),
-            ("cell_delta_8bit_restart_inside", m.CellDelta(8, 10, steps, atlas_hash(history.atlas(layout)), 1700000000150000))]
+    return [("scene_update_cells_restart", messages.SceneUpdate(9, changed)),
+            ("cell_delta_8bit_restart_inside", messages.CellDelta(8, 10, steps, atlas_hash(history.atlas(layout)), 1700000000150000))]
 
 
 def smoothing_off_vector_messages():
@@ -182,7 +182,7 @@ def smoothing_off_vector_messages():
     from dataclasses import replace
 
     from flatcloud.proto import bitplanes
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.cell_stream import StepRule
     from flatcloud.proto.cells import CellCompressor, shift_plane
     from flatcloud.proto.delta import atlas_hash
@@ -199,9 +199,9 @@ def smoothing_off_vector_messages():
         return SmoothingHistory(None, bitplanes.unpack(planes[t], layout.nx), t).atlas(layout)
     z = CellCompressor(1)
     step = z.delta(shift_plane(planes[7], rule.shifts(7).tolist(), layout.nx), planes[8], layout.nx)
-    return [("welcome_cells_no_smoothing", m.Welcome(summary, 44, "flatcloud 0.1.0", 1, m.Codec.CELLS)),
-            ("cell_keyframe_no_smoothing", m.CellKeyframe(7, z.keyframe([planes[7]], [], layout.nx, None), atlas_hash(atlas(7)), 1700000000000000)),
-            ("cell_delta_no_smoothing", m.CellDelta(7, 8, (step,), atlas_hash(atlas(8)), 1700000000050000))]
+    return [("welcome_cells_no_smoothing", messages.Welcome(summary, 44, "flatcloud 0.1.0", 1, messages.Codec.CELLS)),
+            ("cell_keyframe_no_smoothing", messages.CellKeyframe(7, z.keyframe([planes[7]], [], layout.nx, None), atlas_hash(atlas(7)), 1700000000000000)),
+            ("cell_delta_no_smoothing", messages.CellDelta(7, 8, (step,), atlas_hash(atlas(8)), 1700000000050000))]
 
 
 def refused_cell_frames() -> list[dict]:
@@ -212,7 +212,7 @@ def refused_cell_frames() -> list[dict]:
     import zstandard
 
     from flatcloud.proto import bitplanes
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.cell_stream import StepRule
     from flatcloud.proto.cells import CellCompressor, Method, shift_plane
 
@@ -253,15 +253,15 @@ def refused_cell_frames() -> list[dict]:
     ]
     out = []
     for name, step, why, state in cases:
-        frame = m.CellDelta(t0, t0 + 1, (step,), bytes(16), 1700000000050000)
-        out.append({"name": name, "after": "cell_keyframe_8bit", "body": "cell_delta", "hex": m.encode(frame).hex(), "reason": why,
+        frame = messages.CellDelta(t0, t0 + 1, (step,), bytes(16), 1700000000050000)
+        out.append({"name": name, "after": "cell_keyframe_8bit", "body": "cell_delta", "hex": messages.encode(frame).hex(), "reason": why,
                     "depends_on_the_viewers_plane": state})
     # a keyframe that carries a spread state the scene (spread 1) does not have: flags 1
     window_planes, window_shifts = run["window"]
     key = bytearray(CellCompressor(1).keyframe(window_planes, window_shifts, nx, run["spread_state"]))
     key[0] = 1
-    keyframe = m.CellKeyframe(t0, bytes(key), bytes(16), 1700000000000000)
-    out.append({"name": "keyframe_flags_past_the_scenes_spread", "after": None, "body": "cell_keyframe", "hex": m.encode(keyframe).hex(),
+    keyframe = messages.CellKeyframe(t0, bytes(key), bytes(16), 1700000000000000)
+    out.append({"name": "keyframe_flags_past_the_scenes_spread", "after": None, "body": "cell_keyframe", "hex": messages.encode(keyframe).hex(),
                 "reason": "flags say a spread state follows, the scene's spread is 1", "depends_on_the_viewers_plane": False})
     return out
 
@@ -273,7 +273,7 @@ def cell_run(bits: int, smoothing: tuple[str, int, int], spread: int) -> dict:
     import numpy as np
 
     from flatcloud.proto import bitplanes
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.atlas import AtlasLayout
     from flatcloud.proto.cell_stream import StepRule, keyframe_window
     from flatcloud.proto.cells import shift_plane
@@ -281,8 +281,8 @@ def cell_run(bits: int, smoothing: tuple[str, int, int], spread: int) -> dict:
 
     layout = AtlasLayout(8, 3, 5, bits)
     kernel, radius, frames = smoothing
-    cells = m.CellSettings(radius, frames, kernel, spread, (0.0, 1.0, 0.5))
-    summary = m.SceneSummary(layout, 20.0, ("growth", "smoothing", "wind"), m.Light((0.0, 0.6, 0.8), 0.9, 80.0), 7, "tiny", cells)
+    cells = messages.CellSettings(radius, frames, kernel, spread, (0.0, 1.0, 0.5))
+    summary = messages.SceneSummary(layout, 20.0, ("growth", "smoothing", "wind"), messages.Light((0.0, 0.6, 0.8), 0.9, 80.0), 7, "tiny", cells)
     rule = StepRule.of(cells, summary.effects, layout.nz)
     rng = np.random.default_rng(bits)
     planes = [bitplanes.pack(rng.random((5, 3, 8)) < 0.3)]
@@ -303,12 +303,12 @@ def cell_run(bits: int, smoothing: tuple[str, int, int], spread: int) -> dict:
 def vectors() -> dict:
     """The content of ``vectors/frames.json``: each message encoded by ``messages.encode``, with its fields."""
     from flatcloud.proto import flatcloud_pb2 as pb
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
 
-    messages, layout, base, new = vector_messages()
+    wire_messages, layout, base, new = vector_messages()
     frames = []
-    for name, msg in messages:
-        data = m.encode(msg)
+    for name, msg in wire_messages:
+        data = messages.encode(msg)
         frame = pb.Frame.FromString(data)
         body = frame.WhichOneof("body")
         part = getattr(frame, body)

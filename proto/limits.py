@@ -58,7 +58,7 @@ def check_zstd_level(level: int) -> int:
         raise ValueError(f"zstd level must be in {MIN_ZSTD_LEVEL}..{MAX_ZSTD_LEVEL}, got {level}")
     return level
 
-# -- connection limits (server/service.py enforces them; viewers use the same keep-alive) --
+# -- connection limits (server/serve/service.py enforces them; viewers use the same keep-alive) --
 #: Seconds a new connection has to send its Hello.
 HANDSHAKE_TIMEOUT_S = 5.0
 #: Viewers served at once.
@@ -76,7 +76,7 @@ MAX_PER_IP = 16
 #: a connection still open after that is cut (and logged), so a stalled viewer cannot hold the exit.
 SHUTDOWN_DRAIN_S = 2.0
 
-# -- what one connection may cost (server/connection.py enforces them) -------------
+# -- what one connection may cost (server/serve/connection.py enforces them) -------------
 # A viewer sends a Hello, now and then a KeyframeRequest or a Ping; an admin tool a
 # few WeatherChanges.  Past a budget the connection is told why (RATE_LIMITED) and
 # closed: nothing is queued, so one client cannot take the tick away from the others.

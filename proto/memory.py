@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from flatcloud.proto import bitplanes, cells, limits
+from flatcloud.proto import bitplanes, cells, limits, varint_streams
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.cell_stream import StepRule
 from flatcloud.proto.messages import CellSettings
@@ -80,7 +80,7 @@ def _decode_scratch(shape: tuple[int, int, int]) -> int:
     a piece stay under it.  A streaming zstd decoder also holds the frame's window, at most
     ``MAX_STREAM_WINDOW_BYTES`` (larger windows are refused)."""
     w = bitplanes.plane_bytes(shape)
-    return 2 * w + 3 * w + 64 * cells.STREAM_CHUNK_VALUES + (4 << 20) + limits.MAX_STREAM_WINDOW_BYTES
+    return 2 * w + 3 * w + 64 * varint_streams.STREAM_CHUNK_VALUES + (4 << 20) + limits.MAX_STREAM_WINDOW_BYTES
 
 
 #: A JavaScript engine's own heap while a frame applies: V8's young generation (semi-spaces of up to 16 MiB)

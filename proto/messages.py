@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from google.protobuf.message import DecodeError
 
-from flatcloud.errors import FlatcloudError
+from flatcloud.core.errors import FlatcloudError
 from flatcloud.proto import flatcloud_pb2 as pb
 from flatcloud.proto import limits
 from flatcloud.proto.atlas import AtlasLayout
@@ -319,7 +319,7 @@ def _scene(p: pb.SceneSummary) -> SceneSummary:
 
 
 def _cell_settings(p: pb.CellSettings, layout: AtlasLayout) -> CellSettings:
-    """The scene format's own bounds (server/scene.py): a viewer never smooths what a scene could not ask for."""
+    """The scene format's own bounds (server/sim/scene.py): a viewer never smooths what a scene could not ask for."""
     kernel = {v: k for k, v in _KERNELS.items()}.get(p.kernel)
     if kernel is None:
         raise _bad(f"unknown smoothing kernel {p.kernel}")

@@ -1,7 +1,7 @@
 """The integer smoothing: cld bit-planes to the density and the atlas, bit for bit.
 
-Part of the contract: the server's ``kernels/smoothing.cl`` must match this
-exactly (tests/test_kernels.py), and a viewer that rebuilds the atlas from
+Part of the contract: the server's ``kernels/cl/smoothing.cl`` must match this
+exactly (tests/server/sim/test_kernels.py), and a viewer that rebuilds the atlas from
 cloud cells runs this very code, so both sides agree on every texel.
 
 Theory of operation
@@ -152,7 +152,7 @@ def smoothing_sums(history, smoothing: Smoothing, nx: int | None = None) -> np.n
 
     Separable: the temporal sum, then x, y and z passes, each with zero outside
     the grid (``smooth_t``, ``smooth_x``, ``smooth_y``, ``smooth_z_*`` in
-    ``kernels/smoothing.cl``).  Weights are integers so the device matches
+    ``kernels/cl/smoothing.cl``).  Weights are integers so the device matches
     exactly; every partial sum is at most the window's total weight, so the
     passes run in the narrowest integer type that holds it (as the device's
     sums do) and the result is returned as uint32.  Planes are 0/1 fields

@@ -15,7 +15,7 @@ def pytest_collection_modifyitems(config, items):
     line); the others are skipped with the reason."""
     if os.environ.get("FLATCLOUD_TEST_LEG") != "bundled-pocl":
         return
-    from flatcloud.server.opencl import DeviceUnusable, choose_device
+    from flatcloud.server.sim.opencl import DeviceUnusable, choose_device
 
     try:
         choose_device()
@@ -32,7 +32,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def gl_context():
     """One headless OpenGL 4.3 context for the session (EGL; Mesa llvmpipe here)."""
-    from flatcloud.client.renderer import create_headless_context
+    from flatcloud.client.gl_support import create_headless_context
 
     ctx = create_headless_context()
     yield ctx
@@ -54,7 +54,7 @@ def gl(gl_context):
 
 @pytest.fixture(scope="session")
 def runtime():
-    from flatcloud.server.opencl import default_runtime
+    from flatcloud.server.sim.opencl import default_runtime
 
     return default_runtime()
 

@@ -10,20 +10,30 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from websockets.asyncio.client import connect
 
 from flatcloud.client.cell_replica import CellReplica
 from flatcloud.client.replica import AtlasReplica
-from flatcloud.ports import ServerDidNotStart, wait_for_port_file
-from flatcloud.proto import messages as m
+from flatcloud.core.ports import ServerDidNotStart, wait_for_port_file
+from flatcloud.proto import bitplanes
+from flatcloud.proto import messages
+from flatcloud.proto.cell_stream import settings_of
 from flatcloud.proto.session import ViewerSession
-from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.scene import Effect, Ellipsoid, Scene, Smoothing, SmoothingKernel, default_scene
-from flatcloud.server.state import CloudState
+from flatcloud.server.encode.cell_encoder import CellEncoder
+from flatcloud.server.serve.core import ServingCore
+from flatcloud.server.sim.pipeline import Pipeline
+from flatcloud.server.sim.scene import Effect, Ellipsoid, Scene, Smoothing, SmoothingKernel, default_scene
+from flatcloud.server.sim.state import CloudState
+from flatcloud.server.sim.twin import ReferenceSimulation
 
 DAEMON_START_TIMEOUT_S = 60.0
+
+ROOT = Path(__file__).resolve().parents[1]    # the repository: tests/ sits at its top
+TESTS = ROOT / "tests"
+DENSITY_TOLERANCE = 1e-6    # float32 density on a device against the twin's float64
 
 
 # -- scenes ----------------------------------------------------------------------
@@ -109,12 +119,12 @@ class BareViewer:
     async def read_one(self, timeout=10.0):
         data = await asyncio.wait_for(self.ws.recv(), timeout)
         for event in self.session.receive(data):
-            if isinstance(event, m.Welcome):
-                cells = event.codec is m.Codec.CELLS
+            if isinstance(event, messages.Welcome):
+                cells = event.codec is messages.Codec.CELLS
                 self.replica = CellReplica(event.scene.layout, event.scene) if cells else AtlasReplica(event.scene.layout)
-            elif isinstance(event, m.SceneUpdate) and isinstance(self.replica, CellReplica):
+            elif isinstance(event, messages.SceneUpdate) and isinstance(self.replica, CellReplica):
                 self.replica.scene_update(event.tick, event.scene)
-            elif isinstance(event, (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)):
+            elif isinstance(event, (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)):
                 applied = self.replica.apply(event)
                 self.applied.append((applied.tick, applied.hash_ok))
                 self.frames.append((applied.kind, getattr(event, "base_tick", None), applied.tick))
@@ -135,3 +145,86 @@ def start_daemon(folder, *args, log=None):
     except ServerDidNotStart as exc:
         proc.kill()
         raise RuntimeError(f"the daemon did not start: {exc}") from None
+
+
+def summary(scene) -> messages.SceneSummary:
+    return messages.SceneSummary(scene.layout, scene.tick_hz, tuple(sorted(e.value for e in scene.effects)), messages.Light(), scene.seed,
+                          scene.source, settings_of(scene.smoothing, scene.wind))
+
+
+class Room:
+    """The service's serving core (server/serve/core.py) fed by the NumPy simulation, no sockets, and cell viewers that
+    each read at their own pace (the SceneUpdates the core says, then the frame) and check every frame."""
+
+    def __init__(self, scene) -> None:
+        self.sim = ReferenceSimulation(scene)
+        atlas = self.sim.atlas()
+        self.core = ServingCore(scene, self.sim.tick, atlas, codecs=(messages.Codec.CELLS, messages.Codec.ATLAS))
+        self.truth = {self.sim.tick: atlas}
+        self.core.push_cells(self.sim.tick, bitplanes.pack(self.sim.state().cld))
+        self.viewers: list[list] = []       # [replica, told tick, period, keyframes, frames]
+        self._changed = None
+
+    @property
+    def encoder(self) -> CellEncoder:
+        assert self.core.cells is not None
+        return self.core.cells
+
+    @property
+    def timeline(self):
+        return self.core.timeline()
+
+    def push(self) -> None:
+        """The simulation's current tick into the core (as the service's tick thread pushes it)."""
+        sim = self.sim
+        atlas = sim.atlas()
+        self.truth[sim.tick] = atlas
+        self.core.push(sim.tick, atlas, bitplanes.pack(sim.state().cld), self._changed)
+        self._changed = None
+
+    def join(self, period: int = 1) -> None:
+        first, scene = self.core.scene_at(self.sim.tick)
+        self.viewers.append([CellReplica(scene.layout, summary(scene)), first, period, 0, 0])
+
+    def change(self, new) -> None:
+        self.sim.set_scene(new)
+        self._changed = new
+
+    def tick(self) -> None:
+        self.sim.step()
+        self.push()
+        for v in self.viewers:
+            rep, told, period = v[0], v[1], v[2]
+            if self.sim.tick % period:
+                continue
+            step = self.core.next_send(messages.Codec.CELLS, rep.tick if rep.valid else None, told)
+            if step is None:
+                continue
+            for first, scene in step.scenes:
+                rep.scene_update(first, summary(scene))
+                v[1] = first
+            enc, frame = step.frame, messages.decode(step.frame.data)
+            applied = rep.apply(frame)
+            assert applied.hash_ok, f"tick {enc.tick}: {type(frame).__name__} from {enc.base_tick} did not hash right"
+            assert np.array_equal(rep.atlas, self.truth[rep.tick])
+            v[3] += isinstance(frame, messages.CellKeyframe)
+            v[4] += 1
+
+
+def compare(dev, cpu):
+    got, want = dev.state(), cpu.state()
+    for name in ("hum", "act", "cld"):
+        a, b = getattr(got, name), getattr(want, name)
+        assert np.array_equal(a, b), f"{name} differs in {np.count_nonzero(a != b)} cells at tick {want.tick}"
+    assert got.tick == want.tick
+    atlas_dev, atlas_cpu = dev.atlas(), cpu.atlas()
+    assert atlas_dev.dtype == atlas_cpu.dtype and np.array_equal(atlas_dev, atlas_cpu), f"atlas differs at tick {want.tick}"
+    np.testing.assert_allclose(dev.density(), cpu.density(), rtol=0, atol=DENSITY_TOLERANCE)
+
+
+def blob(shape=(8, 10, 12), bits=16):
+    z, y, x = np.indices(shape) + 0.5
+    nz, ny, nx = shape
+    d = np.clip(1.2 - ((x - nx / 2) ** 2 / (nx / 3) ** 2 + (y - ny / 2) ** 2 / (ny / 3) ** 2 + (z - nz / 2) ** 2 / (nz / 3) ** 2), 0, 1)
+    top = (1 << bits) - 1
+    return np.rint(d * top) / top

@@ -3,7 +3,7 @@
 One volume (the default scene scaled down, simulated until it has clouds), one
 camera, one light.  Each setting changes one knob from the defaults and is
 timed on the GL device (median of ``--repeats`` runs, ``ctx.finish`` around
-each) and compared with the float64 ground truth (client/truth.py: a fine
+each) and compared with the float64 ground truth (client/reference/truth.py: a fine
 Beer–Lambert march, T on a grid ``--supersample`` times finer than the
 voxels): RMSE and PSNR of the linear image, and for slicing the per-voxel RMSE
 of the lit volume against c·a·T at the voxel centres.  The ray-marched
@@ -35,8 +35,8 @@ import numpy as np
 
 from flatcloud.bench.frame_time import timed_gl
 from flatcloud.bench.sim import scaled
-from flatcloud.errors import require_extra
-from flatcloud.files import atomic_write
+from flatcloud.core.errors import require_extra
+from flatcloud.core.files import atomic_write
 
 BACKGROUND = (0.35, 0.55, 0.85)
 
@@ -85,14 +85,15 @@ def run(args) -> int:
     require_extra("bench", "matplotlib")          # pareto.png: checked before the long run, not after
     from tqdm import tqdm
 
-    from flatcloud.client import truth
+    from flatcloud.client.reference import truth
     from flatcloud.client.camera import Camera
     from flatcloud.client.lighting import LightSettings, major_axis
-    from flatcloud.client.renderer import Renderer, create_headless_context
+    from flatcloud.client.gl_support import create_headless_context
+    from flatcloud.client.renderer import Renderer
     from flatcloud.proto.atlas import AtlasLayout
     from flatcloud.proto.delta import Compressor
-    from flatcloud.server.pipeline import Pipeline
-    from flatcloud.server.scene import default_scene
+    from flatcloud.server.sim.pipeline import Pipeline
+    from flatcloud.server.sim.scene import default_scene
 
     quick = args.quick
     size = (32, 32, 16) if quick else (48, 48, 24)
@@ -125,7 +126,7 @@ def run(args) -> int:
             truths[res] = truth.view_truth(density, t_grid, camera, (res, res), base_light, BACKGROUND)
         return truths[res]
 
-    from flatcloud.client import pathtrace
+    from flatcloud.client.reference import pathtrace
 
     pt_spp = 64 if quick else 256
     path_traced = {}
@@ -195,7 +196,7 @@ def run(args) -> int:
                      "pt_psnr": truth.psnr(truth_image(resolution)[..., :3], path_traced[resolution])})
     # the smoothing window: each window is a field of its own, so each gets its own references;
     # its cost is the server's (smoothing + atlas device ms per tick), the viewer's frame beside it
-    from flatcloud.server.scene import Smoothing, SmoothingKernel
+    from flatcloud.server.sim.scene import Smoothing, SmoothingKernel
 
     windows = [("box r=0 frames=1", Smoothing(0, 1)), ("box r=2 frames=4", Smoothing(2, 4)),
                ("gaussian r=2 frames=3", Smoothing(2, 3, SmoothingKernel.GAUSSIAN))]
@@ -262,7 +263,7 @@ def run(args) -> int:
 
 def server_smoothing(scene, warmup: int = 40, ticks: int = 10):
     """(the pipeline after ``warmup + ticks`` ticks, median device ms of smoothing + atlas per tick)."""
-    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.sim.pipeline import Pipeline
 
     p = Pipeline(scene)
     p.step(warmup)

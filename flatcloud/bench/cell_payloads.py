@@ -4,7 +4,7 @@ For a scene file and the built-in scene: runs the OpenCL pipeline past a
 warm-up, then per tick measures
 
 * the atlas codec's delta (proto/delta.py ``Compressor.delta`` payload, and the
-  whole Delta frame ``server/encoder.py`` would send),
+  whole Delta frame ``server/encode/encoder.py`` would send),
 * each cell-delta method's payload (proto/cells.py) and the adaptive choice,
 * the number of flipped cells after the wind shift and the entropy of that
   many independent flips, log2 C(cells, flips) / 8 bytes,
@@ -28,12 +28,12 @@ from pathlib import Path
 import numpy as np
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 from flatcloud.proto import bitplanes, cells
 from flatcloud.proto.cells import CellCompressor, Method
 from flatcloud.proto.delta import Compressor
-from flatcloud.server.encoder import DeltaEncoder
-from flatcloud.server.scene import Effect, load_scene
+from flatcloud.server.encode.encoder import DeltaEncoder
+from flatcloud.server.sim.scene import Effect, load_scene
 
 SKY = Path(__file__).resolve().parents[2] / "server" / "scenes" / "sky.toml"
 ADAPTIVE = (Method.XOR, Method.POSITIONS, Method.SPLIT)
@@ -54,7 +54,7 @@ def _ms(f, *args, repeat: int = 1):
 
 
 def measure_scene(scene_path, ticks: int, warmup: int, level: int = 1) -> dict:
-    from flatcloud.server.pipeline import Pipeline   # OpenCL: imported only when measuring
+    from flatcloud.server.sim.pipeline import Pipeline   # OpenCL: imported only when measuring
 
     scene = load_scene(scene_path)
     nx, shape = scene.nx, scene.shape

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 WEATHER = "bench"
 START_TIMEOUT_S = 60.0
@@ -65,15 +65,15 @@ async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
     from websockets.asyncio.client import connect
 
     from flatcloud.proto import limits
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.session import ViewerSession
 
     latencies: list[float] = []
     counts = {"frames": 0, "bytes": 0, "lost": 0}
     ready = [asyncio.Event() for _ in range(n)]
     window = {"on": False}
-    frames = (m.Keyframe, m.Delta, m.CellKeyframe, m.CellDelta)
-    wanted = m.Codec.CELLS if codec == "cells" else m.Codec.ATLAS
+    frames = (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)
+    wanted = messages.Codec.CELLS if codec == "cells" else messages.Codec.ATLAS
 
     async def one(i):
         session = ViewerSession(viewer_name=f"sink{i}", codecs=(wanted,))
@@ -85,7 +85,7 @@ async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
                 async for data in ws:
                     now = time.time()
                     for e in session.receive(data):
-                        if isinstance(e, m.Welcome) and e.codec is not wanted:
+                        if isinstance(e, messages.Welcome) and e.codec is not wanted:
                             raise RuntimeError(f"asked for the {codec} codec, welcomed with {e.codec.name}")
                         if isinstance(e, frames):
                             ready[i].set()
@@ -157,7 +157,7 @@ def _cpu(pid: int) -> float:
 
 
 def _start(folder: Path, name: str, *args: str) -> tuple[subprocess.Popen, list[int]]:
-    from flatcloud.ports import wait_for_port_file
+    from flatcloud.core.ports import wait_for_port_file
 
     port_file = folder / f"{name}.ports"
     log = open(folder / f"{name}.log", "w")
@@ -167,7 +167,7 @@ def _start(folder: Path, name: str, *args: str) -> tuple[subprocess.Popen, list[
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    from flatcloud.ports import stop_process
+    from flatcloud.core.ports import stop_process
 
     stop_process(proc, 20)
 
@@ -219,11 +219,11 @@ def run(args) -> int:
         urls, n, seconds = args.sink
         asyncio.run(_sink(urls.split(","), int(n), float(seconds), args.codec))
         return 0
-    from flatcloud.errors import require_extra
+    from flatcloud.core.errors import require_extra
 
     require_extra("relay", "nats")
-    from flatcloud.server.publisher import LocalNatsServer
-    from flatcloud.server.scene import load_scene
+    from flatcloud.testing.nats import LocalNatsServer
+    from flatcloud.server.sim.scene import load_scene
 
     scene = load_scene(args.scene)
     relay_counts = [int(x) for x in args.relays.split(",")]

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from flatcloud.bench.sim import _print_table, scaled
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 
 def add_arguments(p) -> None:
@@ -58,7 +58,7 @@ def clustered(layout, share: float, rng):
     them where smoothed noise is highest (blobs, as clouds are), every voxel of those > 0, the rest 0."""
     import numpy as np
 
-    from flatcloud.client.renderer import BRICK
+    from flatcloud.client.skip import BRICK
 
     nx, ny, nz = layout.nx, layout.ny, layout.nz
     field = rng.random((nz, -(-ny // BRICK), -(-nx // BRICK)))
@@ -79,9 +79,11 @@ def run(args) -> int:
 
     from flatcloud.client.camera import Camera
     from flatcloud.client.lighting import LightSettings
-    from flatcloud.client.renderer import Renderer, SkipRule, create_headless_context
-    from flatcloud.server.pipeline import Pipeline
-    from flatcloud.server.scene import default_scene, load_scene
+    from flatcloud.client.gl_support import create_headless_context
+    from flatcloud.client.renderer import Renderer
+    from flatcloud.client.skip import SkipRule
+    from flatcloud.server.sim.pipeline import Pipeline
+    from flatcloud.server.sim.scene import default_scene, load_scene
 
     ctx = create_headless_context()
     device = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from flatcloud.bench.frame_time import timed_gl
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 
 def add_arguments(p) -> None:
@@ -49,19 +49,20 @@ def run(args) -> int:
 
     from flatcloud.client.gl_smoothing import GLSmoothing
     from flatcloud.client.lighting import LightSettings
-    from flatcloud.client.renderer import Renderer, create_headless_context
-    from flatcloud.errors import Failure
+    from flatcloud.client.gl_support import create_headless_context
+    from flatcloud.client.renderer import Renderer
+    from flatcloud.core.errors import Failure
     from flatcloud.proto import bitplanes
     from flatcloud.proto.smoothing import SmoothingHistory
-    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.sim.pipeline import Pipeline
     from flatcloud.client.cell_replica import CellReplica
     from flatcloud.client.gl_cell_replica import GLCellReplica, GLThread
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.cell_stream import settings_of
     from flatcloud.proto.delta import atlas_hash
-    from flatcloud.server.cell_encoder import CellEncoder
-    from flatcloud.server.scene import Effect, default_scene, load_scene
-    from flatcloud.server.service import step_rule
+    from flatcloud.server.encode.cell_encoder import CellEncoder
+    from flatcloud.server.sim.scene import Effect, default_scene, load_scene
+    from flatcloud.server.serve.core import step_rule
 
     ctx = create_headless_context()
     device = f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
@@ -80,7 +81,7 @@ def run(args) -> int:
         history = SmoothingHistory(smoothing, pipe.state().cld, pipe.tick)
         gls = GLSmoothing(ctx, layout, smoothing, bitplanes.pack(pipe.state().cld), pipe.tick)
         numpy_times, gl_times, readback_times, exact = [], [], [], True
-        summary = m.SceneSummary(layout, scene.tick_hz, tuple(sorted(e.value for e in scene.effects)), m.Light(), scene.seed,
+        summary = messages.SceneSummary(layout, scene.tick_hz, tuple(sorted(e.value for e in scene.effects)), messages.Light(), scene.seed,
                                  scene.source, settings_of(scene.smoothing, scene.wind))
         encoder = CellEncoder(scene.shape, layout.shape[0] * layout.shape[1] * layout.dtype.itemsize)
         gl_replica = GLCellReplica(layout, summary, GLThread(ctx))
@@ -99,14 +100,14 @@ def run(args) -> int:
             feed(want)
             for name, rep in replicas.items():
                 enc = encoder.frame_for(rep.tick if rep.valid else None)
-                frame = m.decode(enc.data) if enc is not None else None
-                if not isinstance(frame, (m.CellKeyframe, m.CellDelta)):
+                frame = messages.decode(enc.data) if enc is not None else None
+                if not isinstance(frame, (messages.CellKeyframe, messages.CellDelta)):
                     raise Failure(f"the cell encoder gave no cell frame for tick {pipe.tick}")
                 ctx.finish()
                 start = time.perf_counter()
                 applied = rep.apply(frame)
                 ctx.finish()
-                replica_times[name] += [time.perf_counter() - start] if timed and isinstance(frame, m.CellDelta) else []
+                replica_times[name] += [time.perf_counter() - start] if timed and isinstance(frame, messages.CellDelta) else []
                 exact &= applied.hash_ok
             start = time.perf_counter()
             history.push(plane, pipe.tick)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 DECODE_CASES = [((32, 256, 256), 0.002), ((32, 256, 256), 0.05), ((128, 256, 256), 0.01)]
 SMOOTHING_CASES = [((32, 64, 64), (1, 2, "box", 1)), ((32, 256, 256), (1, 3, "gaussian", 1)),

@@ -1,4 +1,4 @@
-"""``flatcloud bench signing``: what the origin's Ed25519 signatures cost per NATS message (server/signing.py).
+"""``flatcloud bench signing``: what the origin's Ed25519 signatures cost per NATS message (server/fanout/signing.py).
 
 The origin signs every message it publishes and each relay verifies every message it takes, in their event
 loops.  Measured here on messages of the sizes the stream carries (by default a cell delta of the sky, an
@@ -41,12 +41,12 @@ def _median_us(fn, batch: int, repeats: int) -> float:
 
 def run(args) -> int:
     from flatcloud.bench.sim import _print_table
-    from flatcloud.errors import require_extra
-    from flatcloud.files import atomic_write
+    from flatcloud.core.errors import require_extra
+    from flatcloud.core.files import atomic_write
 
     require_extra("relay", "cryptography")
-    from flatcloud.server.publisher import H_BASE, H_EPOCH, H_TICK, H_WEATHER
-    from flatcloud.server.signing import Signer, Verifier, write_key_pair
+    from flatcloud.server.fanout.nats_stream import H_BASE, H_EPOCH, H_TICK, H_WEATHER
+    from flatcloud.server.fanout.signing import Signer, Verifier, write_key_pair
 
     with tempfile.TemporaryDirectory(prefix="flatcloud-signing-") as tmp:
         key, pub = write_key_pair(tmp, "bench")

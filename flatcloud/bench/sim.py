@@ -9,16 +9,16 @@ until clouds exist, then measures in one run, side by side:
 * the tick with each effect switched off in turn (what that effect costs),
   alternated with the full tick from the same state;
 * the tick with each smoothing kernel variant (``--smoothing-variants``, see
-  :data:`flatcloud.server.smoothing.SMOOTHING_VARIANTS`), from the same state,
+  :data:`flatcloud.server.sim.smoothing.SMOOTHING_VARIANTS`), from the same state,
   alternated a few ticks at a time so the machine's load falls on each alike;
 * the same for the automaton's variants (``--automaton-variants``, see
-  :data:`flatcloud.server.automaton.AUTOMATON_VARIANTS`: one fused pass or a
+  :data:`flatcloud.server.sim.automaton.AUTOMATON_VARIANTS`: one fused pass or a
   kernel per effect);
 * the same for supply's threshold layouts (``--supply-variants``, see
-  :data:`flatcloud.server.automaton.SUPPLY_VARIANTS`: per-word profiles or
+  :data:`flatcloud.server.sim.automaton.SUPPLY_VARIANTS`: per-word profiles or
   full-grid per-cell tables);
 * the same for the draws' two forms (``--draws-variants``, see
-  :data:`flatcloud.server.automaton.DRAWS_VARIANTS`: uint16 vectors or a
+  :data:`flatcloud.server.sim.automaton.DRAWS_VARIANTS`: uint16 vectors or a
   cell at a time, the fallback where a compiler crashes on the vectors);
 * the device's buffer-copy bandwidth, and two floors it puts under a tick:
   the bytes the tick's kernels must read and write once (:func:`tick_traffic`,
@@ -45,14 +45,14 @@ import numpy as np
 import pyopencl as cl
 
 from flatcloud.commands.args import grid_label
-from flatcloud.files import atomic_write
-from flatcloud.server.automaton import (AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, DRAWS_VARIANT_ENV, DRAWS_VARIANTS,
+from flatcloud.core.files import atomic_write
+from flatcloud.server.sim.automaton import (AUTOMATON_VARIANT_ENV, AUTOMATON_VARIANTS, DRAWS_VARIANT_ENV, DRAWS_VARIANTS,
                                         SUPPLY_VARIANT_ENV, SUPPLY_VARIANTS)
-from flatcloud.server.opencl import default_runtime
-from flatcloud.server.pipeline import Pipeline
-from flatcloud.server.scene import Effect, Scene, load_scene
-from flatcloud.server.sim_twin import ReferenceSimulation
-from flatcloud.server.smoothing import SMOOTHING_VARIANT_ENV, SMOOTHING_VARIANTS
+from flatcloud.server.sim.opencl import default_runtime
+from flatcloud.server.sim.pipeline import Pipeline
+from flatcloud.server.sim.scene import Effect, Scene, load_scene
+from flatcloud.server.sim.twin import ReferenceSimulation
+from flatcloud.server.sim.smoothing import SMOOTHING_VARIANT_ENV, SMOOTHING_VARIANTS
 
 
 #: Stages whose device time is the automaton's, fused or not.

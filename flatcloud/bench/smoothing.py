@@ -21,7 +21,7 @@ from importlib import resources
 from pathlib import Path
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 
 def add_arguments(p) -> None:
@@ -41,11 +41,11 @@ def _median_ms(times: list[float]) -> float:
 def run(args) -> int:
     import numpy as np
 
-    from flatcloud.errors import Failure
+    from flatcloud.core.errors import Failure
     from flatcloud.proto import bitplanes
     from flatcloud.proto.smoothing import SmoothingHistory, quantise
-    from flatcloud.server.pipeline import Pipeline
-    from flatcloud.server.scene import Effect, default_scene, load_scene
+    from flatcloud.server.sim.pipeline import Pipeline
+    from flatcloud.server.sim.scene import Effect, default_scene, load_scene
 
     if args.scenes:
         scenes = [load_scene(path) for path in args.scenes]

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flatcloud.ports import ServerDidNotStart, wait_for_port_file
+from flatcloud.core.ports import ServerDidNotStart, wait_for_port_file
 
 
 def add_arguments(p) -> None:

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 SETTINGS = ("in-process, cold", "guarded, cold", "guarded, warm")
 
@@ -50,7 +50,7 @@ def _one_start(scene: str | None, guard: bool, caches: Path) -> float:
     done = subprocess.run([sys.executable, "-m", "flatcloud.bench.startup", scene or ""], capture_output=True, text=True,
                           env=env, timeout=1800)
     if done.returncode != 0:
-        from flatcloud.errors import Failure
+        from flatcloud.core.errors import Failure
 
         said = [ln for ln in done.stderr.splitlines() if ln.strip()]
         raise Failure(f"a timed start failed (exit {done.returncode}): {said[-1] if said else 'no output'}")
@@ -82,9 +82,9 @@ def run(args) -> int:
 
 
 def _timed_start(scene_path: str) -> float:
-    from flatcloud.server.opencl import Runtime
-    from flatcloud.server.pipeline import Pipeline
-    from flatcloud.server.scene import load_scene
+    from flatcloud.server.sim.opencl import Runtime
+    from flatcloud.server.sim.pipeline import Pipeline
+    from flatcloud.server.sim.scene import load_scene
 
     scene = load_scene(scene_path or None)
     start = time.perf_counter()

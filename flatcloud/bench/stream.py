@@ -28,16 +28,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 if TYPE_CHECKING:
-    from flatcloud.proto import messages as m
-    from flatcloud.server.encoder import Encoded
+    from flatcloud.proto import messages
+    from flatcloud.server.encode.ring import Encoded
 
 
 def add_arguments(p) -> None:
@@ -63,7 +63,7 @@ def argparse_hidden():
 
 def codec_table(scene, levels, warmup: int, ticks: int) -> list[dict]:
     from flatcloud.proto.delta import Compressor, apply_delta, atlas_bytes, decode_keyframe
-    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.sim.pipeline import Pipeline
 
     pipe = Pipeline(scene)
     pipe.step(warmup)
@@ -110,10 +110,11 @@ def codec_comparison(scene, warmup: int, ticks: int, level: int = 1) -> dict:
     from flatcloud.client.cell_replica import CellReplica
     from flatcloud.client.replica import AtlasReplica
     from flatcloud.proto.cells import shift_plane
-    from flatcloud.server.cell_encoder import CellEncoder
-    from flatcloud.server.encoder import DeltaEncoder
-    from flatcloud.server.pipeline import Pipeline
-    from flatcloud.server.service import WeatherService, step_rule
+    from flatcloud.server.encode.cell_encoder import CellEncoder
+    from flatcloud.server.encode.encoder import DeltaEncoder
+    from flatcloud.server.sim.pipeline import Pipeline
+    from flatcloud.server.serve.core import step_rule
+    from flatcloud.server.serve.service import WeatherService
 
     pipe = Pipeline(scene)
     pipe.step(warmup)
@@ -179,20 +180,20 @@ def _sent(enc: Encoded | None) -> bytes:
     return enc.data
 
 
-def _atlas_frame(enc: Encoded | None) -> m.Keyframe | m.Delta:
-    from flatcloud.proto import messages as m
+def _atlas_frame(enc: Encoded | None) -> messages.Keyframe | messages.Delta:
+    from flatcloud.proto import messages
 
-    msg = m.decode(_sent(enc))
-    if not isinstance(msg, (m.Keyframe, m.Delta)):
+    msg = messages.decode(_sent(enc))
+    if not isinstance(msg, (messages.Keyframe, messages.Delta)):
         raise RuntimeError(f"the atlas encoder made a {type(msg).__name__}")
     return msg
 
 
-def _cell_frame(enc: Encoded | None) -> m.CellKeyframe | m.CellDelta:
-    from flatcloud.proto import messages as m
+def _cell_frame(enc: Encoded | None) -> messages.CellKeyframe | messages.CellDelta:
+    from flatcloud.proto import messages
 
-    msg = m.decode(_sent(enc))
-    if not isinstance(msg, (m.CellKeyframe, m.CellDelta)):
+    msg = messages.decode(_sent(enc))
+    if not isinstance(msg, (messages.CellKeyframe, messages.CellDelta)):
         raise RuntimeError(f"the cell encoder made a {type(msg).__name__}")
     return msg
 
@@ -202,13 +203,13 @@ async def _sink(url: str, n: int, seconds: float, codec: str = "atlas") -> None:
     from websockets.asyncio.client import connect
 
     from flatcloud.proto import limits
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
 
     async def one(i):
         received = 0
         async with connect(url, compression=None, max_size=limits.MAX_FRAME_BYTES, ping_interval=None, open_timeout=30) as ws:
-            codecs = {"atlas": (m.Codec.ATLAS,), "cells": (m.Codec.CELLS,)}.get(codec, ())
-            await ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", f"sink{i}", codecs)))
+            codecs = {"atlas": (messages.Codec.ATLAS,), "cells": (messages.Codec.CELLS,)}.get(codec, ())
+            await ws.send(messages.encode(messages.Hello(messages.PROTOCOL_VERSION, "", f"sink{i}", codecs)))
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 try:
@@ -222,7 +223,7 @@ async def _sink(url: str, n: int, seconds: float, codec: str = "atlas") -> None:
 
 
 async def _measure_viewers(scene, n: int, seconds: float, codec: str = "atlas") -> dict:
-    from flatcloud.server.service import WeatherService
+    from flatcloud.server.serve.service import WeatherService
 
     async with WeatherService(scene, port=0, max_per_ip=max(16, n), max_viewers=max(256, n)) as svc:   # one address, n viewers
         sink = await asyncio.create_subprocess_exec(sys.executable, "-m", "flatcloud", "bench", "stream", "--sink", svc.url, str(n),
@@ -263,7 +264,7 @@ def run(args) -> int:
         url, n, seconds, codec = args.sink
         asyncio.run(_sink(url, int(n), float(seconds), codec))
         return 0
-    from flatcloud.server.scene import load_scene
+    from flatcloud.server.sim.scene import load_scene
 
     scenes = [load_scene(p) for p in args.scenes] if args.scenes else [load_scene(SKY), load_scene(None)]
     levels = [int(x) for x in args.levels.split(",")]

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from flatcloud.bench.sim import _print_table
-from flatcloud.files import atomic_write
+from flatcloud.core.files import atomic_write
 
 #: name: (nz, ny, nx, kernel, radius, frames, spread, planes) with planes "empty" or "random".
 CASES: dict[str, tuple[int, int, int, str, int, int, int, str]] = {
@@ -76,7 +76,7 @@ def measure(case: str, viewer: str = "python") -> dict[str, Any]:
             result = _chromium(viewer.removeprefix("page-"), scene, frames, Path(tmp))
             command = None
         else:
-            from flatcloud.errors import MissingExtra
+            from flatcloud.core.errors import MissingExtra
 
             node = shutil.which("node")
             if node is None:
@@ -87,7 +87,7 @@ def measure(case: str, viewer: str = "python") -> dict[str, Any]:
         if command is not None:
             done = subprocess.run(command, capture_output=True, text=True, timeout=1800)
             if done.returncode != 0:
-                from flatcloud.errors import Failure
+                from flatcloud.core.errors import Failure
 
                 said = [ln for ln in done.stderr.splitlines() if ln.strip()]
                 raise Failure(f"viewer-memory case {case!r} ({viewer}) failed (exit {done.returncode}): {said[-1] if said else 'no output'}")
@@ -104,7 +104,7 @@ def measure(case: str, viewer: str = "python") -> dict[str, Any]:
 
 
 def run(args) -> int:
-    from flatcloud.errors import BadInput
+    from flatcloud.core.errors import BadInput
 
     unknown = [c for c in args.cases if c not in CASES]
     if unknown:
@@ -133,9 +133,9 @@ def run(args) -> int:
 
 def _write_page_frames(path: Path, scene, frames: list[bytes]) -> Path:
     """What the page's probes read: u32-LE-length-prefixed Frames, a cell-codec Welcome of ``scene``, then ``frames``."""
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
 
-    welcome = m.encode(m.Welcome(scene, 1, "bench", m.PROTOCOL_VERSION, m.Codec.CELLS))
+    welcome = messages.encode(messages.Welcome(scene, 1, "bench", messages.PROTOCOL_VERSION, messages.Codec.CELLS))
     path.write_bytes(b"".join(len(f).to_bytes(4, "little") + f for f in (welcome, *frames)))
     return path
 
@@ -152,7 +152,7 @@ def _chromium(where: str, scene, frames: list[bytes], folder: Path) -> dict[str,
 
     import psutil
 
-    from flatcloud.errors import MissingExtra
+    from flatcloud.core.errors import MissingExtra
 
     chromium, node = shutil.which("chromium") or shutil.which("chromium-browser"), shutil.which("node")
     if chromium is None or node is None:
@@ -227,15 +227,15 @@ def _frames(case: str):
     import numpy as np
 
     from flatcloud.proto import bitplanes, cells
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
     from flatcloud.proto.atlas import AtlasLayout
     from flatcloud.proto.cell_stream import StepRule, history_from_keyframe
     from flatcloud.proto.delta import atlas_hash
 
     nz, ny, nx, kernel, radius, frames, spread, kind = CASES[case]
     layout = AtlasLayout(nx, ny, nz)
-    settings = m.CellSettings(radius, frames, kernel, spread)
-    scene = m.SceneSummary(layout, 20.0, ("smoothing",), cells=settings)
+    settings = messages.CellSettings(radius, frames, kernel, spread)
+    scene = messages.SceneSummary(layout, 20.0, ("smoothing",), cells=settings)
     rule = StepRule.of(settings, scene.effects, nz)
     shape = (nz, ny, nx)
     state = cells.SpreadState(3 * spread - 2, 3 * spread - 2, 3 * spread - 2, None) if spread > 1 else None
@@ -250,7 +250,7 @@ def _frames(case: str):
         payload = cells.CellCompressor().keyframe(planes, [[0] * nz] * (count - 1), nx, state)
         key = cells.CellKeyframe(tuple(planes), state)
         atlas = history_from_keyframe(rule, key, tick, nx).atlas(layout)
-        out.append(m.encode(m.CellKeyframe(tick, payload, atlas_hash(atlas))))
+        out.append(messages.encode(messages.CellKeyframe(tick, payload, atlas_hash(atlas))))
         del planes, key, atlas
     return scene, out
 
@@ -262,13 +262,13 @@ def _child(case: str, frames: Path) -> dict[str, Any]:
 
     from flatcloud.client.cell_replica import CellReplica
     from flatcloud.proto import limits, memory
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
 
     scene, (first, second) = pickle.loads(frames.read_bytes())
 
-    def keyframe(data: bytes) -> m.CellKeyframe:
-        msg = m.decode(data, limits.MAX_FRAME_BYTES)
-        assert isinstance(msg, m.CellKeyframe)
+    def keyframe(data: bytes) -> messages.CellKeyframe:
+        msg = messages.decode(data, limits.MAX_FRAME_BYTES)
+        assert isinstance(msg, messages.CellKeyframe)
         return msg
 
     gc.collect()

@@ -2,7 +2,7 @@
 
 Each ``flatcloud.commands.<name>`` module holds its command's flags
 (``add_arguments``), its printing and its ``run(args) -> int``.  The library
-modules they call raise :class:`flatcloud.errors.FlatcloudError` subclasses;
+modules they call raise :class:`flatcloud.core.errors.FlatcloudError` subclasses;
 :func:`main` prints the message and exits with the class's ``exit_code``
 (0 success, 1 failure, 2 bad input, 3 could not connect or refused by the
 server, 4 the server could not listen, 130 interrupted).
@@ -15,7 +15,7 @@ import logging
 import sys
 from importlib import import_module
 
-from flatcloud.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, FlatcloudError
+from flatcloud.core.errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, FlatcloudError
 
 #: (command, help) in the order ``flatcloud --help`` lists them; each is a module here.
 COMMANDS = (

@@ -53,7 +53,7 @@ def writable(path: str | None, what: str) -> None:
     import os
     from pathlib import Path
 
-    from flatcloud.errors import BadInput
+    from flatcloud.core.errors import BadInput
 
     if path is None:
         return
@@ -80,7 +80,7 @@ def directory(path: str | None, what: str) -> None:
     """Refuse a path that should be (or become) a directory but is a file."""
     from pathlib import Path
 
-    from flatcloud.errors import BadInput
+    from flatcloud.core.errors import BadInput
 
     if path is None:
         return
@@ -140,7 +140,7 @@ def server_urls(values) -> list[str]:
     before anything connects: BadInput names the first that is not one."""
     from urllib.parse import urlsplit
 
-    from flatcloud.errors import BadInput
+    from flatcloud.core.errors import BadInput
 
     urls = [u for arg in ([values] if isinstance(values, str) else values) for u in arg.split(",") if u]
     for u in urls:
@@ -154,3 +154,16 @@ def server_urls(values) -> list[str]:
         if not parts.hostname:
             raise BadInput(f"{u[:80]}: a server address names a host: ws://HOST:PORT")
     return urls
+
+
+def add_nats_arguments(p, required: bool) -> None:
+    """The NATS flags shared by ``serve`` and ``relay``."""
+    from flatcloud.server.fanout.nats_stream import DEFAULT_WEATHER
+
+    p.add_argument("--nats", required=required, metavar="URL",
+                   help="NATS server(s) with JetStream, nats://HOST:PORT[,nats://...]" + ("" if required else ": publish the stream there for relays"))
+    p.add_argument("--weather", default=DEFAULT_WEATHER, help=f"name of this weather's stream on NATS (default {DEFAULT_WEATHER})")
+    p.add_argument("--nats-creds", metavar="FILE", help="NATS credentials file (JWT + NKey seed; needs the nkeys package)")
+    p.add_argument("--nats-user", help="NATS user name (with --nats-password-file)")
+    p.add_argument("--nats-password-file", metavar="FILE", help="file holding the NATS password")
+    p.add_argument("--nats-token-file", metavar="FILE", help="file holding a NATS authentication token")

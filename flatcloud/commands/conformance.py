@@ -32,7 +32,7 @@ import time
 from importlib import resources
 from pathlib import Path
 
-from flatcloud.errors import EXIT_OK, BadInput, Failure
+from flatcloud.core.errors import EXIT_OK, BadInput, Failure
 
 #: Seconds a viewer may take to answer one frame.
 ANSWER_TIMEOUT_S = 30.0
@@ -87,26 +87,26 @@ class Viewer:
 
 def expected(msg) -> str:
     """The answer a correct viewer gives to ``msg`` (a vector or a live frame the server sent)."""
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
 
-    if isinstance(msg, m.Welcome):
+    if isinstance(msg, messages.Welcome):
         return "welcome"
-    if isinstance(msg, m.SceneUpdate):
+    if isinstance(msg, messages.SceneUpdate):
         return f"scene {msg.tick}"
-    if isinstance(msg, (m.CellKeyframe, m.CellDelta)):
+    if isinstance(msg, (messages.CellKeyframe, messages.CellDelta)):
         return f"{msg.tick} {msg.atlas_hash.hex()}"
     raise ValueError(f"{type(msg).__name__} is not a cell-codec viewer's frame")
 
 
 def vector_sequences() -> list[tuple[str, list[tuple[bytes, str]]]]:
     """(label, [(frame bytes, expected answer)]) for every stream, method, update and refusal of the vectors."""
-    from flatcloud.proto import messages as m
+    from flatcloud.proto import messages
 
     doc = json.loads(resources.files("flatcloud.proto").joinpath("vectors/frames.json").read_text())
     raw = {f["name"]: bytes.fromhex(f["hex"]) for f in doc["frames"]}
 
     def item(name: str) -> tuple[bytes, str]:
-        return raw[name], expected(m.decode(raw[name], len(raw[name]) + 1))
+        return raw[name], expected(messages.decode(raw[name], len(raw[name]) + 1))
     out = []
     for bits in doc["cells"]:
         out.append((f"{bits} stream", [item(n) for n in (f"welcome_cells_{bits}", f"cell_keyframe_{bits}",
@@ -132,8 +132,8 @@ def live_frames(ticks: int):
     """Every message a daemon started here sends a cell-codec viewer, as bytes, until ``ticks`` frames came."""
     from websockets.sync.client import connect
 
-    from flatcloud.ports import ServerDidNotStart, wait_for_port_file
-    from flatcloud.proto import messages as m
+    from flatcloud.core.ports import ServerDidNotStart, wait_for_port_file
+    from flatcloud.proto import messages
 
     with tempfile.TemporaryDirectory(prefix="flatcloud-conformance-") as tmp:
         port_file = Path(tmp) / "port"
@@ -149,21 +149,21 @@ def live_frames(ticks: int):
                 said = [ln for ln in log.read().splitlines() if ln.startswith("flatcloud: error:")]
                 raise Failure(f"the daemon did not start{': ' + said[-1] if said else ''}") from None
             with connect(f"ws://127.0.0.1:{port}", max_size=None, open_timeout=30) as ws:
-                ws.send(m.encode(m.Hello(m.PROTOCOL_VERSION, "", "conformance", (m.Codec.CELLS,))))
+                ws.send(messages.encode(messages.Hello(messages.PROTOCOL_VERSION, "", "conformance", (messages.Codec.CELLS,))))
                 frames = 0
                 deadline = time.monotonic() + 120
                 while frames < ticks and time.monotonic() < deadline:
                     data = ws.recv(timeout=30)
                     if isinstance(data, str):
                         raise Failure("the daemon sent a text message")
-                    msg = m.decode(data, len(data) + 1)
-                    if isinstance(msg, (m.Welcome, m.SceneUpdate, m.CellKeyframe, m.CellDelta)):
-                        frames += isinstance(msg, (m.CellKeyframe, m.CellDelta))
+                    msg = messages.decode(data, len(data) + 1)
+                    if isinstance(msg, (messages.Welcome, messages.SceneUpdate, messages.CellKeyframe, messages.CellDelta)):
+                        frames += isinstance(msg, (messages.CellKeyframe, messages.CellDelta))
                         yield data, expected(msg)
-                    elif isinstance(msg, m.Error):
+                    elif isinstance(msg, messages.Error):
                         raise Failure(f"the daemon closed the stream: {msg.code.name} {msg.message}")
         finally:
-            from flatcloud.ports import stop_process
+            from flatcloud.core.ports import stop_process
 
             stop_process(server)
             log.close()

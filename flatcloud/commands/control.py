@@ -6,7 +6,7 @@ import asyncio
 import json
 from pathlib import Path
 
-from flatcloud.errors import BadInput
+from flatcloud.core.errors import BadInput
 
 
 def add_arguments(p) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 
-from flatcloud.errors import EXIT_FAILURE, EXIT_OK, FlatcloudError
+from flatcloud.core.errors import EXIT_FAILURE, EXIT_OK, FlatcloudError
 
 
 def add_arguments(p) -> None:
@@ -24,8 +24,8 @@ def _line(label: str, text: str) -> None:
 
 
 def run(args) -> int:
-    from flatcloud import probes
-    from flatcloud.server.scene import load_scene
+    from flatcloud.core import probes
+    from flatcloud.server.sim.scene import load_scene
 
     scene = load_scene(args.scene)          # a bad scene is bad input before anything is probed
     cpu = probes.host_cpu()
@@ -46,7 +46,7 @@ def run(args) -> int:
 def _opencl(scene) -> bool:
     import pyopencl as cl
 
-    from flatcloud.server import opencl
+    from flatcloud.server.sim import opencl
 
     print("opencl")
     try:
@@ -72,8 +72,8 @@ def _opencl(scene) -> bool:
 
 
 def _programs(scene, rt) -> bool:
-    from flatcloud.server.automaton import draws_variants
-    from flatcloud.server.pipeline import Pipeline
+    from flatcloud.server.sim.automaton import draws_variants
+    from flatcloud.server.sim.pipeline import Pipeline
 
     print(f"programs of {scene.source} ({scene.nx}x{scene.ny}x{scene.nz}, effects {', '.join(e.value for e in scene.effects)})")
     try:
@@ -99,7 +99,7 @@ def _programs(scene, rt) -> bool:
 def _opengl() -> bool:
     print("opengl")
     try:
-        from flatcloud.client.renderer import create_headless_context
+        from flatcloud.client.gl_support import create_headless_context
     except ImportError as exc:
         _line("moderngl", f"not installed ({exc})")
         return False

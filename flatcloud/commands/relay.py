@@ -1,16 +1,16 @@
-"""``flatcloud relay --nats URL``: serve viewers the origin's stream from NATS JetStream (the relay is flatcloud.server.relay)."""
+"""``flatcloud relay --nats URL``: serve viewers the origin's stream from NATS JetStream (the relay is flatcloud.server.fanout.relay)."""
 
 from __future__ import annotations
 
 import asyncio
 
 from flatcloud.commands import args as a
-from flatcloud.errors import BadInput
+from flatcloud.core.errors import BadInput
 from flatcloud.proto import limits
 
 
 def add_arguments(p) -> None:
-    from flatcloud.server.publisher import add_nats_arguments
+    from flatcloud.commands.args import add_nats_arguments
 
     add_nats_arguments(p, required=True)
     p.add_argument("--nats-verify-key", metavar="FILE", help="the origin's Ed25519 public key (PEM): messages it did not sign are "
@@ -31,13 +31,13 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from flatcloud.errors import require_extra
+    from flatcloud.core.errors import require_extra
 
     require_extra("relay", "nats")
-    from flatcloud.server import daemon
-    from flatcloud.server.access import Tokens
-    from flatcloud.server.publisher import NatsOptions, check_weather
-    from flatcloud.server.relay import run_relay
+    from flatcloud.server.serve import daemon
+    from flatcloud.server.serve.access import Tokens
+    from flatcloud.server.fanout.nats_stream import NatsOptions, check_weather
+    from flatcloud.server.fanout.relay_ops import run_relay
 
     if args.log_format == "json":
         daemon.use_json_logs()
@@ -50,7 +50,7 @@ def run(args) -> int:
     verifier = None
     if args.nats_verify_key:
         require_extra("relay", "cryptography")
-        from flatcloud.server.signing import Verifier
+        from flatcloud.server.fanout.signing import Verifier
 
         verifier = Verifier(args.nats_verify_key)
     return asyncio.run(run_relay(opts, weather, host=args.host, port=args.port, tokens=tokens, max_viewers=args.max_viewers,

@@ -5,7 +5,7 @@ only the changed tiles are uploaded), a scene file (``.toml``: simulated here
 for ``--ticks`` ticks, then one tick per further frame) or a state file
 (``.npz`` from ``sim``/``watch``: its atlas).  PNG/TIFF frames are sRGB
 8-bit; EXR frames are linear float RGBA (alpha = cloud coverage).  The
-sources are in :mod:`flatcloud.frames`, the renderer in
+sources are in :mod:`flatcloud.commands.frames`, the renderer in
 :mod:`flatcloud.client.renderer`.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 from flatcloud.client.lighting import DEFAULT_SKY
 from flatcloud.commands import args as a
 from flatcloud.commands.watch import add_codec_argument, codecs_of
-from flatcloud.errors import BadInput
+from flatcloud.core.errors import BadInput
 
 #: The sky behind the cloud; in the ms mode also the light it gets from the sky (client/lighting.py).
 DEFAULT_BACKGROUND = DEFAULT_SKY
@@ -130,7 +130,7 @@ def background_from(args) -> tuple[float, ...]:
 
 
 def frame_paths(out: str, frames: int) -> list[Path]:
-    from flatcloud.files import check_image_path
+    from flatcloud.core.files import check_image_path
 
     path = check_image_path(out)
     paths = [path] if frames == 1 else [path.with_name(f"{path.stem}_{i:04d}{path.suffix}") for i in range(frames)]
@@ -140,16 +140,17 @@ def frame_paths(out: str, frames: int) -> list[Path]:
 
 
 def run(args) -> int:
-    from flatcloud import frames as sources
+    from flatcloud.commands import frames as sources
     from flatcloud.client.camera import Camera
     from flatcloud.client.images import save_frame, save_lit
     from flatcloud.client.lighting import major_axis
-    from flatcloud.client.render_twin import opacity
-    from flatcloud.client.renderer import Renderer, check_view, create_headless_context
+    from flatcloud.client.reference.render_twin import opacity
+    from flatcloud.client.gl_support import check_view, create_headless_context
+    from flatcloud.client.renderer import Renderer
 
     settings = settings_from(args)
     if args.path_trace:
-        from flatcloud.errors import require_extra
+        from flatcloud.core.errors import require_extra
 
         require_extra("pathtrace", "mitsuba")
     size = _size(args.size)
@@ -193,7 +194,7 @@ def run(args) -> int:
             else:
                 renderer.update_tiles(atlas, tiles)
             if args.path_trace:
-                from flatcloud.client import pathtrace
+                from flatcloud.client.reference import pathtrace
 
                 density = layout.unpack(atlas).astype(np.float64) / layout.max_value
                 image = pathtrace.render(density, camera, size, settings, background, spp=args.path_trace)
@@ -205,7 +206,7 @@ def run(args) -> int:
         frames.close()          # a stream source ends its connection and event loop here
     if args.lit_out:
         if settings.mode == "ms":          # the light at each voxel with an isotropic phase, the octaves summed
-            from flatcloud.client.render_twin import combined
+            from flatcloud.client.reference.render_twin import combined
 
             lit = combined(renderer.lit_volume(), renderer.octave_volume(), settings)
         elif settings.lit:

@@ -1,11 +1,11 @@
-"""``flatcloud serve``: the headless weather daemon (flags and checks; the daemon is flatcloud.server.daemon)."""
+"""``flatcloud serve``: the headless weather daemon (flags and checks; the daemon is flatcloud.server.serve.daemon)."""
 
 from __future__ import annotations
 
 import asyncio
 
 from flatcloud.commands import args as a
-from flatcloud.errors import BadInput
+from flatcloud.core.errors import BadInput
 from flatcloud.proto import limits
 
 
@@ -41,21 +41,22 @@ def add_arguments(p) -> None:
                    help="hold the first tick until K viewers are streaming (default 0: tick at once)")
     p.add_argument("--wait-timeout", type=a.real(0, 3600, lo_open=True), default=30.0, metavar="SECONDS",
                    help="with --wait-viewers: start ticking anyway after this long (default 30)")
-    from flatcloud.server.publisher import DEFAULT_KEYFRAME_EVERY, DEFAULT_RETENTION_S, add_nats_arguments
+    from flatcloud.server.fanout.publisher import DEFAULT_KEYFRAME_EVERY, DEFAULT_RETENTION_S
+    from flatcloud.commands.args import add_nats_arguments
 
     add_nats_arguments(p, required=False)
     p.add_argument("--nats-keyframe-every", type=a.integer(1, 100_000), default=DEFAULT_KEYFRAME_EVERY,
                    help=f"--nats: publish a keyframe (the relays' joiners start there) every N ticks (default {DEFAULT_KEYFRAME_EVERY})")
     p.add_argument("--nats-signing-key", metavar="FILE", help="--nats: Ed25519 private key (PEM, mode 600) the origin signs every "
-                   "message with; relays given its public key accept nothing else (server/signing.py)")
+                   "message with; relays given its public key accept nothing else (server/fanout/signing.py)")
     p.add_argument("--nats-retention", type=a.real(1, 86400), default=DEFAULT_RETENTION_S,
                    help=f"--nats: seconds the stream keeps frames (default {DEFAULT_RETENTION_S:g})")
 
 
 def run(args) -> int:
-    from flatcloud.server import daemon
-    from flatcloud.server.access import Tokens
-    from flatcloud.server.scene import load_scene
+    from flatcloud.server.serve import daemon
+    from flatcloud.server.serve.access import Tokens
+    from flatcloud.server.sim.scene import load_scene
 
     if args.log_format == "json":
         daemon.use_json_logs()
@@ -65,7 +66,7 @@ def run(args) -> int:
     a.directory(args.checkpoint, "--checkpoint")
     checkpoint_key = None
     if args.checkpoint_key:
-        from flatcloud.server.checkpoint import load_key
+        from flatcloud.server.serve.checkpoint import load_key
 
         if not args.checkpoint:
             raise BadInput("--checkpoint-key goes with --checkpoint DIR")
@@ -80,10 +81,11 @@ def run(args) -> int:
     context = daemon.tls_context(args.tls_cert, args.tls_key) if args.tls_cert else None
     publisher = None
     if args.nats:
-        from flatcloud.errors import require_extra
+        from flatcloud.core.errors import require_extra
 
         require_extra("relay", "nats")
-        from flatcloud.server.publisher import FramePublisher, NatsOptions, check_weather
+        from flatcloud.server.fanout.publisher import FramePublisher
+        from flatcloud.server.fanout.nats_stream import NatsOptions, check_weather
 
         opts, weather = NatsOptions.from_args(args), check_weather(args.weather)
         if args.nats_keyframe_every / scene.tick_hz >= args.nats_retention:
@@ -93,7 +95,7 @@ def run(args) -> int:
         signer = None
         if args.nats_signing_key:
             require_extra("relay", "cryptography")
-            from flatcloud.server.signing import Signer
+            from flatcloud.server.fanout.signing import Signer
 
             signer = Signer(args.nats_signing_key)
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from flatcloud.commands import args as a
-from flatcloud.errors import EXIT_OK, BadInput
+from flatcloud.core.errors import EXIT_OK, BadInput
 
 #: Runs at least this long show a progress bar (on a terminal).
 PROGRESS_MIN_TICKS = 50
@@ -30,9 +30,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from flatcloud.files import check_image_path, write_image
-    from flatcloud.server.scene import load_scene
-    from flatcloud.server.state import load_state, save_state
+    from flatcloud.core.files import check_image_path, write_image
+    from flatcloud.server.sim.scene import load_scene
+    from flatcloud.server.sim.state import load_state, save_state
 
     # Everything the user gave is checked before the simulation starts.
     if args.init and args.resume:
@@ -49,14 +49,14 @@ def run(args) -> int:
     scene = load_scene(args.scene)
     resumed = writer = key = None
     if args.checkpoint_key:
-        from flatcloud.server.checkpoint import load_key
+        from flatcloud.server.serve.checkpoint import load_key
 
         if not (args.checkpoint or args.resume):
             raise BadInput("--checkpoint-key goes with --checkpoint or --resume")
         key = load_key(args.checkpoint_key, args.checkpoint or args.resume)
     resume_key = key
     if args.resume_key:
-        from flatcloud.server.checkpoint import load_key
+        from flatcloud.server.serve.checkpoint import load_key
 
         if not args.resume:
             raise BadInput("--resume-key goes with --resume DIR")
@@ -66,11 +66,11 @@ def run(args) -> int:
         raise BadInput(f"{args.checkpoint}: --resume-key differs from --checkpoint-key, and one directory holds checkpoints of one "
                        "key; write the rekeyed run to a new directory (--checkpoint NEWDIR)")
     if args.checkpoint:
-        from flatcloud.server.checkpoint import CheckpointWriter
+        from flatcloud.server.serve.checkpoint_writer import CheckpointWriter
 
         writer = CheckpointWriter(args.checkpoint, key)     # locked until exit: one writer per directory
     if args.resume:
-        from flatcloud.server.checkpoint import resume_point
+        from flatcloud.server.serve.checkpoint import resume_point
 
         hint = "or simulate without --resume to start over"
         resumed = writer.resume_point(scene, args.scene is not None, hint=hint) if writer is not None and same_dir \
@@ -84,14 +84,14 @@ def run(args) -> int:
 
     sim: Any            # a Pipeline or the ReferenceSimulation: the same step/atlas/state/density
     if args.backend == "opencl":
-        from flatcloud.server.pipeline import Pipeline
+        from flatcloud.server.sim.pipeline import Pipeline
 
         sim = Pipeline(scene, state)
         if resumed is not None:
             sim.restore(resumed.snapshot)
             print(f"resumed from {resumed.path} at tick {resumed.tick}")
     else:
-        from flatcloud.server.sim_twin import ReferenceSimulation
+        from flatcloud.server.sim.twin import ReferenceSimulation
 
         sim = ReferenceSimulation(scene, state)
     from tqdm import tqdm

@@ -19,9 +19,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from flatcloud.client.renderer import check_view
+    from flatcloud.client.gl_support import check_view
     from flatcloud.client.window import run_window
-    from flatcloud.files import check_image_path
+    from flatcloud.core.files import check_image_path
 
     a.server_urls(args.url)
     settings, size, background = settings_from(args), _size(args.size), background_from(args)

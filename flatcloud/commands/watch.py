@@ -19,7 +19,7 @@ from collections.abc import AsyncGenerator
 from typing import cast
 
 from flatcloud.commands import args as a
-from flatcloud.errors import BadInput, Failure
+from flatcloud.core.errors import BadInput, Failure
 
 
 def add_codec_argument(p) -> None:

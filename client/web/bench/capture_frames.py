@@ -18,10 +18,10 @@ from websockets.asyncio.client import connect
 from flatcloud.client.cell_replica import max_frame_bytes as cell_max_frame
 from flatcloud.proto import limits
 from flatcloud.proto.delta import atlas_bytes
-from flatcloud.proto import messages as m
+from flatcloud.proto import messages
 from flatcloud.proto.session import Closed, ViewerSession, Violation
 
-CODECS = {"atlas": m.Codec.ATLAS, "cells": m.Codec.CELLS}
+CODECS = {"atlas": messages.Codec.ATLAS, "cells": messages.Codec.CELLS}
 
 
 async def capture(url: str, token: str, deltas: int, codec: str) -> list[bytes]:
@@ -33,13 +33,13 @@ async def capture(url: str, token: str, deltas: int, codec: str) -> list[bytes]:
         async for message in ws:
             data = message if isinstance(message, bytes) else b""      # text is not the protocol: the session says so
             for event in session.receive(data):
-                if isinstance(event, m.Welcome):
+                if isinstance(event, messages.Welcome):
                     frames.append(data)
                     lay = event.scene.layout          # as client/session.py: the frames this atlas may need
                     session.max_frame = max(limits.max_frame_bytes(atlas_bytes(lay)), cell_max_frame((lay.nz, lay.ny, lay.nx)))
-                elif isinstance(event, (m.Keyframe, m.CellKeyframe)) and len(frames) == 1:
+                elif isinstance(event, (messages.Keyframe, messages.CellKeyframe)) and len(frames) == 1:
                     frames.append(data)
-                elif isinstance(event, (m.Delta, m.CellDelta, m.SceneUpdate)) and len(frames) > 1:
+                elif isinstance(event, (messages.Delta, messages.CellDelta, messages.SceneUpdate)) and len(frames) > 1:
                     frames.append(data)
                 elif isinstance(event, (Closed, Violation)):
                     raise SystemExit(f"capture: the server closed the stream: {event.code.name}: {event.message}")

@@ -3,16 +3,16 @@
 // * Density atlas: one float texture, tiles uploaded as deltas change them.
 // * Light pass (Algorithm 1): the light buffer (transmittance, filled with 1) and, per
 //   slice from the light on, the gather (src/glsl/light_gather_rtt.glsl: one point per
-//   voxel onto its texel of the lit atlas), then DrawSlice (kernels/light_draw_slice.glsl,
+//   voxel onto its texel of the lit atlas), then DrawSlice (kernels/glsl/light_draw_slice.glsl,
 //   the moderngl renderer's own shader) blending ZERO, ONE_MINUS_SRC_ALPHA into the buffer.
-// * View pass (kernels/view_pass.glsl, again the same shader): the object-aligned stack most
+// * View pass (kernels/glsl/view_pass.glsl, again the same shader): the object-aligned stack most
 //   aligned with the view, back to front, opacity corrected for the spacing, clipped at the
 //   near plane by the projection; then the image over the sky colour, sRGB (present.glsl).
 // * Skipping what is empty (src/skip.js, as client/renderer.py skip_empty): per-brick occupancy
 //   kept for the uploaded tiles; both passes leave out what contributes exactly nothing.
-import flat3d from '../../../kernels/flat3d.glsl';
-import viewPass from '../../../kernels/view_pass.glsl';
-import drawSlice from '../../../kernels/light_draw_slice.glsl';
+import flat3d from '../../../kernels/glsl/flat3d.glsl';
+import viewPass from '../../../kernels/glsl/view_pass.glsl';
+import drawSlice from '../../../kernels/glsl/light_draw_slice.glsl';
 import gatherRtt from './glsl/light_gather_rtt.glsl';
 import present from './glsl/present.glsl';
 import { lightGeometry, majorAxis, scaleFactor } from './camera.js';

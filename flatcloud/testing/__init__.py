@@ -1,0 +1,1 @@
+"""Helpers for tests and benchmarks that start real components: a local nats-server, for ours and for users' tests."""
