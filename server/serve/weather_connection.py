@@ -2,8 +2,8 @@
 
 The handshake, budgets and receive loop are :class:`~flatcloud.server.serve.connection.ViewerConnection`'s (its
 docstring is the theory of operation); this module adds what only the origin does: the sender that asks the
-encoder of the viewer's codec for the frame from its baseline, and weather changes under the admin tokens.
-It knows the service only as the :class:`Weather` protocol, so it imports no service.
+serving core (:mod:`flatcloud.server.serve.core`) for the viewer's next frames, and weather changes under the admin
+tokens.  It knows the service only as the :class:`Origin` protocol, so it imports no service.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from flatcloud.server.serve.core import Send
 log = logging.getLogger("flatcloud.server")
 
 
-class Weather(FrameSource, Protocol):
+class Origin(FrameSource, Protocol):
     """What the origin's connections ask of its WeatherService beyond any frame source."""
 
     @property
@@ -43,18 +43,18 @@ class Weather(FrameSource, Protocol):
 class WeatherConnection(ViewerConnection):
     """One viewer of the origin's own weather."""
 
-    def __init__(self, service: Weather, ws, ip: str) -> None:
+    def __init__(self, service: Origin, ws, ip: str) -> None:
         super().__init__(service, ws, ip)
-        self.weather = service
+        self.origin = service
 
     async def _welcomed(self, viewer: Viewer) -> None:
-        svc = self.weather
+        svc = self.origin
         if viewer.codec is messages.Codec.CELLS and svc.cells is not None and svc.cells.newest is None:
             await asyncio.to_thread(svc.prime_cells)       # the first cell-codec viewer: the encoder starts now
 
     async def _send_loop(self) -> None:
         """The sender task: the only writer to the socket once the viewer is welcomed."""
-        svc, viewer = self.weather, self.viewer
+        svc, viewer = self.origin, self.viewer
         assert viewer is not None, "the sender starts once the viewer is welcomed"
         cells = viewer.codec is messages.Codec.CELLS
         session = viewer.session
@@ -79,7 +79,7 @@ class WeatherConnection(ViewerConnection):
 
     def _weather_change(self, req: messages.WeatherChange) -> messages.ChangeResult:
         """A WeatherChange from the protocol: admin token first, then the same table as the API (``changes.py``)."""
-        svc, viewer = self.weather, self.viewer
+        svc, viewer = self.origin, self.viewer
         assert viewer is not None, "changes are read once the viewer is welcomed"
 
         def refuse(why: str) -> messages.ChangeResult:
