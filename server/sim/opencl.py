@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import re
 import warnings
 from dataclasses import dataclass, field
 from importlib import resources
@@ -55,9 +56,24 @@ def kernel_dir() -> Path:
     return Path(str(resources.files("flatcloud.kernels").joinpath("cl", "flatcloud.h"))).parent
 
 
+_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.MULTILINE)
+
+
 @functools.cache
 def kernel_source(name: str) -> str:
-    return (kernel_dir() / name).read_text()
+    """Program ``name`` of kernels/cl with its ``#include "..."`` headers written in (``#line`` keeps the compiler's
+    file and line numbers right).  So a build is a function of its source and its options alone: no ``-I`` path in
+    the options, no header read from disk at build time, and the build guard's verdicts and PoCL's kernel cache
+    keyed on what is compiled, wherever the package is installed."""
+    text = (kernel_dir() / name).read_text()
+
+    def include(match: re.Match) -> str:
+        header = match.group(1)
+        if header == name or "/" in header:
+            raise ValueError(f"kernels/cl/{name}: #include \"{header}\" (a header of kernels/cl, once)")
+        line = text.count("\n", 0, match.start()) + 2
+        return f'#line 1 "{header}"\n{kernel_source(header)}\n#line {line} "{name}"'
+    return _INCLUDE.sub(include, text)
 
 
 def _llvm_rank(version: str) -> tuple[int, ...]:
@@ -185,7 +201,7 @@ class Runtime:
         return f"{d.platform.name.strip()} / {d.name.strip()}"
 
     def _options(self, defines: dict[str, object]) -> list[str]:
-        return [*(f"-D{k}={v}" for k, v in sorted(defines.items())), "-I", str(kernel_dir())]
+        return [f"-D{k}={v}" for k, v in sorted(defines.items())]
 
     def build(self, filename: str, variants: list[tuple[str, dict[str, object]]], launches: dict | None = None,
               probe_bytes: int = 1 << 16) -> tuple[str, dict[str, cl.Kernel]]:
@@ -203,8 +219,7 @@ class Runtime:
             key = (filename, tuple(options))
             probed = self._probed.setdefault(key, set())
             if build_guard.guard_enabled() and (key not in self._programs or not set(launches) <= probed):
-                verdict = build_guard.probe(self.device, filename, kernel_source(filename), options, launches, probe_bytes,
-                                            includes=kernel_source("flatcloud.h"))    # a header edit is a new build
+                verdict = build_guard.probe(self.device, filename, kernel_source(filename), options, launches, probe_bytes)
                 if not verdict.ok:
                     failures.append(f"{filename}{f' ({variant})' if variant else ''}: {verdict.detail}")
                     continue

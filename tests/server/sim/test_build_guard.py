@@ -278,3 +278,28 @@ def test_with_the_guard_off_a_refused_build_is_still_one_line(fresh, monkeypatch
     with pytest.raises(DeviceUnusable) as err:
         rt.kernels("automaton.cl", broken, {"wind": (1, 2, 2)})
     assert "\n" not in str(err.value) and "cannot build automaton.cl" in str(err.value) and "the build failed" in str(err.value)
+
+
+def test_a_program_is_built_from_its_own_text_so_no_header_path_can_go_missing(tmp_path, monkeypatch):
+    """The header is written into each program (``#line`` keeps file and line numbers): the options carry no ``-I``
+    path, so a verdict or a PoCL cache entry depends on what is compiled, not on where the package lies, and a
+    header deleted or moved after start cannot turn a good build into a cached "file not found"."""
+    from flatcloud.server.sim import opencl
+
+    for name in ("automaton.cl", "smoothing.cl"):
+        text = opencl.kernel_source(name)
+        assert "#include" not in text and '#line 1 "flatcloud.h"' in text
+        after = text.split('#line 1 "flatcloud.h"', 1)[1]
+        assert f'"{name}"' in after.split("\n#line ", 1)[1].split("\n", 1)[0]       # back to the program's own lines
+    rt = Runtime.__new__(Runtime)
+    assert rt._options({"NX": 5, "FUSED": 1}) == ["-DFUSED=1", "-DNX=5"]
+    bad = tmp_path / "cl"
+    bad.mkdir()
+    (bad / "loop.cl").write_text('#include "loop.cl"\n')
+    monkeypatch.setattr(opencl, "kernel_dir", lambda: bad)
+    opencl.kernel_source.cache_clear()
+    try:
+        with pytest.raises(ValueError, match='#include "loop.cl"'):
+            opencl.kernel_source("loop.cl")
+    finally:
+        opencl.kernel_source.cache_clear()
