@@ -31,7 +31,7 @@ from flatcloud.proto import messages
 from flatcloud.proto.cell_stream import StepRule, keyframe_window
 from flatcloud.proto.cells import CellCompressor, Method, shift_plane
 from flatcloud.server.encode.encoder import RING_BYTES
-from flatcloud.server.encode.ring import Encoded, EncoderStats, TickRing
+from flatcloud.server.encode.ring import Encoded, RingEncoder
 
 #: Restart tick used when the last smoothing restart is unknown (after a resume): "long ago".
 UNKNOWN_RESTART = -(1 << 62)
@@ -48,7 +48,7 @@ class _Tick:
     sent_at_us: int
 
 
-class CellEncoder:
+class CellEncoder(RingEncoder[_Tick]):
     """Thread-safe: the tick thread pushes, viewer tasks ask for frames."""
 
     def __init__(self, shape: tuple[int, int, int], raw_bytes: int, level: int = 1, window: int = 0) -> None:
@@ -58,7 +58,7 @@ class CellEncoder:
         plane_bytes = bitplanes.plane_bytes(self.shape)
         # deltas of up to MAX_CELL_STEPS steps while the planes fit RING_BYTES, and always the keyframe's window
         self._base_capacity = max(2, window + 1, min(messages.MAX_CELL_STEPS + 1, RING_BYTES // plane_bytes))
-        self._ring: TickRing[_Tick] = TickRing(self._base_capacity)
+        super().__init__(self._base_capacity)
         self._rule: StepRule | None = None
         self._restart = UNKNOWN_RESTART
         # Two compressors: a zstd compressor must never be used by two threads at once (python-zstandard's objects
@@ -66,17 +66,6 @@ class CellEncoder:
         # tick thread; pushes are serialised by the service), frame_for() its keyframes under ``_lock`` (any thread).
         self._step_compressor = CellCompressor(level)
         self._frame_compressor = CellCompressor(level)
-        self._lock = self._ring.lock
-        self.stats = EncoderStats()
-
-    @property
-    def capacity(self) -> int:
-        return self._ring.capacity
-
-    @property
-    def newest(self) -> int | None:
-        with self._lock:
-            return self._ring.newest
 
     def push(self, tick: int, plane: np.ndarray, shifts, rule: StepRule, restart_tick: int | None, digest: bytes,
              sent_at_us: int | None = None) -> None:

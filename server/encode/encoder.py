@@ -19,31 +19,19 @@ import numpy as np
 from flatcloud.proto import messages
 from flatcloud.proto.atlas import AtlasLayout
 from flatcloud.proto.delta import Compressor, atlas_bytes, atlas_hash
-from flatcloud.server.encode.ring import Encoded, EncoderStats, TickRing
+from flatcloud.server.encode.ring import Encoded, RingEncoder
 
 RING_TICKS = 64
 RING_BYTES = 256 << 20
 
 
-class DeltaEncoder:
-    """Thread-safe: the tick thread pushes, viewer tasks ask for frames."""
+class DeltaEncoder(RingEncoder[tuple[np.ndarray, bytes, int]]):
+    """Thread-safe: the tick thread pushes, viewer tasks ask for frames.  Its ring: tick -> (atlas, hash, sent_at_us)."""
 
     def __init__(self, layout: AtlasLayout, level: int = 1) -> None:
+        super().__init__(max(2, min(RING_TICKS, RING_BYTES // atlas_bytes(layout))))
         self.layout = layout
-        #: tick -> (atlas, hash, sent_at_us)
-        self._ring: TickRing[tuple[np.ndarray, bytes, int]] = TickRing(max(2, min(RING_TICKS, RING_BYTES // atlas_bytes(layout))))
         self._compressor = Compressor(level)
-        self._lock = self._ring.lock
-        self.stats = EncoderStats()
-
-    @property
-    def capacity(self) -> int:
-        return self._ring.capacity
-
-    @property
-    def newest(self) -> int | None:
-        with self._lock:
-            return self._ring.newest
 
     def atlas(self, tick: int) -> np.ndarray | None:
         with self._lock:

@@ -81,3 +81,21 @@ class TickRing(Generic[T]):
             if hit is not None:
                 self.frames[base] = hit
         return hit
+
+
+class RingEncoder(Generic[T]):
+    """What both encoders share: their :class:`TickRing` (its lock is theirs), their counters, the newest tick."""
+
+    def __init__(self, capacity: int) -> None:
+        self._ring: TickRing[T] = TickRing(capacity)
+        self._lock = self._ring.lock
+        self.stats = EncoderStats()
+
+    @property
+    def capacity(self) -> int:
+        return self._ring.capacity
+
+    @property
+    def newest(self) -> int | None:
+        with self._lock:
+            return self._ring.newest
