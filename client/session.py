@@ -15,7 +15,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 
 import websockets
@@ -80,7 +80,7 @@ class StreamViewer:
     connection fails over to the next at once; only after a whole round of failures does it back off."""
 
     def __init__(self, url: str | Sequence[str], name: str = "viewer", token: str = "", reconnect: bool = True,
-                 codecs: tuple[messages.Codec, ...] = DEFAULT_CODECS) -> None:
+                 codecs: tuple[messages.Codec, ...] = DEFAULT_CODECS, tap: Callable[[bytes, int], None] | None = None) -> None:
         self.urls = [u.strip() for u in url.split(",") if u.strip()] if isinstance(url, str) else list(url)   # "ws://a,ws://b" too
         if not self.urls:
             raise ValueError("StreamViewer needs at least one server URL")
@@ -92,6 +92,9 @@ class StreamViewer:
         self.scene: messages.SceneSummary | None = None
         self.resyncs = 0
         self.reconnects = 0
+        #: called with every binary message the server sends and its arrival (ns), before it is read (a recorder)
+        self.tap = tap
+        self._session: ViewerSession | None = None
 
     async def updates(self) -> AsyncIterator[Update]:
         backoff = BACKOFF_FIRST_S
@@ -123,7 +126,7 @@ class StreamViewer:
             self.reconnects += 1
 
     async def _one_connection(self) -> AsyncIterator[Update]:
-        session = ViewerSession(self.token, self.name, codecs=self.codecs)
+        session = self._session = ViewerSession(self.token, self.name, codecs=self.codecs)
         # The Welcome and the first keyframe can arrive in one read, before the
         # limit can be tightened, so the connection starts at the protocol-wide
         # bound and narrows to this atlas's worst-case keyframe once welcomed.
@@ -136,6 +139,8 @@ class StreamViewer:
                     session.close_with(messages.ErrorCode.BAD_FRAME, "text messages are not part of the protocol")
                     events = []
                 else:
+                    if self.tap is not None:
+                        self.tap(data, time.time_ns())
                     events = session.receive(data)
                 received_at = time.time()
                 for event in events:
@@ -163,6 +168,11 @@ class StreamViewer:
                 if session.closed:
                     await ws.close()
                     return
+
+    def request_keyframe(self, reason: str) -> None:
+        """Ask the server for a keyframe of the newest tick (sent with the next message out; the budget is one a second)."""
+        if self._session is not None and not self._session.closed:
+            self._session.request_keyframe(reason)
 
     @property
     def codec(self) -> str:

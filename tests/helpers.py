@@ -228,3 +228,16 @@ def blob(shape=(8, 10, 12), bits=16):
     d = np.clip(1.2 - ((x - nx / 2) ** 2 / (nx / 3) ** 2 + (y - ny / 2) ** 2 / (ny / 3) ** 2 + (z - nz / 2) ** 2 / (nz / 3) ** 2), 0, 1)
     top = (1 << bits) - 1
     return np.rint(d * top) / top
+
+
+# -- recordings ---------------------------------------------------------------------
+
+def record_live(path, scene, ticks: int, keyframe_every: int = 20, codecs=(messages.Codec.CELLS, messages.Codec.ATLAS)):
+    """Record ``ticks`` ticks of a live service of ``scene`` to ``path`` (flatcloud/recording); returns the run's figures."""
+    from flatcloud.recording.recorder import record
+    from flatcloud.server.serve.service import WeatherService
+
+    async def main():
+        async with WeatherService(scene, port=0) as svc:
+            return await record(svc.url, path, ticks=ticks, keyframe_every=keyframe_every, codecs=codecs)
+    return asyncio.run(main())

@@ -22,6 +22,8 @@ COMMANDS = (
     ("sim", "run the simulation offline and write its state and atlas"),
     ("serve", "run the weather daemon: simulate and stream to viewers over WebSocket"),
     ("relay", "serve viewers an origin's stream from NATS JetStream (fan-out past one machine)"),
+    ("record", "write the stream a viewer receives to a recording (MCAP)"),
+    ("replay", "serve a recording as a daemon, no OpenCL (the same protocol as serve)"),
     ("watch", "headless viewer: print what a server streams, optionally save the replica"),
     ("render", "headless frames (PNG/EXR) of a server's stream, a scene or a state file"),
     ("view", "interactive window on a server's weather (needs a display)"),

@@ -167,3 +167,38 @@ def add_nats_arguments(p, required: bool) -> None:
     p.add_argument("--nats-user", help="NATS user name (with --nats-password-file)")
     p.add_argument("--nats-password-file", metavar="FILE", help="file holding the NATS password")
     p.add_argument("--nats-token-file", metavar="FILE", help="file holding a NATS authentication token")
+
+
+def add_viewer_server_arguments(p, default_port: int) -> None:
+    """The flags of a server of viewers that simulates nothing (``relay``, ``replay``): where it listens, who may watch,
+    TLS, the operations endpoints, logs and the port file."""
+    from flatcloud.proto import limits
+
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=port, default=default_port, help=f"port for viewers (default {default_port}; 0 picks a free one and logs it)")
+    p.add_argument("--max-viewers", type=integer(1, 1 << 20), default=limits.MAX_VIEWERS,
+                   help=f"viewers served at once (default {limits.MAX_VIEWERS})")
+    p.add_argument("--max-per-ip", type=integer(1, 1 << 20), default=limits.MAX_PER_IP,
+                   help=f"connections at once from one address (default {limits.MAX_PER_IP})")
+    p.add_argument("--token-file", help="TOML file with viewer = [...] tokens (as for serve); without it anyone may watch")
+    p.add_argument("--tls-cert", help="certificate chain (PEM) to serve wss://")
+    p.add_argument("--tls-key", help="private key (PEM) of --tls-cert")
+    p.add_argument("--ops-port", type=port, help="serve /healthz and Prometheus /metrics on this port (off by default; 0 picks one)")
+    p.add_argument("--ops-host", default="127.0.0.1", help="address of the operations endpoints (default 127.0.0.1)")
+    p.add_argument("--log-format", choices=("text", "json"), default="text", help="log lines as text (default) or one JSON object each")
+    p.add_argument("--port-file", help="once serving, write the WebSocket port (and on a second line the ops port) to this file")
+
+
+def viewer_server_options(args):
+    """Check :func:`add_viewer_server_arguments`' flags (BadInput) and switch the logs: (tokens or None, TLS context or None)."""
+    from flatcloud.core.errors import BadInput
+    from flatcloud.server.serve import daemon
+    from flatcloud.server.serve.access import Tokens
+
+    if args.log_format == "json":
+        daemon.use_json_logs()
+    writable(args.port_file, "--port-file")
+    tokens = Tokens.load(args.token_file) if args.token_file else None
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise BadInput("--tls-cert and --tls-key go together")
+    return tokens, daemon.tls_context(args.tls_cert, args.tls_key) if args.tls_cert else None

@@ -45,7 +45,7 @@ SUB_PENDING_BYTES = 256 << 20   # bytes nats-py holds for the subscription befor
 class RelayService:
     """Serve viewers at ``ws://host:port`` the weather ``weather`` that the origin publishes on NATS."""
 
-    def __init__(self, nats: NatsOptions, weather: str = "default", host: str = "127.0.0.1", port: int = 8765, *,
+    def __init__(self, nats: NatsOptions | None, weather: str = "default", host: str = "127.0.0.1", port: int = 8765, *,
                  tokens: Tokens | None = None, max_viewers: int = MAX_VIEWERS, max_per_ip: int = MAX_PER_IP, ssl=None,
                  ring_ticks: int = RING_TICKS, pending_msgs_limit: int | None = None,
                  pending_bytes_limit: int = SUB_PENDING_BYTES, verifier=None) -> None:
@@ -123,6 +123,8 @@ class RelayService:
     # -- life cycle ------------------------------------------------------------------------
     async def start(self) -> None:
         from nats.errors import Error as NatsError
+
+        assert self.nats is not None, "a relay reads NATS (a replay, server/replay/service.py, has no NATS)"
 
         async def disconnected() -> None:
             self.nats_connected = False

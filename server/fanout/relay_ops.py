@@ -86,23 +86,30 @@ async def run_relay(nats: NatsOptions, weather: str, *, host: str, port: int, to
     """``flatcloud relay``: serve until SIGINT/SIGTERM."""
     relay = RelayService(nats, weather, host, port, tokens=tokens, max_viewers=max_viewers, max_per_ip=max_per_ip, ssl=ssl_context,
                          verifier=verifier)
-    guard_accept_errors(relay.stats, log)
+    return await run_frame_server(relay, RelayOps, host=host, port=port, ops_host=ops_host, ops_port=ops_port, port_file=port_file)
+
+
+async def run_frame_server(service, ops_class, *, host: str, port: int, ops_host: str, ops_port: int | None,
+                           port_file: str | None) -> int:
+    """Start ``service`` (a relay or a replay) and its endpoints (``ops_class``), write the port file, serve until
+    SIGINT/SIGTERM, stop.  Raises :class:`CannotListen` when an address cannot be bound."""
+    guard_accept_errors(service.stats, log)
     try:
-        await relay.start()
+        await service.start()
     except OSError as exc:
-        await relay.stop()
+        await service.stop()
         raise CannotListen(f"cannot serve on {host}:{port}: {exc}") from None
     except BaseException:
-        await relay.stop()
+        await service.stop()
         raise
     ops = None
     try:
-        ops = await start_ops(RelayOps(relay, ops_host, ops_port) if ops_port is not None else None, ops_host, ops_port)
-        write_port_file(port_file, relay.port, ops)
+        ops = await start_ops(ops_class(service, ops_host, ops_port) if ops_port is not None else None, ops_host, ops_port)
+        write_port_file(port_file, service.port, ops)
         await until_stopped()
         log.info("signal received: shutting down")
     finally:
-        await relay.stop()
+        await service.stop()
         if ops is not None:
             await ops.stop()
     return 0

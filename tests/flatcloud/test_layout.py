@@ -30,8 +30,12 @@ ALLOWED = {
     "flatcloud.server.serve": {"flatcloud.core", "flatcloud.proto", "flatcloud.server.sim", "flatcloud.server.encode"},
     "flatcloud.server.fanout": {"flatcloud.core", "flatcloud.proto", "flatcloud.server.sim", "flatcloud.server.encode",
                                 "flatcloud.server.serve"},
+    # a replay serves a recording as the relay serves an origin, rebuilding the atlas as a viewer does
+    "flatcloud.server.replay": {"flatcloud.core", "flatcloud.proto", "flatcloud.client", "flatcloud.recording", "flatcloud.server.sim",
+                                "flatcloud.server.encode", "flatcloud.server.serve", "flatcloud.server.fanout"},
     "flatcloud.server": set(),          # the folder's __init__: a docstring
     "flatcloud.testing": {"flatcloud.core"},
+    "flatcloud.recording": {"flatcloud.core", "flatcloud.proto", "flatcloud.client"},   # the recorder is a viewer
     "flatcloud._build_page": set(),      # setuptools' build step: the standard library and setuptools only
 }
 STAGES = sorted(ALLOWED, key=len, reverse=True)

@@ -1,0 +1,211 @@
+"""``flatcloud replay``: a recording served to cell, atlas and v1 viewers equals the live run at every tick; late
+joiners, --from, loops and segments keep the hash chain; a tampered frame is never served; no OpenCL is needed."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from flatcloud.client.session import StreamViewer
+from flatcloud.proto import messages
+from flatcloud.recording.format import RecordingError
+from flatcloud.server.replay.service import ReplayService
+from helpers import BareViewer, wait_for
+
+CELLS, ATLAS, V1 = (messages.Codec.CELLS,), (messages.Codec.ATLAS,), ()
+
+
+async def follow(url, codecs, count, reconnect=False, until=None):
+    """The first ``count`` updates a viewer of ``codecs`` applies (or those up to tick ``until``): (tick, kind, hash_ok,
+    atlas), and the viewer."""
+    viewer = StreamViewer(url, "t", reconnect=reconnect, codecs=codecs)
+    got = []
+    async with contextlib.aclosing(viewer.updates()) as stream:
+        async for u in stream:
+            got.append((u.tick, u.kind, u.hash_ok, viewer.replica.atlas.copy()))
+            if len(got) >= count or (until is not None and u.tick >= until):
+                break
+    return got, viewer
+
+
+def replay(path, **kw):
+    return ReplayService(path, port=0, **kw)
+
+
+@pytest.mark.parametrize("codecs", [CELLS, ATLAS, V1], ids=["cells", "atlas", "v1"])
+def test_a_cell_recording_replays_the_live_run_tick_for_tick(cell_recording, truth, codecs):
+    async def main():
+        async with replay(cell_recording, speed=4.0) as svc:
+            got, viewer = await follow(svc.url, codecs, 40)
+            return got, viewer.welcome
+    got, welcome = asyncio.run(main())
+    assert welcome.codec is (codecs[0] if codecs else messages.Codec.UNSPECIFIED)
+    assert (welcome.scene.cells is not None) == (codecs == CELLS)      # v1 and atlas viewers get v1's summary
+    ticks = [t for t, *_ in got]
+    assert ticks == list(range(ticks[0], ticks[0] + 40))               # one frame a tick: the chain holds
+    for tick, kind, ok, atlas in got:
+        assert ok and np.array_equal(atlas, truth[tick]), f"tick {tick} ({kind})"
+
+
+def test_an_atlas_recording_replays_for_atlas_viewers(atlas_recording, truth):
+    async def main():
+        async with replay(atlas_recording, speed=4.0) as svc:
+            assert svc.codecs == (messages.Codec.ATLAS,)
+            got, viewer = await follow(svc.url, (messages.Codec.CELLS, messages.Codec.ATLAS), 30)
+            return got, viewer.welcome
+    got, welcome = asyncio.run(main())
+    assert welcome.codec is messages.Codec.ATLAS                          # no cells in the file: the atlas codec only
+    for tick, kind, ok, atlas in got:
+        assert ok and np.array_equal(atlas, truth[tick])
+
+
+def test_late_joiners_start_at_a_seek_point_and_from_starts_mid_recording(cell_recording, truth):
+    async def main():
+        async with replay(cell_recording, speed=2.0) as svc:
+            start = svc.newest
+            await wait_for(lambda: svc.newest >= start + 50)
+            late, _ = await follow(svc.url, CELLS, 5)
+        async with replay(cell_recording, speed=2.0, from_tick=start + 45) as svc2:
+            assert svc2.newest == start + 45                             # run up to it before the first viewer
+            mid, _ = await follow(svc2.url, ATLAS, 8)
+        return start, late, mid
+    start, late, mid = asyncio.run(main())
+    assert late[0][1] == "keyframe" and late[0][0] >= start + 40          # the seek point of tick start + 40 (every 20)
+    # the nearest keyframe (a seek point's, at or before the tick), then the deltas up to it
+    assert mid[0][1] == "keyframe" and start + 40 <= mid[0][0] <= start + 45 and mid[-1][0] >= start + 45
+    for got in (late, mid):
+        for tick, kind, ok, atlas in got:
+            assert ok and np.array_equal(atlas, truth[tick])
+
+
+def test_a_loop_is_a_new_epoch_and_viewers_resync_from_a_keyframe(cell_recording, truth):
+    async def main():
+        async with replay(cell_recording, speed=8.0, loop=True) as svc:
+            got, viewer = await follow(svc.url, CELLS, 130, reconnect=True)
+            return got, viewer, svc.loops
+    got, viewer, loops = asyncio.run(main())
+    assert loops >= 1 and viewer.reconnects >= 1
+    ticks = [t for t, *_ in got]
+    back = [i for i in range(1, len(ticks)) if ticks[i] < ticks[i - 1]]
+    assert back and got[back[0]][1] == "keyframe"                        # after the loop: the start again, a keyframe
+    assert viewer.resyncs == 0
+    for tick, kind, ok, atlas in got:
+        assert ok and np.array_equal(atlas, truth[tick])
+
+
+def test_the_end_of_a_recording_holds_its_last_tick(cell_recording):
+    async def main():
+        async with replay(cell_recording, speed=50.0) as svc:
+            await wait_for(lambda: svc.ended, timeout=20)
+            last = svc.newest
+            got, _ = await asyncio.wait_for(follow(svc.url, ATLAS, 25, until=last), 20)   # the last key (every 20), the deltas after it
+            return last, got
+    last, got = asyncio.run(main())
+    ticks = [t for t, *_ in got]
+    assert got[0][1] == "keyframe" and ticks[-1] == last and len(ticks) <= 21 and all(ok for _, _, ok, _ in got)
+
+
+def test_a_weather_change_is_refused_as_read_only(cell_recording):
+    async def main():
+        async with replay(cell_recording) as svc:
+            async with BareViewer(svc.url, codecs=CELLS) as v:
+                await v.read_one()
+                v.session.change_weather("any", 7, json.dumps({"wind": [1]}))
+                for data in v.session.data_to_send():
+                    await v.ws.send(data)
+                while True:
+                    msg = messages.decode(await v.read_one())
+                    if isinstance(msg, messages.ChangeResult):
+                        return msg
+    result = asyncio.run(main())
+    assert result.request_id == 7 and not result.ok and "read-only" in result.message
+
+
+def test_a_tampered_frame_is_never_served(tmp_path, cell_recording, truth):
+    """A recording whose CellDelta at some tick carries another hash: valid MCAP, wrong weather.  The replay refuses
+    that frame (its replica checks every hash) and serves the next seek point; no viewer ever applies a wrong atlas."""
+    from flatcloud.recording.format import STREAM, Reader, Writer
+
+    bad = tmp_path / "tampered.mcap"
+    with Reader(cell_recording) as r, open(bad, "wb") as f:
+        points, _ = r.scan()
+        first, second = points[0].tick, points[1].tick           # the join's keyframe, the first seek point after it
+        w = Writer(f, r.info.source, r.info.codec, r.info.keyframe_every)
+        scene = None
+        for e in r.entries():
+            msg, data = e.message, e.data
+            if e.channel == STREAM:
+                if isinstance(msg, messages.CellDelta) and msg.tick == first + 5:
+                    data = messages.encode(messages.CellDelta(msg.base_tick, msg.tick, msg.steps, bytes(16), msg.sent_at_us))
+                w.stream(data, messages.decode(data), e.log_time)
+            elif isinstance(msg, messages.SceneUpdate):
+                scene = data
+            else:
+                w.seek_point(scene, data, msg.tick)
+        w.finish()
+
+    async def main():
+        async with replay(bad, speed=8.0) as svc:
+            last = svc.feeder.segments[0][1]
+            got, viewer = await asyncio.wait_for(follow(svc.url, CELLS, 1000, until=last), 30)
+            return got, svc.feeder.stats
+    got, stats = asyncio.run(main())
+    assert stats.refused >= 1
+    for tick, kind, ok, atlas in got:
+        assert ok and np.array_equal(atlas, truth[tick])
+    ticks = [t for t, *_ in got]
+    assert first + 5 not in ticks and ticks[ticks.index(first + 4) + 1] == second   # from the tampered tick to the next point: none
+
+
+def test_refusals_name_the_problem(cell_recording, tmp_path):
+    with pytest.raises(RecordingError, match="not in the recording"):
+        replay(cell_recording, from_tick=10**6)
+    with pytest.raises(RecordingError, match="cannot read"):
+        replay(tmp_path / "missing.mcap")
+    out = subprocess.run([sys.executable, "-m", "flatcloud", "replay", str(tmp_path / "missing.mcap")], capture_output=True, text=True)
+    assert out.returncode == 2 and "Traceback" not in out.stderr and "cannot read recording" in out.stderr
+
+
+NO_OPENCL = r"""
+import asyncio, contextlib, importlib.abc, sys
+
+class NoOpenCL(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "pyopencl" or name.startswith("pyopencl."):
+            raise ImportError("pyopencl imported by a replay")
+sys.meta_path.insert(0, NoOpenCL())
+
+from flatcloud.client.session import StreamViewer
+from flatcloud.server.replay.service import ReplayService
+from flatcloud.proto import messages
+
+async def main():
+    async with ReplayService(sys.argv[1], port=0, speed=4.0) as svc:
+        for codecs in ((messages.Codec.CELLS,), (messages.Codec.ATLAS,)):
+            v = StreamViewer(svc.url, "x", reconnect=False, codecs=codecs)
+            n = 0
+            async with contextlib.aclosing(v.updates()) as s:
+                async for u in s:
+                    assert u.hash_ok
+                    n += 1
+                    if n == 10:
+                        break
+asyncio.run(main())
+print("pyopencl" in sys.modules, "ok")
+"""
+
+
+def test_a_replay_needs_no_opencl(cell_recording, tmp_path):
+    empty = tmp_path / "no-icds"
+    empty.mkdir()
+    env = {**os.environ, "OCL_ICD_VENDORS": str(empty)}
+    out = subprocess.run([sys.executable, "-c", NO_OPENCL, str(cell_recording)], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "ok"]
