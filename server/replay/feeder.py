@@ -230,6 +230,10 @@ class Feeder:
         self.tick = tick
         return out
 
+    def atlas(self, tick: int):
+        """The atlas served at ``tick`` while the atlas encoder holds it (None after, or before the first)."""
+        return self._encoder.atlas(tick) if self._encoder is not None else None
+
     def _stamped(self, msg, now: int | None = None) -> bytes:
         """The recorded frame as it is served now: the same payload and hash, stamped with the time it goes out."""
         return messages.encode(dataclasses.replace(msg, sent_at_us=self.clock() if now is None else now))

@@ -34,7 +34,9 @@ ALLOWED = {
     "flatcloud.server.replay": {"flatcloud.core", "flatcloud.proto", "flatcloud.client", "flatcloud.recording", "flatcloud.server.sim",
                                 "flatcloud.server.encode", "flatcloud.server.serve", "flatcloud.server.fanout"},
     "flatcloud.server": set(),          # the folder's __init__: a docstring
-    "flatcloud.testing": {"flatcloud.core"},
+    # helpers for tests (ours and users'): they start daemons and viewers of every kind
+    "flatcloud.testing": {"flatcloud.core", "flatcloud.proto", "flatcloud.client", "flatcloud.recording", "flatcloud.server.sim",
+                          "flatcloud.server.serve", "flatcloud.server.replay"},
     "flatcloud.recording": {"flatcloud.core", "flatcloud.proto", "flatcloud.client"},   # the recorder is a viewer
     "flatcloud._build_page": set(),      # setuptools' build step: the standard library and setuptools only
 }

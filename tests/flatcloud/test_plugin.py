@@ -1,0 +1,54 @@
+"""The pytest plugin (flatcloud/testing): the worked example of docs/testing.md runs with OpenCL hidden and pyopencl
+never imported; the built-in recording it replays is the built-in scene's weather, tick for tick."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from flatcloud.server.sim.scene import default_scene
+from flatcloud.testing import plugin
+from flatcloud.testing.daemon import builtin_recording, replay_daemon, watch
+from helpers import ROOT, offline_atlases
+
+RUN_EXAMPLE = r"""
+import importlib.abc, sys
+
+class NoOpenCL(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "pyopencl" or name.startswith("pyopencl."):
+            raise ImportError("pyopencl imported by a test that replays")
+sys.meta_path.insert(0, NoOpenCL())
+import pytest
+code = pytest.main(["docs/examples/test_game_server.py", "-q", "-p", "no:cacheprovider"])
+print("pyopencl imported:", "pyopencl" in sys.modules)
+sys.exit(code)
+"""
+
+
+def test_the_worked_example_runs_without_opencl(tmp_path):
+    empty = tmp_path / "no-icds"
+    empty.mkdir()
+    out = subprocess.run([sys.executable, "-c", RUN_EXAMPLE], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "OCL_ICD_VENDORS": str(empty)})
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    assert "3 passed" in out.stdout and "pyopencl imported: False" in out.stdout
+
+
+def test_every_fixture_is_named_flatcloud():
+    fixtures = [name for name in dir(plugin) if hasattr(getattr(plugin, name), "_pytestfixturefunction")
+                or type(getattr(plugin, name)).__name__ == "FixtureFunctionDefinition"]
+    assert fixtures and all(name.startswith("flatcloud_") for name in fixtures), fixtures
+
+
+def test_the_builtin_recording_is_the_builtin_scenes_weather():
+    """Regenerate with ``python -m flatcloud.testing.make_recording`` when the simulation changes."""
+    truth = offline_atlases(default_scene(), 200)
+    with replay_daemon(builtin_recording(), speed=20.0, loop=False) as daemon:
+        for codec in ("cells", "atlas"):
+            seen = watch(daemon.url, until=200, codec=codec, token=daemon.tokens.viewer)
+            assert seen.updates and all(u.hash_ok for u in seen.updates)
+            assert np.array_equal(seen.replica.atlas, truth[seen.tick]), f"{codec}: tick {seen.tick} is not the built-in scene's"
