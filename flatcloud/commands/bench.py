@@ -17,6 +17,7 @@ BENCHMARKS = (
     ("startup", "startup", "what a start costs with the build guard (cold and warm caches) against building in-process"),
     ("viewer-memory", "viewer_memory", "a cell-codec viewer's peak memory on the largest keyframes against proto/README.md's stated bound"),
     ("signing", "signing", "what the origin's Ed25519 signatures of NATS messages cost: sign and verify µs per message size"),
+    ("recording", "recording", "record and replay: file bytes per tick, a recorder's cost to the daemon, seeks, start-up, many viewers"),
     ("fanout", "fanout", "origin, relays on NATS JetStream and sink viewers: origin and relay CPU, bytes published, latency"),
 )
 

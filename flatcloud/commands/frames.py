@@ -1,4 +1,4 @@
-"""Where ``flatcloud render`` gets its frames: a server's stream, a scene simulated here, or a state file.
+"""Where ``flatcloud render`` gets its frames: a server's stream, a recording, a scene simulated here, or a state file.
 
 Each source is a generator: first the :class:`AtlasLayout`, then
 ``(tick, atlas, changed tiles or None for all)`` per frame.  Bad files raise
@@ -14,6 +14,27 @@ from collections.abc import AsyncGenerator
 from typing import cast
 
 
+def recording_frames(path: str, frames: int, at: int | None, ticks: int):
+    """A recording's frames from tick ``at`` (default its first) plus ``ticks``, one a tick: the atlas rebuilt from the
+    recorded stream as a replay serves it (server/replay/feeder.py), every hash checked; no OpenCL."""
+    from flatcloud.core.errors import Failure
+    from flatcloud.recording.format import open_recording
+    from flatcloud.server.replay.feeder import Feeder
+
+    with open_recording(path) as reader:
+        feeder = Feeder(reader, "render")
+        first = feeder.ticks()[0][0] if at is None else at
+        feeder.start(1, first + ticks if at is not None or ticks else None)
+        yield feeder.layout
+        for n in range(frames):
+            if n:
+                tick = feeder.tick
+                while feeder.tick == tick and not feeder.ended:
+                    feeder.next()
+                if feeder.tick == tick:
+                    raise Failure(f"{path}: the recording ends at tick {tick}, before frame {n + 1} of {frames}")
+            assert feeder.tick is not None
+            yield feeder.tick, feeder.atlas(feeder.tick), None
 
 
 def state_frames(path: str, frames: int):

@@ -94,10 +94,13 @@ def add_smoothing_argument(p) -> None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("source", help="ws://host:port (several, comma-separated: fail over between them), a scene .toml or a state .npz")
+    p.add_argument("source", help="ws://host:port (several, comma-separated: fail over between them), a recording .mcap, a scene .toml "
+                                  "or a state .npz")
     p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
     p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
-    p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame (default 0)")
+    p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame; recording: ticks "
+                                                           "after --at (default 0)")
+    p.add_argument("--at", type=a.ticks, metavar="TICK", help="recording source: the first frame's tick (default the first recorded)")
     p.add_argument("--lit-out", metavar="LIT.npz", help="also write the last frame's lit volume, float32 (nz, ny, nx, 4) "
                                                         "(ms mode: rgb is the light with an isotropic phase, sky and octaves summed)")
     p.add_argument("--token", default="", help="access token for a server source")
@@ -161,6 +164,8 @@ def run(args) -> int:
         raise BadInput(f"{args.lit_out}: the lit volume is written as .npz")
     a.writable(args.lit_out, "--lit-out")
     src = args.source
+    if args.at is not None and not src.endswith(".mcap"):
+        raise BadInput("--at goes with a recording source (FILE.mcap)")
     gl = None
     if src.startswith(("ws://", "wss://")):
         a.server_urls(src)                      # every address a URL before a context is made
@@ -175,12 +180,14 @@ def run(args) -> int:
 
         frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args),
                                        on_welcome=welcomed, gl=gl)
+    elif src.endswith(".mcap"):
+        frames = sources.recording_frames(src, args.frames, args.at, args.ticks)
     elif src.endswith(".toml"):
         frames = sources.scene_frames(src, args.frames, args.ticks)
     elif src.endswith(".npz"):
         frames = sources.state_frames(src, args.frames)
     else:
-        raise BadInput(f"{src}: SOURCE must be a ws:// URL, a .toml scene or a .npz state file")
+        raise BadInput(f"{src}: SOURCE must be a ws:// URL, a .mcap recording, a .toml scene or a .npz state file")
     try:
         layout = next(frames)
         camera = Camera.parse(args.camera, (layout.nx, layout.ny, layout.nz))

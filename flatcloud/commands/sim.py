@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -20,6 +21,7 @@ def add_arguments(p) -> None:
     p.add_argument("--init", metavar="STATE.npz", help="start from this state file (its tick and bits)")
     p.add_argument("--out", metavar="STATE.npz", help="write the final state file")
     p.add_argument("--atlas-out", metavar="FILE", help="write the final atlas image (.png/.tif keep the integers, .exr is linear float)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record the run as a live cell viewer would receive it (flatcloud replay serves it)")
     p.add_argument("--backend", choices=("opencl", "numpy"), default="opencl", help="opencl (default) or the NumPy reference")
     p.add_argument("--checkpoint", metavar="DIR", help="write checkpoints into DIR (every --checkpoint-every ticks and at the end)")
     p.add_argument("--checkpoint-every", type=a.integer(1, a.MAX_TICKS), default=50, help="ticks between checkpoints (default 50)")
@@ -46,6 +48,9 @@ def run(args) -> int:
         check_image_path(args.atlas_out)
     a.writable(args.atlas_out, "--atlas-out")
     a.directory(args.checkpoint, "--checkpoint")
+    if args.record and not args.record.endswith(".mcap"):
+        raise BadInput(f"{args.record}: recordings are .mcap files")
+    a.writable(args.record, "--record")
     scene = load_scene(args.scene)
     resumed = writer = key = None
     if args.checkpoint_key:
@@ -97,10 +102,11 @@ def run(args) -> int:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    for _ in tqdm(range(args.ticks), unit="tick", disable=None if args.ticks >= PROGRESS_MIN_TICKS else True, file=sys.stderr):
-        sim.step()
-        if writer is not None and sim.tick % args.checkpoint_every == 0:
-            writer.write(sim)
+    with recording(args.record, sim, scene.source) as step:
+        for _ in tqdm(range(args.ticks), unit="tick", disable=None if args.ticks >= PROGRESS_MIN_TICKS else True, file=sys.stderr):
+            step()
+            if writer is not None and sim.tick % args.checkpoint_every == 0:
+                writer.write(sim)
     final_checkpoint = writer.write(sim) if writer is not None else None
     atlas = sim.atlas()
     elapsed = time.perf_counter() - start
@@ -112,7 +118,25 @@ def run(args) -> int:
     per_tick = f", {elapsed / args.ticks * 1e3:.2f} ms/tick" if args.ticks else ""
     print(f"{scene.source}: tick {final.tick} ({args.ticks} simulated in {elapsed:.2f} s{per_tick}, {args.backend}); "
           f"{int(final.cld.sum())} cloud cells of {scene.cells}")
-    for label, path in (("state", args.out), ("atlas", args.atlas_out), ("checkpoint", final_checkpoint)):
+    for label, path in (("state", args.out), ("atlas", args.atlas_out), ("checkpoint", final_checkpoint), ("recording", args.record)):
         if path:
             print(f"  {label}: {path}")
     return EXIT_OK
+
+
+@contextlib.contextmanager
+def recording(path: str | None, sim, source: str):
+    """The step of the run: ``sim.step``, or with ``path`` a step that also records (a failed run leaves no file)."""
+    if path is None:
+        yield sim.step
+        return
+    from flatcloud.server.replay.offline import OfflineRecorder
+
+    try:
+        with open(path, "wb") as f:
+            rec = OfflineRecorder(f, sim, source)
+            yield rec.step
+            rec.finish()
+    except BaseException:
+        Path(path).unlink(missing_ok=True)
+        raise

@@ -36,7 +36,8 @@ def codecs_of(args) -> tuple:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("url", nargs="+", help="server address, e.g. ws://127.0.0.1:8765; several (an origin and relays): fail over between them")
+    p.add_argument("url", nargs="+", help="server address, e.g. ws://127.0.0.1:8765; several (an origin and relays): fail over between them; "
+                                          "or a recording FILE.mcap (its frames as they were received)")
     add_codec_argument(p)
     p.add_argument("--ticks", type=a.ticks, help="stop once the replica is this many ticks past the first frame it got (counted from the join, not from "
                                               "tick 0; --until counts from tick 0)")
@@ -50,11 +51,13 @@ def add_arguments(p) -> None:
 
 async def watch(args) -> int:
     from flatcloud.client.session import StreamViewer, Update
-    from flatcloud.client.watch import CONNECTION_ERRORS, save_replica, unreachable
+    from flatcloud.client.watch import CONNECTION_ERRORS, unreachable
 
     if args.out and not args.out.endswith(".npz"):
         raise BadInput(f"{args.out}: state files are .npz")
     a.writable(args.out, "--out")
+    if len(args.url) == 1 and args.url[0].endswith(".mcap"):
+        return await watch_file(args)
     urls = a.server_urls(args.url)
     viewer = StreamViewer(urls, args.name, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
     first = None
@@ -63,18 +66,46 @@ async def watch(args) -> int:
         async with contextlib.aclosing(cast(AsyncGenerator[Update, None], viewer.updates())) as stream:
             async for u in stream:
                 first = u.tick if first is None else first
-                updates.append(u)
-                if not args.quiet:
-                    latency = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
-                    print(f"tick {u.tick:6d} {u.codec:5s} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{latency}  "
-                          f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
-                if (args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until):
+                if not shown(args, u, first, updates):
                     break
     except CONNECTION_ERRORS as exc:
         raise unreachable(viewer.url, exc) from None
+    return summarise(args, viewer, updates, first)
+
+
+def shown(args, u, first: int, updates: list) -> bool:
+    """Print one applied frame; False once --ticks / --until are reached."""
+    updates.append(u)
+    if not args.quiet:
+        latency = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
+        print(f"tick {u.tick:6d} {u.codec:5s} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{latency}  "
+              f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
+    return not ((args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until))
+
+
+async def watch_file(args) -> int:
+    """``watch FILE.mcap``: the recording's frames as the recorder received them, applied to a replica."""
+    from flatcloud.recording.format import open_recording
+    from flatcloud.recording.playback import Playback, updates as file_updates
+
+    seen = Playback()
+    updates: list = []
+    first = None
+    with open_recording(args.url[0]) as reader:
+        for u in file_updates(reader, seen):
+            first = u.tick if first is None else first
+            if not shown(args, u, first, updates):
+                break
+    return summarise(args, seen, updates, first)
+
+
+def summarise(args, viewer, updates: list, first: int | None) -> int:
+    """The summary line (and --out); 1 if the replica ended invalid."""
+    from flatcloud.client.watch import save_replica
+
     replica = viewer.replica
     if not updates or replica is None:
-        raise Failure("the server closed the stream before sending any frame")
+        raise Failure("no frame came: the server closed the stream before sending one, or the recording holds none")
     wire = sum(u.wire_bytes for u in updates)
     raw = sum(u.raw_bytes for u in updates)
     lat = [u.latency_s for u in updates if not math.isnan(u.latency_s)]

@@ -61,6 +61,7 @@ class FeederStats:
     forwarded: int = 0           # cell frames forwarded as recorded
     refused: int = 0             # frames that did not apply (a corrupt recording, a gap): not served
     atlas_keyframes: int = 0
+    atlas_frames: int = 0        # atlas frames encoded (once each, whatever the number of viewers)
 
 
 class Feeder:
@@ -221,14 +222,22 @@ class Feeder:
             delta = encoder.frame_for(prev)
             assert delta is not None
             out.append(Publish(subject(self.weather, "atlas", "delta", tick), self._headers(tick, prev, weather), delta.data))
+            self.stats.atlas_frames += 1
         if prev is None or tick != prev + 1 or before != prev or tick - self._last_key >= self.keyframe_every:
             key = encoder.frame_for(None)
             assert key is not None
             self._last_key = tick
             self.stats.atlas_keyframes += 1
+            self.stats.atlas_frames += 1
             out.append(Publish(subject(self.weather, "atlas", "key"), self._headers(tick, None, weather), key.data))
         self.tick = tick
         return out
+
+    @property
+    def layout(self):
+        """The recording's atlas layout (once started)."""
+        assert self._replica is not None, "started"
+        return self._replica.layout
 
     def atlas(self, tick: int):
         """The atlas served at ``tick`` while the atlas encoder holds it (None after, or before the first)."""

@@ -171,6 +171,8 @@ class ReplayCollector:
         yield GaugeMetricFamily("flatcloud_replay_ended", "1 once the recording ended (holding its last tick)", value=int(r.ended))
         yield CounterMetricFamily("flatcloud_replay_loops", "Times the recording started over", value=r.loops)
         yield CounterMetricFamily("flatcloud_replay_frames_read", "Recorded frames read", value=fs.frames)
+        yield CounterMetricFamily("flatcloud_replay_atlas_frames_encoded", "Atlas frames encoded (once each, for every viewer)",
+                                  value=fs.atlas_frames)
         yield CounterMetricFamily("flatcloud_replay_frames_refused", "Recorded frames that did not apply (not served)", value=fs.refused)
         yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
         yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in r.viewers))

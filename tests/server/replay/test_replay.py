@@ -15,7 +15,7 @@ import pytest
 
 from flatcloud.client.session import StreamViewer
 from flatcloud.proto import messages
-from flatcloud.recording.format import RecordingError
+from flatcloud.recording.format import Reader, RecordingError
 from flatcloud.server.replay.service import ReplayService
 from helpers import BareViewer, wait_for
 
@@ -209,3 +209,43 @@ def test_a_replay_needs_no_opencl(cell_recording, tmp_path):
     out = subprocess.run([sys.executable, "-c", NO_OPENCL, str(cell_recording)], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["False", "ok"]
+
+
+def test_sim_record_replays_the_offline_run(tmp_path):
+    """``flatcloud sim --record``: no daemon, the frames a live viewer would get, the weather's own times."""
+    from flatcloud.server.sim.scene import default_scene
+    from helpers import offline_atlases
+
+    path = tmp_path / "sim.mcap"
+    out = subprocess.run([sys.executable, "-m", "flatcloud", "sim", "--ticks", "120", "--record", str(path)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-1000:]
+    truth = offline_atlases(default_scene(), 120)
+
+    async def main():
+        async with replay(path, speed=10.0, from_tick=100) as svc:
+            cells, _ = await follow(svc.url, CELLS, 200, until=120)
+            atlas, _ = await follow(svc.url, V1, 200, until=120)
+            return cells, atlas
+    for got in asyncio.run(main()):
+        assert got[0][1] == "keyframe" and got[-1][0] == 120
+        for tick, kind, ok, atlas in got:
+            assert ok and np.array_equal(atlas, truth[tick])
+
+
+def test_watch_and_render_read_a_recording_directly(cell_recording, truth, tmp_path):
+    with Reader(cell_recording) as r:
+        (first, last), = [tuple(s) for s in r.scan()[1]]
+    state = tmp_path / "replica.npz"
+    out = subprocess.run([sys.executable, "-m", "flatcloud", "watch", str(cell_recording), "--until", str(first + 30), "--quiet",
+                          "--out", str(state)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "0 hash mismatches" in out.stdout, out.stderr[-800:]
+    assert np.array_equal(np.load(state)["atlas"], truth[first + 30])
+    png = tmp_path / "frame.png"
+    out = subprocess.run([sys.executable, "-m", "flatcloud", "render", str(cell_recording), "--at", str(first + 25), "--ticks", "5",
+                          "--frames", "2", "--out", str(png), "--size", "64x48"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-800:]
+    assert f"tick {first + 30}:" in out.stdout and f"tick {first + 31}:" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "flatcloud", "render", str(cell_recording), "--at", str(last + 1), "--out", str(png)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "not in the recording" in out.stderr
