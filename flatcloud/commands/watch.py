@@ -61,7 +61,7 @@ async def watch(args) -> int:
     urls = a.server_urls(args.url)
     viewer = StreamViewer(urls, args.name, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args))
     first = None
-    updates = []
+    updates: list[Update] = []
     try:
         async with contextlib.aclosing(cast(AsyncGenerator[Update, None], viewer.updates())) as stream:
             async for u in stream:

@@ -44,7 +44,7 @@ def updates(reader: Reader, into: Playback) -> Iterator[Update]:
         elif isinstance(msg, FRAMES) and into.replica is not None:
             replica = into.replica
             try:
-                applied = replica.apply(msg)
+                applied = apply(replica, msg)
             except (messages.ProtocolError, ValueError):
                 replica.valid = False
                 into.resyncs += 1
@@ -53,3 +53,12 @@ def updates(reader: Reader, into: Playback) -> Iterator[Update]:
             codec = "cells" if isinstance(replica, CellReplica) else "atlas"
             yield Update(applied.tick, applied.kind, len(entry.data), replica.raw_bytes, float("nan"), applied.hash_ok,
                          applied.tiles, codec)
+
+
+def apply(replica: AtlasReplica | CellReplica, frame):
+    """``replica.apply(frame)``, refusing (ValueError) a frame of the other codec: a file may mix them, a stream may not."""
+    if isinstance(replica, CellReplica) and isinstance(frame, (messages.CellKeyframe, messages.CellDelta)):
+        return replica.apply(frame)
+    if isinstance(replica, AtlasReplica) and isinstance(frame, (messages.Keyframe, messages.Delta)):
+        return replica.apply(frame)
+    raise ValueError(f"a {type(frame).__name__} in a stream of the {'cell' if isinstance(replica, CellReplica) else 'atlas'} codec")

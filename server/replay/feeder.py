@@ -34,6 +34,7 @@ from flatcloud.client.replica import AtlasReplica
 from flatcloud.proto import messages
 from flatcloud.proto.limits import LOG_LINES_PER_WINDOW, LOG_WINDOW_S
 from flatcloud.recording.format import SEEK, Entry, Reader, RecordingError, SeekPoint
+from flatcloud.recording.playback import apply
 from flatcloud.server.encode.encoder import DeltaEncoder
 from flatcloud.server.fanout.nats_stream import H_BASE, H_EPOCH, H_TICK, H_WEATHER, subject
 from flatcloud.server.serve.budget import LogBudget
@@ -203,7 +204,7 @@ class Feeder:
             raise RecordingError(f"{self.reader.path}: a frame before any weather")
         before = replica.tick if replica.valid else None
         try:
-            applied = replica.apply(msg)
+            applied = apply(replica, msg)
         except (messages.ProtocolError, ValueError) as exc:
             return self._refused(msg, str(exc))
         if not applied.hash_ok:

@@ -144,6 +144,9 @@ def test_a_tampered_frame_is_never_served(tmp_path, cell_recording, truth):
             if e.channel == STREAM:
                 if isinstance(msg, messages.CellDelta) and msg.tick == first + 5:
                     data = messages.encode(messages.CellDelta(msg.base_tick, msg.tick, msg.steps, bytes(16), msg.sent_at_us))
+                if isinstance(msg, messages.CellDelta) and msg.tick == first + 6:     # a frame of the other codec, too
+                    junk = messages.encode(messages.Keyframe(msg.tick, b"\x28\xb5\x2f\xfd junk", bytes(16)))
+                    w.stream(junk, messages.decode(junk), e.log_time)
                 w.stream(data, messages.decode(data), e.log_time)
             elif isinstance(msg, messages.SceneUpdate):
                 scene = data
@@ -157,7 +160,7 @@ def test_a_tampered_frame_is_never_served(tmp_path, cell_recording, truth):
             got, viewer = await asyncio.wait_for(follow(svc.url, CELLS, 1000, until=last), 30)
             return got, svc.feeder.stats
     got, stats = asyncio.run(main())
-    assert stats.refused >= 1
+    assert stats.refused >= 2
     for tick, kind, ok, atlas in got:
         assert ok and np.array_equal(atlas, truth[tick])
     ticks = [t for t, *_ in got]
