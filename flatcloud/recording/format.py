@@ -43,11 +43,12 @@ PROFILE = "flatcloud"
 FORMAT_VERSION = "1"
 SCHEMA_NAME = "flatcloud.v1.Frame"
 STREAM, SEEK = "/flatcloud/stream", "/flatcloud/seek"
-#: largest chunk a reader decompresses (the recorder closes chunks at 1 MiB, a frame is at most MAX_FRAME_BYTES)
-MAX_CHUNK_BYTES = 2 * limits.MAX_FRAME_BYTES + (64 << 20)
 #: the recorder's chunk size (MCAP's default) and the longest a chunk stays open
 CHUNK_BYTES = 1 << 20
 FLUSH_EVERY_S = 1.0
+#: largest chunk a reader decompresses: a chunk is closed once past CHUNK_BYTES, so it holds at most that and one more
+#: message, whose frame is at most the protocol's MAX_FRAME_BYTES (the records' headers fit the last MiB)
+MAX_CHUNK_BYTES = CHUNK_BYTES + limits.MAX_FRAME_BYTES + (1 << 20)
 
 
 class RecordingError(BadInput):
