@@ -75,10 +75,17 @@ class WeatherControl:
 
     async def change(self, change: dict) -> messages.ChangeResult:
         """Apply one change (see WeatherChange in flatcloud.proto); raises ChangeRefused with the server's reason."""
+        return await self._ask(lambda request_id: self._session.change_weather(self.admin_token, request_id, json.dumps(change)))
+
+    async def replay(self, action: messages.ReplayAction, tick: int = 0) -> messages.ChangeResult:
+        """Pause, resume or seek a replay (ReplayControl in flatcloud.proto); raises ChangeRefused with the server's reason."""
+        return await self._ask(lambda request_id: self._session.control_replay(self.admin_token, request_id, action, tick))
+
+    async def _ask(self, send) -> messages.ChangeResult:
         request_id = next(self._ids)
         fut = asyncio.get_running_loop().create_future()
         self._waiting[request_id] = fut
-        self._session.change_weather(self.admin_token, request_id, json.dumps(change))
+        send(request_id)
         await self._flush()
         result = await asyncio.wait_for(fut, self.timeout)
         if not result.ok:

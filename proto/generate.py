@@ -108,6 +108,7 @@ def vector_messages():
         ("scene_update", messages.SceneUpdate(10, messages.SceneSummary(tick_hz=10.0, effects=("smoothing",), light=messages.Light((0.0, 0.0, 1.0), 0.9, 80.0), **tiny))),
         ("weather_change", messages.WeatherChange("admin-secret", 7, '{"wind": [0, 1, 2]}')),
         ("change_result", messages.ChangeResult(7, True, "", -1, 120)),
+        ("replay_control", messages.ReplayControl("admin-secret", 8, messages.ReplayAction.SEEK, 400)),
     ]
     return wire_messages + cell_vector_messages(), layout, base, new
 

@@ -47,6 +47,15 @@ class Codec(enum.IntEnum):
     CELLS = pb.CODEC_CELLS
 
 
+class ReplayAction(enum.IntEnum):
+    """What a ReplayControl asks of a replay (proto/README.md, "Replays")."""
+
+    UNSPECIFIED = pb.REPLAY_ACTION_UNSPECIFIED
+    PAUSE = pb.REPLAY_PAUSE
+    RESUME = pb.REPLAY_RESUME
+    SEEK = pb.REPLAY_SEEK
+
+
 #: Most codecs a Hello may list; most steps one CellDelta may carry (the server's ring is shorter).
 MAX_HELLO_CODECS = 8
 MAX_CELL_STEPS = 64
@@ -207,6 +216,14 @@ class WeatherChange:
 
 
 @dataclass(frozen=True)
+class ReplayControl:
+    admin_token: str
+    request_id: int
+    action: ReplayAction
+    tick: int = 0         # SEEK: where to start again
+
+
+@dataclass(frozen=True)
 class ChangeResult:
     request_id: int
     ok: bool
@@ -216,7 +233,7 @@ class ChangeResult:
 
 
 Message = (Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate | WeatherChange | ChangeResult
-           | CellKeyframe | CellDelta)
+           | CellKeyframe | CellDelta | ReplayControl)
 
 
 # -- encoding -------------------------------------------------------------------
@@ -267,6 +284,9 @@ def encode(msg: Message) -> bytes:
             f.scene_update.CopyFrom(pb.SceneUpdate(tick=msg.tick, scene=_scene_pb(msg.scene)))
         case WeatherChange():
             f.weather_change.CopyFrom(pb.WeatherChange(admin_token=msg.admin_token, request_id=msg.request_id, change=msg.change))
+        case ReplayControl():
+            f.replay_control.CopyFrom(pb.ReplayControl(admin_token=msg.admin_token, request_id=msg.request_id, action=int(msg.action),
+                                                       tick=msg.tick))
         case ChangeResult():
             f.change_result.CopyFrom(pb.ChangeResult(request_id=msg.request_id, ok=msg.ok, message=msg.message,
                                                      ellipsoid_id=msg.ellipsoid_id, tick=msg.tick))
@@ -428,6 +448,10 @@ def decode(data: bytes, max_size: int = limits.MAX_FRAME_BYTES) -> Message:
         case "weather_change":
             return WeatherChange(_text(m.admin_token, "admin token", limits.MAX_TOKEN_BYTES), m.request_id,
                                  _text(m.change, "change", limits.MAX_CHANGE_BYTES))
+        case "replay_control":
+            if m.action not in tuple(ReplayAction) or m.action == ReplayAction.UNSPECIFIED:
+                raise _bad(f"replay control with action {m.action}, not pause, resume or seek")
+            return ReplayControl(_text(m.admin_token, "admin token", limits.MAX_TOKEN_BYTES), m.request_id, ReplayAction(m.action), m.tick)
         case "change_result":
             return ChangeResult(m.request_id, m.ok, _text(m.message, "message", 4096), m.ellipsoid_id, m.tick)
     raise _bad(f"unknown frame body {kind}")   # a newer schema than this build knows

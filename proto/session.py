@@ -30,6 +30,7 @@ Viewer side (``ViewerSession``; constructing it queues the Hello)::
     AWAIT_KEYFRAME | STREAMING
                      request_keyframe()             -> AWAIT_KEYFRAME   KeyframeRequest queued
                      change_weather()               -> same             WeatherChange queued
+                     control_replay()               -> same             ReplayControl queued
     any open         ping()                         -> same             Ping queued
 
 Server side (``ServerSession``)::
@@ -38,7 +39,7 @@ Server side (``ServerSession``)::
     AWAIT_HELLO      Hello (another version)        -> CLOSED           Error{UNSUPPORTED_VERSION} queued, Violation event
     AWAIT_HELLO      accept(welcome), after a Hello -> STREAMING        Welcome queued (RuntimeError otherwise)
     any open         reject(code, why)              -> CLOSED           Error queued
-    STREAMING        KeyframeRequest | Pong | WeatherChange -> STREAMING event (the server checks the admin token)
+    STREAMING        KeyframeRequest | Pong | WeatherChange | ReplayControl -> STREAMING event (the server checks the admin token)
     STREAMING        send(msg) | send_encoded(data) -> STREAMING        frame queued (RuntimeError in other states)
     (the server picks the codec before accept(): ``pick_codec(hello.codecs, offered)``)
     any open         Ping                           -> same             Pong queued
@@ -58,7 +59,7 @@ from dataclasses import dataclass
 from flatcloud.proto import limits
 from flatcloud.proto.messages import (
     PROTOCOL_VERSION, CellDelta, CellKeyframe, ChangeResult, Codec, Delta, Error, ErrorCode, Hello, Keyframe, KeyframeRequest,
-    Message, Ping, Pong, ProtocolError, SceneUpdate, WeatherChange, Welcome, decode, encode,
+    Message, Ping, Pong, ProtocolError, ReplayAction, ReplayControl, SceneUpdate, WeatherChange, Welcome, decode, encode,
 )
 
 
@@ -175,6 +176,10 @@ class ViewerSession(_Session):
         if self.state in (State.STREAMING, State.AWAIT_KEYFRAME):
             self._queue(WeatherChange(admin_token, request_id, change))
 
+    def control_replay(self, admin_token: str, request_id: int, action: ReplayAction, tick: int = 0) -> None:
+        if self.state in (State.STREAMING, State.AWAIT_KEYFRAME):
+            self._queue(ReplayControl(admin_token, request_id, action, tick))
+
     def ping(self, nonce: int, sent_at_us: int) -> None:
         if not self.closed:
             self._queue(Ping(nonce, sent_at_us))
@@ -242,6 +247,6 @@ class ServerSession(_Session):
                     return [self.close_with(ErrorCode.UNSUPPORTED_VERSION, f"viewer speaks version {msg.protocol_version}, this server {PROTOCOL_VERSION}")]
                 self.hello = msg
                 return [msg]
-            case State.STREAMING, KeyframeRequest() | Pong() | WeatherChange():
+            case State.STREAMING, KeyframeRequest() | Pong() | WeatherChange() | ReplayControl():
                 return [msg]
         return self._unexpected(msg)

@@ -1,4 +1,5 @@
-"""``flatcloud control URL CHANGE_JSON --token-file FILE``: one weather change from a shell (admin token)."""
+"""``flatcloud control URL CHANGE_JSON --token-file FILE``: one weather change from a shell (admin token); a replay's
+``pause``, ``resume`` or ``seek:TICK`` in place of the change."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from flatcloud.core.errors import BadInput
 
 def add_arguments(p) -> None:
     p.add_argument("url", help="server address")
-    p.add_argument("change", help='one change as JSON, e.g. \'{"wind": [0, 1, 2]}\' (see proto/flatcloud.proto, WeatherChange)')
+    p.add_argument("change", help='one change as JSON, e.g. \'{"wind": [0, 1, 2]}\' (see proto/flatcloud.proto, WeatherChange); '
+                   'to a replay: pause, resume or seek:TICK')
     p.add_argument("--token-file", required=True, help="file holding the admin token (its first line)")
 
 
@@ -33,6 +35,17 @@ def run(args) -> int:
 
     server_urls(args.url)
     token = read_token(args.token_file)
+    replay = replay_action(args.change)
+    if replay is not None:
+        async def control_replay():
+            async with WeatherControl(args.url, token) as control:
+                return await control.replay(*replay)
+        try:
+            result = asyncio.run(control_replay())
+        except CONNECTION_ERRORS as exc:
+            raise unreachable(args.url, exc) from None
+        print(f"replay {replay[0].name.lower()}: at tick {result.tick}")
+        return 0
     try:
         change = json.loads(args.change)
     except (json.JSONDecodeError, RecursionError) as exc:
@@ -51,3 +64,20 @@ def run(args) -> int:
     extra = f", new ellipsoid id {result.ellipsoid_id}" if result.ellipsoid_id >= 0 else ""
     print(f"applied from tick {result.tick}{extra}")
     return 0
+
+
+def replay_action(text: str):
+    """``pause``, ``resume`` or ``seek:TICK`` as (ReplayAction, tick); None for anything else (a weather change)."""
+    from flatcloud.proto.messages import ReplayAction
+
+    if text in ("pause", "resume"):
+        return ReplayAction[text.upper()], 0
+    if text.startswith("seek:"):
+        try:
+            tick = int(text[5:])
+        except ValueError:
+            raise BadInput(f"seek:TICK needs a tick, got {text!r}") from None
+        if not 0 <= tick < 1 << 62:
+            raise BadInput(f"seek:{tick}: the tick is out of range")
+        return ReplayAction.SEEK, tick
+    return None

@@ -59,6 +59,9 @@ class ReplayService(RelayService):
                          ring_ticks=max(RING_TICKS, gap + 2))
         self.nats_connected = False
         self.ended = False
+        self.paused = False
+        self._seek_to: int | None = None               # an admin's seek, carried out by the playing task
+        self._woken = asyncio.Event()
         self.loops = 0
         self._epoch = 0
         self._task: asyncio.Task | None = None
@@ -105,6 +108,16 @@ class ReplayService(RelayService):
         loop = asyncio.get_running_loop()
         deadline = loop.time()
         while True:
+            if self.paused or self._seek_to is not None:
+                while self.paused and self._seek_to is None:
+                    self._woken.clear()
+                    await self._woken.wait()
+                if self._seek_to is not None:
+                    target, self._seek_to = self._seek_to, None
+                    log.info("an admin's seek to tick %d: a new epoch", target)
+                    await self._begin(target)
+                deadline = loop.time()
+                continue
             tick = self.feeder.tick
             try:
                 items = await asyncio.to_thread(self.feeder.next)
@@ -125,7 +138,9 @@ class ReplayService(RelayService):
                 else:
                     self.ended = True
                     log.info("end of the recording at tick %s: holding it (--loop starts over)", tick)
-                    return
+                    while self._seek_to is None:          # an admin's seek starts it again
+                        self._woken.clear()
+                        await self._woken.wait()
                 deadline = loop.time()
                 continue
             hz = self.summary().tick_hz if self.ready else 20.0
@@ -137,6 +152,21 @@ class ReplayService(RelayService):
             else:
                 await asyncio.sleep(delay)
 
+    def control(self, action: messages.ReplayAction, tick: int) -> tuple[bool, str, int]:
+        """An admin's ReplayControl: (ok, why not, the tick the replay is at or starts again from)."""
+        if action is messages.ReplayAction.PAUSE:
+            self.paused = True
+        elif action is messages.ReplayAction.RESUME:
+            self.paused = False
+        else:
+            try:
+                self.feeder.point_for(tick)
+            except RecordingError as exc:
+                return False, str(exc).split(": ", 1)[-1], self.newest or 0
+            self._seek_to, self.paused = tick, False
+        self._woken.set()
+        return True, "", tick if action is messages.ReplayAction.SEEK else self.newest or 0
+
     def _recover(self, again: bool = False) -> None:
         """Nothing to read back: the feeder publishes the recording in order, and a recording has no outage."""
 
@@ -146,7 +176,22 @@ class ReplayService(RelayService):
 
 
 class ReplayConnection(RelayConnection):
-    """A relay's viewer connection: the recording's frames as its rings hold them; weather changes refused."""
+    """A relay's viewer connection: the recording's frames as its rings hold them; weather changes refused; pause, resume
+    and seek under an admin token."""
+
+    def _replay_control(self, req: messages.ReplayControl) -> messages.ChangeResult:
+        replay = self.relay
+        assert isinstance(replay, ReplayService)
+        name = self.viewer.name if self.viewer is not None else "?"
+        if replay.tokens is None or not replay.tokens.admin:
+            replay.stats.reject("control_disabled")
+            return messages.ChangeResult(req.request_id, False, "replay control is disabled (no admin tokens configured)")
+        if not replay.tokens.may_change(req.admin_token):
+            replay.stats.reject("wrong_admin_token")
+            return messages.ChangeResult(req.request_id, False, "wrong admin token")
+        ok, why, tick = replay.control(req.action, req.tick)
+        self.logs.info("control", "replay %s from %r%s", req.action.name.lower(), name, "" if ok else f" refused: {why}")
+        return messages.ChangeResult(req.request_id, ok, why, -1, tick)
 
     def _weather_change(self, req: messages.WeatherChange) -> messages.ChangeResult:
         self.relay.stats.reject("change_at_replay")
@@ -169,6 +214,7 @@ class ReplayCollector:
         yield GaugeMetricFamily("flatcloud_viewers", "Viewers connected", value=len(r.viewers))
         yield GaugeMetricFamily("flatcloud_tick", "Newest tick served", value=r.newest or 0)
         yield GaugeMetricFamily("flatcloud_replay_ended", "1 once the recording ended (holding its last tick)", value=int(r.ended))
+        yield GaugeMetricFamily("flatcloud_replay_paused", "1 while an admin holds the replay", value=int(r.paused))
         yield CounterMetricFamily("flatcloud_replay_loops", "Times the recording started over", value=r.loops)
         yield CounterMetricFamily("flatcloud_replay_frames_read", "Recorded frames read", value=fs.frames)
         yield CounterMetricFamily("flatcloud_replay_atlas_frames_encoded", "Atlas frames encoded (once each, for every viewer)",
@@ -200,5 +246,5 @@ class ReplayOps(OpsServer):
             return False, f"failed: {r.failure}"
         if not r.ready:
             return False, "no tick of the recording served yet"
-        state = "ended, holding" if r.ended else "replaying"
+        state = "paused" if r.paused else "ended, holding" if r.ended else "replaying"
         return True, f"ok {state} tick {r.newest} epoch {r.epoch} viewers {len(r.viewers)} ({Path(r.path).name} at {r.speed:g}x)"

@@ -233,6 +233,11 @@ class ViewerConnection:
                             over = f"more than {CHANGES_PER_S:g} weather changes per second"
                             break
                         session.send(self._weather_change(event))
+                    elif isinstance(event, messages.ReplayControl):
+                        if not self.change_budget.take():     # one budget for an admin's requests
+                            over = f"more than {CHANGES_PER_S:g} weather changes per second"
+                            break
+                        session.send(self._replay_control(event))
                     elif isinstance(event, Violation):
                         reason = f"protocol violation: {event.message}"
                     elif isinstance(event, Closed):
@@ -310,6 +315,12 @@ class ViewerConnection:
     def _weather_change(self, req: messages.WeatherChange) -> messages.ChangeResult:
         """The answer to a WeatherChange (the source's own)."""
         raise NotImplementedError
+
+    def _replay_control(self, req: messages.ReplayControl) -> messages.ChangeResult:
+        """The answer to a ReplayControl: refused, but by a replay (server/replay/service.py)."""
+        self.service.stats.reject("replay_control_not_a_replay")
+        return messages.ChangeResult(req.request_id, False, "this server does not replay a recording: pause, resume and seek go to "
+                                                            "flatcloud replay")
 
 
 async def serve_counted(connection: ViewerConnection) -> None:

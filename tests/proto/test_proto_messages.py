@@ -59,7 +59,7 @@ def test_vector_names_are_the_schemas():
 def test_vectors_cover_every_message_type():
     assert {v["type"] for v in VECTORS["frames"]} == {"Hello", "Welcome", "Keyframe", "Delta", "Error", "Ping", "Pong",
                                                        "KeyframeRequest", "SceneUpdate", "WeatherChange", "ChangeResult",
-                                                       "CellKeyframe", "CellDelta"}
+                                                       "CellKeyframe", "CellDelta", "ReplayControl"}
 
 
 V1_VECTORS = json.loads(resources.files("flatcloud.proto").joinpath("vectors/frames_v1.json").read_text())
@@ -163,6 +163,8 @@ BAD = [
     (messages.encode(messages.Delta(1, 2, (2, 2), b"", b"h" * 16)), "strictly increasing"),
     (messages.encode(messages.Delta(1, 2, (), b"", b"short")), "atlas hash must be 16 bytes"),
     (messages.encode(messages.Keyframe(1, b"", b"")), "atlas hash must be 16 bytes"),
+    (b"\x72\x02\x18\x09", "not pause, resume or seek"),                               # replay_control, action 9
+    (b"\x72\x00", "not pause, resume or seek"),                                       # replay_control, no action
 ]
 
 

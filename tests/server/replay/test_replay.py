@@ -22,10 +22,10 @@ from helpers import BareViewer, wait_for
 CELLS, ATLAS, V1 = (messages.Codec.CELLS,), (messages.Codec.ATLAS,), ()
 
 
-async def follow(url, codecs, count, reconnect=False, until=None):
+async def follow(url, codecs, count, reconnect=False, until=None, token=""):
     """The first ``count`` updates a viewer of ``codecs`` applies (or those up to tick ``until``): (tick, kind, hash_ok,
     atlas), and the viewer."""
-    viewer = StreamViewer(url, "t", reconnect=reconnect, codecs=codecs)
+    viewer = StreamViewer(url, "t", token, reconnect=reconnect, codecs=codecs)
     got = []
     async with contextlib.aclosing(viewer.updates()) as stream:
         async for u in stream:
@@ -252,3 +252,79 @@ def test_watch_and_render_read_a_recording_directly(cell_recording, truth, tmp_p
     out = subprocess.run([sys.executable, "-m", "flatcloud", "render", str(cell_recording), "--at", str(last + 1), "--out", str(png)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "not in the recording" in out.stderr
+
+
+def test_an_admin_pauses_resumes_and_seeks_a_replay(cell_recording, truth, tmp_path):
+    from flatcloud.client.control import ChangeRefused, WeatherControl
+    from flatcloud.server.serve.access import Tokens
+
+    Action = messages.ReplayAction
+
+    async def main():
+        async with replay(cell_recording, speed=4.0, loop=True, tokens=Tokens.of(viewer=["v"], admin=["adm"])) as svc:
+            async with WeatherControl(svc.url, "adm") as admin:
+                paused = await admin.replay(Action.PAUSE)
+                await asyncio.sleep(0.1)                               # a tick being read when it came still goes out
+                held = svc.newest
+                await asyncio.sleep(0.3)
+                assert svc.newest == held and paused.ok            # nothing moves while paused
+                await admin.replay(Action.RESUME)
+                await wait_for(lambda: svc.newest > held)
+                start = svc.feeder.ticks()[0][0]
+                epoch = svc.epoch
+                seek = await admin.replay(Action.SEEK, start + 30)
+                await wait_for(lambda: svc.epoch != epoch)
+                got, viewer = await follow(svc.url, ATLAS, 5, token="adm")
+            async with WeatherControl(svc.url, "adm") as admin:          # the seek's new epoch closed every connection
+                with pytest.raises(ChangeRefused, match="not in the recording"):
+                    await admin.replay(Action.SEEK, 10**9)
+            async with WeatherControl(svc.url, "v") as stranger:            # may watch, may not control
+                with pytest.raises(ChangeRefused, match="wrong admin token"):
+                    await stranger.replay(Action.PAUSE)
+            return seek, got, start
+    seek, got, start = asyncio.run(main())
+    assert seek.ok and seek.tick == start + 30
+    assert got[0][1] == "keyframe" and start + 20 <= got[0][0] <= start + 35     # from the seek point before the tick
+    for tick, kind, ok, atlas in got:
+        assert ok and np.array_equal(atlas, truth[tick])
+
+
+def test_a_live_server_refuses_replay_control():
+    from flatcloud.client.control import ChangeRefused, WeatherControl
+    from flatcloud.server.serve.access import Tokens
+    from flatcloud.server.serve.service import WeatherService
+    from helpers import small_scene
+
+    async def main():
+        async with WeatherService(small_scene(), port=0, tokens=Tokens.of(admin=["adm"])) as svc:
+            async with WeatherControl(svc.url, "adm") as admin:
+                with pytest.raises(ChangeRefused, match="does not replay a recording"):
+                    await admin.replay(messages.ReplayAction.PAUSE)
+    asyncio.run(main())
+
+
+def test_control_seeks_a_replay_from_the_shell(cell_recording, tmp_path):
+    tokens = tmp_path / "tokens.toml"
+    tokens.write_text('viewer = ["view-token-0123456789"]\nadmin = ["admin-token-0123456789"]\n')
+    tokens.chmod(0o600)
+    admin = tmp_path / "admin"
+    admin.write_text("admin-token-0123456789\n")
+    port_file = tmp_path / "port"
+    proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "replay", str(cell_recording), "--port", "0", "--port-file", str(port_file),
+                             "--token-file", str(tokens), "--loop"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        from flatcloud.core.ports import wait_for_port_file
+
+        url = f"ws://127.0.0.1:{wait_for_port_file(port_file, proc, 60)[0]}"
+        control = [sys.executable, "-m", "flatcloud", "control", url]
+        with Reader(cell_recording) as r:
+            first = r.scan()[1][0][0]
+        out = subprocess.run([*control, f"seek:{first + 40}", "--token-file", str(admin)], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and f"replay seek: at tick {first + 40}" in out.stdout, out.stderr[-500:]
+        out = subprocess.run([*control, "seek:soon", "--token-file", str(admin)], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and "seek:TICK needs a tick" in out.stderr
+        out = subprocess.run([*control, '{"wind": [1]}', "--token-file", str(admin)], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 3 and "read-only" in out.stderr
+    finally:
+        proc.terminate()
+        proc.wait()
