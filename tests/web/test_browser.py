@@ -530,3 +530,35 @@ def test_page_relights_latest_only_when_the_gate_opens(tmp_path, browser, scene_
         server.terminate()
         server.wait(timeout=30)
     assert shown == _hash(offline_atlases(scene, tick)[tick]), f"the page's replica at tick {tick} is not the simulated atlas"
+
+
+def test_page_plays_a_recording_opened_in_it(tmp_path, browser):
+    """A recording chosen in the page (the built-in one) plays in place of the stream, every hash the offline run's;
+    the page here comes from a replay, so nothing in this test needs OpenCL but the truth."""
+    from flatcloud.core.ports import wait_for_port_file
+    from flatcloud.server.sim.scene import default_scene
+    from flatcloud.testing.daemon import builtin_recording
+
+    truth = offline_atlases(default_scene(), 200)
+    port_file = tmp_path / "port"
+    proc = subprocess.Popen([sys.executable, "-m", "flatcloud", "replay", "--port", "0", "--port-file", str(port_file), "--loop"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        port = wait_for_port_file(port_file, proc, 60)[0]
+        page, errors = _open(browser, f"http://127.0.0.1:{port}/")
+        _wait(page, "s.tick !== null && s.hashOk", "the replay's stream", errors)
+        page.set_input_files("#recording-input", str(builtin_recording()))
+        state = _wait(page, "s.recording === 'default.mcap' && s.tick >= 60 && s.hashOk", "ticks of the recording", errors)
+        played = {int(t): h for t, h in state["hashes"].items()}
+        assert state["mismatches"] == 0 and len(played) >= 5
+        for tick, h in played.items():
+            assert h == _hash(truth[tick]), f"tick {tick}"
+        bad = tmp_path / "not-a-recording.mcap"
+        bad.write_bytes(b"plain text, not MCAP")
+        page.set_input_files("#recording-input", str(bad))
+        state = _wait(page, "s.status === 'refused'", "the refusal of a file that is not a recording", errors)
+        assert "cannot play not-a-recording.mcap" in state["message"]
+        page.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

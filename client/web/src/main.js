@@ -15,6 +15,7 @@ import schema from '../../../proto/flatcloud.proto';
 import { frameCodec } from './wire.js';
 import { ready, toHex } from './codec.js';
 import { InlineDecoder, WorkerDecoder } from './decoder.js';
+import { RecordingStream } from './recording.js';
 import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
 import { RELIGHT_MIN_MS, RELIGHT_RATIO, RelightGate } from './relight.js';
@@ -54,6 +55,7 @@ const state = {
   profile: params.get('profile') === '1' ? [] : null,   // #profile=1: per frame, ms by part with the GPU waited for
   relight: null,                                        // {ratio, passes, deferred, perS, lastMs}: src/relight.js
   litTick: null,                                        // the tick shown when the lit atlas was last computed
+  recording: null,                                      // the name of the recording played, if one was opened
 };
 window.flatcloud = state;
 
@@ -120,7 +122,7 @@ function decoder() {
   return new InlineDecoder();
 }
 
-const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
+const handlers = {
   status: (text, kind) => show(text, kind),
   welcome: (welcome) => {
     state.epoch = welcome.epoch;
@@ -180,8 +182,31 @@ const stream = new Stream(wsUrl, codec, params.get('token') ?? '', {
     pending.hash = state.hash;
     if (state.status !== 'ok') show('', 'ok');
   },
-}, 'browser', codecsWanted(), decoder());
+};
+let stream = new Stream(wsUrl, codec, params.get('token') ?? '', handlers, 'browser', codecsWanted(), decoder());
 state.decoder = stream.decoder.where;
+
+/** A recording chosen or dropped here (docs/recordings.md): played in place of the server's stream, looping. */
+async function openRecording(file) {
+  let source;
+  try {
+    source = new RecordingStream(new Uint8Array(await file.arrayBuffer()), codec, handlers, decoder());
+  } catch (e) {
+    show(`cannot play ${file.name}: ${e.message}`, 'refused');
+    return;
+  }
+  stream.stop();
+  stream = source;
+  state.recording = file.name;
+  state.decoder = stream.decoder.where;
+  stream.start();
+}
+$('recording-input').addEventListener('change', (e) => { if (e.target.files[0]) openRecording(e.target.files[0]); });
+window.addEventListener('dragover', (e) => e.preventDefault());
+window.addEventListener('drop', (e) => {
+  e.preventDefault();
+  if (e.dataTransfer?.files[0]) openRecording(e.dataTransfer.files[0]);
+});
 
 /** A tile's density into the whole atlas image not uploaded yet. */
 function writeTile(all, z, tile) {
