@@ -12,8 +12,8 @@ Four measurements, in one run on this machine, each printed as a table and writt
    viewer gets them, a seek point every 5 s.  Then the replay's start at ``--seeks`` random ticks (the seek point's chunk, the deltas
    up to the tick, the atlas rebuilt): median and worst.
 3. **Start-up.**  From process start to the port file: ``flatcloud replay`` of the sky recording against
-   ``flatcloud serve`` of the sky (its kernel builds included, with the warm caches a restarted daemon has),
-   alternated ``--rounds`` times.
+   ``flatcloud serve`` of the sky, with the warm caches a restarted daemon has and with empty ones (every kernel
+   built and probed, as on a new machine), alternated ``--rounds`` times.
 4. **Many viewers on one replay.**  The replay process's CPU per tick and the atlas frames it encodes per tick
    with 1 and with 16 watchers (each a process) of the built-in recording.
 """
@@ -61,12 +61,12 @@ def _scene_path(name: str | None) -> list[str]:
     return [str(resources.files("flatcloud.server").joinpath(f"scenes/{name}"))]
 
 
-def _start(args: list[str], tmp: Path, ops: bool = True) -> tuple[subprocess.Popen, list[int]]:
+def _start(args: list[str], tmp: Path, ops: bool = True, env: dict | None = None) -> tuple[subprocess.Popen, list[int]]:
     from flatcloud.core.ports import wait_for_port_file
 
     port_file = tmp / f"port-{time.monotonic_ns()}"
     proc = subprocess.Popen(_cmd(*args, "--port", "0", "--port-file", str(port_file), *(["--ops-port", "0"] if ops else [])),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     return proc, wait_for_port_file(port_file, proc, 120)
 
 
@@ -172,11 +172,17 @@ def startup(args, tmp: Path) -> dict:
         _child(_cmd("record", f"ws://127.0.0.1:{ports[0]}", "--out", str(sky), "--ticks", "100"))
     finally:
         _stop(daemon)
-    times: dict[str, list[float]] = {"replay": [], "serve": []}
-    for _ in range(args.rounds):
-        for kind, argv in (("replay", ["replay", str(sky)]), ("serve", ["serve", *_scene_path("sky.toml")])):
+    import os
+
+    times: dict[str, list[float]] = {"replay": [], "serve, warm caches": [], "serve, cold caches": []}
+    for r in range(args.rounds):
+        cold = tmp / f"caches-{r}"                      # a new machine's: every kernel built (and probed) again
+        runs = (("replay", ["replay", str(sky)], None), ("serve, warm caches", ["serve", *_scene_path("sky.toml")], None),
+                ("serve, cold caches", ["serve", *_scene_path("sky.toml")],
+                 dict(os.environ, POCL_CACHE_DIR=str(cold / "pocl"), FLATCLOUD_CACHE_DIR=str(cold / "flatcloud"))))
+        for kind, argv, env in runs:
             t0 = time.perf_counter()
-            proc, _ports = _start(argv, tmp, ops=False)
+            proc, _ports = _start(argv, tmp, ops=False, env=env)
             times[kind].append(time.perf_counter() - t0)
             _stop(proc)
     out = {k: statistics.median(v) for k, v in times.items()}

@@ -99,6 +99,25 @@ class Daemon:
             return self.service.feeder.atlas(tick)
         return self.service.encoder.atlas(tick)
 
+    def density_at(self, positions) -> np.ndarray:
+        """Density in [0, 1] at world positions (N, 3) in cells, trilinear, as the embedding API gives it: a live
+        daemon's own; a replay's from the atlas it serves now (so quantised to the atlas's bits)."""
+        if self.kind == "live":
+            return self.run(self.service.density_at(positions))
+        from flatcloud.server.sim.sampling import trilinear
+
+        tick = self.tick
+        atlas = self.atlas_at(tick) if tick is not None else None
+        if atlas is None:
+            raise RuntimeError("the replay serves no tick yet")
+        layout = self.service.feeder.layout
+        density = layout.unpack(atlas).astype(np.float64) / layout.max_value
+        return trilinear(density, np.asarray(positions, dtype=np.float64).reshape(-1, 3))
+
+    @property
+    def port(self) -> int:
+        return self.service.port
+
     def stop(self) -> None:
         if self._loop.is_closed():
             return

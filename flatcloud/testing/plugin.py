@@ -4,7 +4,8 @@ Every fixture is named ``flatcloud_…``, so none clashes with a project's own. 
 is used: a test session that uses none pays nothing, and one that uses only replays never imports pyopencl.
 
 * ``flatcloud_daemon``: a replay of the built-in recording (no OpenCL), started for the test and stopped after it;
-  ``.url``, ``.tokens.viewer`` / ``.tokens.admin``, ``.service`` (the embedding API), ``.wait_for_tick(t)``.
+  ``.url``, ``.tokens.viewer`` / ``.tokens.admin``, ``.service`` (the embedding API), ``.wait_for_tick(t)``,
+  ``.density_at(points)``.
 * ``flatcloud_replay(recording=None, speed=1.0, loop=True, from_tick=None)``: a factory of replays.
 * ``flatcloud_live(scene=None, **options)``: a factory of live daemons (OpenCL), e.g. to call
   ``d.run(d.service.density_at(points))`` or ``d.service.set_wind(...)``.

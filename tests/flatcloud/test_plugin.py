@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 
@@ -52,3 +53,28 @@ def test_the_builtin_recording_is_the_builtin_scenes_weather():
             seen = watch(daemon.url, until=200, codec=codec, token=daemon.tokens.viewer)
             assert seen.updates and all(u.hash_ok for u in seen.updates)
             assert np.array_equal(seen.replica.atlas, truth[seen.tick]), f"{codec}: tick {seen.tick} is not the built-in scene's"
+
+
+def test_a_replay_daemon_answers_density_at_and_gives_its_port_back():
+    import socket
+
+    from flatcloud.proto.messages import ReplayAction
+
+    async def pause(service):
+        return service.control(ReplayAction.PAUSE, 0)
+
+    with replay_daemon(speed=4.0) as daemon:
+        daemon.wait_for_tick(40)
+        daemon.run(pause(daemon.service))
+        time.sleep(0.3)                                  # the tick being read when it came still goes out
+        at = daemon.tick
+        layout = daemon.service.feeder.layout
+        volume = layout.unpack(daemon.atlas_at(at)) / layout.max_value
+        cells = [(32, 32, 10), (0, 0, 0), (40, 30, 12), (33, 31, 9)]
+        got = daemon.density_at(cells)
+        assert daemon.tick == at and np.allclose(got, [volume[z, y, x] for x, y, z in cells])
+        assert got.max() > 0                             # some cloud at the source by tick 40
+        port = daemon.port
+    with socket.socket() as s:                           # stopped: the port is free again
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
