@@ -20,14 +20,17 @@ from __future__ import annotations
 import pytest
 
 
-def _factory(start):
+def _started(start):
+    """A fixture's factory of daemons (``start(*args, **kwargs)``), every one stopped after the test."""
     started = []
 
     def make(*args, **kwargs):
         daemon = start(*args, **kwargs)
         started.append(daemon)
         return daemon
-    return make, started
+    yield make
+    for daemon in started:
+        daemon.stop()
 
 
 @pytest.fixture
@@ -35,10 +38,7 @@ def flatcloud_replay():
     """Start replays of recordings (``flatcloud_replay(path)``; None: the built-in recording); stopped after the test."""
     from flatcloud.testing.daemon import replay_daemon
 
-    make, started = _factory(replay_daemon)
-    yield make
-    for daemon in started:
-        daemon.stop()
+    yield from _started(replay_daemon)
 
 
 @pytest.fixture
@@ -46,10 +46,7 @@ def flatcloud_live():
     """Start live daemons of scenes (``flatcloud_live(scene)``; None: the built-in scene; needs OpenCL); stopped after."""
     from flatcloud.testing.daemon import live_daemon
 
-    make, started = _factory(live_daemon)
-    yield make
-    for daemon in started:
-        daemon.stop()
+    yield from _started(live_daemon)
 
 
 @pytest.fixture

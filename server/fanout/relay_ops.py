@@ -11,7 +11,7 @@ from flatcloud.server.fanout.relay import RelayService
 from flatcloud.server.fanout.ring import CODECS
 from flatcloud.server.serve.access import Tokens
 from flatcloud.server.serve.daemon import guard_accept_errors, start_ops, until_stopped, write_port_file
-from flatcloud.server.serve.ops import OpsServer
+from flatcloud.server.serve.ops import OpsServer, viewer_families
 
 log = logging.getLogger("flatcloud.relay")
 
@@ -43,15 +43,7 @@ class RelayCollector:
         for reason in ("signature", "headers", "kind"):
             dropped.add_metric([reason], rs.dropped.get(reason, 0))
         yield dropped
-        yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
-        yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in r.viewers))
-        yield CounterMetricFamily("flatcloud_frames_skipped", "Ticks viewers skipped", value=st.skipped + sum(v.skipped for v in r.viewers))
-        yield CounterMetricFamily("flatcloud_keyframes_sent", "Keyframes sent", value=st.keyframes + sum(v.keyframes_sent for v in r.viewers))
-        yield CounterMetricFamily("flatcloud_resyncs", "Keyframes viewers asked for", value=st.resyncs)
-        rej = CounterMetricFamily("flatcloud_rejections", "Connections or requests refused", labels=["reason"])
-        for reason, n in sorted(st.rejected.items()):
-            rej.add_metric([reason], n)
-        yield rej
+        yield from viewer_families(st, r.viewers)
 
 
 class RelayOps(OpsServer):

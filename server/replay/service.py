@@ -30,7 +30,7 @@ from flatcloud.server.fanout.ring import RING_TICKS
 from flatcloud.server.replay.feeder import Feeder, Publish
 from flatcloud.server.serve.access import Tokens
 from flatcloud.server.serve.connection import BudgetedConnection, close_viewers, peer_address, serve_counted
-from flatcloud.server.serve.ops import OpsServer
+from flatcloud.server.serve.ops import OpsServer, viewer_families
 from flatcloud.server.serve.page import PageServer
 
 log = logging.getLogger("flatcloud.replay")
@@ -220,14 +220,7 @@ class ReplayCollector:
         yield CounterMetricFamily("flatcloud_replay_atlas_frames_encoded", "Atlas frames encoded (once each, for every viewer)",
                                   value=fs.atlas_frames)
         yield CounterMetricFamily("flatcloud_replay_frames_refused", "Recorded frames that did not apply (not served)", value=fs.refused)
-        yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
-        yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in r.viewers))
-        yield CounterMetricFamily("flatcloud_keyframes_sent", "Keyframes sent", value=st.keyframes + sum(v.keyframes_sent for v in r.viewers))
-        yield CounterMetricFamily("flatcloud_resyncs", "Keyframes viewers asked for", value=st.resyncs)
-        rej = CounterMetricFamily("flatcloud_rejections", "Connections or requests refused", labels=["reason"])
-        for reason, n in sorted(st.rejected.items()):
-            rej.add_metric([reason], n)
-        yield rej
+        yield from viewer_families(st, r.viewers)
 
 
 class ReplayOps(OpsServer):

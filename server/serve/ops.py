@@ -47,21 +47,26 @@ class ServiceCollector:
         yield stage_n
         yield GaugeMetricFamily("flatcloud_viewers", "Viewers connected", value=len(svc.viewers))
         yield GaugeMetricFamily("flatcloud_tick", "Newest tick", value=svc.tick or 0)
-        yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
-        yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in svc.viewers))
-        yield CounterMetricFamily("flatcloud_frames_skipped", "Ticks viewers skipped (latest-only mailbox)",
-                                  value=st.skipped + sum(v.skipped for v in svc.viewers))
-        yield CounterMetricFamily("flatcloud_keyframes_sent", "Keyframes sent", value=st.keyframes + sum(v.keyframes_sent for v in svc.viewers))
+        yield from viewer_families(st, svc.viewers)
         yield CounterMetricFamily("flatcloud_checkpoint_failures", "Checkpoint writes that failed (each retried at the next)",
                                   value=st.checkpoint_failures)
-        yield CounterMetricFamily("flatcloud_resyncs", "Keyframes viewers asked for (hash mismatch or reconnect)", value=st.resyncs)
-        rej = CounterMetricFamily("flatcloud_rejections", "Connections or requests refused", labels=["reason"])
-        for reason, n in sorted(st.rejected.items()):
-            rej.add_metric([reason], n)
-        yield rej
         enc = svc.encoder.stats
         yield CounterMetricFamily("flatcloud_encode_seconds", "Time spent encoding keyframes and deltas", value=enc.encode_s)
         yield CounterMetricFamily("flatcloud_encodes", "Frames encoded (shared by all viewers at one baseline)", value=enc.deltas + enc.keyframes)
+
+
+def viewer_families(st, viewers):
+    """The viewers' metrics every server of viewers reports alike (the daemon's, a relay's, a replay's)."""
+    yield CounterMetricFamily("flatcloud_connections", "Viewers accepted since start", value=st.connects)
+    yield CounterMetricFamily("flatcloud_bytes_sent", "Frame bytes sent to viewers", value=st.bytes_sent + sum(v.bytes_sent for v in viewers))
+    yield CounterMetricFamily("flatcloud_frames_skipped", "Ticks viewers skipped (latest-only mailbox)",
+                              value=st.skipped + sum(v.skipped for v in viewers))
+    yield CounterMetricFamily("flatcloud_keyframes_sent", "Keyframes sent", value=st.keyframes + sum(v.keyframes_sent for v in viewers))
+    yield CounterMetricFamily("flatcloud_resyncs", "Keyframes viewers asked for (hash mismatch or reconnect)", value=st.resyncs)
+    rej = CounterMetricFamily("flatcloud_rejections", "Connections or requests refused", labels=["reason"])
+    for reason, n in sorted(st.rejected.items()):
+        rej.add_metric([reason], n)
+    yield rej
 
 
 class OpsServer:
