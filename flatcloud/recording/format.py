@@ -94,7 +94,7 @@ class Info:
 
 
 class Writer:
-    """Write a recording to ``path`` (an open binary file is the caller's; ``path`` may be any writable stream)."""
+    """Write a recording to ``stream`` (an open binary file, the caller's to close) from ``source`` in ``codec``."""
 
     def __init__(self, stream, source: str, codec: str, keyframe_every: int) -> None:
         from mcap.writer import CompressionType
@@ -288,16 +288,17 @@ class Reader:
 
     # -- messages ---------------------------------------------------------------------------
     def entries(self, start_log_time: int | None = None) -> Iterator[Entry]:
-        """Every message in file order, decoded; with ``start_log_time``, from the chunk holding it (seek points open
-        chunks, so a point's messages come first)."""
+        """Every message in file order, decoded; with ``start_log_time``, those from that time on (read from the first
+        chunk that reaches it)."""
         from mcap.records import Message
 
         offset, skip = 0, False
         if start_log_time is not None and self._summary is not None:
             chunks = sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-            held = [c for c in chunks if c.message_start_time <= start_log_time]
-            if held:
-                offset, skip = held[-1].chunk_start_offset, True
+            # the first chunk that reaches the time: every message at or after it is in it or later (times never decrease)
+            later = [c for c in chunks if c.message_end_time >= start_log_time]
+            if later:
+                offset, skip = later[0].chunk_start_offset, True
         for record in self._records(offset, skip_magic=skip):
             if not isinstance(record, Message):
                 continue

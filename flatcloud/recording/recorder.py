@@ -74,7 +74,7 @@ def _summary_with(replica: CellReplica, tick: int) -> messages.SceneSummary:
     """A scene summary whose cell settings and effects are those in force at ``tick`` (for the keyframe's check)."""
     settings, effects = replica.weather_at(tick)
     layout = replica.layout
-    return messages.SceneSummary(layout, 1.0, effects, cells=settings)
+    return messages.SceneSummary(layout, 1.0, effects, cells=settings)     # the rate plays no part in a replica
 
 
 class Recorder:
@@ -124,7 +124,7 @@ class Recorder:
         replica, scene = viewer.replica, self._scene[1]
         if scene is None or self._last_frame is None or not replica.valid:
             return
-        frame, data = self._last_frame
+        data = self._last_frame[1]
         if u.kind == "keyframe":                    # the server's own keyframe: a seek point as it is
             self._seek(scene, data, u.tick)
             return

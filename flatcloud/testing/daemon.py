@@ -66,6 +66,7 @@ class Daemon:
             self._loop.run_until_complete(self.service.start())
         except BaseException as exc:          # handed to the test's thread, raised there
             self._error = exc
+            self._loop.close()
             self._ready.set()
             return
         self._ready.set()

@@ -1,4 +1,5 @@
-"""The replay's pure core: a recording in, the messages an origin would publish for it out (no I/O, no clock).
+"""The replay's core: a recording in, the messages an origin would publish for it out (no sockets, no event loop; the
+file is read through its :class:`~flatcloud.recording.format.Reader` and the clock is injected).
 
 A replay serves a recording the way a relay serves an origin (server/fanout/relay_core.py): the
 :class:`Feeder` turns the recording's entries into what the origin's publisher (server/fanout/publisher.py)
@@ -203,6 +204,9 @@ class Feeder:
         if replica is None or encoder is None:
             raise RecordingError(f"{self.reader.path}: a frame before any weather")
         before = replica.tick if replica.valid else None
+        newest = encoder.newest
+        if newest is not None and msg.tick <= newest:     # within a segment ticks only go forward: a damaged file
+            return self._refused(msg, f"it does not come after tick {newest}, already served")
         try:
             applied = apply(replica, msg)
         except (messages.ProtocolError, ValueError) as exc:

@@ -125,6 +125,10 @@ class ReplayService(RelayService):
                 self.failure, self.ended = str(exc), True
                 log.error("the recording cannot be read on after tick %s: %s; holding that tick", tick, exc)
                 return
+            except Exception as exc:                # never die silently: say why, hold the last tick, /healthz fails
+                self.failure, self.ended = f"replay failed after tick {tick}: {type(exc).__name__}: {exc}", True
+                log.exception("%s; holding that tick", self.failure)
+                return
             self._publish(items)
             if self.feeder.ended:
                 nxt = self.feeder.segment + 1

@@ -129,8 +129,9 @@ def test_a_weather_change_is_refused_as_read_only(cell_recording):
 
 
 def test_a_tampered_frame_is_never_served(tmp_path, cell_recording, truth):
-    """A recording whose CellDelta at some tick carries another hash: valid MCAP, wrong weather.  The replay refuses
-    that frame (its replica checks every hash) and serves the next seek point; no viewer ever applies a wrong atlas."""
+    """A recording whose CellDelta at some tick carries another hash: valid MCAP, wrong weather (and, further on, an atlas
+    frame in the cell stream and a keyframe back in time).  The replay refuses those frames (its replica checks every
+    hash) and serves the next seek point; no viewer ever applies a wrong atlas."""
     from flatcloud.recording.format import STREAM, Reader, Writer
 
     bad = tmp_path / "tampered.mcap"
@@ -144,6 +145,10 @@ def test_a_tampered_frame_is_never_served(tmp_path, cell_recording, truth):
             if e.channel == STREAM:
                 if isinstance(msg, messages.CellDelta) and msg.tick == first + 5:
                     data = messages.encode(messages.CellDelta(msg.base_tick, msg.tick, msg.steps, bytes(16), msg.sent_at_us))
+                if isinstance(msg, messages.CellKeyframe) and msg.tick == first:
+                    join_key = data
+                if isinstance(msg, messages.CellDelta) and msg.tick == first + 30:    # a keyframe back in time, too
+                    w.stream(join_key, messages.decode(join_key), e.log_time)
                 if isinstance(msg, messages.CellDelta) and msg.tick == first + 6:     # a frame of the other codec, too
                     junk = messages.encode(messages.Keyframe(msg.tick, b"\x28\xb5\x2f\xfd junk", bytes(16)))
                     w.stream(junk, messages.decode(junk), e.log_time)
@@ -160,7 +165,7 @@ def test_a_tampered_frame_is_never_served(tmp_path, cell_recording, truth):
             got, viewer = await asyncio.wait_for(follow(svc.url, CELLS, 1000, until=last), 30)
             return got, svc.feeder.stats
     got, stats = asyncio.run(main())
-    assert stats.refused >= 2
+    assert stats.refused >= 3
     for tick, kind, ok, atlas in got:
         assert ok and np.array_equal(atlas, truth[tick])
     ticks = [t for t, *_ in got]
