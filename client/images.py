@@ -1,4 +1,5 @@
-"""A viewer's output files: frames (sRGB 8-bit PNG/TIFF or linear float EXR) and the lit volume (.npz)."""
+"""A viewer's output files: frames (sRGB 8-bit PNG/TIFF or linear float EXR), time-lapses (animated WebP) and the lit volume
+(.npz)."""
 
 from __future__ import annotations
 
@@ -28,3 +29,29 @@ def save_lit(path: str, lit: np.ndarray, tick: int | None) -> None:
             np.savez_compressed(f, lit=lit.astype(np.float32), tick=np.int64(-1 if tick is None else tick))
 
     atomic_write(path, write)
+
+
+class Timelapse:
+    """Frames collected for an animated WebP (Pillow), written atomically by :meth:`write`: ``fps`` frames a second,
+    looping; the frames are the images ``save_frame`` would write (linear RGB, shown as sRGB 8-bit)."""
+
+    SUFFIXES = (".webp",)
+
+    def __init__(self, path: str | Path, fps: float) -> None:
+        self.path, self.fps = Path(path), fps
+        self.frames: list[np.ndarray] = []
+
+    def add(self, image: np.ndarray) -> None:
+        self.frames.append(to_srgb8(image[..., :3]))
+
+    def write(self) -> None:
+        from PIL import Image
+
+        if not self.frames:
+            raise ValueError("a time-lapse of no frame")
+        images = [Image.fromarray(f, "RGB") for f in self.frames]
+
+        def write(tmp: str) -> None:
+            images[0].save(tmp, format="WEBP", save_all=True, append_images=images[1:], duration=round(1000 / self.fps), loop=0,
+                           quality=90, method=4)
+        atomic_write(self.path, write)

@@ -14,9 +14,10 @@ from collections.abc import AsyncGenerator
 from typing import cast
 
 
-def recording_frames(path: str, frames: int, at: int | None, ticks: int):
+def recording_frames(path: str, frames: int, at: int | None, ticks: int, every: int = 1):
     """A recording's frames from tick ``at`` (default its first) plus ``ticks``, one a tick: the atlas rebuilt from the
-    recorded stream as a replay serves it (server/replay/feeder.py), every hash checked; no OpenCL."""
+    recorded stream as a replay serves it (server/replay/feeder.py), every hash checked; no OpenCL.  Frames ``every``
+    ticks apart (at least: a recorder that skipped ticks)."""
     from flatcloud.core.errors import Failure
     from flatcloud.recording.format import open_recording
     from flatcloud.server.replay.feeder import Feeder
@@ -29,9 +30,10 @@ def recording_frames(path: str, frames: int, at: int | None, ticks: int):
         for n in range(frames):
             if n:
                 tick = feeder.tick
-                while feeder.tick == tick and not feeder.ended:
+                assert tick is not None
+                while (feeder.tick or tick) < tick + every and not feeder.ended:
                     feeder.next()
-                if feeder.tick == tick:
+                if (feeder.tick or tick) < tick + every:
                     raise Failure(f"{path}: the recording ends at tick {tick}, before frame {n + 1} of {frames}")
             assert feeder.tick is not None
             yield feeder.tick, feeder.atlas(feeder.tick), None
@@ -46,7 +48,7 @@ def state_frames(path: str, frames: int):
         yield tick, atlas, None
 
 
-def scene_frames(path: str, frames: int, ticks: int):
+def scene_frames(path: str, frames: int, ticks: int, every: int = 1):
     from flatcloud.server.sim.pipeline import Pipeline
     from flatcloud.server.sim.scene import load_scene
 
@@ -56,11 +58,11 @@ def scene_frames(path: str, frames: int, ticks: int):
     pipe.step(ticks)
     for i in range(frames):
         if i:
-            pipe.step()
+            pipe.step(every)
         yield pipe.tick, pipe.atlas(), None
 
 
-def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, codecs=None, on_welcome=None, gl=None):
+def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, codecs=None, on_welcome=None, gl=None, every: int = 1):
     """Frames as the server streams them (``codecs`` offered, default both); blocks the calling thread (runs its own
     event loop).  Only frames that applied with the right hash are yielded: nothing of a failed replica is shown.
     ``on_welcome``, if given, is called with the server's Welcome before the layout is yielded.
@@ -94,12 +96,18 @@ def stream_frames(url: str, frames: int, token: str, reconnect: bool = True, cod
             on_welcome(viewer.welcome)
         yield replica.layout
         yield first.tick, replica.atlas, (() if isinstance(replica, GLCellReplica) else None)
+        last = first.tick
         for _ in range(frames - 1):
             u, replica = next_update()
+            skipped = False
+            while u.tick < last + every:                    # a time-lapse: the frames in between are applied, not shown
+                u, replica = next_update()
+                skipped = True
+            last = u.tick
             if isinstance(replica, GLCellReplica):      # already in the renderer's density texture
                 yield u.tick, replica.atlas, ()
-            else:
-                yield u.tick, replica.atlas, (None if u.kind == "keyframe" else u.tiles)
+            else:                                       # after skipped frames their tiles changed too: upload it all
+                yield u.tick, replica.atlas, (None if u.kind == "keyframe" or skipped else u.tiles)
     finally:
         with contextlib.suppress(Exception):
             loop.run_until_complete(stream.aclose())

@@ -96,8 +96,13 @@ def add_smoothing_argument(p) -> None:
 def add_arguments(p) -> None:
     p.add_argument("source", help="ws://host:port (several, comma-separated: fail over between them), a recording .mcap, a scene .toml "
                                   "or a state .npz")
-    p.add_argument("--out", required=True, help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ...")
+    p.add_argument("--out", help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ... "
+                                 "(optional with --video)")
+    p.add_argument("--video", metavar="FILE.webp", help="also (or only) write the frames as a time-lapse, an animated WebP that loops")
+    p.add_argument("--fps", type=a.real(0, 120, lo_open=True), default=12.0, help="--video: frames a second (default 12)")
     p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
+    p.add_argument("--every", type=a.integer(1, a.MAX_TICKS), default=1, metavar="K",
+                   help="ticks between frames (default 1: every tick); a stream source's frames at least K ticks apart")
     p.add_argument("--ticks", type=a.ticks, default=0, help="scene source: ticks to simulate before the first frame; recording: ticks "
                                                            "after --at (default 0)")
     p.add_argument("--at", type=a.ticks, metavar="TICK", help="recording source: the first frame's tick (default the first recorded)")
@@ -159,7 +164,17 @@ def run(args) -> int:
     size = _size(args.size)
     check_view(size, args.slices or 1)
     background = background_from(args)
-    paths = frame_paths(args.out, args.frames)
+    if args.out is None and args.video is None:
+        raise BadInput("give --out FILE (images) or --video FILE.webp (a time-lapse), or both")
+    paths = frame_paths(args.out, args.frames) if args.out else [None] * args.frames
+    video = None
+    if args.video:
+        from flatcloud.client.images import Timelapse
+
+        if Path(args.video).suffix.lower() not in Timelapse.SUFFIXES:
+            raise BadInput(f"{args.video}: --video writes {', '.join(Timelapse.SUFFIXES)} (an animated WebP)")
+        a.writable(args.video, "--video")
+        video = Timelapse(args.video, args.fps)
     if args.lit_out and not args.lit_out.endswith(".npz"):
         raise BadInput(f"{args.lit_out}: the lit volume is written as .npz")
     a.writable(args.lit_out, "--lit-out")
@@ -179,11 +194,11 @@ def run(args) -> int:
             settings = settings_from(args, welcome.scene.light if welcome is not None else None)
 
         frames = sources.stream_frames(src, args.frames, args.token, reconnect=not args.no_reconnect, codecs=codecs_of(args),
-                                       on_welcome=welcomed, gl=gl)
+                                       on_welcome=welcomed, gl=gl, every=args.every)
     elif src.endswith(".mcap"):
-        frames = sources.recording_frames(src, args.frames, args.at, args.ticks)
+        frames = sources.recording_frames(src, args.frames, args.at, args.ticks, args.every)
     elif src.endswith(".toml"):
-        frames = sources.scene_frames(src, args.frames, args.ticks)
+        frames = sources.scene_frames(src, args.frames, args.ticks, args.every)
     elif src.endswith(".npz"):
         frames = sources.state_frames(src, args.frames)
     else:
@@ -207,10 +222,16 @@ def run(args) -> int:
                 image = pathtrace.render(density, camera, size, settings, background, spp=args.path_trace)
             else:
                 image = renderer.view_pass(camera, size, slices, settings, background)
-            save_frame(path, image)
-            print(f"tick {tick}: {path}", flush=True)
+            if path is not None:
+                save_frame(path, image)
+            if video is not None:
+                video.add(image)
+            print(f"tick {tick}: {path if path is not None else 'time-lapse frame'}", flush=True)
     finally:
         frames.close()          # a stream source ends its connection and event loop here
+    if video is not None:
+        video.write()
+        print(f"time-lapse: {args.video} ({len(video.frames)} frames at {args.fps:g} fps)")
     if args.lit_out:
         if settings.mode == "ms":          # the light at each voxel with an isotropic phase, the octaves summed
             from flatcloud.client.reference.render_twin import combined

@@ -58,6 +58,8 @@ def test_render_a_server_stream(tmp_path, scene):
         url = f"ws://127.0.0.1:{port}"
         proc = subprocess.run([sys.executable, "-m", "flatcloud", "render", url, "--frames", "4", "--out", str(tmp_path / "s.png"),
                                "--size", "40x30", "--camera", "orbit:30,30"], capture_output=True, text=True, timeout=120)
+        lapse = subprocess.run([sys.executable, "-m", "flatcloud", "render", url, "--frames", "3", "--every", "4", "--video",
+                                str(tmp_path / "s.webp"), "--size", "40x30"], capture_output=True, text=True, timeout=120)
     finally:
         server.terminate()
         server.wait(timeout=30)
@@ -65,6 +67,9 @@ def test_render_a_server_stream(tmp_path, scene):
     ticks = [int(line.split()[1].rstrip(":")) for line in proc.stdout.splitlines() if line.startswith("tick")]
     assert len(ticks) == 4 and ticks == sorted(ticks) and len(set(ticks)) == 4
     assert all((tmp_path / f"s_{i:04d}.png").exists() for i in range(4))
+    assert lapse.returncode == 0, lapse.stderr
+    ticks = [int(line.split()[1].rstrip(":")) for line in lapse.stdout.splitlines() if line.startswith("tick")]
+    assert len(ticks) == 3 and all(b - a >= 4 for a, b in zip(ticks, ticks[1:])) and (tmp_path / "s.webp").stat().st_size > 0
 
 
 @pytest.mark.parametrize("args, what", [
@@ -110,3 +115,34 @@ def test_view_window_under_xvfb(tmp_path, scene):
     assert img.shape == (240, 320, 3)
     sky = img[0, 0].astype(int)
     assert (np.abs(img.astype(int) - sky).sum(axis=-1) > 30).mean() > 0.01    # a cloud in the window, not just sky
+
+
+def test_a_time_lapse_of_a_scene_as_animated_webp(tmp_path, scene, capsys):
+    """--video alone: no images, one looping animated WebP of --frames frames --every ticks apart, each the image
+    --out would have written."""
+    from PIL import Image
+
+    video, out = tmp_path / "weather.webp", tmp_path / "f.png"
+    assert main(["render", str(scene), "--ticks", "10", "--frames", "4", "--every", "5", "--video", str(video), "--size", "40x30",
+                 "--fps", "8"]) == 0
+    said = capsys.readouterr().out
+    assert [int(line.split()[1].rstrip(":")) for line in said.splitlines() if line.startswith("tick")] == [10, 15, 20, 25]
+    assert "time-lapse: " in said and not list(tmp_path.glob("*.png"))
+    with Image.open(video) as im:
+        assert im.format == "WEBP" and im.n_frames == 4 and im.size == (40, 30) and im.info["loop"] == 0
+        im.seek(3)
+        last = np.asarray(im.convert("RGB"), dtype=np.float64)
+    assert main(["render", str(scene), "--ticks", "25", "--out", str(out), "--size", "40x30"]) == 0
+    still = read_image(out)[..., :3].astype(np.float64)
+    assert np.abs(last - still).mean() < 3.0                  # the same frame, through WebP's lossy coding
+
+
+@pytest.mark.parametrize("args, what", [
+    ([], "give --out FILE"),
+    (["--video", "x.gif"], "--video writes .webp"),
+    (["--video", "x.webp", "--every", "0"], "--every"),
+])
+def test_bad_time_lapse_arguments_are_refused(tmp_path, scene, capsys, args, what):
+    code = main(["render", str(scene), *[str(tmp_path / a) if a.startswith("x.") else a for a in args]])
+    assert code == 2 and what in capsys.readouterr().err
+    assert not list(tmp_path.glob("x.*"))

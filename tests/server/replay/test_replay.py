@@ -254,6 +254,12 @@ def test_watch_and_render_read_a_recording_directly(cell_recording, truth, tmp_p
                           "--frames", "2", "--out", str(png), "--size", "64x48"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-800:]
     assert f"tick {first + 30}:" in out.stdout and f"tick {first + 31}:" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "flatcloud", "render", str(cell_recording), "--at", str(first + 25), "--frames", "3",
+                          "--every", "3", "--video", str(tmp_path / "lapse.webp"), "--size", "64x48"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-800:]
+    assert [int(line.split()[1].rstrip(":")) for line in out.stdout.splitlines() if line.startswith("tick")] == \
+        [first + 25, first + 28, first + 31]
     out = subprocess.run([sys.executable, "-m", "flatcloud", "render", str(cell_recording), "--at", str(last + 1), "--out", str(png)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "not in the recording" in out.stderr
