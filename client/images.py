@@ -32,26 +32,49 @@ def save_lit(path: str, lit: np.ndarray, tick: int | None) -> None:
 
 
 class Timelapse:
-    """Frames collected for an animated WebP (Pillow), written atomically by :meth:`write`: ``fps`` frames a second,
-    looping; the frames are the images ``save_frame`` would write (linear RGB, shown as sRGB 8-bit)."""
+    """Frames collected for a time-lapse, written atomically by :meth:`write` at ``fps`` frames a second: an animated
+    WebP that loops (Pillow), or an H.264 MP4 (PyAV, the 'video' extra).  The frames are the images ``save_frame``
+    would write (linear RGB, shown as sRGB 8-bit)."""
 
-    SUFFIXES = (".webp",)
+    SUFFIXES = (".webp", ".mp4")
 
     def __init__(self, path: str | Path, fps: float) -> None:
         self.path, self.fps = Path(path), fps
         self.frames: list[np.ndarray] = []
 
+    @property
+    def mp4(self) -> bool:
+        return self.path.suffix.lower() == ".mp4"
+
     def add(self, image: np.ndarray) -> None:
         self.frames.append(to_srgb8(image[..., :3]))
 
     def write(self) -> None:
-        from PIL import Image
-
         if not self.frames:
             raise ValueError("a time-lapse of no frame")
-        images = [Image.fromarray(f, "RGB") for f in self.frames]
+        atomic_write(self.path, self._mp4 if self.mp4 else self._webp)
 
-        def write(tmp: str) -> None:
-            images[0].save(tmp, format="WEBP", save_all=True, append_images=images[1:], duration=round(1000 / self.fps), loop=0,
-                           quality=90, method=4)
-        atomic_write(self.path, write)
+    def _webp(self, tmp: str) -> None:
+        from PIL import Image
+
+        images = [Image.fromarray(f, "RGB") for f in self.frames]
+        images[0].save(tmp, format="WEBP", save_all=True, append_images=images[1:], duration=round(1000 / self.fps), loop=0,
+                       quality=90, method=4)
+
+    def _mp4(self, tmp: str) -> None:
+        from fractions import Fraction
+
+        import av
+
+        h, w = self.frames[0].shape[:2]
+        with av.open(tmp, mode="w", format="mp4") as out:
+            stream = out.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1001))
+            stream.width, stream.height = w + w % 2, h + h % 2       # 4:2:0 wants even sides: the last row/column repeated
+            stream.pix_fmt = "yuv420p"
+            stream.options = {"crf": "18"}
+            for f in self.frames:
+                even = np.pad(f, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(even), format="rgb24")):
+                    out.mux(packet)
+            for packet in stream.encode():
+                out.mux(packet)

@@ -98,7 +98,8 @@ def add_arguments(p) -> None:
                                   "or a state .npz")
     p.add_argument("--out", help="image file (.png/.tif sRGB 8-bit, .exr linear); several frames get _0000, _0001, ... "
                                  "(optional with --video)")
-    p.add_argument("--video", metavar="FILE.webp", help="also (or only) write the frames as a time-lapse, an animated WebP that loops")
+    p.add_argument("--video", metavar="FILE.webp|FILE.mp4", help="also (or only) write the frames as a time-lapse: an animated WebP "
+                   "that loops, or an H.264 MP4 (the 'video' extra, PyAV)")
     p.add_argument("--fps", type=a.real(0, 120, lo_open=True), default=12.0, help="--video: frames a second (default 12)")
     p.add_argument("--frames", type=a.integer(1, MAX_FRAMES), default=1, help="frames to render (default 1)")
     p.add_argument("--every", type=a.integer(1, a.MAX_TICKS), default=1, metavar="K",
@@ -165,16 +166,20 @@ def run(args) -> int:
     check_view(size, args.slices or 1)
     background = background_from(args)
     if args.out is None and args.video is None:
-        raise BadInput("give --out FILE (images) or --video FILE.webp (a time-lapse), or both")
+        raise BadInput("give --out FILE (images) or --video FILE.webp|FILE.mp4 (a time-lapse), or both")
     paths = frame_paths(args.out, args.frames) if args.out else [None] * args.frames
     video = None
     if args.video:
         from flatcloud.client.images import Timelapse
 
         if Path(args.video).suffix.lower() not in Timelapse.SUFFIXES:
-            raise BadInput(f"{args.video}: --video writes {', '.join(Timelapse.SUFFIXES)} (an animated WebP)")
+            raise BadInput(f"{args.video}: --video writes {' or '.join(Timelapse.SUFFIXES)} (an animated WebP or an H.264 MP4)")
         a.writable(args.video, "--video")
         video = Timelapse(args.video, args.fps)
+        if video.mp4:
+            from flatcloud.core.errors import require_extra
+
+            require_extra("video", "av")
     if args.lit_out and not args.lit_out.endswith(".npz"):
         raise BadInput(f"{args.lit_out}: the lit volume is written as .npz")
     a.writable(args.lit_out, "--lit-out")

@@ -139,10 +139,21 @@ def test_a_time_lapse_of_a_scene_as_animated_webp(tmp_path, scene, capsys):
 
 @pytest.mark.parametrize("args, what", [
     ([], "give --out FILE"),
-    (["--video", "x.gif"], "--video writes .webp"),
+    (["--video", "x.gif"], "--video writes .webp or .mp4"),
     (["--video", "x.webp", "--every", "0"], "--every"),
 ])
 def test_bad_time_lapse_arguments_are_refused(tmp_path, scene, capsys, args, what):
     code = main(["render", str(scene), *[str(tmp_path / a) if a.startswith("x.") else a for a in args]])
     assert code == 2 and what in capsys.readouterr().err
     assert not list(tmp_path.glob("x.*"))
+
+
+def test_a_time_lapse_as_h264_mp4(tmp_path, scene, capsys):
+    av = pytest.importorskip("av", reason="PyAV (the video extra) is not installed")
+    video = tmp_path / "weather.mp4"
+    assert main(["render", str(scene), "--frames", "5", "--every", "2", "--video", str(video), "--size", "41x31", "--fps", "10"]) == 0
+    with av.open(str(video)) as f:
+        stream = f.streams.video[0]
+        frames = [fr.to_ndarray(format="rgb24") for fr in f.decode(stream)]
+        assert stream.codec_context.name == "h264" and stream.average_rate == 10
+    assert len(frames) == 5 and frames[0].shape == (32, 42, 3)      # odd sides made even for 4:2:0
