@@ -14,6 +14,13 @@ import numpy as np
 from flatcloud.client.lighting import SettingsError
 
 
+#: Cameras by name (``--camera NAME``, the page's ``#camera=NAME``; the page keeps a generated copy): the eye and the
+#: target as fractions of the grid's sides (x, y, z), and the vertical field of view in degrees.  ``ground``: at the
+#: grid's south edge, near the ground, looking across it toward the horizon and up into the clouds; ``flight``: above
+#: the cloud deck, south of it, looking ahead and down.
+CAMERA_PRESETS = {"ground": [[0.5, -0.1, 0.03], [0.5, 0.8, 0.6], 60.0], "flight": [[0.5, -0.25, 2.5], [0.5, 0.6, 0.3], 55.0]}
+
+
 @dataclass(frozen=True)
 class Camera:
     eye: tuple[float, float, float]
@@ -46,9 +53,13 @@ class Camera:
 
     @classmethod
     def parse(cls, text: str, shape_xyz) -> "Camera":
-        """``orbit:AZ,EL[,DIST[,FOV]]`` around the volume centre (DIST in volume diagonals), or
-        ``EX,EY,EZ:TX,TY,TZ[:FOV]`` in voxels."""
+        """A preset by name (:data:`CAMERA_PRESETS`), ``orbit:AZ,EL[,DIST[,FOV]]`` around the volume centre (DIST in
+        volume diagonals), or ``EX,EY,EZ:TX,TY,TZ[:FOV]`` in voxels."""
         try:
+            if text in CAMERA_PRESETS:
+                eye_f, target_f, fov = CAMERA_PRESETS[text]
+                n = [float(v) for v in shape_xyz]
+                return cls(tuple(f * v for f, v in zip(eye_f, n)), tuple(f * v for f, v in zip(target_f, n)), fov_y=fov)
             if text.startswith("orbit:"):
                 vals = [float(v) for v in text[6:].split(",")]
                 if not 2 <= len(vals) <= 4:
@@ -65,7 +76,7 @@ class Camera:
                 raise ValueError
             return cls((eye[0], eye[1], eye[2]), (target[0], target[1], target[2]), fov_y=float(parts[2]) if len(parts) == 3 else 45.0)
         except ValueError:
-            raise SettingsError(f"camera {text!r}: use orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV]") from None
+            raise SettingsError(f"camera {text!r}: use {', '.join(CAMERA_PRESETS)}, orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV]") from None
 
     # -- frame ----------------------------------------------------------------
     @property

@@ -58,6 +58,10 @@ class Copy:
         if self.glsl:
             literal = f"({float(value)!r})" if isinstance(value, float) else str(value)
             return f"#define {self.name} {literal}     // {where} ({MARK})"
+        if isinstance(value, (dict, list)):
+            import json
+
+            return f"export const {self.name} = {json.dumps(value)};   // {self.source.replace('flatcloud.', '').replace('.', '/')}.py ({MARK})"
         literal = f"{int(value)}n" if self.bigint else repr(value) if isinstance(value, float) else str(int(value))
         return f"export const {self.name} = {literal};   // {where} ({MARK})"
 
@@ -79,6 +83,7 @@ COPIES = [
     Copy("flatcloud.proto.wind", "WIND_DENOMINATOR", f"{WEB}/wind.js", bigint=True),
     Copy("flatcloud.proto.messages", "PROTOCOL_VERSION", f"{WEB}/wire.js"),
     Copy("flatcloud.client.skip", "BRICK", f"{WEB}/skip.js"),
+    Copy("flatcloud.client.camera", "CAMERA_PRESETS", f"{WEB}/camera.js"),
     Copy("flatcloud.client.lighting", "PROJECT_BIAS", "kernels/glsl/light_gather.glsl"),
     Copy("flatcloud.client.lighting", "PROJECT_BIAS", f"{WEB}/glsl/light_gather_rtt.glsl"),
 ]

@@ -81,7 +81,8 @@ def add_light_arguments(p) -> None:
     ms.add_argument("--sky-directions", default=L.sky_directions, choices=SKY_DIRECTIONS,
                     help=f"directions the sky light is gathered from: vertical (up and down) or axes (all six) (default {L.sky_directions})")
     p.add_argument("--slices", type=a.integer(1), help="view slices, >= 1 (default: one per voxel layer of the stack drawn)")
-    p.add_argument("--camera", default="orbit:-60,20", help="orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV] (default orbit:-60,20)")
+    p.add_argument("--camera", default="orbit:-60,20", help="ground (at the grid's edge, looking at the horizon), flight (above the "
+                   "deck), orbit:AZ,EL[,DIST[,FOV]] or EX,EY,EZ:TX,TY,TZ[:FOV] (default orbit:-60,20)")
     p.add_argument("--size", default="512x512", help="image size WxH (default 512x512)")
     p.add_argument("--background", default=",".join(map(str, DEFAULT_BACKGROUND)), help="sky colour R,G,B, linear")
 

@@ -157,3 +157,21 @@ def test_a_time_lapse_as_h264_mp4(tmp_path, scene, capsys):
         frames = [fr.to_ndarray(format="rgb24") for fr in f.decode(stream)]
         assert stream.codec_context.name == "h264" and stream.average_rate == 10
     assert len(frames) == 5 and frames[0].shape == (32, 42, 3)      # odd sides made even for 4:2:0
+
+
+def test_named_cameras_stand_where_their_table_says(tmp_path, scene, capsys):
+    from flatcloud.client.camera import CAMERA_PRESETS, Camera
+    from flatcloud.client.lighting import SettingsError
+
+    n = (256, 256, 32)
+    ground, flight = Camera.parse("ground", n), Camera.parse("flight", n)
+    assert ground.eye[2] < 0.05 * n[2] and ground.forward[1] > 0.9 and 0 < ground.forward[2] < 0.2   # low, toward the horizon
+    assert flight.eye[2] > n[2] and flight.forward[2] < 0                                          # above the deck, looking down
+    assert np.allclose(ground.eye, np.multiply(CAMERA_PRESETS["ground"][0], n)) and ground.fov_y == CAMERA_PRESETS["ground"][2]
+    with pytest.raises(SettingsError, match="use ground, flight, orbit"):
+        Camera.parse("sideways", n)
+    for name in CAMERA_PRESETS:
+        out = tmp_path / f"{name}.png"
+        assert main(["render", str(scene), "--ticks", "20", "--camera", name, "--out", str(out), "--size", "48x32"]) == 0
+        image = read_image(out)
+        assert image.std() > 0, f"{name}: a flat image"

@@ -1,6 +1,6 @@
 // The page: the weather of the server it was loaded from, in a WebGL2 canvas.
 //
-// URL fragment (never sent to the server): #token=SECRET&camera=orbit:AZ,EL[,DIST[,FOV]]
+// URL fragment (never sent to the server): #token=SECRET&camera=ground|flight|orbit:AZ,EL[,DIST[,FOV]]
 // &mode=forward&normalisation=normalised&slices=N&light=X,Y,Z&background=R,G,B&codec=cells|atlas&skip=0&worker=0
 // &relight=R&relight_ms=MS&profile=1
 // (codec: force one; by default the page asks for the cell codec, then the atlas codec; skip=0:
@@ -19,7 +19,7 @@ import { RecordingStream } from './recording.js';
 import { CODECS, Stream } from './stream.js';
 import { Renderer } from './renderer.js';
 import { RELIGHT_MIN_MS, RELIGHT_RATIO, RelightGate } from './relight.js';
-import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseOrbit, unit } from './camera.js';
+import { Camera, MODES, NORMALISATIONS, checkSettings, majorAxis, parseCamera, unit } from './camera.js';
 
 const DEFAULT_CAMERA = 'orbit:-60,20';                 // flatcloud render/view's default
 const DEFAULT_BACKGROUND = [0.35, 0.55, 0.85];         // flatcloud render/view's default sky
@@ -242,7 +242,7 @@ const fixedSlices = params.get('slices') ? Math.max(1, Math.min(4096, Number(par
 state.slices = fixedSlices;
 
 function startOrbit(n) {
-  const cam = parseOrbit(params.get('camera') ?? DEFAULT_CAMERA, n) ?? parseOrbit(DEFAULT_CAMERA, n);
+  const cam = parseCamera(params.get('camera') ?? DEFAULT_CAMERA, n) ?? parseCamera(DEFAULT_CAMERA, n);
   const off = cam.eye.map((e, i) => e - cam.target[i]);
   const dist = Math.hypot(...off);
   orbit = { az: (Math.atan2(off[1], off[0]) * 180) / Math.PI, el: (Math.asin(off[2] / dist) * 180) / Math.PI, dist, target: cam.target, fov: cam.fovY };
