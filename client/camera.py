@@ -18,7 +18,9 @@ from flatcloud.client.lighting import SettingsError
 #: target as fractions of the grid's sides (x, y, z), and the vertical field of view in degrees.  ``ground``: at the
 #: grid's south edge, near the ground, looking across it toward the horizon and up into the clouds; ``flight``: above
 #: the cloud deck, south of it, looking ahead and down.
-CAMERA_PRESETS = {"ground": [[0.5, -0.1, 0.03], [0.5, 0.8, 0.6], 60.0], "flight": [[0.5, -0.25, 2.5], [0.5, 0.6, 0.3], 55.0]}
+Fractions = tuple[float, float, float]
+CAMERA_PRESETS: dict[str, tuple[Fractions, Fractions, float]] = {
+    "ground": ((0.5, -0.1, 0.03), (0.5, 0.8, 0.6), 60.0), "flight": ((0.5, -0.25, 2.5), (0.5, 0.6, 0.3), 55.0)}
 
 
 @dataclass(frozen=True)
@@ -58,8 +60,8 @@ class Camera:
         try:
             if text in CAMERA_PRESETS:
                 eye_f, target_f, fov = CAMERA_PRESETS[text]
-                n = [float(v) for v in shape_xyz]
-                return cls(tuple(f * v for f, v in zip(eye_f, n)), tuple(f * v for f, v in zip(target_f, n)), fov_y=fov)
+                nx, ny, nz = (float(v) for v in shape_xyz)
+                return cls((eye_f[0] * nx, eye_f[1] * ny, eye_f[2] * nz), (target_f[0] * nx, target_f[1] * ny, target_f[2] * nz), fov_y=fov)
             if text.startswith("orbit:"):
                 vals = [float(v) for v in text[6:].split(",")]
                 if not 2 <= len(vals) <= 4:
