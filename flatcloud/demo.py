@@ -8,7 +8,8 @@ cell codec (it runs the smoothing itself), viewer-b with the atlas codec, and
 two ``flatcloud render`` processes draw frames of the same weather from two
 cameras; ``flatcloud sim`` runs the same N ticks offline.  Then it checks
 that both replicas and the offline atlas are byte for byte the same, prints
-both codecs' bytes per tick, and says where the files are.
+both codecs' bytes per tick, renders a time-lapse of the built-in recording
+(``render FILE.mcap --video``), and says where the files are.
 """
 
 from __future__ import annotations
@@ -116,5 +117,16 @@ def run(args) -> int:
             print(f"  {name}: render failed")
         else:
             print(f"  {name} ({cameras[name]}): {', '.join(frames)}")
-    print(f"demo: files in {out}/: viewer-a.npz viewer-b.npz sim.npz atlas.png view-a_*.png view-b_*.png server.log")
+    # A time-lapse of the built-in recording (flatcloud/testing/data): the weather's growth from above, from a file
+    from flatcloud.testing.daemon import builtin_recording
+
+    lapse = subprocess.run(_cli("render", str(builtin_recording()), "--frames", "20", "--every", "10", "--video", str(out / "time-lapse.webp"),
+                                "--size", "480x270", "--camera", "flight", "--mode", "ms"), capture_output=True, text=True,
+                           timeout=START_TIMEOUT_S * 5)
+    if lapse.returncode != 0:
+        same = False
+        print(f"  time-lapse failed: {(lapse.stderr.strip().splitlines() or ['no output'])[-1]}")
+    else:
+        print("  time-lapse: the built-in recording from above, 20 frames 10 ticks apart")
+    print(f"demo: files in {out}/: viewer-a.npz viewer-b.npz sim.npz atlas.png view-a_*.png view-b_*.png time-lapse.webp server.log")
     return 0 if same else 1
