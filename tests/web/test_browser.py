@@ -556,8 +556,10 @@ def test_page_plays_a_recording_opened_in_it(tmp_path, browser):
         bad = tmp_path / "not-a-recording.mcap"
         bad.write_bytes(b"plain text, not MCAP")
         page.set_input_files("#recording-input", str(bad))
-        state = _wait(page, "s.status === 'refused'", "the refusal of a file that is not a recording", errors)
-        assert "cannot play not-a-recording.mcap" in state["message"]
+        state = _wait(page, "s.error !== null", "the refusal of a file that is not a recording", errors)
+        assert "cannot play not-a-recording.mcap" in state["error"] and state["recording"] == "default.mcap"   # the last plays on
+        page.wait_for_function("() => document.getElementById('hud').innerText.includes('cannot play not-a-recording.mcap')",
+                               timeout=PAGE_TIMEOUT_S * 1000)                               # and the HUD says so
         page.close()
     finally:
         proc.terminate()

@@ -186,15 +186,20 @@ const handlers = {
 let stream = new Stream(wsUrl, codec, params.get('token') ?? '', handlers, 'browser', codecsWanted(), decoder());
 state.decoder = stream.decoder.where;
 
+/** Text for the HUD's HTML. */
+const escape = (t) => String(t).replace(/[&<>"]/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;' })[c]);
+
 /** A recording chosen or dropped here (docs/recordings.md): played in place of the server's stream, looping. */
 async function openRecording(file) {
   let source;
   try {
     source = new RecordingStream(new Uint8Array(await file.arrayBuffer()), codec, handlers, decoder());
   } catch (e) {
-    show(`cannot play ${file.name}: ${e.message}`, 'refused');
+    state.error = `cannot play ${file.name}: ${e.message}`;     // kept (and in the HUD): what plays now goes on
+    show(state.error, 'refused');
     return;
   }
+  state.error = null;
   stream.stop();
   stream = source;
   state.recording = file.name;
@@ -369,6 +374,8 @@ function updateHud(now) {
     `hash <span${cls}>${hash}</span>   mismatches ${state.mismatches}`,
     `${state.fps.toFixed(1)} fps   relit ${state.relight.perS.toFixed(1)}/s (${gate.describe()})   decode ${mean(state.decodeMs.delta).toFixed(2)} ms/delta, ${mean(state.decodeMs.keyframe).toFixed(2)} ms/keyframe (${state.decoder})`,
     `${s.mode} / ${s.normalisation}   ${state.slices ?? currentSlices()} slices`,
+    ...(state.recording ? [`recording ${escape(state.recording)}`] : []),
+    ...(state.error ? [`<span class="bad">${escape(state.error)}</span>`] : []),
   ];
   hud.innerHTML = lines.join('\n');
 }
