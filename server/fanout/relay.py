@@ -20,21 +20,16 @@ from collections import OrderedDict
 from typing import Any
 
 import websockets
-from websockets.asyncio.server import ServerConnection, serve
+from websockets.asyncio.server import ServerConnection
 
 from flatcloud.core.errors import Unreachable
-from flatcloud.proto import limits
 from flatcloud.proto import messages
-from flatcloud.proto.limits import (
-    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S, WRITE_LIMIT_BYTES,
-)
+from flatcloud.proto.limits import MAX_PER_IP, MAX_VIEWERS
 from flatcloud.server.fanout.nats_stream import CODEC_TOKENS, H_EPOCH, H_TICK, NatsOptions, connect, stream_name, subject
 from flatcloud.server.fanout.relay_core import Effects, RelayCore, Scenes
 from flatcloud.server.fanout.ring import ATLAS, CODECS, RING_TICKS, CodecRing, Frame, RelayStats
 from flatcloud.server.serve.access import Tokens
-from flatcloud.server.serve.connection import (
-    BudgetedConnection, Viewer, ViewerConnection, close_viewers, peer_address, serve_counted,
-)
+from flatcloud.server.serve.connection import Viewer, ViewerConnection, close_viewers, listen, peer_address, serve_counted
 from flatcloud.server.serve.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.relay")
@@ -145,10 +140,7 @@ class RelayService:
         self._js = self._nc.jetstream(timeout=2.0)
         await self._nc.subscribe(subject(self.weather, ">"), cb=self._on_msg, **self.pending)
         self._recover()
-        self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
-                                   ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
-                                   open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
-                                   create_connection=BudgetedConnection)
+        self._server = await listen(self._handler, self.host, self.port, self.ssl)
         self.port = self._server.sockets[0].getsockname()[1]
         log.info("relaying weather %r from NATS %s on %s", self.weather, ",".join(self.nats.servers), self.url)
         if self.verifier is None:

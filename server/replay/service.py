@@ -17,21 +17,17 @@ import logging
 import time
 from pathlib import Path
 
-from websockets.asyncio.server import ServerConnection, serve
+from websockets.asyncio.server import ServerConnection
 
-from flatcloud.proto import limits
 from flatcloud.proto import messages
-from flatcloud.proto.limits import (
-    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S, WRITE_LIMIT_BYTES,
-)
+from flatcloud.proto.limits import MAX_PER_IP, MAX_VIEWERS
 from flatcloud.recording.format import RecordingError, open_recording
 from flatcloud.server.fanout.relay import RelayConnection, RelayService
 from flatcloud.server.fanout.ring import RING_TICKS
 from flatcloud.server.replay.feeder import Feeder, Publish
 from flatcloud.server.serve.access import Tokens
-from flatcloud.server.serve.connection import BudgetedConnection, close_viewers, peer_address, serve_counted
+from flatcloud.server.serve.connection import close_viewers, listen, peer_address, serve_counted
 from flatcloud.server.serve.ops import OpsServer, viewer_families
-from flatcloud.server.serve.page import PageServer
 
 log = logging.getLogger("flatcloud.replay")
 
@@ -69,10 +65,7 @@ class ReplayService(RelayService):
     # -- life cycle ------------------------------------------------------------------------
     async def start(self) -> None:
         await self._begin(self.from_tick)
-        self._server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
-                                   ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
-                                   open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
-                                   create_connection=BudgetedConnection, process_request=PageServer(stats=self.stats))
+        self._server = await listen(self._handler, self.host, self.port, self.ssl, page_stats=self.stats)
         self.port = self._server.sockets[0].getsockname()[1]
         self._task = asyncio.create_task(self._play(), name="flatcloud-replay")
         first, last = self.feeder.ticks()[0]

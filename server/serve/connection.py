@@ -38,17 +38,19 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 import websockets
-from websockets.asyncio.server import ServerConnection
+from websockets.asyncio.server import ServerConnection, serve
 
 import flatcloud
 from flatcloud.proto import messages
 from flatcloud.proto.limits import (
-    CHANGE_BURST, CHANGES_PER_S, HANDSHAKE_TIMEOUT_S, KEYFRAME_REQUEST_BURST, KEYFRAME_REQUESTS_PER_S, LOG_LINES_PER_WINDOW,
+    CHANGE_BURST, CHANGES_PER_S, CLOSE_TIMEOUT_S, MAX_CLIENT_FRAME_BYTES, PING_INTERVAL_S, PING_TIMEOUT_S, WRITE_LIMIT_BYTES,
+    HANDSHAKE_TIMEOUT_S, KEYFRAME_REQUEST_BURST, KEYFRAME_REQUESTS_PER_S, LOG_LINES_PER_WINDOW,
     LOG_WINDOW_S, SHUTDOWN_DRAIN_S, VIEWER_BYTE_BURST, VIEWER_BYTES_PER_S, VIEWER_MESSAGE_BURST, VIEWER_MESSAGES_PER_S,
 )
 from flatcloud.proto.session import Closed, ServerSession, Violation, pick_codec
 from flatcloud.server.serve.access import Tokens
 from flatcloud.server.serve.budget import LogBudget, TokenBucket, printable
+from flatcloud.server.serve.page import PageServer
 from flatcloud.server.serve.stats import ServiceStats
 
 log = logging.getLogger("flatcloud.server")
@@ -321,6 +323,16 @@ class ViewerConnection:
         self.service.stats.reject("replay_control_not_a_replay")
         return messages.ChangeResult(req.request_id, False, "this server does not replay a recording: pause, resume and seek go to "
                                                             "flatcloud replay")
+
+
+async def listen(handler, host: str, port: int, ssl=None, page_stats: ServiceStats | None = None):
+    """The WebSocket server of a source's viewers (the daemon's, a relay's, a replay's): the protocol's frame limit,
+    keep-alive and timeouts, the byte budget of every connection (:class:`BudgetedConnection`), and with
+    ``page_stats`` the browser page on ``GET /`` (server/serve/page.py)."""
+    return await serve(handler, host, port, compression=None, max_size=MAX_CLIENT_FRAME_BYTES, ping_interval=PING_INTERVAL_S,
+                       ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES, open_timeout=HANDSHAKE_TIMEOUT_S,
+                       close_timeout=CLOSE_TIMEOUT_S, ssl=ssl, create_connection=BudgetedConnection,
+                       process_request=PageServer(stats=page_stats) if page_stats is not None else None)
 
 
 async def serve_counted(connection: ViewerConnection) -> None:

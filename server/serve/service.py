@@ -35,24 +35,19 @@ import threading
 import time
 
 import numpy as np
-from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.asyncio.server import Server, ServerConnection
 
-from flatcloud.proto import limits
 from flatcloud.proto import messages
-from flatcloud.proto.limits import (
-    CLOSE_TIMEOUT_S, HANDSHAKE_TIMEOUT_S, MAX_PER_IP, MAX_VIEWERS, PING_INTERVAL_S, PING_TIMEOUT_S,
-    SHUTDOWN_DRAIN_S, WRITE_LIMIT_BYTES,
-)
+from flatcloud.proto.limits import MAX_PER_IP, MAX_VIEWERS, SHUTDOWN_DRAIN_S
 from flatcloud.server.serve import changes
 from flatcloud.server.serve.access import Tokens
 from flatcloud.server.encode.cell_encoder import CellEncoder
 from flatcloud.server.encode.encoder import DeltaEncoder
 from flatcloud.server.serve.checkpoint import CheckpointError
 from flatcloud.server.serve.checkpoint_writer import CheckpointWriter
-from flatcloud.server.serve.connection import BudgetedConnection, Viewer, close_viewers, peer_address, serve_counted
+from flatcloud.server.serve.connection import Viewer, close_viewers, listen, peer_address, serve_counted
 from flatcloud.server.serve.core import CODECS, Send, ServingCore, describe
 from flatcloud.server.serve.weather_connection import WeatherConnection
-from flatcloud.server.serve.page import PageServer
 from flatcloud.server.sim.pipeline import Pipeline
 from flatcloud.server.sim.sampling import trilinear
 from flatcloud.server.sim.scene import Scene
@@ -143,10 +138,7 @@ class WeatherService:
                                 light=self.light, restart_known=resumed is None)
         if self.core.refusal is not None:
             log.info("cell codec off for this scene (%s): every viewer gets the atlas codec", self.core.refusal)
-        self._server = server = await serve(self._handler, self.host, self.port, compression=None, max_size=limits.MAX_CLIENT_FRAME_BYTES,
-                                   ping_interval=PING_INTERVAL_S, ping_timeout=PING_TIMEOUT_S, write_limit=WRITE_LIMIT_BYTES,
-                                   open_timeout=HANDSHAKE_TIMEOUT_S, close_timeout=CLOSE_TIMEOUT_S, ssl=self.ssl,
-                                   create_connection=BudgetedConnection, process_request=PageServer(stats=self.stats))   # GET /: the page
+        self._server = server = await listen(self._handler, self.host, self.port, self.ssl, page_stats=self.stats)   # GET /: the page
         self.port = server.sockets[0].getsockname()[1]   # port 0 picks a free one
         self._tick_task = asyncio.create_task(self._tick_loop(), name="flatcloud-tick")
         log.info("serving %s on %s (%dx%dx%d, %.3g Hz, effects %s)", self.scene.source, self.url, *self.scene.size,

@@ -18,7 +18,8 @@ from flatcloud.proto import messages
 from flatcloud.proto.delta import atlas_hash
 from flatcloud.server.sim.scene import Effect, Ellipsoid, SceneError
 from flatcloud.server.sim.sampling import trilinear
-from flatcloud.server.serve.service import WRITE_LIMIT_BYTES, WeatherService
+from flatcloud.proto.limits import WRITE_LIMIT_BYTES
+from flatcloud.server.serve.service import WeatherService
 from helpers import ROOT, BareViewer, offline_atlases, small_scene, wait_for
 
 
