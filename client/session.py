@@ -153,7 +153,7 @@ class StreamViewer:
                                 self.replica.scene_update(event.tick, event.scene)
                             except messages.ProtocolError as exc:
                                 session.close_with(exc.code, exc.message)
-                    elif isinstance(event, (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)):
+                    elif isinstance(event, messages.FRAME_MESSAGES):
                         update = self._apply(event, len(data), received_at, session)
                         if update is not None:
                             yield update

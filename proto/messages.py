@@ -232,6 +232,9 @@ class ChangeResult:
     tick: int = 0
 
 
+#: The frames that bring a replica to a tick (both codecs' keyframes and deltas).
+FRAME_MESSAGES = (Keyframe, Delta, CellKeyframe, CellDelta)
+
 Message = (Hello | Welcome | Keyframe | Delta | Error | Ping | Pong | KeyframeRequest | SceneUpdate | WeatherChange | ChangeResult
            | CellKeyframe | CellDelta | ReplayControl)
 

@@ -72,7 +72,7 @@ async def _sink(urls: list[str], n: int, seconds: float, codec: str) -> None:
     counts = {"frames": 0, "bytes": 0, "lost": 0}
     ready = [asyncio.Event() for _ in range(n)]
     window = {"on": False}
-    frames = (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)
+    frames = messages.FRAME_MESSAGES
     wanted = messages.Codec.CELLS if codec == "cells" else messages.Codec.ATLAS
 
     async def one(i):

@@ -32,7 +32,7 @@ from __future__ import annotations
 import json
 import struct
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from flatcloud.core.errors import BadInput
@@ -46,6 +46,8 @@ STREAM, SEEK = "/flatcloud/stream", "/flatcloud/seek"
 #: the recorder's chunk size (MCAP's default) and the longest a chunk stays open
 CHUNK_BYTES = 1 << 20
 FLUSH_EVERY_S = 1.0
+#: seconds of weather between seek points unless told
+SEEK_EVERY_S = 5.0
 #: largest chunk a reader decompresses: a chunk is closed once past CHUNK_BYTES, so it holds at most that and one more
 #: message, whose frame is at most the protocol's MAX_FRAME_BYTES (the records' headers fit the last MiB)
 MAX_CHUNK_BYTES = CHUNK_BYTES + limits.MAX_FRAME_BYTES + (1 << 20)
@@ -53,6 +55,11 @@ MAX_CHUNK_BYTES = CHUNK_BYTES + limits.MAX_FRAME_BYTES + (1 << 20)
 
 class RecordingError(BadInput):
     """A file that is not a flatcloud recording, or is corrupt (exit 2)."""
+
+
+def seek_interval(tick_hz: float) -> int:
+    """Ticks between seek points at ``tick_hz`` unless told: about :data:`SEEK_EVERY_S` of weather."""
+    return max(1, round(SEEK_EVERY_S * tick_hz))
 
 
 def descriptor_set() -> bytes:
@@ -90,7 +97,35 @@ class Info:
     source: str = ""
     codec: str = "cells"
     keyframe_every: int = 0
-    extra: dict = field(default_factory=dict)
+
+
+class Index:
+    """A recording's seek points and each segment's [first, last] frame tick, built message by message: as the writer
+    writes them (its ``flatcloud.index``), and as a reader reads a file that has none."""
+
+    def __init__(self) -> None:
+        self.seek_points: list[SeekPoint] = []
+        self.segments: list[list[int]] = []          # [first tick, last tick] per segment (-1: no frame yet)
+        self.frames = 0
+        self._scene_at: int | None = None            # log time of the last seek point's SceneUpdate
+
+    def add(self, channel: str, message: messages.Message, log_time: int) -> None:
+        if channel == STREAM and isinstance(message, messages.Welcome):
+            self.segments.append([-1, -1])
+        elif channel == STREAM and isinstance(message, messages.FRAME_MESSAGES) and self.segments:
+            seg = self.segments[-1]
+            seg[0] = message.tick if seg[0] < 0 else seg[0]
+            seg[1] = message.tick
+            self.frames += 1
+        elif channel == SEEK and isinstance(message, messages.SceneUpdate):
+            self._scene_at = log_time
+        elif channel == SEEK and isinstance(message, messages.FRAME_MESSAGES) and self._scene_at == log_time:
+            self.seek(message.tick, log_time)
+
+    def seek(self, tick: int, log_time: int) -> None:
+        """A seek point (its SceneUpdate and keyframe) at ``tick``, written at ``log_time`` in the current segment."""
+        if self.segments:
+            self.seek_points.append(SeekPoint(len(self.segments) - 1, tick, log_time))
 
 
 class Writer:
@@ -102,7 +137,6 @@ class Writer:
 
         import flatcloud
 
-        self._stream = stream
         self._w = McapWriter(stream, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._w.start(PROFILE, f"flatcloud {flatcloud.__version__}")
         schema = self._w.register_schema(SCHEMA_NAME, "protobuf", descriptor_set())
@@ -110,31 +144,15 @@ class Writer:
         self._w.add_metadata(PROFILE, {"format": FORMAT_VERSION, "source": source, "codec": codec,
                                        "keyframe_every": str(keyframe_every)})
         self._last_time = 0
-        self.segment = -1
-        self.seek_points: list[SeekPoint] = []
-        self.segments: list[list[int]] = []          # [first tick, last tick] per segment
-        self.frames = 0
-        self.bytes = 0
-
-    def _time(self, log_time_ns: int) -> int:
-        self._last_time = max(self._last_time, int(log_time_ns))    # never decreasing (a clock step back)
-        return self._last_time
+        self.index = Index()
 
     def stream(self, data: bytes, message: messages.Message, log_time_ns: int) -> None:
         """One message as the viewer received it (a Welcome, a SceneUpdate or a frame)."""
-        t = self._time(log_time_ns)
+        t = self._last_time = max(self._last_time, int(log_time_ns))    # never decreasing (a clock step back)
         tick = getattr(message, "tick", 0)
-        if isinstance(message, messages.Welcome):
-            self.segment += 1
-            self.segments.append([-1, -1])
         sent = getattr(message, "sent_at_us", 0)
         self._w.add_message(self._channels[STREAM], t, data, sent * 1000 if sent else t, tick & 0xFFFFFFFF)
-        if isinstance(message, FRAME_TYPES):
-            seg = self.segments[-1]
-            seg[0] = tick if seg[0] < 0 else seg[0]
-            seg[1] = tick
-            self.frames += 1
-        self.bytes += len(data)
+        self.index.add(STREAM, message, t)
 
     def seek_point(self, scene: bytes, keyframe: bytes, tick: int) -> None:
         """A seek point at ``tick``: the weather in force (SceneUpdate bytes) and a keyframe of that tick, in a new chunk."""
@@ -142,8 +160,7 @@ class Writer:
         t = self._last_time
         for data in (scene, keyframe):
             self._w.add_message(self._channels[SEEK], t, data, t, tick & 0xFFFFFFFF)
-        self.seek_points.append(SeekPoint(self.segment, tick, t))
-        self.bytes += len(scene) + len(keyframe)
+        self.index.seek(tick, t)
 
     def flush(self) -> None:
         """Close the chunk in progress and hand it to the OS (a reader gets everything before a kill)."""
@@ -151,9 +168,10 @@ class Writer:
 
     def finish(self) -> None:
         self._w.flush()
+        index = self.index
         self._w.add_metadata(f"{PROFILE}.index", {
-            "seek": json.dumps([[p.segment, p.tick, p.log_time] for p in self.seek_points]),
-            "segments": json.dumps(self.segments), "frames": str(self.frames)})
+            "seek": json.dumps([[p.segment, p.tick, p.log_time] for p in index.seek_points]),
+            "segments": json.dumps(index.segments), "frames": str(index.frames)})
         self._w.finish()
 
 
@@ -216,7 +234,7 @@ class Reader:
             every = int(m.get("keyframe_every", "0"))
         except ValueError:
             raise self._bad("keyframe_every in the metadata is not a number") from None
-        self.info = Info(m.get("source", "")[:1024], m["codec"], every, dict(m))
+        self.info = Info(m.get("source", "")[:1024], m["codec"], every)
         self._summary = self._read_summary()
 
     # -- records ----------------------------------------------------------------------------
@@ -340,25 +358,10 @@ class Reader:
         held = self.index()
         if held is not None:
             return held
-        points: list[SeekPoint] = []
-        segments: list[list[int]] = []
-        scene_at: int | None = None
+        index = Index()
         for e in self.entries():
-            msg = e.message
-            if e.channel == STREAM and isinstance(msg, messages.Welcome):
-                segments.append([-1, -1])
-            elif e.channel == STREAM and isinstance(msg, FRAME_TYPES) and segments:
-                seg = segments[-1]
-                seg[0] = msg.tick if seg[0] < 0 else seg[0]
-                seg[1] = msg.tick
-            elif e.channel == SEEK and isinstance(msg, messages.SceneUpdate):
-                scene_at = e.log_time
-            elif e.channel == SEEK and isinstance(msg, FRAME_TYPES) and scene_at == e.log_time and segments:
-                points.append(SeekPoint(len(segments) - 1, msg.tick, e.log_time))
-        return points, segments
-
-
-FRAME_TYPES = (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)
+            index.add(e.channel, e.message, e.log_time)
+        return index.seek_points, index.segments
 
 
 def open_recording(path: str | Path) -> Reader:

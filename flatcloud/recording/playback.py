@@ -12,7 +12,6 @@ from flatcloud.client.session import Update
 from flatcloud.proto import messages
 from flatcloud.recording.format import STREAM, Reader
 
-FRAMES = (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)
 
 
 @dataclass
@@ -41,7 +40,7 @@ def updates(reader: Reader, into: Playback) -> Iterator[Update]:
             into.scene = msg.scene
             if isinstance(into.replica, CellReplica):
                 into.replica.scene_update(msg.tick, msg.scene)
-        elif isinstance(msg, FRAMES) and into.replica is not None:
+        elif isinstance(msg, messages.FRAME_MESSAGES) and into.replica is not None:
             replica = into.replica
             try:
                 applied = apply(replica, msg)

@@ -42,8 +42,6 @@ from flatcloud.server.serve.budget import LogBudget
 
 log = logging.getLogger("flatcloud.replay")
 
-CELL_FRAMES = (messages.CellKeyframe, messages.CellDelta)
-ATLAS_FRAMES = (messages.Keyframe, messages.Delta)
 #: atlas keyframes every this many ticks unless told (what the relays' joiners start from)
 ATLAS_KEYFRAME_EVERY = 100
 
@@ -60,9 +58,7 @@ class Publish:
 @dataclass
 class FeederStats:
     frames: int = 0              # recorded frames read
-    forwarded: int = 0           # cell frames forwarded as recorded
     refused: int = 0             # frames that did not apply (a corrupt recording, a gap): not served
-    atlas_keyframes: int = 0
     atlas_frames: int = 0        # atlas frames encoded (once each, whatever the number of viewers)
 
 
@@ -163,7 +159,7 @@ class Feeder:
                 return out
             if isinstance(msg, messages.SceneUpdate):
                 out.extend(self._scene(msg.tick, msg.scene))
-            elif isinstance(msg, CELL_FRAMES + ATLAS_FRAMES):
+            elif isinstance(msg, messages.FRAME_MESSAGES):
                 self.stats.frames += 1
                 out.extend(self._frame(msg))
                 return out
@@ -218,7 +214,6 @@ class Feeder:
         if self.cells:
             base = getattr(msg, "base_tick", None)
             if base is None or (base == before and tick == base + 1):
-                self.stats.forwarded += 1
                 out.append(Publish(subject(self.weather, "cells", "key" if base is None else "delta", *(() if base is None else (tick,))),
                                    self._headers(tick, base, weather), self._stamped(msg, now)))
         prev = encoder.newest
@@ -232,7 +227,6 @@ class Feeder:
             key = encoder.frame_for(None)
             assert key is not None
             self._last_key = tick
-            self.stats.atlas_keyframes += 1
             self.stats.atlas_frames += 1
             out.append(Publish(subject(self.weather, "atlas", "key"), self._headers(tick, None, weather), key.data))
         self.tick = tick
