@@ -16,6 +16,12 @@ from flatcloud.core.errors import Unreachable
 CONNECTION_ERRORS = (OSError, websockets.InvalidHandshake, websockets.ConnectionClosed, TimeoutError)
 
 
+def reached(tick: int, first: int, ticks: int | None, until: int | None) -> bool:
+    """Whether a viewer that got its first frame at ``first`` and is now at ``tick`` is done: ``ticks`` past the first
+    frame (counted from the join, not from tick 0), or tick ``until`` (``watch``, ``record`` and the tests' helpers)."""
+    return (ticks is not None and tick - first >= ticks) or (until is not None and tick >= until)
+
+
 def unreachable(url: str, exc: BaseException) -> Unreachable:
     """The :class:`Unreachable` error for ``exc`` raised while talking to ``url``."""
     return Unreachable(f"cannot reach {url}: {exc or type(exc).__name__}")

@@ -80,7 +80,9 @@ def shown(args, u, first: int, updates: list) -> bool:
         latency = "" if math.isnan(u.latency_s) else f" latency {u.latency_s * 1e3:6.2f} ms"
         print(f"tick {u.tick:6d} {u.codec:5s} {u.kind:8s} {u.wire_bytes:8d} B  ratio {u.ratio:7.1f}x{latency}  "
               f"hash {'ok' if u.hash_ok else 'MISMATCH'}", flush=True)
-    return not ((args.ticks is not None and u.tick - first >= args.ticks) or (args.until is not None and u.tick >= args.until))
+    from flatcloud.client.watch import reached
+
+    return not reached(u.tick, first, args.ticks, args.until)
 
 
 async def watch_file(args) -> int:

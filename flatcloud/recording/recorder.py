@@ -27,16 +27,14 @@ from typing import cast
 from flatcloud.client.cell_replica import CellReplica
 from flatcloud.client.replica import AtlasReplica
 from flatcloud.client.session import DEFAULT_CODECS, StreamViewer, Update
+from flatcloud.client.watch import reached
 from flatcloud.proto import messages
 from flatcloud.proto.cells import CellCompressor
 from flatcloud.proto.delta import Compressor, atlas_hash
-from flatcloud.recording.format import FLUSH_EVERY_S, Writer
+from flatcloud.recording.format import FLUSH_EVERY_S, Writer, seek_interval
 
 log = logging.getLogger("flatcloud.record")
 
-#: seconds of weather between seek points unless told (``--keyframe-every`` counts ticks)
-SEEK_EVERY_S = 5.0
-FRAMES = (messages.Keyframe, messages.Delta, messages.CellKeyframe, messages.CellDelta)
 
 
 @dataclass
@@ -84,7 +82,7 @@ class Recorder:
         self.writer, self.keyframe_every = writer, keyframe_every
         self.stats = Recorded()
         self.viewer: StreamViewer | None = None
-        self._scene: tuple[int | None, bytes | None] = (None, None)   # (first tick, SceneSummary) of the weather told last
+        self._scene: bytes | None = None             # the SceneUpdate of the weather in force (a seek point's first message)
         self._welcome_scene: messages.SceneSummary | None = None
         self._last_frame: tuple[messages.Message, bytes] | None = None
         self._last_seek: int | None = None
@@ -97,13 +95,13 @@ class Recorder:
         except messages.ProtocolError:
             return                                   # the session refuses it and says why; nothing to record
         if isinstance(msg, messages.Welcome):
-            self._welcome_scene, self._scene, self._last_seek = msg.scene, (None, None), None
+            self._welcome_scene, self._scene, self._last_seek = msg.scene, None, None
         elif isinstance(msg, messages.SceneUpdate):
-            self._scene = (msg.tick, data)
-        elif isinstance(msg, FRAMES):
+            self._scene = data
+        elif isinstance(msg, messages.FRAME_MESSAGES):
             self._last_frame = (msg, data)
-            if self._scene[0] is None and self._welcome_scene is not None:   # the Welcome's weather, from the join on
-                self._scene = (None, messages.encode(messages.SceneUpdate(msg.tick, self._welcome_scene)))
+            if self._scene is None and self._welcome_scene is not None:      # the Welcome's weather, from the join on
+                self._scene = messages.encode(messages.SceneUpdate(msg.tick, self._welcome_scene))
         else:
             return
         self.writer.stream(data, msg, t_ns)
@@ -121,14 +119,14 @@ class Recorder:
         if not u.hash_ok:
             st.hash_mismatches += 1
             return
-        replica, scene = viewer.replica, self._scene[1]
+        replica, scene = viewer.replica, self._scene
         if scene is None or self._last_frame is None or not replica.valid:
             return
         data = self._last_frame[1]
         if u.kind == "keyframe":                    # the server's own keyframe: a seek point as it is
             self._seek(scene, data, u.tick)
             return
-        every = self.keyframe_every or max(1, round(SEEK_EVERY_S * (viewer.scene.tick_hz if viewer.scene else 20.0)))
+        every = self.keyframe_every or seek_interval(viewer.scene.tick_hz if viewer.scene else 20.0)
         if self._last_seek is not None and u.tick - self._last_seek < every:
             return
         key = own_keyframe(replica)
@@ -167,7 +165,7 @@ async def record(url, out: str | Path, *, ticks: int | None = None, until: int |
                         rec.applied(u)
                         first = rec.stats.first
                         assert first is not None
-                        if (ticks is not None and u.tick - first >= ticks) or (until is not None and u.tick >= until):
+                        if reached(u.tick, first, ticks, until):
                             break
             finally:
                 if rec.stats.frames:

@@ -171,6 +171,7 @@ def watch(url: str, *, ticks: int | None = None, until: int | None = None, codec
           timeout: float = 60.0) -> Watched:
     """Watch ``url`` like ``flatcloud watch`` (``ticks`` past the first frame, or up to tick ``until``); synchronous."""
     from flatcloud.client.session import CODEC_NAMES, StreamViewer, Update
+    from flatcloud.client.watch import reached
 
     if ticks is None and until is None:
         raise ValueError("watch needs ticks= or until=")
@@ -184,7 +185,7 @@ def watch(url: str, *, ticks: int | None = None, until: int | None = None, codec
                 first = u.tick if first is None else first
                 seen.updates.append(u)
                 seen.replica, seen.welcome = viewer.replica, viewer.welcome
-                if (ticks is not None and u.tick - first >= ticks) or (until is not None and u.tick >= until):
+                if reached(u.tick, first, ticks, until):
                     return
     asyncio.run(asyncio.wait_for(main(), timeout))
     return seen
