@@ -33,6 +33,7 @@ from pathlib import Path
 
 from flatcloud.bench.sim import _print_table
 from flatcloud.core.files import atomic_write
+from flatcloud.core.ports import stop_process
 
 SCENES = {"built-in": None, "sky": "sky.toml"}
 
@@ -70,15 +71,6 @@ def _start(args: list[str], tmp: Path, ops: bool = True, env: dict | None = None
     return proc, wait_for_port_file(port_file, proc, 120)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-
-
 def _metric(ops_port: int, name: str) -> float:
     text = urllib.request.urlopen(f"http://127.0.0.1:{ops_port}/metrics", timeout=10).read().decode()
     return sum(float(line.split()[-1]) for line in text.splitlines() if line.startswith(name + " ") or line.startswith(name + "{"))
@@ -114,7 +106,7 @@ def bytes_and_overhead(args, tmp: Path) -> list[dict]:
                     phases[phase].append((s1 - s0) / max(1, n1 - n0) * 1e3)
                     cpu[phase].append(used / args.ticks * 1e3)
         finally:
-            _stop(daemon)
+            stop_process(daemon)
         results.append({"scene": name, "daemon_tick_ms_watch": statistics.median(phases["watch"]),
                         "daemon_tick_ms_record": statistics.median(phases["record"]),
                         "viewer_cpu_ms_per_tick": statistics.median(cpu["watch"]), "recorder_cpu_ms_per_tick": statistics.median(cpu["record"]),
@@ -129,12 +121,14 @@ def bytes_and_overhead(args, tmp: Path) -> list[dict]:
 def synthetic_recording(path: Path, ticks: int) -> float:
     """``ticks`` ticks of the built-in scene as a live cell viewer receives them, written as fast as the pipeline steps
     (``flatcloud sim --record``): the seconds it took."""
-    from flatcloud.server.replay.offline import record_offline
+    from flatcloud.server.replay.offline import recording
     from flatcloud.server.sim.pipeline import Pipeline
     from flatcloud.server.sim.scene import default_scene
 
     t0 = time.perf_counter()
-    record_offline(path, Pipeline(default_scene()), ticks, "synthetic")
+    with recording(path, Pipeline(default_scene()), "synthetic") as step:
+        for _ in range(ticks):
+            step()
     return time.perf_counter() - t0
 
 
@@ -171,7 +165,7 @@ def startup(args, tmp: Path) -> dict:
     try:
         _child(_cmd("record", f"ws://127.0.0.1:{ports[0]}", "--out", str(sky), "--ticks", "100"))
     finally:
-        _stop(daemon)
+        stop_process(daemon)
     import os
 
     times: dict[str, list[float]] = {"replay": [], "serve, warm caches": [], "serve, cold caches": []}
@@ -184,7 +178,7 @@ def startup(args, tmp: Path) -> dict:
             t0 = time.perf_counter()
             proc, _ports = _start(argv, tmp, ops=False, env=env)
             times[kind].append(time.perf_counter() - t0)
-            _stop(proc)
+            stop_process(proc)
     out = {k: statistics.median(v) for k, v in times.items()}
     _print_table(["start to port file (sky)", "median s", "runs"], [[k, f"{v:.2f}", len(times[k])] for k, v in out.items()])
     return out
@@ -213,7 +207,7 @@ def many_viewers(args, tmp: Path) -> list[dict]:
             for w in watchers:
                 w.wait()
         finally:
-            _stop(proc)
+            stop_process(proc)
         ticks = max(1.0, r1 - r0)
         rows.append({"watchers": k, "viewers_connected": viewers, "cpu_ms_per_tick": (c1 - c0) / ticks * 1e3,
                      "atlas_encodes_per_tick": (e1 - e0) / ticks})

@@ -126,17 +126,11 @@ def run(args) -> int:
 
 @contextlib.contextmanager
 def recording(path: str | None, sim, source: str):
-    """The step of the run: ``sim.step``, or with ``path`` a step that also records (a failed run leaves no file)."""
+    """The step of the run: ``sim.step``, or with ``path`` one that also records (server/replay/offline.py)."""
     if path is None:
         yield sim.step
         return
-    from flatcloud.server.replay.offline import OfflineRecorder
+    from flatcloud.server.replay.offline import recording as offline_recording
 
-    try:
-        with open(path, "wb") as f:
-            rec = OfflineRecorder(f, sim, source)
-            yield rec.step
-            rec.finish()
-    except BaseException:
-        Path(path).unlink(missing_ok=True)
-        raise
+    with offline_recording(path, sim, source) as step:
+        yield step

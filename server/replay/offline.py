@@ -8,12 +8,13 @@ apart from the start, however fast the simulation runs, so a replay plays the we
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
 from flatcloud.proto import bitplanes
 from flatcloud.proto import messages
-from flatcloud.recording.format import Writer
+from flatcloud.recording.format import Writer, seek_interval
 from flatcloud.server.serve.core import ServingCore
 
 CELLS = messages.Codec.CELLS
@@ -29,7 +30,7 @@ class OfflineRecorder:
 
     def __init__(self, f, sim, source: str, seek_every: int | None = None) -> None:
         scene = sim.scene
-        self.sim, self.seek_every = sim, seek_every or max(1, round(5 * scene.tick_hz))
+        self.sim, self.seek_every = sim, seek_every or seek_interval(scene.tick_hz)
         self.core = ServingCore(scene, sim.tick, sim.atlas(), codecs=(CELLS,))
         if self.core.cells is None:
             raise ValueError(f"the cell codec cannot serve this scene exactly ({self.core.refusal}): nothing to record")
@@ -72,16 +73,15 @@ class OfflineRecorder:
         self.writer.finish()
 
 
-def record_offline(path: str | Path, sim, ticks: int, source: str, seek_every: int | None = None) -> int:
-    """Step ``sim`` ``ticks`` times into the recording ``path``; its size in bytes.  A failed run leaves no file."""
-    path = Path(path)
+@contextlib.contextmanager
+def recording(path: str | Path, sim, source: str, seek_every: int | None = None):
+    """Record ``sim`` into ``path`` while the caller steps it with the step this yields; the file is finished at the
+    end, and a failed run leaves none."""
     try:
         with open(path, "wb") as f:
             rec = OfflineRecorder(f, sim, source, seek_every)
-            for _ in range(ticks):
-                rec.step()
+            yield rec.step
             rec.finish()
-            return f.tell()
     except BaseException:
-        path.unlink(missing_ok=True)
+        Path(path).unlink(missing_ok=True)
         raise
