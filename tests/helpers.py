@@ -241,3 +241,16 @@ def record_live(path, scene, ticks: int, keyframe_every: int = 20, codecs=(messa
         async with WeatherService(scene, port=0) as svc:
             return await record(svc.url, path, ticks=ticks, keyframe_every=keyframe_every, codecs=codecs)
     return asyncio.run(main())
+
+
+#: The start of a child script that must not import pyopencl: any import of it fails (the replay tests run with the
+#: OpenCL drivers hidden too, an empty OCL_ICD_VENDORS directory).
+NO_PYOPENCL = r"""
+import importlib.abc, sys
+
+class NoOpenCL(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "pyopencl" or name.startswith("pyopencl."):
+            raise ImportError("pyopencl imported where no OpenCL may be used")
+sys.meta_path.insert(0, NoOpenCL())
+"""

@@ -36,34 +36,33 @@ def run(args) -> int:
     server_urls(args.url)
     token = read_token(args.token_file)
     replay = replay_action(args.change)
-    if replay is not None:
-        async def control_replay():
-            async with WeatherControl(args.url, token) as control:
-                return await control.replay(*replay)
-        try:
-            result = asyncio.run(control_replay())
-        except CONNECTION_ERRORS as exc:
-            raise unreachable(args.url, exc) from None
-        print(f"replay {replay[0].name.lower()}: at tick {result.tick}")
-        return 0
-    try:
-        change = json.loads(args.change)
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise BadInput(f"the change is not JSON: {exc}") from None
-    if not isinstance(change, dict):
-        raise BadInput(f"the change must be a JSON object, e.g. '{{\"wind\": [0, 1, 2]}}', got {args.change[:40]!r}")
+    change = None if replay is not None else change_of(args.change)
 
     async def go():
         async with WeatherControl(args.url, token) as control:
-            return await control.change(change)
+            return await (control.replay(*replay) if replay is not None else control.change(change))
 
     try:
         result = asyncio.run(go())
     except CONNECTION_ERRORS as exc:
         raise unreachable(args.url, exc) from None
-    extra = f", new ellipsoid id {result.ellipsoid_id}" if result.ellipsoid_id >= 0 else ""
-    print(f"applied from tick {result.tick}{extra}")
+    if replay is not None:
+        print(f"replay {replay[0].name.lower()}: at tick {result.tick}")
+    else:
+        extra = f", new ellipsoid id {result.ellipsoid_id}" if result.ellipsoid_id >= 0 else ""
+        print(f"applied from tick {result.tick}{extra}")
     return 0
+
+
+def change_of(text: str) -> dict:
+    """A WeatherChange's JSON object (BadInput: not JSON, or not an object)."""
+    try:
+        change = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise BadInput(f"the change is not JSON: {exc}") from None
+    if not isinstance(change, dict):
+        raise BadInput(f"the change must be a JSON object, e.g. '{{\"wind\": [0, 1, 2]}}', got {text[:40]!r}")
+    return change
 
 
 def replay_action(text: str):

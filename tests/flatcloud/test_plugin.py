@@ -13,16 +13,9 @@ import numpy as np
 from flatcloud.server.sim.scene import default_scene
 from flatcloud.testing import plugin
 from flatcloud.testing.daemon import builtin_recording, replay_daemon, watch
-from helpers import ROOT, offline_atlases
+from helpers import NO_PYOPENCL, ROOT, offline_atlases
 
-RUN_EXAMPLE = r"""
-import importlib.abc, sys
-
-class NoOpenCL(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name == "pyopencl" or name.startswith("pyopencl."):
-            raise ImportError("pyopencl imported by a test that replays")
-sys.meta_path.insert(0, NoOpenCL())
+RUN_EXAMPLE = NO_PYOPENCL + r"""
 import pytest
 code = pytest.main(["docs/examples/test_game_server.py", "-q", "-p", "no:cacheprovider"])
 print("pyopencl imported:", "pyopencl" in sys.modules)

@@ -17,7 +17,7 @@ from flatcloud.client.session import StreamViewer
 from flatcloud.proto import messages
 from flatcloud.recording.format import Reader, RecordingError
 from flatcloud.server.replay.service import ReplayService
-from helpers import BareViewer, wait_for
+from helpers import NO_PYOPENCL, BareViewer, wait_for
 
 CELLS, ATLAS, V1 = (messages.Codec.CELLS,), (messages.Codec.ATLAS,), ()
 
@@ -181,14 +181,8 @@ def test_refusals_name_the_problem(cell_recording, tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr and "cannot read recording" in out.stderr
 
 
-NO_OPENCL = r"""
-import asyncio, contextlib, importlib.abc, sys
-
-class NoOpenCL(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name == "pyopencl" or name.startswith("pyopencl."):
-            raise ImportError("pyopencl imported by a replay")
-sys.meta_path.insert(0, NoOpenCL())
+NO_OPENCL = NO_PYOPENCL + r"""
+import asyncio, contextlib, sys
 
 from flatcloud.client.session import StreamViewer
 from flatcloud.server.replay.service import ReplayService
